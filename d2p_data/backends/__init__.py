@@ -1,0 +1,1 @@
+"""Swappable algorithms, each kind with a small explicit registry."""

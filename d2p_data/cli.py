@@ -1,0 +1,207 @@
+"""d2p-data command line. Thin: parse flags, build options, call the library, map errors."""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from . import __version__
+from .cli_options import given_values, option_parameters, parse_set
+from .errors import D2PError, InputError
+from .log import configure_cli_logging
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Turn handheld videos into Depth2Pose benchmark scenes.")
+log = logging.getLogger("d2p_data.cli")
+
+EXIT_CODES = """Exit codes: 0 done; 1 a stage failed; 2 bad input or usage; 3 missing optional
+dependency or model; 4 scene rejected by a rule (too few registered frames, the 1 px gate);
+130 interrupted."""
+
+
+def handle_errors(func):
+    """Map project errors to one line on stderr and an exit code; never a traceback."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except D2PError as exc:
+            typer.echo(f"error: {exc.one_line()}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted; rerun the same command to resume", err=True)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, typer.BadParameter):
+            raise
+        except Exception as exc:  # a bug, not bad input: still one line, details in the log
+            log.debug("internal error", exc_info=True)
+            typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with -v for details)", err=True)
+            raise typer.Exit(1) from None
+
+    return wrapper
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"d2p-data {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_callback(
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output (-v: debug).")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Warnings and errors only.")] = False,
+    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
+                                                    help="Print the version and exit.")] = None,
+) -> None:
+    configure_cli_logging(-1 if quiet else verbose)
+
+
+def _print_outcomes(result) -> None:
+    from .report import outcome_lines
+
+    for line in outcome_lines(result):
+        typer.echo(line)
+
+
+def _exit_for(result) -> None:
+    rejected = result.rejected
+    if rejected is not None:
+        typer.echo(f"error: scene rejected at {rejected.stage}: {rejected.reason}", err=True)
+        raise typer.Exit(4)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def ingest(
+    source: Annotated[Path, typer.Argument(help="A video file, or a folder of images taken as sampled frames.")],
+    category: Annotated[str, typer.Option(help="Scene category: picks the default options (statues, vegetation, ...).")] = "statues",
+    scene: Annotated[Optional[str], typer.Option(help="Scene name [default: the source's file name].")] = None,
+    out: Annotated[Path, typer.Option(help="Dataset root; the scene goes to OUT/CATEGORY/SCENE.")] = Path("runs"),
+    fps: Annotated[Optional[float], typer.Option(help="Frames per second to keep [default: 1].")] = None,
+    manifest: Annotated[Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")] = None,
+    ground_truth: Annotated[Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage even when unchanged.")] = False,
+    from_stage: Annotated[Optional[str], typer.Option("--from", help="Rerun from this stage on.")] = None,
+    until: Annotated[Optional[str], typer.Option(help="Stop after this stage.")] = None,
+) -> None:
+    """Run the whole pipeline on one video or image folder (the main job)."""
+    from .manifest import SceneSpec, load_manifest
+    from .pipeline import ingest as run_ingest
+
+    overrides = parse_set(set_ or [])
+    if fps is not None:
+        overrides.setdefault("frames", {})["fps"] = fps
+    name = scene or Path(source).stem
+    categories = {}
+    spec = SceneSpec(name=name, category=category, source=Path(source), ground_truth=ground_truth)
+    if manifest is not None:
+        loaded = load_manifest(manifest)
+        categories = loaded.categories
+        if any(s.name == name for s in loaded.scenes):
+            found = loaded.scene(name)
+            spec = SceneSpec(**{**found.__dict__, "source": Path(source),
+                                "ground_truth": ground_truth or found.ground_truth})
+    if ground_truth is not None and not Path(ground_truth).is_file():
+        raise InputError("ground-truth file not found", path=ground_truth)
+    result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
+                        from_stage=from_stage, until=until)
+    _print_outcomes(result)
+    if spec.ground_truth is not None and not result.rejected:
+        from .report import ground_truth_lines
+
+        for line in ground_truth_lines(result.scene, spec.ground_truth):
+            typer.echo(line)
+    _exit_for(result)
+    if result.not_available and not until:
+        typer.echo("stopped: stages not available yet in this version: " + ", ".join(result.not_available))
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def status(scene_dir: Annotated[Path, typer.Argument(help="A scene folder.")]) -> None:
+    """Show each stage's status, timing and stats for a scene."""
+    from .report import status_lines
+    from .scene import SceneDir
+
+    for line in status_lines(SceneDir(scene_dir)):
+        typer.echo(line)
+
+
+def _frames_command():
+    from .stages.frames import FramesOptions
+
+    def frames(video: Path, out: Path, category: str, force: bool, **kwargs) -> None:
+        """Sample sharp frames from a video (or an image folder) into the scene folder OUT."""
+        from .manifest import SceneSpec
+        from .pipeline import ingest as run_ingest
+
+        overrides = {"frames": given_values(FramesOptions, kwargs)}
+        out = Path(out)
+        spec = SceneSpec(name=out.name, category=category, source=Path(video))
+        result = run_ingest(spec, out.parent, overrides=overrides, force=force, until="frames",
+                            scene_root=out)
+        _print_outcomes(result)
+
+    params = [
+        inspect.Parameter("video", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="Video file (or image folder).")]),
+        inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[
+            Path, typer.Option("--out", help="Scene folder to write (frames/ and frames.json go inside).")]),
+        inspect.Parameter("category", inspect.Parameter.KEYWORD_ONLY, default="statues", annotation=Annotated[
+            str, typer.Option(help="Scene category recorded in scene.json.")]),
+        inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+            bool, typer.Option(help="Rerun even when unchanged.")]),
+        *option_parameters(FramesOptions),
+    ]
+    frames.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    app.command("frames", epilog=EXIT_CODES)(handle_errors(frames))
+
+
+def _stage_command(stage) -> None:
+    def command(scene_dir: Path, force: bool, **kwargs) -> None:
+        from .pipeline import options_from_meta
+        from .runner import run_stages
+        from .pipeline import IngestResult
+        from .scene import SceneDir
+
+        scene = SceneDir(Path(scene_dir))
+        options = options_from_meta(scene, {stage.name: given_values(stage.options_type, kwargs)})
+        outcomes = run_stages(scene, options, select=[stage.name], force=force)
+        result = IngestResult(scene, outcomes)
+        _print_outcomes(result)
+        _exit_for(result)
+
+    command.__doc__ = f"Run the {stage.name} stage alone on a scene folder: {stage.summary}."
+    params = [
+        inspect.Parameter("scene_dir", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="A scene folder.")]),
+        inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+            bool, typer.Option(help="Rerun even when unchanged.")]),
+        *option_parameters(stage.options_type),
+    ]
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    app.command(stage.name, epilog=EXIT_CODES)(handle_errors(command))
+
+
+def _register_stage_commands() -> None:
+    from .stages import STAGES
+
+    _frames_command()
+    for stage in STAGES:
+        if stage.name != "frames":
+            _stage_command(stage)
+
+
+_register_stage_commands()
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,64 @@
+"""Project errors. Library code raises these; only the CLI turns them into exit codes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class D2PError(Exception):
+    """Base class: a message for a person, the path it concerns and what to do about it."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, *, path: Path | str | None = None, hint: str | None = None):
+        self.message = message
+        self.path = Path(path) if path is not None else None
+        self.hint = hint
+        super().__init__(self.one_line())
+
+    def one_line(self) -> str:
+        text = f"{self.path}: {self.message}" if self.path is not None else self.message
+        if self.hint:
+            text += f" ({self.hint})"
+        return text
+
+
+class InputError(D2PError):
+    """Bad input: a missing or unreadable file, a wrong value, a video that cannot be used."""
+
+    exit_code = 2
+
+
+class ManifestError(InputError):
+    """A problem in scene_manifest.yaml, located by file, key and line."""
+
+
+class MissingDependencyError(D2PError):
+    """An optional package or model file is not installed."""
+
+    exit_code = 3
+
+
+class StageError(D2PError):
+    """A stage could not finish on valid input (for example COLMAP found no model)."""
+
+    exit_code = 1
+
+
+class SceneRejected(D2PError):
+    """The scene ran to the end of a stage but does not meet a rule (for example the 1 px gate)."""
+
+    exit_code = 4
+
+
+def require(module: str, extra: str):
+    """Import an optional module or raise a MissingDependencyError naming the extra to install."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise MissingDependencyError(
+            f"the optional package '{module}' is needed here but is not installed",
+            hint=f"pip install 'd2p-data[{extra}]'",
+        ) from exc

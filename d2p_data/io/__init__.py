@@ -1,0 +1,1 @@
+"""Every third-party format and API lives here."""

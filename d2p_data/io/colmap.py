@@ -1,0 +1,246 @@
+"""The only module that calls pycolmap: feature extraction, matching, mapping, bundle
+adjustment, undistortion, model I/O and COLMAP's own log. pycolmap's API moves between
+releases; keeping every call here keeps the churn in one place."""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import MissingDependencyError, StageError
+
+
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError as exc:  # pragma: no cover - a dependency of the package
+        raise MissingDependencyError("pycolmap is not installed", hint="pip install 'pycolmap>=4.2'") from exc
+    return pycolmap
+
+
+def version() -> str:
+    return _pycolmap().__version__
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path) -> Iterator[None]:
+    """Send COLMAP's glog output to `path` (appended) instead of the console."""
+    pc = _pycolmap()
+    logging = pc.logging
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = path.parent / f".{path.stem}-colmap."
+    saved = (logging.logtostderr, logging.alsologtostderr, logging.stderrthreshold)
+    logging.logtostderr = False
+    logging.alsologtostderr = False
+    logging.stderrthreshold = 3  # FATAL only: errors come back to us as values or exceptions
+    for level in (logging.WARNING, logging.ERROR, logging.FATAL):
+        logging.set_log_destination(level, "")
+    logging.set_log_destination(logging.INFO, str(prefix))
+    try:
+        yield
+    finally:
+        logging.set_log_destination(logging.INFO, "")  # closes the file
+        logging.logtostderr, logging.alsologtostderr, logging.stderrthreshold = saved
+        with open(path, "a", encoding="utf-8") as out:
+            for part in sorted(path.parent.glob(prefix.name + "*")):
+                out.write(part.read_text(encoding="utf-8", errors="replace"))
+                part.unlink()
+
+
+@dataclass(frozen=True)
+class SiftSettings:
+    camera_model: str
+    single_camera: bool
+    max_image_size: int
+    max_num_features: int
+    num_threads: int
+
+
+def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings) -> None:
+    pc = _pycolmap()
+    options = pc.FeatureExtractionOptions()
+    options.max_image_size = s.max_image_size
+    options.num_threads = s.num_threads
+    options.sift.max_num_features = s.max_num_features
+    reader = pc.ImageReaderOptions()
+    reader.camera_model = s.camera_model
+    mode = pc.CameraMode.SINGLE if s.single_camera else pc.CameraMode.PER_IMAGE
+    pc.extract_features(database, image_dir, image_names=list(names), camera_mode=mode,
+                        reader_options=reader, extraction_options=options, device=pc.Device.cpu)
+
+
+def _matching_options(num_threads: int):
+    pc = _pycolmap()
+    matching = pc.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    verification = pc.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    return matching, verification
+
+
+def match_exhaustive(database: Path, num_threads: int) -> None:
+    pc = _pycolmap()
+    matching, verification = _matching_options(num_threads)
+    pc.match_exhaustive(database, matching_options=matching, verification_options=verification,
+                        device=pc.Device.cpu)
+
+
+def match_pairs_file(database: Path, pairs_path: Path, num_threads: int) -> None:
+    """Match the image pairs listed (one 'name1 name2' per line) in pairs_path."""
+    pc = _pycolmap()
+    matching, verification = _matching_options(num_threads)
+    pairing = pc.ImportedPairingOptions()
+    pairing.match_list_path = pairs_path
+    pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                         verification_options=verification, device=pc.Device.cpu)
+
+
+def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, num_threads: int, seed: int,
+                    on_image=None) -> dict[int, Any]:
+    pc = _pycolmap()
+    pc.set_random_seed(seed)
+    options = pc.IncrementalPipelineOptions()
+    options.num_threads = num_threads
+    options.random_seed = seed
+    return pc.incremental_mapping(database, image_dir, output_dir, options=options,
+                                  next_image_callback=on_image)
+
+
+def map_global(database: Path, image_dir: Path, output_dir: Path, *, num_threads: int, seed: int) -> dict[int, Any]:
+    pc = _pycolmap()
+    pc.set_random_seed(seed)
+    options = pc.GlobalPipelineOptions()
+    options.num_threads = num_threads
+    options.random_seed = seed
+    return pc.global_mapping(database, image_dir, output_dir, options=options)
+
+
+def read_model(path: Path):
+    pc = _pycolmap()
+    if not path.is_dir():
+        raise StageError("COLMAP model folder is missing", path=path)
+    return pc.Reconstruction(path)
+
+
+def write_model(recon, path: Path) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    recon.write(path)
+
+
+@dataclass(frozen=True)
+class DatabaseImageStats:
+    name: str
+    num_keypoints: int
+    num_verified_pairs: int
+    max_inliers: int
+
+
+def database_image_stats(database: Path) -> list[DatabaseImageStats]:
+    """Per image: keypoints, verified pairs and the best pair's inlier count (to say why an image failed)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        images = {img.image_id: img.name for img in db.read_all_images()}
+        verified = {i: 0 for i in images}
+        best = {i: 0 for i in images}
+        pair_ids, geometries = db.read_two_view_geometries()
+        for pair_id, tvg in zip(pair_ids, geometries):
+            n = len(tvg.inlier_matches)
+            if n == 0:
+                continue
+            for image_id in pc.pair_id_to_image_pair(pair_id):
+                verified[image_id] += 1
+                best[image_id] = max(best[image_id], n)
+        return [DatabaseImageStats(name, db.num_keypoints_for_image(i), verified[i], best[i])
+                for i, name in sorted(images.items(), key=lambda kv: kv[1])]
+
+
+# ---- model statistics and editing (gate) ----------------------------------------------
+
+def reprojection_errors(recon) -> dict[str, np.ndarray]:
+    """Per registered image name: the reprojection error (px) of each of its observations."""
+    errors: dict[str, np.ndarray] = {}
+    points = recon.points3D
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        obs = [(p.xy, points[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+        if not obs:
+            errors[image.name] = np.zeros(0)
+            continue
+        xy = np.array([o[0] for o in obs], dtype=np.float64)
+        xyz = np.array([o[1] for o in obs], dtype=np.float64)
+        cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
+        proj = image.camera.img_from_cam(cam, check_cheirality=False)
+        errors[image.name] = np.linalg.norm(proj - xy, axis=1)
+    return errors
+
+
+def num_observations(recon) -> int:
+    return int(recon.compute_num_observations())
+
+
+def deregister_images(recon, names: Sequence[str]) -> None:
+    """Remove images (their frames) from the model; their observations go with them."""
+    pc = _pycolmap()
+    manager = pc.ObservationManager(recon)
+    for name in names:
+        image = recon.find_image_with_name(name)
+        if image is not None and image.has_pose:
+            manager.deregister_frame(image.frame_id)
+
+
+def filter_observations(recon, max_error: float, min_tri_angle_deg: float = 1.5) -> int:
+    """Drop observations above max_error px and points with too small an angle; returns how many."""
+    pc = _pycolmap()
+    manager = pc.ObservationManager(recon)
+    return int(manager.filter_all_points3D(max_error, min_tri_angle_deg))
+
+
+def bundle_adjust(recon, *, refine_focal: bool, refine_extra: bool, num_threads: int) -> None:
+    pc = _pycolmap()
+    options = pc.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_extra_params = refine_extra
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = num_threads
+    pc.bundle_adjustment(recon, options)
+
+
+def camera_summaries(recon) -> list[dict[str, Any]]:
+    return [{"camera_id": int(cid), "model": cam.model.name, "width": int(cam.width),
+             "height": int(cam.height), "params": [float(v) for v in cam.params]}
+            for cid, cam in sorted(recon.cameras.items())]
+
+
+def world_from_cam_poses(recon) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """name -> (R_world_from_cam (3,3), camera centre (3,)) for every registered image."""
+    out = {}
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        cam_from_world = image.cam_from_world()
+        R = cam_from_world.rotation.matrix()
+        out[image.name] = (R.T, np.asarray(image.projection_center(), dtype=np.float64))
+    return out
+
+
+# ---- undistortion ---------------------------------------------------------------------
+
+def undistort(model_dir: Path, image_dir: Path, work_dir: Path, num_threads: int) -> tuple[Path, Path]:
+    """Undistort to PINHOLE; returns (images folder, sparse folder) inside work_dir."""
+    pc = _pycolmap()
+    pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP", num_threads=num_threads)
+    images, sparse = work_dir / "images", work_dir / "sparse"
+    if not images.is_dir() or not sparse.is_dir():
+        raise StageError("COLMAP undistortion wrote no images/sparse folders", path=work_dir)
+    for extra in ("stereo", "run-colmap-geometric.sh", "run-colmap-photometric.sh"):
+        target = work_dir / extra
+        if target.is_dir():
+            shutil.rmtree(target)
+        elif target.exists():
+            target.unlink()
+    return images, sparse

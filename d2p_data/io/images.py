@@ -1,0 +1,55 @@
+"""Image reading/writing. Written images carry no metadata (no EXIF, GPS or serials)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+def list_images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def read_bgr(path: Path) -> np.ndarray:
+    """Read an image as (H, W, 3) uint8 BGR with its EXIF orientation applied."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise InputError("cannot be read as an image", path=path, hint="remove it or replace it")
+    return image
+
+
+def encode_image(image: np.ndarray, suffix: str, jpeg_quality: int = 95) -> bytes:
+    """Encode to bytes; OpenCV writes pixel data only, so no metadata can leak."""
+    import cv2
+
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if suffix in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(suffix, image, params)
+    if not ok:
+        raise InputError(f"cannot encode image as {suffix}")
+    return buf.tobytes()
+
+
+def write_image(path: Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
+    path.write_bytes(encode_image(image, path.suffix.lower(), jpeg_quality))
+
+
+def fit_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """Scale (width, height) down so the long side is at most max_size (0: no limit)."""
+    long_side = max(width, height)
+    if max_size <= 0 or long_side <= max_size:
+        return width, height
+    scale = max_size / long_side
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def rotate_ccw(image: np.ndarray, degrees: int) -> np.ndarray:
+    """Apply a counter-clockwise display rotation (the container's display matrix)."""
+    k = (degrees // 90) % 4
+    return np.ascontiguousarray(np.rot90(image, k)) if k else image

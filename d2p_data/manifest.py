@@ -1,0 +1,170 @@
+"""scene_manifest.yaml: the scenes of a dataset, loaded strictly.
+
+Every problem names the file, the key and the line: an unknown key, a wrong type, a
+missing source file, a duplicate scene, an option a stage does not have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError, ManifestError
+from .scene import check_name
+
+SCENE_KEYS = {"name", "category", "source", "device", "licence", "ground_truth", "anonymise", "options", "notes"}
+TOP_KEYS = {"version", "categories", "scenes"}
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    name: str
+    category: str
+    source: Path
+    device: str = "unknown"
+    licence: str = "unknown"
+    ground_truth: Path | None = None
+    anonymise: bool = True
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    notes: str = ""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    path: Path
+    categories: dict[str, dict[str, dict[str, Any]]]
+    scenes: list[SceneSpec]
+
+    def scene(self, name: str) -> SceneSpec:
+        for spec in self.scenes:
+            if spec.name == name:
+                return spec
+        raise InputError(f"no scene named {name!r}", path=self.path,
+                         hint="scenes: " + ", ".join(s.name for s in self.scenes))
+
+
+class _Reader:
+    def __init__(self, path: Path):
+        self.path = path
+
+    def fail(self, node, what: str) -> ManifestError:
+        line = node.start_mark.line + 1 if node is not None else 1
+        return ManifestError(what, path=f"{self.path}:{line}")
+
+    def mapping(self, node, where: str, allowed: set[str] | None = None) -> dict[str, Any]:
+        import yaml
+
+        if not isinstance(node, yaml.MappingNode):
+            raise self.fail(node, f"{where}: expected a mapping")
+        out: dict[str, Any] = {}
+        for key_node, value_node in node.value:
+            key = key_node.value
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise self.fail(key_node, f"{where}: keys must be plain names")
+            if allowed is not None and key not in allowed:
+                raise self.fail(key_node, f"{where}: unknown key {key!r} (known: {', '.join(sorted(allowed))})")
+            if key in out:
+                raise self.fail(key_node, f"{where}: key {key!r} given twice")
+            out[key] = value_node
+        return out
+
+    def scalar(self, node, where: str, kind: type):
+        import yaml
+
+        if not isinstance(node, yaml.ScalarNode):
+            raise self.fail(node, f"{where}: expected a {kind.__name__}")
+        value = node.value if kind is str else self.plain(node)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise self.fail(node, f"{where}: expected a {kind.__name__}, got {node.value!r}")
+        return value
+
+    def plain(self, node):
+        import yaml
+
+        return yaml.safe_load(yaml.serialize(node))
+
+    def stage_options(self, node, where: str) -> dict[str, dict[str, Any]]:
+        from .options import options_from_dict
+        from .stages import PLANNED_STAGES, stage_options_type
+
+        out: dict[str, dict[str, Any]] = {}
+        for stage, opt_node in self.mapping(node, where, set(PLANNED_STAGES)).items():
+            values = {k: self.plain(v) for k, v in self.mapping(opt_node, f"{where}.{stage}").items()}
+            opts_type = stage_options_type(stage)
+            if opts_type is not None:
+                try:
+                    # Check names and types now (defaults fill the rest), so errors carry a line.
+                    options_from_dict(opts_type, values, where=f"{where}.{stage}")
+                except InputError as exc:
+                    raise self.fail(opt_node, exc.message) from None
+            out[stage] = values
+        return out
+
+
+def load_manifest(path: Path) -> Manifest:
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("manifest not found", path=path)
+    reader = _Reader(path)
+    try:
+        root = yaml.compose(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise ManifestError(f"not valid YAML ({getattr(exc, 'problem', exc)})", path=where) from None
+    if root is None:
+        raise ManifestError("manifest is empty", path=path)
+    top = reader.mapping(root, "manifest", TOP_KEYS)
+    if "version" in top and reader.scalar(top["version"], "version", int) != 1:
+        raise reader.fail(top["version"], "version: only version 1 is supported")
+    categories: dict[str, dict[str, dict[str, Any]]] = {}
+    if "categories" in top:
+        for name, node in reader.mapping(top["categories"], "categories").items():
+            categories[name] = reader.stage_options(node, f"categories.{name}")
+    if "scenes" not in top:
+        raise reader.fail(root, "manifest: missing key 'scenes'")
+    scenes_node = top["scenes"]
+    if not isinstance(scenes_node, yaml.SequenceNode):
+        raise reader.fail(scenes_node, "scenes: expected a list")
+    from .categories import CATEGORY_DEFAULTS
+
+    known_categories = set(CATEGORY_DEFAULTS) | set(categories)
+    specs: list[SceneSpec] = []
+    for i, node in enumerate(scenes_node.value):
+        where = f"scenes[{i}]"
+        fields = reader.mapping(node, where, SCENE_KEYS)
+        for required in ("name", "category", "source"):
+            if required not in fields:
+                raise reader.fail(node, f"{where}: missing key {required!r}")
+        name = reader.scalar(fields["name"], f"{where}.name", str)
+        try:
+            check_name("scene", name)
+        except InputError as exc:
+            raise reader.fail(fields["name"], f"{where}.name: {exc.message}") from None
+        if any(s.name == name for s in specs):
+            raise reader.fail(fields["name"], f"{where}.name: scene {name!r} is listed twice")
+        category = reader.scalar(fields["category"], f"{where}.category", str)
+        if category not in known_categories:
+            raise reader.fail(fields["category"], f"{where}.category: unknown category {category!r} "
+                              f"(known: {', '.join(sorted(known_categories))})")
+        source = (path.parent / reader.scalar(fields["source"], f"{where}.source", str)).resolve()
+        if not source.exists():
+            raise reader.fail(fields["source"], f"{where}.source: file not found: {source}")
+        gt = None
+        if "ground_truth" in fields:
+            gt = (path.parent / reader.scalar(fields["ground_truth"], f"{where}.ground_truth", str)).resolve()
+            if not gt.is_file():
+                raise reader.fail(fields["ground_truth"], f"{where}.ground_truth: file not found: {gt}")
+        specs.append(SceneSpec(
+            name=name, category=category, source=source,
+            device=reader.scalar(fields["device"], f"{where}.device", str) if "device" in fields else "unknown",
+            licence=reader.scalar(fields["licence"], f"{where}.licence", str) if "licence" in fields else "unknown",
+            ground_truth=gt,
+            anonymise=reader.scalar(fields["anonymise"], f"{where}.anonymise", bool) if "anonymise" in fields else True,
+            options=reader.stage_options(fields["options"], f"{where}.options") if "options" in fields else {},
+            notes=reader.scalar(fields["notes"], f"{where}.notes", str) if "notes" in fields else "",
+        ))
+    return Manifest(path=path, categories=categories, scenes=specs)

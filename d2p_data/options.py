@@ -1,0 +1,130 @@
+"""Helpers shared by every stage's frozen options dataclass.
+
+Field docstrings (a string literal right after a field) are the single source of help
+text: the CLI and docs read them from here, so they never drift from the code.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import textwrap
+import types
+import typing
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+from .errors import InputError
+
+O = TypeVar("O")
+
+
+def options_to_dict(opts: Any) -> dict[str, Any]:
+    return {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Attribute docstrings of a dataclass, by field name."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):
+            continue
+        body = tree.body[0].body  # type: ignore[attr-defined]
+        for node, following in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(following, ast.Expr)
+                and isinstance(following.value, ast.Constant)
+                and isinstance(following.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(following.value.value.split())
+    return docs
+
+
+def field_help(cls: type, name: str) -> str:
+    return field_docs(cls).get(name, "")
+
+
+def _type_name(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    return getattr(tp, "__name__", str(tp))
+
+
+def coerce_value(tp: Any, value: Any, where: str) -> Any:
+    """Check (and gently coerce: int -> float) one value against a field type."""
+    origin = get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return coerce_value(arg, value, where)
+            except InputError as exc:
+                errors.append(exc)
+        raise InputError(f"{where}: expected {' or '.join(_type_name(a) for a in args)}, got {value!r}")
+    if origin is Literal:
+        if value not in get_args(tp):
+            raise InputError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"{where}: expected a list, got {value!r}")
+        (item_tp, *_rest) = get_args(tp) or (Any,)
+        return tuple(coerce_value(item_tp, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise InputError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise InputError(f"{where}: unsupported option type {tp!r}")
+
+
+def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "options", base: O | None = None) -> O:
+    """Build options from a mapping, rejecting unknown keys and wrong types.
+
+    `base` supplies the values of keys that `data` does not set (category defaults)."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise InputError(
+            f"{where}: unknown option {unknown[0]!r}", hint="known options: " + ", ".join(sorted(names))
+        )
+    values = options_to_dict(base) if base is not None else {}
+    for key, value in data.items():
+        values[key] = coerce_value(hints[key], value, f"{where}.{key}")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: {exc}") from None
+
+
+def replace_options(opts: O, **changes: Any) -> O:
+    """dataclasses.replace that ignores None (an option the user did not give)."""
+    given = {k: v for k, v in changes.items() if v is not None}
+    return dataclasses.replace(opts, **given) if given else opts  # type: ignore[type-var]

@@ -1,0 +1,152 @@
+"""Scene creation and option resolution for ingest and the per-stage commands.
+
+Option precedence: stage defaults < category preset (code, then manifest) < the scene's
+manifest options < command-line values.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .categories import CATEGORY_DEFAULTS
+from .errors import InputError
+from .io.fsutil import ensure_writable_dir
+from .io.hashing import sha256_file, sha256_tree
+from .io.images import list_images
+from .manifest import SceneSpec
+from .options import options_from_dict, options_to_dict
+from .runner import StageOutcome, run_stages, unavailable_stages
+from .scene import SceneDir
+from .stages import STAGES
+from .stages.frames import FramesOptions, check_video_length
+from .state import SceneState, now_iso
+
+META_SCHEMA = 1
+
+
+def describe_source(source: Path, frames_opts: FramesOptions) -> dict[str, Any]:
+    """Check a source before anything is written; returns its provenance record."""
+    source = Path(source).expanduser().resolve()
+    if not source.exists():
+        raise InputError("no such file or folder", path=source, hint="check the path")
+    if source.is_dir():
+        images = list_images(source)
+        if not images:
+            raise InputError("folder holds no images (jpg, png, tif, bmp, webp)", path=source,
+                             hint="give a video file or a folder of images")
+        return {"path": str(source), "kind": "images", "images": len(images),
+                "sha256": sha256_tree(images, source)}
+    from .io.video import probe_video
+
+    info = probe_video(source)
+    check_video_length(info, frames_opts)
+    return {"path": str(source), "kind": "video", "sha256": sha256_file(source),
+            "bytes": source.stat().st_size, "container": info.container, "codec": info.codec,
+            "size": [info.width, info.height], "rotation": info.rotation,
+            "duration_s": info.duration_s, "average_fps": info.average_fps}
+
+
+def resolve_options(category: str, *, manifest_categories: dict | None = None,
+                    scene_options: dict | None = None, overrides: dict | None = None) -> dict[str, Any]:
+    """stage name -> frozen options for every implemented stage."""
+    if category not in CATEGORY_DEFAULTS and category not in (manifest_categories or {}):
+        known = sorted(set(CATEGORY_DEFAULTS) | set(manifest_categories or {}))
+        raise InputError(f"unknown category {category!r}", hint="known categories: " + ", ".join(known))
+    layers = [CATEGORY_DEFAULTS.get(category, {}), (manifest_categories or {}).get(category, {}),
+              scene_options or {}, overrides or {}]
+    resolved = {}
+    for stage in STAGES:
+        values: dict[str, Any] = {}
+        for layer in layers:
+            values.update(layer.get(stage.name, {}))
+        resolved[stage.name] = options_from_dict(stage.options_type, values, where=f"options.{stage.name}")
+    return resolved
+
+
+def options_from_meta(scene: SceneDir, overrides: dict | None = None) -> dict[str, Any]:
+    """Options a scene was created with (scene.json), with command-line overrides on top."""
+    meta = scene.read_meta()
+    return resolve_options(meta["category"], manifest_categories={meta["category"]: {}},
+                           scene_options=meta.get("options", {}), overrides=overrides)
+
+
+def new_meta(spec: SceneSpec, source_record: dict, options: dict[str, Any]) -> dict[str, Any]:
+    from .io import colmap
+
+    return {
+        "schema": META_SCHEMA, "name": spec.name, "category": spec.category,
+        "tool": {"name": "d2p-data", "version": __version__, "pycolmap": colmap.version()},
+        "created": now_iso(), "source": source_record, "device": spec.device, "licence": spec.licence,
+        "anonymise": spec.anonymise,
+        "ground_truth": str(spec.ground_truth) if spec.ground_truth else None,
+        "options": {name: options_to_dict(opts) for name, opts in options.items()},
+    }
+
+
+@dataclass
+class IngestResult:
+    scene: SceneDir
+    outcomes: list[StageOutcome] = field(default_factory=list)
+    not_available: list[str] = field(default_factory=list)
+
+    @property
+    def rejected(self) -> StageOutcome | None:
+        last = self.outcomes[-1] if self.outcomes else None
+        if last and (last.status == "rejected" or last.previous == "rejected"):
+            return last
+        return None
+
+
+def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any],
+                         scene_root: Path | None = None) -> tuple[SceneDir, bool]:
+    """The scene folder for spec (OUT/CATEGORY/SCENE unless scene_root is given), (re)writing
+    scene.json; True if this call created it."""
+    record = describe_source(spec.source, options["frames"])
+    scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(out_root, spec.category, spec.name)
+    created = not scene.root.exists()
+    ensure_writable_dir(scene.root)
+    meta = new_meta(spec, record, options)
+    if scene.exists():
+        old = scene.read_meta()
+        meta["created"] = old.get("created", meta["created"])
+        meta.update({k: old[k] for k in ("stats", "gate", "cameras") if k in old})
+    scene.write_meta(meta)
+    return scene, created
+
+
+def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None = None,
+           overrides: dict | None = None, force: bool = False, from_stage: str | None = None,
+           until: str | None = None, scene_root: Path | None = None) -> IngestResult:
+    """Run every available stage on one scene; a bad input leaves no new scene folder behind."""
+    options = resolve_options(spec.category, manifest_categories=manifest_categories,
+                              scene_options=spec.options, overrides=overrides)
+    ensure_writable_dir(Path(out_root))
+    scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
+    names = [s.name for s in STAGES]
+    select = names[: names.index(until) + 1] if until else names
+    try:
+        outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
+    except BaseException:
+        # A scene this call created and that never finished a stage is not left behind.
+        if created and not _any_stage_done(scene):
+            _remove_new_scene(scene, Path(out_root))
+        raise
+    return IngestResult(scene, outcomes, unavailable_stages())
+
+
+def _remove_new_scene(scene: SceneDir, out_root: Path) -> None:
+    shutil.rmtree(scene.root, ignore_errors=True)
+    category_dir = scene.root.parent
+    if category_dir != out_root and category_dir.is_dir() and not any(category_dir.iterdir()):
+        category_dir.rmdir()
+
+
+def _any_stage_done(scene: SceneDir) -> bool:
+    try:
+        return any(e.get("status") == "done" for e in SceneState.load(scene).stages.values())
+    except InputError:
+        return False

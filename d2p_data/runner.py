@@ -1,0 +1,172 @@
+"""Run stages in order, skip the unchanged ones, invalidate what lies downstream of a change.
+
+A stage is skipped when its last status is done/rejected, its options hash and inputs hash
+are unchanged and its outputs exist. The inputs hash of a stage chains the hashes of the
+stage before it (and, for the first stage, the sha256 of the source), so a change anywhere
+upstream reruns everything after it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from .errors import D2PError, InputError
+from .io.fsutil import remove_stale_temps
+from .io.hashing import sha256_json
+from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
+from .options import options_to_dict
+from .scene import SceneDir
+from .stages import PLANNED_STAGES, STAGES, Stage, stage_by_name
+from .stages.base import StageResult
+from .state import SceneState, now_iso
+
+log = get_logger(__name__)
+
+
+@dataclass
+class StageOutcome:
+    stage: str
+    status: str  # done | rejected | skipped (unchanged, with the earlier status in `previous`)
+    stats: dict[str, Any]
+    reason: str | None = None
+    previous: str | None = None
+    seconds: float = 0.0
+
+
+def options_hash(stage: Stage, opts: Any) -> str:
+    return sha256_json({"stage": stage.name, "version": stage.version, "options": options_to_dict(opts)})
+
+
+def _chain_hash(entry: dict[str, Any]) -> str:
+    return sha256_json({"options": entry["options_hash"], "inputs": entry["inputs_hash"]})
+
+
+def _source_hash(scene: SceneDir) -> str:
+    meta = scene.read_meta()
+    return sha256_json({"source": meta["source"].get("sha256")})
+
+
+def unavailable_stages() -> list[str]:
+    have = {s.name for s in STAGES}
+    return [name for name in PLANNED_STAGES if name not in have]
+
+
+def run_stages(
+    scene: SceneDir,
+    options: dict[str, Any],
+    *,
+    select: list[str] | None = None,
+    force: bool = False,
+    from_stage: str | None = None,
+) -> list[StageOutcome]:
+    """Run the selected stages (default: all available) in pipeline order.
+
+    Args:
+        options: stage name -> frozen options instance, for every selected stage.
+        select: subset of stage names; earlier stages must already be done.
+        force: rerun every selected stage even when unchanged.
+        from_stage: rerun this stage and everything after it.
+    """
+    names = [s.name for s in STAGES]
+    selected = select or names
+    for name in selected + ([from_stage] if from_stage else []):
+        stage_by_name(name)  # raises InputError on an unknown name
+    if from_stage and from_stage not in selected:
+        raise InputError(f"--from {from_stage} is not among the stages being run: {', '.join(selected)}")
+    first = names.index(selected[0])
+    state = SceneState.load(scene)
+    remove_stale_temps(scene.root)
+    for stage in STAGES:
+        for out in stage.outputs(scene):
+            remove_stale_temps(out.parent)
+
+    if first == 0:
+        inputs_hash = _source_hash(scene)
+    else:
+        upstream = STAGES[first - 1]
+        entry = state.get(upstream.name)
+        if not entry or entry.get("status") != "done":
+            raise InputError(
+                f"stage '{upstream.name}' has not completed for this scene",
+                path=scene.root,
+                hint=f"run 'd2p-data {upstream.name} {scene.root}' (or 'ingest') first",
+            )
+        inputs_hash = _chain_hash(entry)
+
+    outcomes: list[StageOutcome] = []
+    forcing = force
+    for stage in STAGES[first:]:
+        if stage.name not in selected:
+            break
+        if stage.name == from_stage:
+            forcing = True
+        opts = options[stage.name]
+        ohash = options_hash(stage, opts)
+        entry = state.get(stage.name)
+        unchanged = (
+            entry is not None
+            and entry.get("status") in ("done", "rejected")
+            and entry.get("options_hash") == ohash
+            and entry.get("inputs_hash") == inputs_hash
+            and all(p.exists() for p in stage.outputs(scene))
+        )
+        if unchanged and not forcing:
+            log.info("%s: unchanged, skipped (%s)", stage.name, entry["status"])
+            outcomes.append(
+                StageOutcome(stage.name, "skipped", entry.get("stats", {}), entry.get("reason"), entry["status"])
+            )
+        else:
+            # Whatever ran downstream was computed from the old output of this stage.
+            state.drop(names[names.index(stage.name) :])
+            result, seconds = _run_one(scene, state, stage, opts, ohash, inputs_hash)
+            entry = state.get(stage.name)
+            outcomes.append(StageOutcome(stage.name, result.status, result.stats, result.reason, seconds=seconds))
+            forcing = True  # everything after a rerun stage reruns too
+        assert entry is not None
+        if entry["status"] != "done":
+            break
+        inputs_hash = _chain_hash(entry)
+    return outcomes
+
+
+def _run_one(
+    scene: SceneDir, state: SceneState, stage: Stage, opts: Any, ohash: str, inputs_hash: str
+) -> tuple[StageResult, float]:
+    scene.logs_dir.mkdir(parents=True, exist_ok=True)
+    handler = FileLogHandler(scene.stage_log_path(stage.name))
+    handler.setLevel(logging.DEBUG)
+    pkg_logger = logging.getLogger(PACKAGE_LOGGER)
+    pkg_logger.addHandler(handler)
+    if pkg_logger.level == logging.NOTSET or pkg_logger.level > logging.DEBUG:
+        pkg_logger.setLevel(logging.DEBUG)
+    base = {"version": stage.version, "options_hash": ohash, "inputs_hash": inputs_hash,
+            "options": options_to_dict(opts), "started": now_iso()}
+    state.set(stage.name, {**base, "status": "running"})
+    log.info("%s: running with %s", stage.name, options_to_dict(opts))
+    start = time.perf_counter()
+    try:
+        result = stage.run(scene, opts)
+    except BaseException as exc:
+        reason = exc.one_line() if isinstance(exc, D2PError) else f"{type(exc).__name__}: {exc}"
+        state.set(stage.name, {**base, "status": "failed", "reason": reason, "finished": now_iso()})
+        log.debug("%s failed", stage.name, exc_info=True)
+        raise
+    finally:
+        pkg_logger.removeHandler(handler)
+        handler.close()
+    seconds = time.perf_counter() - start
+    state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
+                           "finished": now_iso(), "seconds": round(seconds, 3)})
+    _record_stats(scene, stage.name, result)
+    return result, seconds
+
+
+def _record_stats(scene: SceneDir, stage: str, result: StageResult) -> None:
+    meta = scene.read_meta()
+    meta.setdefault("stats", {})[stage] = {"status": result.status, **result.stats}
+    if result.reason:
+        meta["stats"][stage]["reason"] = result.reason
+    scene.write_meta(meta)

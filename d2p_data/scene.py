@@ -1,0 +1,166 @@
+"""The scene directory contract: every path of one scene, and nothing else builds paths.
+
+    <root>/<category>/<scene>/
+        scene.json          provenance, options and stats (SceneDir.scene_json_path)
+        state.json          per-stage status and hashes (SceneDir.state_path)
+        frames/             sampled, metadata-free frames (frames stage)
+        frames.json         timestamps and sharpness of every kept/dropped frame
+        colmap/             COLMAP workspace: database.db, models/<k>/, gated/
+        images/             undistorted PINHOLE images (undistort stage)
+        sparse/             undistorted PINHOLE model, COLMAP binary (undistort stage)
+        masks/              one PNG per published image (anonymise stage)
+        pairs.txt           overlapping pairs (pairs stage)
+        logs/<stage>.log    stage and COLMAP logs
+        report/             human-readable reports (gate report, review sheets)
+
+docs/scene-format.md is the long form of this table.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError
+from .io.fsutil import atomic_write_json
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def check_name(kind: str, name: str) -> str:
+    if not _NAME_RE.match(name):
+        raise InputError(
+            f"invalid {kind} name {name!r}",
+            hint="use letters, digits, '_', '-' or '.', starting with a letter or digit",
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class SceneDir:
+    """All paths of one scene. Stages read and write only these."""
+
+    root: Path
+
+    @classmethod
+    def create(cls, out_root: Path, category: str, scene: str) -> SceneDir:
+        return cls(Path(out_root) / check_name("category", category) / check_name("scene", scene))
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    @property
+    def scene_json_path(self) -> Path:
+        return self.root / "scene.json"
+
+    @property
+    def state_path(self) -> Path:
+        return self.root / "state.json"
+
+    @property
+    def frames_dir(self) -> Path:
+        return self.root / "frames"
+
+    @property
+    def frames_index_path(self) -> Path:
+        return self.root / "frames.json"
+
+    @property
+    def colmap_dir(self) -> Path:
+        return self.root / "colmap"
+
+    @property
+    def database_path(self) -> Path:
+        return self.colmap_dir / "database.db"
+
+    @property
+    def match_pairs_path(self) -> Path:
+        """Image pairs handed to the matcher (sequential + loop-closure mode)."""
+        return self.colmap_dir / "match_pairs.txt"
+
+    @property
+    def sfm_models_dir(self) -> Path:
+        """Raw mapper output, one numbered folder per model."""
+        return self.colmap_dir / "models"
+
+    @property
+    def sfm_model_dir(self) -> Path:
+        """The kept (largest) model of the sfm stage."""
+        return self.colmap_dir / "model"
+
+    @property
+    def sfm_summary_path(self) -> Path:
+        return self.colmap_dir / "sfm.json"
+
+    @property
+    def gated_model_dir(self) -> Path:
+        return self.colmap_dir / "gated"
+
+    @property
+    def gate_report_path(self) -> Path:
+        return self.colmap_dir / "gate.json"
+
+    @property
+    def images_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def sparse_dir(self) -> Path:
+        return self.root / "sparse"
+
+    @property
+    def masks_dir(self) -> Path:
+        return self.root / "masks"
+
+    @property
+    def pairs_path(self) -> Path:
+        return self.root / "pairs.txt"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.root / "logs"
+
+    def stage_log_path(self, stage: str) -> Path:
+        return self.logs_dir / f"{stage}.log"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def report_path(self) -> Path:
+        return self.report_dir / "report.md"
+
+    # scene.json: provenance (source, category, device, licence), options, stats.
+
+    def exists(self) -> bool:
+        return self.scene_json_path.is_file()
+
+    def read_meta(self) -> dict[str, Any]:
+        if not self.scene_json_path.is_file():
+            raise InputError(
+                "not a scene folder (no scene.json)",
+                path=self.root,
+                hint="create one with 'd2p-data frames SOURCE --out DIR' or 'd2p-data ingest'",
+            )
+        try:
+            return json.loads(self.scene_json_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise InputError(f"scene.json is not valid JSON ({exc})", path=self.scene_json_path) from None
+
+    def write_meta(self, meta: dict[str, Any]) -> None:
+        atomic_write_json(self.scene_json_path, meta)
+
+    def update_meta(self, **sections: Any) -> dict[str, Any]:
+        meta = self.read_meta()
+        meta.update(sections)
+        self.write_meta(meta)
+        return meta
+
+    @property
+    def source_path(self) -> Path:
+        return Path(self.read_meta()["source"]["path"])

@@ -1,0 +1,41 @@
+"""The pipeline's stages, in order. Each stage module exposes Options, VERSION, run, outputs."""
+
+from __future__ import annotations
+
+from ..errors import InputError
+from . import frames, gate, sfm, undistort
+from .base import Stage, StageResult
+
+# The whole pipeline of the D2P protocol; stages not in STAGES are not implemented yet.
+PLANNED_STAGES = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
+
+STAGES: tuple[Stage, ...] = (
+    Stage("frames", frames.VERSION, frames.FramesOptions, frames.run, frames.outputs,
+          "sample sharp frames at a fixed rate"),
+    Stage("sfm", sfm.VERSION, sfm.SfmOptions, sfm.run, sfm.outputs,
+          "COLMAP features, matching and mapping; keep the largest model"),
+    Stage("gate", gate.VERSION, gate.GateOptions, gate.run, gate.outputs,
+          "reprojection-error gate: remove bad images and re-adjust until < 1 px"),
+    Stage("undistort", undistort.VERSION, undistort.UndistortOptions, undistort.run, undistort.outputs,
+          "undistorted PINHOLE images and model"),
+)
+
+
+def stage_by_name(name: str) -> Stage:
+    for stage in STAGES:
+        if stage.name == name:
+            return stage
+    if name in PLANNED_STAGES:
+        raise InputError(f"stage {name!r} is not available in this version")
+    raise InputError(f"unknown stage {name!r}", hint="stages: " + ", ".join(PLANNED_STAGES))
+
+
+def stage_options_type(name: str) -> type | None:
+    """Options dataclass of an implemented stage, None for a planned one."""
+    for stage in STAGES:
+        if stage.name == name:
+            return stage.options_type
+    return None
+
+
+__all__ = ["PLANNED_STAGES", "STAGES", "Stage", "StageResult", "stage_by_name", "stage_options_type"]

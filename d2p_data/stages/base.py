@@ -1,0 +1,29 @@
+"""What a stage is: a name, a version, an options type, outputs, and run(scene, opts)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from ..scene import SceneDir
+
+
+@dataclass
+class StageResult:
+    """Expected outcomes are values: 'done', or 'rejected' with a reason (the scene fails a rule)."""
+
+    status: Literal["done", "rejected"]
+    stats: dict[str, Any] = field(default_factory=dict)
+    reason: str | None = None
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    version: int
+    options_type: type
+    run: Callable[[SceneDir, Any], StageResult]
+    outputs: Callable[[SceneDir], list[Path]]
+    summary: str

@@ -1,0 +1,239 @@
+"""frames: a video (or a folder of images) -> sharp, metadata-free frames at a fixed rate.
+
+Reads: scene.json[source]. Writes: frames_dir, frames_index_path.
+
+Sampling is by presentation timestamp: window k holds the frames with
+k <= t * fps < k + 1, so variable frame rate videos are sampled evenly in time. In each
+window the frame with the highest sharpness (variance of the Laplacian of a downscaled
+luma image) is kept. A window whose best frame is still much softer than the rest of the
+video (sharpness below blur_threshold x the median over windows) is dropped as blurred.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.fsutil import atomic_dir, atomic_write_json
+from ..io.images import fit_size, list_images, read_bgr, rotate_ccw, write_image
+from ..io.video import iter_frames, probe_video
+from ..log import get_logger, progress_bar
+from ..scene import SceneDir
+from .base import StageResult
+
+log = get_logger(__name__)
+VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class FramesOptions:
+    fps: float = 1.0
+    """Frames kept per second of video (one per window of 1/fps seconds)."""
+    max_size: int = 1920
+    """Longest side of a written frame in pixels (frames are only scaled down; 0 keeps the size)."""
+    blur_threshold: float = 0.35
+    """Drop a window whose sharpest frame scores below this fraction of the median window score
+    (softer frames that are kept are removed by the gate only if the model needs it)."""
+    min_sharpness: float = 0.0
+    """Also drop frames whose absolute sharpness (Laplacian variance) is below this (0 disables)."""
+    sharpness_size: int = 640
+    """Longest side of the grey image the sharpness is measured on."""
+    min_frames: int = 5
+    """Fewest frames a scene may have; a shorter or blurrier video is rejected as input."""
+    image_format: str = "jpg"
+    """File format of written frames: jpg or png."""
+    jpeg_quality: int = 95
+    """JPEG quality of written frames (1-100)."""
+
+    def __post_init__(self) -> None:
+        if not self.fps > 0:
+            raise ValueError(f"fps must be > 0, got {self.fps}")
+        if self.image_format not in ("jpg", "png"):
+            raise ValueError(f"image_format must be jpg or png, got {self.image_format!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+        if self.max_size < 0 or self.sharpness_size < 16 or self.min_frames < 1:
+            raise ValueError("max_size must be >= 0, sharpness_size >= 16 and min_frames >= 1")
+        if not 0 <= self.blur_threshold < 1:
+            raise ValueError(f"blur_threshold must be in [0, 1), got {self.blur_threshold}")
+
+
+def sharpness(gray: np.ndarray, size: int) -> float:
+    """Variance of the Laplacian of `gray` scaled (area averaging) to a long side of `size`."""
+    import cv2
+
+    h, w = gray.shape[:2]
+    tw, th = fit_size(w, h, size)
+    small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_AREA) if (tw, th) != (w, h) else gray
+    lap = cv2.Laplacian(small, cv2.CV_32F, ksize=3)
+    return float(lap.var())
+
+
+def blurred_mask(scores: np.ndarray, opts: FramesOptions) -> np.ndarray:
+    """True where a window's best frame is too soft, relative to the video and absolutely."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.size == 0:
+        return np.zeros(0, bool)
+    median = float(np.median(scores))
+    relative = scores < opts.blur_threshold * median
+    return relative | (scores < opts.min_sharpness)
+
+
+def outputs(scene: SceneDir) -> list[Path]:
+    return [scene.frames_dir, scene.frames_index_path]
+
+
+def run(scene: SceneDir, opts: FramesOptions) -> StageResult:
+    source = scene.source_path
+    if source.is_dir():
+        return _run_images(scene, source, opts)
+    return _run_video(scene, source, opts)
+
+
+def _frame_name(index: int, opts: FramesOptions) -> str:
+    return f"frame_{index:05d}.{opts.image_format}"
+
+
+def check_video_length(info, opts: FramesOptions) -> None:
+    """Reject, before decoding, a video that cannot give min_frames windows."""
+    if info.duration_s is not None:
+        windows = math.ceil(info.duration_s * opts.fps - 1e-6)
+        if windows < opts.min_frames:
+            raise InputError(
+                f"video is too short: {info.duration_s:.2f} s at {opts.fps:g} fps gives {windows} "
+                f"frames, at least {opts.min_frames} are needed",
+                path=info.path,
+                hint="use a longer video, a higher --fps, or a lower min_frames",
+            )
+
+
+def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResult:
+    info = probe_video(source)
+    check_video_length(info, opts)
+    rotation = info.rotation
+    out_w, out_h = fit_size(info.width, info.height, opts.max_size)
+    windows: list[dict] = []
+    decoded = 0
+    last_time = 0.0
+
+    with atomic_dir(scene.frames_dir) as tmp:
+        best = None  # (score, DecodedFrame) of the current window
+        window = None
+        total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
+
+        def emit(win: int, score: float, dec) -> None:
+            image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
+            name = _frame_name(win, opts)
+            write_image(tmp / name, image, opts.jpeg_quality)
+            windows.append({"name": name, "window": win, "time_s": round(dec.time_s, 6),
+                            "source_frame": dec.index, "sharpness": round(score, 4)})
+
+        with progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
+            for dec in iter_frames(source):
+                decoded += 1
+                bar.update(1)
+                last_time = dec.time_s
+                win = math.floor(dec.time_s * opts.fps + 1e-9)
+                score = sharpness(dec.luma(), opts.sharpness_size)
+                if window is not None and win != window:
+                    emit(window, *best)  # type: ignore[misc]
+                    best = None
+                window = win
+                if best is None or score > best[0]:
+                    best = (score, dec)
+            if best is not None:
+                emit(window, *best)  # type: ignore[arg-type]
+        if info.duration_s and last_time + 1.0 < 0.9 * info.duration_s:
+            raise InputError(
+                f"video ends at {last_time:.1f} s although its header says {info.duration_s:.1f} s",
+                path=source,
+                hint="the file is truncated; re-copy or re-export it",
+            )
+        kept, dropped = _drop_blurred(tmp, windows, opts)
+        _check_enough(source, kept, dropped, opts)
+        index = {
+            "source": str(source), "kind": "video", "fps": opts.fps, "decoded": decoded,
+            "duration_s": round(last_time, 6), "rotation": rotation,
+            "source_size": [info.width, info.height], "frame_size": list(_rotated(out_w, out_h, rotation)),
+            "kept": kept, "dropped_blurred": dropped,
+        }
+    atomic_write_json(scene.frames_index_path, index)
+    return _result(index)
+
+
+def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResult:
+    paths = list_images(source)
+    if not paths:
+        raise InputError("folder holds no images (jpg, png, tif, bmp, webp)", path=source)
+    stems = [p.stem for p in paths]
+    if len(set(stems)) != len(stems):
+        dup = next(s for s in stems if stems.count(s) > 1)
+        raise InputError(f"two images share the name {dup!r} with different extensions", path=source)
+    if len(paths) < opts.min_frames:
+        raise InputError(
+            f"folder holds {len(paths)} images, at least {opts.min_frames} are needed", path=source
+        )
+    records = []
+    with atomic_dir(scene.frames_dir) as tmp:
+        with progress_bar(desc=f"frames {source.name}", total=len(paths), unit="image") as bar:
+            for i, path in enumerate(paths):
+                import cv2
+
+                image = read_bgr(path)
+                h, w = image.shape[:2]
+                tw, th = fit_size(w, h, opts.max_size)
+                if (tw, th) != (w, h):
+                    image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
+                score = sharpness(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), opts.sharpness_size)
+                name = f"{path.stem}.{opts.image_format}"
+                write_image(tmp / name, image, opts.jpeg_quality)
+                records.append({"name": name, "window": i, "source_name": path.name,
+                                "size": [tw, th], "sharpness": round(score, 4)})
+                bar.update(1)
+        kept, dropped = _drop_blurred(tmp, records, opts)
+        _check_enough(source, kept, dropped, opts)
+        index = {"source": str(source), "kind": "images", "decoded": len(paths),
+                 "kept": kept, "dropped_blurred": dropped}
+    atomic_write_json(scene.frames_index_path, index)
+    return _result(index)
+
+
+def _drop_blurred(folder: Path, records: list[dict], opts: FramesOptions) -> tuple[list[dict], list[dict]]:
+    scores = np.array([r["sharpness"] for r in records])
+    mask = blurred_mask(scores, opts)
+    median = float(np.median(scores)) if scores.size else 0.0
+    kept, dropped = [], []
+    for record, is_blurred in zip(records, mask):
+        record["sharpness_rel"] = round(record["sharpness"] / median, 4) if median > 0 else 0.0
+        if is_blurred:
+            (folder / record["name"]).unlink()
+            dropped.append(record)
+        else:
+            kept.append(record)
+    return kept, dropped
+
+
+def _check_enough(source: Path, kept: list, dropped: list, opts: FramesOptions) -> None:
+    if len(kept) < opts.min_frames:
+        raise InputError(
+            f"only {len(kept)} sharp frames ({len(dropped)} dropped as blurred), at least "
+            f"{opts.min_frames} are needed",
+            path=source,
+            hint="use a longer or steadier video, or lower --blur-threshold",
+        )
+
+
+def _rotated(w: int, h: int, rotation: int) -> tuple[int, int]:
+    return (h, w) if rotation in (90, 270) else (w, h)
+
+
+def _result(index: dict) -> StageResult:
+    stats = {"decoded": index["decoded"], "kept": len(index["kept"]),
+             "dropped_blurred": len(index["dropped_blurred"])}
+    log.info("frames: decoded %d, kept %d, dropped %d as blurred", stats["decoded"], stats["kept"],
+             stats["dropped_blurred"])
+    return StageResult("done", stats)

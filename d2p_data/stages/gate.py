@@ -1,0 +1,159 @@
+"""gate: the pose reference must have a mean reprojection error below 1 px.
+
+Reads: sfm_model_dir, frames_index_path. Writes: gated_model_dir, gate_report_path.
+
+While the model fails, one step at a time: images flagged soft by the frames stage are
+removed first, then the image with the highest mean error; the model is bundle-adjusted,
+observations above max_observation_error are filtered (COLMAP's own mapper rule) and it
+is adjusted again. Every step records what it removed and the error before and after. The
+scene is rejected when the model still fails after removing max_removed_fraction of it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io import colmap
+from ..io.fsutil import atomic_dir, atomic_write_json
+from ..log import get_logger
+from ..scene import SceneDir
+from .base import StageResult
+
+log = get_logger(__name__)
+VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class GateOptions:
+    max_mean_error: float = 1.0
+    """The model passes when its mean reprojection error (px, over all observations) is below this."""
+    max_image_error: float = 2.0
+    """An image whose own mean error (px) exceeds this is removed, worst first."""
+    soft_sharpness: float = 0.7
+    """Images whose sharpness is below this fraction of the scene median are removed first when the model fails."""
+    max_observation_error: float = 4.0
+    """After each adjustment, observations with a larger error (px) are filtered, as COLMAP's mapper does."""
+    max_removed_fraction: float = 0.2
+    """Reject the scene rather than remove more than this fraction of its registered images."""
+    max_steps: int = 30
+    """Most removal steps before the scene is rejected."""
+    refine_focal: bool = True
+    """Refine the focal length in the gate's bundle adjustment."""
+    refine_distortion: bool = True
+    """Refine the distortion parameters in the gate's bundle adjustment."""
+    num_threads: int = -1
+    """Threads of the bundle adjustment (-1: all cores)."""
+
+    def __post_init__(self) -> None:
+        if self.max_mean_error <= 0 or self.max_image_error <= 0 or self.max_observation_error <= 0:
+            raise ValueError("error thresholds must be > 0")
+        if not 0 <= self.max_removed_fraction < 1:
+            raise ValueError("max_removed_fraction must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    mean: float
+    images: int
+    observations: int
+    per_image: dict[str, float]
+
+    def as_dict(self) -> dict:
+        return {"mean_error": round(self.mean, 4), "images": self.images, "observations": self.observations}
+
+
+def error_stats(recon) -> ErrorStats:
+    errors = colmap.reprojection_errors(recon)
+    every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
+    per_image = {name: float(e.mean()) if e.size else 0.0 for name, e in errors.items()}
+    mean = float(every.mean()) if every.size else float("inf")
+    return ErrorStats(mean, len(errors), int(every.size), per_image)
+
+
+def outputs(scene: SceneDir) -> list[Path]:
+    return [scene.gated_model_dir, scene.gate_report_path]
+
+
+def soft_frames(scene: SceneDir, threshold: float) -> dict[str, float]:
+    """Frames the frames stage kept but measured softer than `threshold` x the median."""
+    if not scene.frames_index_path.is_file():
+        return {}
+    index = json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
+    return {r["name"]: r["sharpness_rel"] for r in index["kept"] if r.get("sharpness_rel", 1.0) < threshold}
+
+
+def choose_removal(stats: ErrorStats, soft: dict[str, float], opts: GateOptions,
+                   stalled: bool) -> tuple[list[str], str]:
+    """What to remove next: soft frames, then the worst image above max_image_error; when a
+    step without removals did not get the model under the threshold, the worst image anyway."""
+    soft_registered = sorted(n for n in soft if n in stats.per_image)
+    if soft_registered:
+        return soft_registered, "blurred"
+    name, err = max(stats.per_image.items(), key=lambda kv: kv[1])
+    if err > opts.max_image_error or stalled:
+        return [name], "high_error"
+    return [], ""
+
+
+def run(scene: SceneDir, opts: GateOptions) -> StageResult:
+    recon = colmap.read_model(scene.sfm_model_dir)
+    sharpness_rel = soft_frames(scene, float("inf"))
+    soft = {n: v for n, v in sharpness_rel.items() if v < opts.soft_sharpness}
+    initial = error_stats(recon)
+    removed: list[dict] = []
+    steps: list[dict] = []
+    current = initial
+    stalled = False
+    budget = int(np.floor(opts.max_removed_fraction * initial.images))
+    rejected = None
+    with colmap.colmap_log(scene.stage_log_path("gate")):
+        while current.mean >= opts.max_mean_error:
+            if len(steps) >= opts.max_steps:
+                rejected = f"still {current.mean:.3f} px after {len(steps)} steps"
+                break
+            names, why = choose_removal(current, soft, opts, stalled)
+            if len(removed) + len(names) > budget:
+                rejected = (f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px "
+                            f"and passing would remove more than {opts.max_removed_fraction:.0%} of "
+                            f"{initial.images} images")
+                break
+            before = current
+            colmap.deregister_images(recon, names)
+            for name in names:
+                soft.pop(name, None)
+                removed.append({"name": name, "reason": why, "image_error": round(before.per_image[name], 4),
+                                "sharpness_rel": sharpness_rel.get(name)})
+            colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
+                                 num_threads=opts.num_threads)
+            filtered = colmap.filter_observations(recon, opts.max_observation_error)
+            colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
+                                 num_threads=opts.num_threads)
+            current = error_stats(recon)
+            step = {"removed_images": names, "reason": why or "refine",
+                    "images_removed": len(names), "observations_removed": before.observations - current.observations,
+                    "observations_filtered": filtered, "before": before.as_dict(), "after": current.as_dict()}
+            steps.append(step)
+            log.info("gate: step %d removed %d images (%s), %d observations; %.3f -> %.3f px", len(steps),
+                     len(names), why or "refine", step["observations_removed"], before.mean, current.mean)
+            stalled = not names
+    passed = rejected is None
+    report = {"passed": passed, "threshold_px": opts.max_mean_error, "initial": initial.as_dict(),
+              "final": current.as_dict(), "removed": removed, "steps": steps, "rejected": rejected,
+              "per_image_error": {k: round(v, 4) for k, v in sorted(current.per_image.items())}}
+    with atomic_dir(scene.gated_model_dir) as tmp:
+        if passed:
+            colmap.write_model(recon, tmp)
+    atomic_write_json(scene.gate_report_path, report)
+    scene.update_meta(gate={k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
+                                                   "rejected")})
+    stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
+             "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
+             "observations_removed": initial.observations - current.observations}
+    if not passed:
+        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}")
+    return StageResult("done", stats)
+

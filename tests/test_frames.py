@@ -1,0 +1,158 @@
+"""frames stage: window selection, blur drop, rotation, VFR, metadata, real videos."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from d2p_data.stages.frames import FramesOptions, blurred_mask, sharpness
+from helpers import blur, textured, write_av_video, write_cv2_video
+
+
+def _frames_index(scene_dir):
+    return json.loads((scene_dir / "frames.json").read_text())
+
+
+def _shifted(base: np.ndarray, i: int) -> np.ndarray:
+    return np.roll(base, shift=i, axis=1)
+
+
+def test_sharpness_orders_blur_levels():
+    image = textured(240, 320, 0)[..., 0]
+    scores = [sharpness(blur(image, s) if s else image, 160) for s in (0, 1, 2, 4)]
+    assert scores == sorted(scores, reverse=True)
+    assert scores[3] < 0.2 * scores[0]
+
+
+def test_blurred_mask_relative_and_absolute():
+    opts = FramesOptions(blur_threshold=0.5, min_sharpness=20)
+    mask = blurred_mask(np.array([100, 110, 90, 40, 15, 105]), opts)
+    assert mask.tolist() == [False, False, False, True, True, False]
+
+
+def test_picks_sharpest_frame_per_window_and_drops_blurred_window(tmp_path, cli):
+    fps, seconds = 10, 8
+    sharp_pos = [3, 7, 0, 9, 5, 2, 6, 4]  # index of the one sharp frame within each second
+    base = textured(240, 320, 1)
+    frames = []
+    for k in range(seconds):
+        for j in range(fps):
+            image = _shifted(base, 2 * (k * fps + j))
+            if k == 5:
+                image = blur(image, 6.0)  # the whole second is blurred: its best frame is still soft
+            elif j != sharp_pos[k]:
+                image = blur(image, 2.5)
+            frames.append(image)
+    video = write_cv2_video(tmp_path / "known_blur.avi", frames, fps)
+    out = tmp_path / "scene"
+    result = cli("frames", video, "--out", out)
+    assert result.exit_code == 0, result.output
+    index = _frames_index(out)
+    kept = {r["window"]: r for r in index["kept"]}
+    assert sorted(kept) == [0, 1, 2, 3, 4, 6, 7]
+    for k, record in kept.items():
+        assert record["source_frame"] == k * fps + sharp_pos[k]
+        assert k <= record["time_s"] < k + 1
+        assert (out / "frames" / record["name"]).is_file()
+    assert [r["window"] for r in index["dropped_blurred"]] == [5]
+    assert index["decoded"] == fps * seconds
+    assert sorted(p.name for p in (out / "frames").iterdir()) == sorted(r["name"] for r in index["kept"])
+    assert "kept=7" in result.output and "dropped_blurred=1" in result.output
+
+
+@pytest.mark.parametrize("rotation", [90, 270])
+def test_rotation_metadata_is_applied(tmp_path, cli, rotation):
+    import cv2
+
+    frames = []
+    for i in range(30):
+        image = textured(120, 160, 2).copy()
+        image[:20, :40] = 255  # marker in the stored top-left corner
+        frames.append(image)
+    video = write_av_video(tmp_path / "rotated.mp4", frames, fps=5, rotation=rotation)
+    out = tmp_path / "scene"
+    result = cli("frames", video, "--out", out, "--min-frames", 3)
+    assert result.exit_code == 0, result.output
+    index = _frames_index(out)
+    assert index["rotation"] == rotation
+    image = cv2.imread(str(out / "frames" / index["kept"][0]["name"]))
+    assert image.shape[:2] == (160, 120)  # displayed upright: portrait
+    white = np.argwhere(image.min(axis=2) > 240)
+    # 90 deg counter-clockwise moves the stored top-left corner to the bottom-left; 270 to the top-right.
+    row, col = white.mean(axis=0)
+    if rotation == 90:
+        assert row > 120 and col < 30
+    else:
+        assert row < 40 and col > 90
+
+
+def test_variable_frame_rate_is_sampled_by_time(tmp_path, cli):
+    # 0-2 s at 30 fps, 2-5 s at 4 fps, 5-7 s at 12 fps: windows follow time, not frame count.
+    times = [i / 30 for i in range(60)] + [2 + i / 4 for i in range(12)] + [5 + i / 12 for i in range(24)]
+    base = textured(120, 160, 3)
+    sharp_times = {0: 0.5, 1: 1.2, 2: 2.75, 3: 3.25, 4: 4.0, 5: 5.5, 6: 6.25}
+    frames = []
+    for i, t in enumerate(times):
+        image = _shifted(base, i)
+        if not any(abs(t - s) < 1e-6 for s in sharp_times.values()):
+            image = blur(image, 2.0)
+        frames.append(image)
+    video = write_av_video(tmp_path / "vfr.mp4", frames, times=times, fps=30)
+    out = tmp_path / "scene"
+    result = cli("frames", video, "--out", out)
+    assert result.exit_code == 0, result.output
+    kept = {r["window"]: r["time_s"] for r in _frames_index(out)["kept"]}
+    assert sorted(kept) == list(range(7))
+    for window, t in kept.items():
+        assert t == pytest.approx(sharp_times[window], abs=2e-3)
+
+
+def test_frames_carry_no_metadata_and_are_resized(tmp_path, cli):
+    from PIL import Image
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(6):
+        img = Image.fromarray(textured(300, 400, 10 + i)[..., ::-1])
+        exif = Image.Exif()
+        exif[0x010F] = "PhoneMaker"  # Make
+        exif[0xA431] = "SERIAL-123456"  # BodySerialNumber
+        exif.get_ifd(0x8825)[2] = (48.0, 51.0, 30.0)  # GPSLatitude
+        img.save(folder / f"p{i}.jpg", exif=exif.tobytes())
+    assert Image.open(folder / "p0.jpg").getexif()
+    out = tmp_path / "scene"
+    result = cli("frames", folder, "--out", out, "--max-size", 200)
+    assert result.exit_code == 0, result.output
+    written = sorted((out / "frames").iterdir())
+    assert len(written) == 6
+    for path in written:
+        img = Image.open(path)
+        assert max(img.size) == 200
+        assert not img.getexif() and "exif" not in img.info
+        assert b"SERIAL" not in path.read_bytes() and b"PhoneMaker" not in path.read_bytes()
+
+
+@pytest.mark.realdata
+def test_real_video_sample_5s(shared_data, tmp_path, cli):
+    out = tmp_path / "scene"
+    result = cli("frames", shared_data / "video" / "sample-5s.mp4", "--out", out)
+    assert result.exit_code == 0, result.output
+    index = _frames_index(out)
+    assert index["decoded"] >= 165  # 30 fps x 5.7 s
+    assert 5 <= len(index["kept"]) <= 6
+    assert index["frame_size"] == [1920, 1080]
+    times = [r["time_s"] for r in index["kept"]]
+    assert all(int(t) == r["window"] for t, r in zip(times, index["kept"]))
+
+
+@pytest.mark.realdata
+def test_real_video_vtest_avi(shared_data, tmp_path, cli):
+    out = tmp_path / "scene"
+    result = cli("frames", shared_data / "video" / "vtest.avi", "--out", out, "--fps", 0.5)
+    assert result.exit_code == 0, result.output
+    index = _frames_index(out)
+    assert index["decoded"] == 795
+    assert len(index["kept"]) + len(index["dropped_blurred"]) == 40  # 79.5 s at 0.5 fps
+    assert index["frame_size"] == [768, 576]
