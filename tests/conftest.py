@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import zlib  # noqa: F401  (before pycolmap; see d2p_data/__init__.py)
 from pathlib import Path
 
 import pytest
@@ -32,6 +33,6 @@ def cli():
     runner = CliRunner()
 
     def invoke(*args: str):
-        return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+        return runner.invoke(app, [str(a) for a in args], catch_exceptions=False, env={"COLUMNS": "400"})
 
     return invoke

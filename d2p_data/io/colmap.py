@@ -28,6 +28,30 @@ def version() -> str:
     return _pycolmap().__version__
 
 
+_current_log: list[Path] = []
+
+
+@contextlib.contextmanager
+def _native_stderr_to_log() -> Iterator[None]:
+    """Some pycolmap calls (bundle_adjustment) log straight to stderr whatever glog's flags
+    say; point file descriptor 2 at the current COLMAP log while they run."""
+    if not _current_log:
+        yield
+        return
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(_current_log[-1], "a", encoding="utf-8") as target:
+        os.dup2(target.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 @contextlib.contextmanager
 def colmap_log(path: Path) -> Iterator[None]:
     """Send COLMAP's glog output to `path` (appended) instead of the console."""
@@ -42,10 +66,12 @@ def colmap_log(path: Path) -> Iterator[None]:
     for level in (logging.WARNING, logging.ERROR, logging.FATAL):
         logging.set_log_destination(level, "")
     logging.set_log_destination(logging.INFO, str(prefix))
+    _current_log.append(Path(f"{prefix}native"))
     try:
         yield
     finally:
         logging.set_log_destination(logging.INFO, "")  # closes the file
+        _current_log.pop()
         logging.logtostderr, logging.alsologtostderr, logging.stderrthreshold = saved
         with open(path, "a", encoding="utf-8") as out:
             for part in sorted(path.parent.glob(prefix.name + "*")):
@@ -208,7 +234,8 @@ def bundle_adjust(recon, *, refine_focal: bool, refine_extra: bool, num_threads:
     options.refine_extra_params = refine_extra
     options.print_summary = False
     options.ceres.solver_options.num_threads = num_threads
-    pc.bundle_adjustment(recon, options)
+    with _native_stderr_to_log():
+        pc.bundle_adjustment(recon, options)
 
 
 def camera_summaries(recon) -> list[dict[str, Any]]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -44,7 +45,7 @@ class FramesOptions:
     """Longest side of the grey image the sharpness is measured on."""
     min_frames: int = 5
     """Fewest frames a scene may have; a shorter or blurrier video is rejected as input."""
-    image_format: str = "jpg"
+    image_format: Literal["jpg", "png"] = "jpg"
     """File format of written frames: jpg or png."""
     jpeg_quality: int = 95
     """JPEG quality of written frames (1-100)."""

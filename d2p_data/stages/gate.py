@@ -3,10 +3,12 @@
 Reads: sfm_model_dir, frames_index_path. Writes: gated_model_dir, gate_report_path.
 
 While the model fails, one step at a time: images flagged soft by the frames stage are
-removed first, then the image with the highest mean error; the model is bundle-adjusted,
-observations above max_observation_error are filtered (COLMAP's own mapper rule) and it
-is adjusted again. Every step records what it removed and the error before and after. The
-scene is rejected when the model still fails after removing max_removed_fraction of it.
+removed first, then the image with the highest mean error while it is above
+max_image_error; each removal is followed by a bundle adjustment. When no image stands out,
+observations above max_observation_error are filtered (COLMAP's mapper rule) and images
+that lose more than half of their observations go with them; if the model still fails, the
+worst image is removed. Every step records what it removed and the error before and after.
+The scene is rejected rather than lose more than max_removed_fraction of its images.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ class GateOptions:
     soft_sharpness: float = 0.7
     """Images whose sharpness is below this fraction of the scene median are removed first when the model fails."""
     max_observation_error: float = 4.0
-    """After each adjustment, observations with a larger error (px) are filtered, as COLMAP's mapper does."""
+    """When no image stands out, observations with a larger error (px) are filtered, as COLMAP's mapper does."""
     max_removed_fraction: float = 0.2
     """Reject the scene rather than remove more than this fraction of its registered images."""
     max_steps: int = 30
@@ -86,17 +88,20 @@ def soft_frames(scene: SceneDir, threshold: float) -> dict[str, float]:
     return {r["name"]: r["sharpness_rel"] for r in index["kept"] if r.get("sharpness_rel", 1.0) < threshold}
 
 
-def choose_removal(stats: ErrorStats, soft: dict[str, float], opts: GateOptions,
-                   stalled: bool) -> tuple[list[str], str]:
-    """What to remove next: soft frames, then the worst image above max_image_error; when a
-    step without removals did not get the model under the threshold, the worst image anyway."""
+def choose_removal(stats: ErrorStats, soft: dict[str, float], opts: GateOptions) -> tuple[list[str], str]:
+    """What to remove next: soft frames first, then the worst image above max_image_error.
+    An empty list means no image is bad on its own: the next step filters observations."""
     soft_registered = sorted(n for n in soft if n in stats.per_image)
     if soft_registered:
         return soft_registered, "blurred"
     name, err = max(stats.per_image.items(), key=lambda kv: kv[1])
-    if err > opts.max_image_error or stalled:
+    if err > opts.max_image_error:
         return [name], "high_error"
     return [], ""
+
+
+def _observation_counts(recon) -> dict[str, int]:
+    return {name: int(e.size) for name, e in colmap.reprojection_errors(recon).items()}
 
 
 def run(scene: SceneDir, opts: GateOptions) -> StageResult:
@@ -107,39 +112,59 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     removed: list[dict] = []
     steps: list[dict] = []
     current = initial
-    stalled = False
+    filtered_once = False
     budget = int(np.floor(opts.max_removed_fraction * initial.images))
     rejected = None
+
+    def adjust() -> None:
+        colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
+                             num_threads=opts.num_threads)
+
     with colmap.colmap_log(scene.stage_log_path("gate")):
         while current.mean >= opts.max_mean_error:
             if len(steps) >= opts.max_steps:
                 rejected = f"still {current.mean:.3f} px after {len(steps)} steps"
                 break
-            names, why = choose_removal(current, soft, opts, stalled)
+            names, why = choose_removal(current, soft, opts)
+            filtered = 0
+            if not names and filtered_once:
+                # Observations were filtered already and no image stands out: give up the worst image.
+                names, why = [max(current.per_image, key=current.per_image.get)], "highest_error"
             if len(removed) + len(names) > budget:
                 rejected = (f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px "
                             f"and passing would remove more than {opts.max_removed_fraction:.0%} of "
                             f"{initial.images} images")
                 break
             before = current
-            colmap.deregister_images(recon, names)
+            if names:
+                colmap.deregister_images(recon, names)
+                adjust()
+            else:
+                # No single image is bad: filter observations as COLMAP's mapper does, then drop
+                # images that lost most of their observations (their pose is no longer supported).
+                counts = _observation_counts(recon)
+                filtered = colmap.filter_observations(recon, opts.max_observation_error)
+                after = _observation_counts(recon)
+                names = sorted(n for n, c in counts.items() if after.get(n, 0) < 0.5 * c)
+                why = "lost_observations" if names else "filter_observations"
+                if len(removed) + len(names) > budget:
+                    rejected = (f"filtering observations above {opts.max_observation_error:g} px leaves "
+                                f"{len(names)} images with under half their observations")
+                    break
+                colmap.deregister_images(recon, names)
+                adjust()
+                filtered_once = True
             for name in names:
                 soft.pop(name, None)
                 removed.append({"name": name, "reason": why, "image_error": round(before.per_image[name], 4),
                                 "sharpness_rel": sharpness_rel.get(name)})
-            colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
-                                 num_threads=opts.num_threads)
-            filtered = colmap.filter_observations(recon, opts.max_observation_error)
-            colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
-                                 num_threads=opts.num_threads)
             current = error_stats(recon)
-            step = {"removed_images": names, "reason": why or "refine",
-                    "images_removed": len(names), "observations_removed": before.observations - current.observations,
+            step = {"reason": why, "removed_images": names, "images_removed": len(names),
+                    "observations_removed": before.observations - current.observations,
                     "observations_filtered": filtered, "before": before.as_dict(), "after": current.as_dict()}
             steps.append(step)
-            log.info("gate: step %d removed %d images (%s), %d observations; %.3f -> %.3f px", len(steps),
-                     len(names), why or "refine", step["observations_removed"], before.mean, current.mean)
-            stalled = not names
+            log.info("gate: step %d (%s) removed %d images, %d observations; %.3f -> %.3f px", len(steps),
+                     why, len(names), step["observations_removed"], before.mean, current.mean)
     passed = rejected is None
     report = {"passed": passed, "threshold_px": opts.max_mean_error, "initial": initial.as_dict(),
               "final": current.as_dict(), "removed": removed, "steps": steps, "rejected": rejected,

@@ -1,0 +1,70 @@
+"""sfm + gate + undistort on real images and videos from ../shared/data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from d2p_data.compare import rotation_angle_deg
+from d2p_data.io import colmap
+from d2p_data.manifest import SceneSpec
+from d2p_data.pipeline import ingest
+
+pytestmark = pytest.mark.realdata
+
+
+def _ingest(source, out, **overrides):
+    spec = SceneSpec(name=source.name if source.is_dir() else source.stem, category="statues", source=source)
+    return ingest(spec, out, overrides=overrides)
+
+
+def test_kermit_registers_every_image_under_one_pixel(shared_data, tmp_path):
+    result = _ingest(shared_data / "sfm" / "kermit", tmp_path, sfm={"num_threads": 2})
+    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    sfm, gate = result.outcomes[1].stats, result.outcomes[2].stats
+    assert sfm["registered"] == sfm["total"] == 11
+    assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_removed"] == 0
+
+
+def _reference_rotations(folder):
+    import h5py
+
+    out = {}
+    for path in sorted(folder.glob("calibration_*.h5")):
+        with h5py.File(path, "r") as fh:
+            out[path.stem.removeprefix("calibration_") + ".jpg"] = np.asarray(fh["R"])
+    return out
+
+
+@pytest.mark.slow
+def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path):
+    pytest.importorskip("h5py")
+    root = shared_data / "sfm" / "sacre_coeur"
+    result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "num_threads": 2})
+    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    assert result.outcomes[1].stats["registered"] == 10
+    assert result.outcomes[2].stats["error_after"] < 1.0
+    recon = colmap.read_model(result.scene.sparse_dir)
+    est = {recon.image(i).name: recon.image(i).cam_from_world().rotation.matrix() for i in recon.reg_image_ids()}
+    ref = _reference_rotations(root / "reference")
+    names = sorted(set(est) & set(ref))
+    assert len(names) == 10
+    errors = [rotation_angle_deg((ref[b] @ ref[a].T).T @ (est[b] @ est[a].T))
+              for i, a in enumerate(names) for b in names[i + 1:]]
+    median = float(np.median(errors))
+    print(f"sacre_coeur relative rotation error: median {median:.3f} deg, max {max(errors):.3f} deg")
+    assert median < 0.3  # plain COLMAP with the same data: 0.16 deg
+
+
+def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
+    out = tmp_path / "runs"
+    result = cli("ingest", shared_data / "video" / "sample-5s.mp4", "--out", out,
+                 "--set", "sfm.num_threads=2")
+    assert result.exit_code == 4, result.output
+    assert "scene rejected at sfm" in result.output
+    summary = json.loads((out / "statues" / "sample-5s" / "colmap" / "sfm.json").read_text())
+    assert summary["registered"] < summary["total"]
+    assert summary["rejected"]
+    assert "Traceback" not in result.output

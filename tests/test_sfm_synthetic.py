@@ -1,0 +1,160 @@
+"""sfm, gate and undistort on pycolmap's synthetic scenes (exact ground truth)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d2p_data.compare import compare_poses
+from d2p_data.io import colmap
+from d2p_data.manifest import SceneSpec
+from d2p_data.pipeline import ingest, options_from_meta
+from d2p_data.runner import run_stages
+from d2p_data.scene import SceneDir
+from d2p_data.stages.sfm import matching_mode, sequential_pairs, SfmOptions
+
+
+def synthesize(folder: Path, seed: int = 1, num_frames: int = 10):
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=num_frames, num_points3D=100,
+        camera_width=1024, camera_height=768, camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL,
+        camera_params=[1228.8, 512.0, 384.0, 0.03])
+    pycolmap.set_random_seed(seed)
+    truth = pycolmap.synthesize_dataset(options)
+    folder.mkdir(parents=True)
+    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), truth, folder)
+    return truth
+
+
+@pytest.fixture(scope="module")
+def synthetic_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    truth = synthesize(root / "images")
+    spec = SceneSpec(name="synthetic", category="statues", source=root / "images")
+    result = ingest(spec, root / "runs", overrides={
+        "frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}})
+    return truth, result
+
+
+def test_poses_match_ground_truth(synthetic_scene):
+    truth, result = synthetic_scene
+    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    est = colmap.world_from_cam_poses(colmap.read_model(result.scene.sparse_dir))
+    comparison = compare_poses(est, colmap.world_from_cam_poses(truth)).summary()
+    assert comparison["images"] == 10
+    assert comparison["rotation_max_deg"] < 0.5, comparison
+    assert comparison["position_max_rel"] < 0.01, comparison
+    assert comparison["relative_rotation_median_deg"] < 0.2, comparison
+    gated = colmap.camera_summaries(colmap.read_model(result.scene.gated_model_dir))
+    assert len(gated) == 1 and gated[0]["model"] == "SIMPLE_RADIAL"
+    assert gated[0]["params"][0] == pytest.approx(1228.8, rel=0.01)
+
+
+def test_gate_and_undistort_outputs(synthetic_scene):
+    _, result = synthetic_scene
+    scene = result.scene
+    report = json.loads(scene.gate_report_path.read_text())
+    assert report["passed"] and report["final"]["mean_error"] < 1.0
+    undistorted = colmap.read_model(scene.sparse_dir)
+    assert {c["model"] for c in colmap.camera_summaries(undistorted)} == {"PINHOLE"}
+    names = {undistorted.image(i).name for i in undistorted.reg_image_ids()}
+    assert names == {p.name for p in scene.images_dir.iterdir()}
+    meta = scene.read_meta()
+    assert meta["gate"]["passed"] and meta["cameras"][0]["model"] == "PINHOLE"
+
+
+def _copy_scene(scene: SceneDir, dest: Path) -> SceneDir:
+    shutil.copytree(scene.root, dest)
+    return SceneDir(dest)
+
+
+def _corrupt_observations(scene: SceneDir, names: list[str], offset_px: float, seed: int = 0) -> None:
+    """Shift every observation of the named images (as a wrong frame or bad features would)."""
+    recon = colmap.read_model(scene.sfm_model_dir)
+    rng = np.random.default_rng(seed)
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        if image.name in names:
+            for k in range(len(image.points2D)):
+                direction = rng.normal(size=2)
+                image.points2D[k].xy = image.points2D[k].xy + offset_px * direction / np.linalg.norm(direction)
+    shutil.rmtree(scene.sfm_model_dir)
+    colmap.write_model(recon, scene.sfm_model_dir)
+
+
+def _run_gate(scene: SceneDir, **gate_options):
+    options = options_from_meta(scene, {"gate": gate_options})
+    return run_stages(scene, options, select=["gate"], force=True)[0]
+
+
+def test_gate_removes_a_corrupted_image_and_keeps_the_rest(synthetic_scene, tmp_path):
+    _, result = synthetic_scene
+    scene = _copy_scene(result.scene, tmp_path / "scene")
+    victim = "camera000001_frame000004.png"
+    _corrupt_observations(scene, [victim], offset_px=6.0)
+    outcome = _run_gate(scene)
+    assert outcome.status == "done", outcome
+    report = json.loads(scene.gate_report_path.read_text())
+    assert report["initial"]["mean_error"] >= 1.0
+    assert [r["name"] for r in report["removed"]] == [victim]
+    assert report["removed"][0]["reason"] == "high_error"
+    assert report["final"]["mean_error"] < 1.0 and report["final"]["images"] == 9
+    step = report["steps"][0]
+    assert step["images_removed"] == 1 and step["observations_removed"] > 0
+    assert step["before"]["mean_error"] > step["after"]["mean_error"]
+    gated = colmap.read_model(scene.gated_model_dir)
+    assert victim not in {gated.image(i).name for i in gated.reg_image_ids()}
+    assert scene.read_meta()["gate"]["removed"][0]["name"] == victim
+
+
+def test_gate_removes_soft_frames_first(synthetic_scene, tmp_path):
+    _, result = synthetic_scene
+    scene = _copy_scene(result.scene, tmp_path / "scene")
+    soft, bad = "camera000001_frame000002.png", "camera000001_frame000007.png"
+    index = json.loads(scene.frames_index_path.read_text())
+    for record in index["kept"]:
+        if record["name"] == soft:
+            record["sharpness_rel"] = 0.5
+    scene.frames_index_path.write_text(json.dumps(index))
+    _corrupt_observations(scene, [bad], offset_px=6.0)
+    assert _run_gate(scene).status == "done"
+    removed = json.loads(scene.gate_report_path.read_text())["removed"]
+    assert [(r["name"], r["reason"]) for r in removed] == [(soft, "blurred"), (bad, "high_error")]
+
+
+def test_gate_rejects_a_scene_it_cannot_fix(synthetic_scene, tmp_path, cli):
+    _, result = synthetic_scene
+    scene = _copy_scene(result.scene, tmp_path / "scene")
+    _corrupt_observations(scene, [f"camera000001_frame{k:06d}.png" for k in range(10)], offset_px=2.5)
+    outcome = _run_gate(scene)
+    assert outcome.status == "rejected"
+    assert "reprojection gate failed" in outcome.reason and "20%" in outcome.reason
+    assert not any(scene.gated_model_dir.iterdir())
+    cli_result = cli("gate", scene.root)
+    assert cli_result.exit_code == 4
+    assert "scene rejected at gate" in cli_result.output
+    assert "Traceback" not in cli_result.output
+
+
+def test_stage_commands_skip_when_unchanged(synthetic_scene, cli):
+    _, result = synthetic_scene
+    out = cli("undistort", result.scene.root)
+    assert out.exit_code == 0 and "skipped (unchanged, done)" in out.output
+
+
+def test_sequential_pairs_and_auto_mode():
+    names = [f"f{i}" for i in range(8)]
+    pairs = sequential_pairs(names, overlap=2, loop_stride=0)
+    assert pairs == [(names[i], names[j]) for i in range(8) for j in range(i + 1, min(8, i + 3))]
+    with_loops = set(sequential_pairs(names, overlap=1, loop_stride=4))
+    assert ("f0", "f4") in with_loops and ("f3", "f4") in with_loops and ("f1", "f4") in with_loops
+    assert all(a < b for a, b in with_loops)
+    assert matching_mode(150, SfmOptions()) == "exhaustive"
+    assert matching_mode(151, SfmOptions()) == "sequential"
+    assert matching_mode(10, SfmOptions(matching="sequential")) == "sequential"
