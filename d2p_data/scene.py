@@ -88,6 +88,11 @@ class SceneDir:
         return self.colmap_dir / "models"
 
     @property
+    def sfm_fallback_models_dir(self) -> Path:
+        """Models of the global mapper when it ran as a fallback for the incremental one."""
+        return self.colmap_dir / "models_global"
+
+    @property
     def sfm_model_dir(self) -> Path:
         """The kept (largest) model of the sfm stage."""
         return self.colmap_dir / "model"

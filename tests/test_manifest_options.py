@@ -113,3 +113,16 @@ def test_cli_help_comes_from_field_docstrings(cli, stage):
     for name, doc in field_docs(stage.options_type).items():
         assert "--" + name.replace("_", "-")[:12] in text
         assert " ".join(doc.split()[:3]) in text, (name, doc)
+
+
+def test_docs_cover_every_option_and_command():
+    stages_doc = (REPO / "docs" / "stages.md").read_text()
+    for stage in STAGES:
+        for f in dataclasses.fields(stage.options_type):
+            assert f"`{f.name}`" in stages_doc, f"docs/stages.md misses {stage.name}.{f.name}"
+    cli_doc = (REPO / "docs" / "cli.md").read_text()
+    from d2p_data.cli import app
+
+    for command in app.registered_commands:
+        name = command.name or command.callback.__name__
+        assert f"d2p-data {name}" in cli_doc or f"|{name}|" in cli_doc.replace(" ", ""), name

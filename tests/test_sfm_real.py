@@ -65,6 +65,20 @@ def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
     assert result.exit_code == 4, result.output
     assert "scene rejected at sfm" in result.output
     summary = json.loads((out / "statues" / "sample-5s" / "colmap" / "sfm.json").read_text())
-    assert summary["registered"] < summary["total"]
-    assert summary["rejected"]
+    # Incremental COLMAP finds no initial pair; the global fallback poses all six frames at
+    # sub-pixel error, but every pair is a homography: the model must not pass as a scene.
+    assert summary["homography_pair_fraction"] > 0.9
+    assert "homography" in summary["rejected"] and "homography" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.slow
+def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data, tmp_path):
+    """Plain COLMAP (incremental) registers 3/29 of lund; the global mapper fallback gets all."""
+    result = _ingest(shared_data / "sfm" / "lund", tmp_path, sfm={"num_threads": 2})
+    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    sfm = result.outcomes[1].stats
+    assert sfm["mapper"] == "global (fallback)"
+    assert sfm["registered"] >= 27 and sfm["total"] == 29
+    assert result.outcomes[2].stats["error_after"] < 1.0
+    assert sfm["median_triangulation_angle_deg"] > 3.0

@@ -186,6 +186,50 @@ def database_image_stats(database: Path) -> list[DatabaseImageStats]:
                 for i, name in sorted(images.items(), key=lambda kv: kv[1])]
 
 
+def homography_pair_fraction(database: Path) -> float:
+    """Fraction of verified pairs whose motion COLMAP explains by a homography (planar or
+    panoramic): close to 1 for a video that only pans, where no depth can be triangulated."""
+    pc = _pycolmap()
+    homography = {pc.TwoViewGeometryConfiguration.PLANAR, pc.TwoViewGeometryConfiguration.PANORAMIC,
+                  pc.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC}
+    with contextlib.closing(pc.Database.open(database)) as db:
+        _, geometries = db.read_two_view_geometries()
+    verified = [g for g in geometries if len(g.inlier_matches) > 0]
+    if not verified:
+        return 0.0
+    return sum(g.config in homography for g in verified) / len(verified)
+
+
+def triangulation_angles(recon) -> np.ndarray:
+    """(P,) per 3D point, the largest angle (deg) between the rays of the cameras observing it.
+
+    Found in two passes (the ray farthest from the first ray, then the ray farthest from
+    that one), which gives the largest pairwise angle for the tracks of an SfM model."""
+    centres = {i: np.asarray(recon.image(i).projection_center()) for i in recon.reg_image_ids()}
+    ids = list(recon.point3D_ids())
+    if not ids:
+        return np.zeros(0)
+    xyz = np.array([recon.points3D[p].xyz for p in ids])
+    owner, origin = [], []
+    for k, p in enumerate(ids):
+        for element in recon.points3D[p].track.elements:
+            owner.append(k)
+            origin.append(centres[element.image_id])
+    owner_a = np.array(owner)
+    rays = xyz[owner_a] - np.array(origin)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    first = np.zeros_like(xyz)
+    first[owner_a[::-1]] = rays[::-1]  # the first ray of every point
+    dots = np.einsum("ij,ij->i", rays, first[owner_a])
+    order = np.lexsort((dots, owner_a))
+    starts = np.r_[0, np.flatnonzero(np.diff(owner_a[order])) + 1]
+    farthest = np.zeros_like(xyz)
+    farthest[owner_a[order][starts]] = rays[order][starts]
+    min_dot = np.ones(len(ids))
+    np.minimum.at(min_dot, owner_a, np.einsum("ij,ij->i", rays, farthest[owner_a]))
+    return np.degrees(np.arccos(np.clip(min_dot, -1.0, 1.0)))
+
+
 # ---- model statistics and editing (gate) ----------------------------------------------
 
 def reprojection_errors(recon) -> dict[str, np.ndarray]:

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
+
 from ..backends import features
 from ..errors import InputError
 from ..io import colmap
@@ -51,6 +53,12 @@ class SfmOptions:
     """Sequential matching: also match every frame with every k-th frame of the scene (0: off)."""
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP incremental mapper, or the global mapper (GLOMAP)."""
+    global_fallback: bool = True
+    """When the incremental mapper registers too few frames, also run the global mapper and keep the larger model."""
+    min_triangulation_angle: float = 3.0
+    """Reject a model whose median triangulation angle (deg) is smaller: too little parallax for reliable poses."""
+    max_homography_pairs: float = 0.9
+    """Reject a scene in which more than this fraction of verified pairs is explained by a homography (a pan)."""
     min_registered_fraction: float = 0.8
     """Reject the scene when the largest model registers fewer than this fraction of the frames."""
     min_registered_images: int = 5
@@ -119,14 +127,22 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         else:
             log.info("sfm: exhaustive matching of %d pairs", len(names) * (len(names) - 1) // 2)
         backend.match(job, pairs_path)
-        models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts)
-        summary = _summarise(database, models, names, mode, opts)
+        models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)
+        summary = _summarise(database, models, names, mode, opts.mapper, opts)
+        if summary["too_few_registered"] and opts.mapper == "incremental" and opts.global_fallback:
+            log.info("sfm: incremental mapper registered %d/%d frames; trying the global mapper",
+                     summary["registered"], summary["total"])
+            fallback = _map(database, scene.frames_dir, work / scene.sfm_fallback_models_dir.name, len(names), "global", opts)
+            if fallback and (not models or fallback[0].num_reg_images() > models[0].num_reg_images()):
+                models = fallback
+                summary = _summarise(database, models, names, mode, "global (fallback)", opts)
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         if summary["model_index"] is not None:
             colmap.write_model(models[summary["model_index"]], work / scene.sfm_model_dir.name)
         else:
             (work / scene.sfm_model_dir.name).mkdir()
-    stats = {k: summary[k] for k in ("registered", "total", "num_models", "matching", "mean_reprojection_error")}
+    stats = {k: summary[k] for k in ("registered", "total", "num_models", "matching", "mapper",
+                                     "mean_reprojection_error", "median_triangulation_angle_deg")}
     log.info("sfm: registered %d/%d frames in the largest of %d models", summary["registered"],
              summary["total"], summary["num_models"])
     if summary["rejected"]:
@@ -134,9 +150,9 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     return StageResult("done", stats)
 
 
-def _map(database: Path, image_dir: Path, out: Path, total: int, opts: SfmOptions) -> list:
+def _map(database: Path, image_dir: Path, out: Path, total: int, mapper: str, opts: SfmOptions) -> list:
     out.mkdir(parents=True, exist_ok=True)
-    if opts.mapper == "global":
+    if mapper == "global":
         found = colmap.map_global(database, image_dir, out, num_threads=opts.num_threads, seed=opts.seed)
     else:
         with progress_bar(desc="sfm mapping", total=total, unit="image") as bar:
@@ -145,7 +161,7 @@ def _map(database: Path, image_dir: Path, out: Path, total: int, opts: SfmOption
     return sorted(found.values(), key=lambda r: r.num_reg_images(), reverse=True)
 
 
-def _summarise(database: Path, models: list, names: list[str], mode: str, opts: SfmOptions) -> dict:
+def _summarise(database: Path, models: list, names: list[str], mode: str, mapper: str, opts: SfmOptions) -> dict:
     total = len(names)
     best = models[0] if models else None
     registered = {best.image(i).name for i in best.reg_image_ids()} if best else set()
@@ -168,6 +184,10 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, opts: 
                                   f"best {stat.max_inliers} inliers)")
     count = len(registered)
     rejected = None
+    too_few = False
+    homography_fraction = colmap.homography_pair_fraction(database)
+    angles = colmap.triangulation_angles(best) if best is not None else None
+    median_angle = float(np.median(angles)) if angles is not None and angles.size else 0.0
     if best is None:
         rejected = (f"COLMAP reconstructed no model from {total} frames (no initial image pair with "
                     "enough parallax and inlier matches; a video that only pans or rotates in place "
@@ -175,15 +195,26 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, opts: 
     else:
         needed = max(opts.min_registered_images, math.ceil(opts.min_registered_fraction * total - 1e-9))
         if count < needed:
+            too_few = True
             rejected = (f"largest model registers only {count}/{total} frames, {needed} needed "
                         f"(min_registered_fraction {opts.min_registered_fraction:g}, "
                         f"min_registered_images {opts.min_registered_images})")
+    if best is None:
+        too_few = True
+    if rejected is None and homography_fraction > opts.max_homography_pairs:
+        rejected = (f"{homography_fraction:.0%} of the verified image pairs are explained by a homography: "
+                    "the camera only pans or films a plane, so the poses have no parallax to rest on")
+    if rejected is None and median_angle < opts.min_triangulation_angle:
+        rejected = (f"median triangulation angle {median_angle:.2f} deg < {opts.min_triangulation_angle:g} deg: "
+                    "too little parallax (move the camera around the object, do not only turn it)")
     return {
         "pycolmap": colmap.version(), "feature_backend": opts.feature_backend, "matching": mode,
-        "mapper": opts.mapper, "camera_mode": opts.camera_mode, "camera_model": opts.camera_model,
+        "mapper": mapper, "camera_mode": opts.camera_mode, "camera_model": opts.camera_model,
         "total": total, "registered": count, "num_models": len(models),
         "model_sizes": [m.num_reg_images() for m in models],
         "model_index": 0 if best is not None else None,
         "mean_reprojection_error": round(float(best.compute_mean_reprojection_error()), 4) if best else None,
-        "unregistered": reasons, "rejected": rejected,
+        "median_triangulation_angle_deg": round(median_angle, 3),
+        "homography_pair_fraction": round(homography_fraction, 4),
+        "unregistered": reasons, "rejected": rejected, "too_few_registered": too_few,
     }
