@@ -88,6 +88,7 @@ def ingest(
     manifest: Annotated[Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")] = None,
     ground_truth: Annotated[Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")] = None,
+    anonymise: Annotated[Optional[bool], typer.Option("--anonymise/--no-anonymise", help="--no-anonymise: the scene shows no people and may be packaged unmasked (recorded in scene.json) [default: anonymise, or the manifest's value].")] = None,
     force: Annotated[bool, typer.Option(help="Rerun every stage even when unchanged.")] = False,
     from_stage: Annotated[Optional[str], typer.Option("--from", help="Rerun from this stage on.")] = None,
     until: Annotated[Optional[str], typer.Option(help="Stop after this stage.")] = None,
@@ -109,6 +110,8 @@ def ingest(
             found = loaded.scene(name)
             spec = SceneSpec(**{**found.__dict__, "source": Path(source),
                                 "ground_truth": ground_truth or found.ground_truth})
+    if anonymise is not None:
+        spec = SceneSpec(**{**spec.__dict__, "anonymise": anonymise})
     if ground_truth is not None and not Path(ground_truth).is_file():
         raise InputError("ground-truth file not found", path=ground_truth)
     result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
@@ -132,6 +135,69 @@ def status(scene_dir: Annotated[Path, typer.Argument(help="A scene folder.")]) -
     from .scene import SceneDir
 
     for line in status_lines(SceneDir(scene_dir)):
+        typer.echo(line)
+
+
+@app.command(epilog="Exit codes: 0 every scene is valid; 4 a check failed; 2 bad input.")
+@handle_errors
+def validate(
+    path: Annotated[Path, typer.Argument(help="A scene folder, a scene tarball (.tar.gz) or a dataset root.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print a JSON report instead of a table.")] = False,
+) -> None:
+    """Prove a scene, a tarball or a dataset is intact and meets every rule, from the data itself."""
+    import json
+
+    from .validate import validate_path
+
+    reports = validate_path(path)
+    if json_out:
+        typer.echo(json.dumps({"passed": all(r.passed for r in reports),
+                               "scenes": [r.as_dict() for r in reports]}, indent=2))
+    else:
+        for report in reports:
+            typer.echo(f"{'PASS' if report.passed else 'FAIL'}  {report.kind}: {report.path}")
+            for check in report.checks:
+                typer.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.name:<20} {check.detail}")
+    if not all(r.passed for r in reports):
+        raise typer.Exit(4)
+
+
+@app.command(epilog="Exit codes: 0 every scene done; 4 some scene was rejected or failed; 2 bad manifest.")
+@handle_errors
+def build(
+    manifest: Annotated[Path, typer.Argument(help="scene_manifest.yaml listing the scenes.")],
+    out: Annotated[Path, typer.Option(help="Dataset root: scenes go to OUT/CATEGORY/SCENE.")] = Path("runs"),
+    jobs: Annotated[int, typer.Option(min=1, help="Scenes built at the same time (each gets cores/jobs threads).")] = 1,
+    scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage of every scene.")] = False,
+) -> None:
+    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary."""
+    from .build import build_dataset
+    from .manifest import load_manifest
+
+    outcomes = build_dataset(load_manifest(manifest), out, jobs=jobs, scenes=scene, force=force)
+    typer.echo(f"{'scene':<24} {'category':<12} {'status':<9} {'stage':<10} {'time':>7}  detail")
+    for o in outcomes:
+        typer.echo(f"{o.scene:<24} {o.category:<12} {o.status:<9} {o.stage:<10} {o.seconds:6.1f}s  {o.detail}")
+    done = sum(o.status == "done" for o in outcomes)
+    typer.echo(f"{done}/{len(outcomes)} scenes done")
+    if done != len(outcomes):
+        raise typer.Exit(4)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def export(
+    dataset: Annotated[Path, typer.Argument(help="Dataset root built by 'd2p-data build' (or one scene folder).")],
+    out: Annotated[Path, typer.Option(help="Folder for the reference evaluator's layout.")] = Path("reference"),
+    group: Annotated[str, typer.Option(help="Benchmark group name in the config JSON.")] = "d2p",
+    max_pairs: Annotated[int, typer.Option(help="max_pairs written into the benchmark JSON.")] = 250,
+) -> None:
+    """Write scenes in the layout and files the D2P reference evaluator reads."""
+    from .export import export_reference
+
+    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs)
+    for line in summary:
         typer.echo(line)
 
 

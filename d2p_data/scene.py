@@ -126,6 +126,19 @@ class SceneDir:
         return self.root / "pairs.txt"
 
     @property
+    def pairs_json_path(self) -> Path:
+        """Every kept pair with its co-visible count and overlap."""
+        return self.root / "pairs.json"
+
+    @property
+    def dist_dir(self) -> Path:
+        return self.root / "dist"
+
+    @property
+    def package_path(self) -> Path:
+        return self.dist_dir / f"{self.name}.tar.gz"
+
+    @property
     def logs_dir(self) -> Path:
         return self.root / "logs"
 

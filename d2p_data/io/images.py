@@ -53,3 +53,30 @@ def rotate_ccw(image: np.ndarray, degrees: int) -> np.ndarray:
     """Apply a counter-clockwise display rotation (the container's display matrix)."""
     k = (degrees // 90) % 4
     return np.ascontiguousarray(np.rot90(image, k)) if k else image
+
+
+def strip_metadata(data: bytes) -> bytes:
+    """Remove metadata losslessly: JPEG APP1..APP15 and COM segments (EXIF, XMP, ICC, maker
+    notes, comments), PNG tEXt/zTXt/iTXt/eXIf/tIME chunks. Pixel data is not touched."""
+    if data[:2] == b"\xff\xd8":
+        out = bytearray(data[:2])
+        k = 2
+        while k + 4 <= len(data) and data[k] == 0xFF:
+            marker = data[k + 1]
+            if marker == 0xDA:  # start of scan: the rest is entropy-coded data
+                break
+            length = int.from_bytes(data[k + 2:k + 4], "big")
+            if not (0xE1 <= marker <= 0xEF or marker == 0xFE):
+                out += data[k:k + 2 + length]
+            k += 2 + length
+        return bytes(out + data[k:])
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        out = bytearray(data[:8])
+        k = 8
+        while k + 8 <= len(data):
+            length = int.from_bytes(data[k:k + 4], "big")
+            if data[k + 4:k + 8] not in (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME"):
+                out += data[k:k + 12 + length]
+            k += 12 + length
+        return bytes(out)
+    return data

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..errors import InputError
-from . import frames, gate, sfm, undistort
+from . import frames, gate, package, pairs, sfm, undistort
 from .base import Stage, StageResult
 
 # The whole pipeline of the D2P protocol; stages not in STAGES are not implemented yet.
@@ -18,6 +18,10 @@ STAGES: tuple[Stage, ...] = (
           "reprojection-error gate: remove bad images and re-adjust until < 1 px"),
     Stage("undistort", undistort.VERSION, undistort.UndistortOptions, undistort.run, undistort.outputs,
           "undistorted PINHOLE images and model"),
+    Stage("pairs", pairs.VERSION, pairs.PairsOptions, pairs.run, pairs.outputs,
+          "image pairs with >= 10% visual overlap, sampled as the D2P reference does"),
+    Stage("package", package.VERSION, package.PackageOptions, package.run, package.outputs,
+          "deterministic tarball with a sha256 manifest, validated before it is kept"),
 )
 
 

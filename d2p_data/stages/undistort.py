@@ -7,19 +7,20 @@ Every image of sparse/ must be in images/ and every file of images/ in sparse/.
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import StageError
 from ..io import colmap
 from ..io.fsutil import atomic_dir, temp_sibling
-from ..io.images import list_images
+from ..io.images import list_images, strip_metadata
 from ..log import get_logger
 from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,14 +55,15 @@ def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
             images, sparse = colmap.undistort(scene.gated_model_dir, scene.frames_dir, work, opts.num_threads)
         recon = colmap.read_model(sparse)
         check_consistent(recon, images)
+        for path in list_images(images):
+            # COLMAP's image writer adds EXIF; published images must carry no metadata.
+            path.write_bytes(strip_metadata(path.read_bytes()))
         with atomic_dir(scene.sparse_dir) as tmp_sparse:
             colmap.write_model(recon, tmp_sparse)
             with atomic_dir(scene.images_dir) as tmp_images:
                 os.rmdir(tmp_images)
                 os.replace(images, tmp_images)
     finally:
-        import shutil
-
         shutil.rmtree(work, ignore_errors=True)
     cameras = colmap.camera_summaries(recon)
     scene.update_meta(cameras=cameras)

@@ -1,0 +1,99 @@
+"""package: one deterministic tarball per scene, with a sha256 manifest of every member.
+
+Reads: images_dir, sparse_dir, pairs_path, pairs_json_path, masks_dir (if any), scene.json.
+Writes: package_path (dist/<scene>.tar.gz).
+
+Fails closed: a scene that asked to be anonymised and was not is not packaged. The tarball
+is validated (every check of `d2p-data validate`) before it is renamed into place.
+The published scene.json holds provenance without machine-specific paths or times, so the
+same scene gives a byte-identical tarball.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..io.fsutil import temp_sibling
+from ..io.hashing import canonical_json
+from ..io.images import list_images
+from ..io.package import MANIFEST_NAME, manifest_text, write_tarball
+from ..log import get_logger
+from ..scene import SceneDir
+from ..validate import anonymisation_record, validate_tarball
+from .base import StageResult
+
+log = get_logger(__name__)
+VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class PackageOptions:
+    include_masks: bool = True
+    """Put the anonymisation masks (masks/) into the tarball when the scene has them."""
+
+
+def outputs(scene: SceneDir) -> list[Path]:
+    return [scene.package_path]
+
+
+def published_meta(meta: dict) -> dict:
+    """scene.json as published: provenance, options, stats; no local paths, no times."""
+    source = meta.get("source", {})
+    return {
+        "schema": 1, "name": meta["name"], "category": meta["category"], "tool": meta["tool"],
+        "source": {"name": Path(source.get("path", "")).name, "kind": source.get("kind"),
+                   "sha256": source.get("sha256"), "bytes": source.get("bytes"),
+                   "duration_s": source.get("duration_s"), "size": source.get("size")},
+        "device": meta.get("device", "unknown"), "licence": meta.get("licence", "unknown"),
+        "anonymisation": anonymisation_record(meta),
+        "options": meta.get("options", {}),
+        "stats": {k: v for k, v in meta.get("stats", {}).items() if k != "package"},
+        "gate": meta.get("gate"), "cameras": meta.get("cameras"),
+    }
+
+
+def package_files(scene: SceneDir, opts: PackageOptions, meta: dict) -> dict[str, bytes | Path]:
+    files: dict[str, bytes | Path] = {}
+    for path in list_images(scene.images_dir):
+        files[f"images/{path.name}"] = path
+    for path in sorted(scene.sparse_dir.iterdir()):
+        if path.is_file():
+            files[f"sparse/{path.name}"] = path
+    files["pairs.txt"] = scene.pairs_path
+    files["pairs.json"] = scene.pairs_json_path
+    if opts.include_masks and scene.masks_dir.is_dir():
+        for path in list_images(scene.masks_dir):
+            files[f"masks/{path.name}"] = path
+    files["scene.json"] = (json.dumps(json.loads(canonical_json(meta)), indent=2, sort_keys=True) + "\n").encode()
+    files[MANIFEST_NAME] = manifest_text(files).encode()
+    return files
+
+
+def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
+    meta = published_meta(scene.read_meta())
+    record = meta["anonymisation"]
+    if not record.get("applied") and record.get("requested", True):
+        return StageResult("rejected", {"packaged": False},
+                           "scene is not anonymised: people must be masked before a scene is published "
+                           "(the anonymise stage is not available in this version; for a scene without "
+                           "people set 'anonymise: false' in its manifest entry or pass --no-anonymise)")
+    files = package_files(scene, opts, meta)
+    scene.dist_dir.mkdir(parents=True, exist_ok=True)
+    tmp = temp_sibling(scene.package_path)
+    try:
+        write_tarball(tmp, scene.name, files)
+        report = validate_tarball(tmp)
+        if not report.passed:
+            failed = "; ".join(f"{c.name}: {c.detail}" for c in report.checks if not c.passed)
+            return StageResult("rejected", {"packaged": False}, f"package fails validation: {failed}")
+        tmp.replace(scene.package_path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    from ..io.hashing import sha256_file
+
+    digest = sha256_file(scene.package_path)
+    log.info("package: %s (%d members, sha256 %s)", scene.package_path, len(files), digest[:12])
+    return StageResult("done", {"packaged": True, "members": len(files), "sha256": digest,
+                                "bytes": scene.package_path.stat().st_size})

@@ -1,0 +1,168 @@
+"""pairs: image pairs with at least 10% visual overlap, sampled as the D2P reference does.
+
+Reads: sparse_dir. Writes: pairs_path (and pairs_json_path with each pair's overlap).
+
+The rule (../shared/docs/formats.md, from the reference code): for every unordered pair of
+registered images, the co-visible 3D points are those observed in both. A pair is valid when
+it has at least `min_covisible` of them and `overlap` = min over the two images of (area of
+the bounding box of the co-visible observations / image area) is at least `min_overlap`.
+When there are more valid pairs than `max_pairs`, `max_pairs` are drawn without replacement
+with weights 1 / (freq(i) + freq(j)), freq = the number of valid pairs an image is in, by
+numpy's legacy RandomState(seed) as the reference's np.random.seed(100) + np.random.choice.
+Pairs are enumerated in image-id order, as itertools.combinations over the model's images.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io import colmap
+from ..io.fsutil import atomic_write_json, atomic_write_text
+from ..log import get_logger, progress
+from ..scene import SceneDir
+from .base import StageResult
+
+log = get_logger(__name__)
+VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class PairsOptions:
+    max_pairs: int = 250
+    """Most pairs per scene (the D2P benchmark uses 250); 0 keeps every valid pair."""
+    min_overlap: float = 0.1
+    """Least visual overlap: bounding-box area of co-visible points over image area, the smaller of the two images."""
+    min_covisible: int = 20
+    """Least number of 3D points seen in both images."""
+    seed: int = 100
+    """Seed of the weighted sampling (the reference's default)."""
+
+    def __post_init__(self) -> None:
+        if self.max_pairs < 0 or self.min_covisible < 2 or not 0 <= self.min_overlap <= 1:
+            raise ValueError("max_pairs >= 0, min_covisible >= 2 and min_overlap in [0, 1]")
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Every observation of a model as flat arrays, sorted by image index."""
+
+    names: list[str]
+    sizes: np.ndarray  # (N, 2) width, height
+    image: np.ndarray  # (M,) image index
+    point: np.ndarray  # (M,) dense point index
+    xy: np.ndarray  # (M, 2)
+    num_points: int
+
+
+def observations(recon) -> Observations:
+    image_ids = sorted(recon.reg_image_ids())
+    point_index = {pid: k for k, pid in enumerate(sorted(recon.point3D_ids()))}
+    names, sizes, img, pts, xy = [], [], [], [], []
+    for n, image_id in enumerate(image_ids):
+        image = recon.image(image_id)
+        names.append(image.name)
+        sizes.append((image.camera.width, image.camera.height))
+        seen = {}
+        for p in image.points2D:
+            if p.has_point3D():
+                seen[point_index[p.point3D_id]] = p.xy  # one observation per point, as a dict does
+        img.extend([n] * len(seen))
+        pts.extend(seen.keys())
+        xy.extend(seen.values())
+    return Observations(names, np.array(sizes, np.float64).reshape(-1, 2), np.array(img, np.int64),
+                        np.array(pts, np.int64), np.array(xy, np.float64).reshape(-1, 2), len(point_index))
+
+
+def covisibility(obs: Observations, min_covisible: int, min_overlap: float):
+    """All pairs (i < j) with their co-visible count and overlap; vectorised per first image."""
+    n = len(obs.names)
+    starts = np.searchsorted(obs.image, np.arange(n + 1))
+    rows_i, rows_j, counts, overlaps = [], [], [], []
+    local = np.full(obs.num_points, -1, np.int64)
+    for i in progress(range(n), desc="pairs", total=n, unit="image"):
+        own = slice(starts[i], starts[i + 1])
+        local[obs.point[own]] = np.arange(starts[i + 1] - starts[i])
+        later = slice(starts[i + 1], len(obs.image))
+        hit = local[obs.point[later]] >= 0
+        j = obs.image[later][hit]
+        if j.size:
+            xy_j = obs.xy[later][hit]
+            xy_i = obs.xy[own][local[obs.point[later][hit]]]
+            cut = np.r_[0, np.flatnonzero(np.diff(j)) + 1]  # j is sorted: one group per partner
+            partners = j[cut]
+            count = np.diff(np.r_[cut, j.size])
+            area_i = _bbox_area(xy_i, cut) / np.prod(obs.sizes[i])
+            area_j = _bbox_area(xy_j, cut) / np.prod(obs.sizes[partners], axis=1)
+            overlap = np.where(count >= 2, np.minimum(area_i, area_j), 0.0)
+            rows_i.append(np.full(partners.size, i))
+            rows_j.append(partners)
+            counts.append(count)
+            overlaps.append(overlap)
+        local[obs.point[own]] = -1
+    if not rows_i:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty, np.zeros(0)
+    i_all, j_all = np.concatenate(rows_i), np.concatenate(rows_j)
+    c_all, o_all = np.concatenate(counts), np.concatenate(overlaps)
+    order = np.lexsort((j_all, i_all))  # itertools.combinations order
+    return i_all[order], j_all[order], c_all[order], o_all[order]
+
+
+def _bbox_area(xy: np.ndarray, cut: np.ndarray) -> np.ndarray:
+    lo = np.minimum.reduceat(xy, cut, axis=0)
+    hi = np.maximum.reduceat(xy, cut, axis=0)
+    return np.prod(hi - lo, axis=1)
+
+
+def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, seed: int) -> np.ndarray:
+    """Indices of the valid pairs to keep (sorted), balanced by 1 / (freq(i) + freq(j))."""
+    if max_pairs == 0 or i.size <= max_pairs:
+        return np.arange(i.size)
+    freq = np.bincount(i, minlength=num_images) + np.bincount(j, minlength=num_images)
+    weights = 1.0 / (freq[i] + freq[j])
+    weights /= weights.sum()
+    chosen = np.random.RandomState(seed).choice(i.size, size=max_pairs, replace=False, p=weights)
+    return np.sort(chosen)
+
+
+def outputs(scene: SceneDir) -> list[Path]:
+    return [scene.pairs_path, scene.pairs_json_path]
+
+
+def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
+    recon = colmap.read_model(scene.sparse_dir)
+    obs = observations(recon)
+    i, j, count, overlap = covisibility(obs, opts.min_covisible, opts.min_overlap)
+    valid = (count >= opts.min_covisible) & (overlap >= opts.min_overlap)
+    vi, vj, vc, vo = i[valid], j[valid], count[valid], overlap[valid]
+    keep = sample_pairs(vi, vj, len(obs.names), opts.max_pairs, opts.seed)
+    records = [{"image1": obs.names[vi[k]], "image2": obs.names[vj[k]], "covisible": int(vc[k]),
+                "overlap": round(float(vo[k]), 6)} for k in keep]
+    atomic_write_text(scene.pairs_path, "".join(f"{r['image1']} {r['image2']}\n" for r in records))
+    atomic_write_json(scene.pairs_json_path, {"options": {"max_pairs": opts.max_pairs,
+                      "min_overlap": opts.min_overlap, "min_covisible": opts.min_covisible, "seed": opts.seed},
+                      "valid_pairs": int(valid.sum()), "pairs": records})
+    stats = {"images": len(obs.names), "valid_pairs": int(valid.sum()), "pairs": len(records),
+             "median_overlap": round(float(np.median(vo[keep])), 4) if len(records) else 0.0}
+    log.info("pairs: %d valid pairs, kept %d", stats["valid_pairs"], stats["pairs"])
+    if not records:
+        return StageResult("rejected", stats, f"no image pair has {opts.min_overlap:.0%} overlap and "
+                           f"{opts.min_covisible} co-visible points")
+    return StageResult("done", stats)
+
+
+def read_pairs(path: Path) -> list[tuple[str, str]]:
+    pairs = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip():
+            a, b = line.split()
+            pairs.append((a, b))
+    return pairs
+
+
+def read_pairs_json(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))

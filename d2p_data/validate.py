@@ -1,0 +1,249 @@
+"""Check a scene, a packaged scene or a whole dataset against every rule, from the data itself.
+
+Nothing recorded is trusted where it can be recomputed: the reprojection error, the pair
+overlaps, the camera models, the image set and the hashes are all computed again here.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import D2PError, InputError
+from .io import colmap
+from .io.images import list_images
+from .io.package import MANIFEST_NAME, parse_manifest, safe_unpack
+from .io.hashing import sha256_file
+
+MAX_MEAN_ERROR_PX = 1.0
+SCENE_JSON_FIELDS = {"schema": int, "name": str, "category": str, "tool": dict, "source": dict,
+                     "device": str, "licence": str, "anonymisation": dict, "options": dict}
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    detail: str
+
+
+@dataclass
+class SceneReport:
+    path: str
+    kind: str  # scene folder | tarball
+    checks: list[Check] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.checks) and all(c.passed for c in self.checks)
+
+    def add(self, name: str, passed: bool, detail: str) -> None:
+        self.checks.append(Check(name, bool(passed), detail))
+
+    def as_dict(self) -> dict:
+        return {"path": self.path, "kind": self.kind, "passed": self.passed,
+                "checks": [asdict(c) for c in self.checks]}
+
+
+def anonymisation_record(meta: dict) -> dict:
+    """The published record; a working scene.json only says whether it was asked for."""
+    if "anonymisation" in meta:
+        return meta["anonymisation"]
+    requested = meta.get("anonymise", True)
+    if requested:
+        return {"applied": False, "requested": True}
+    return {"applied": False, "requested": False, "reason": "anonymise: false recorded for this scene (no people in it)"}
+
+
+def _check_anonymisation(report: SceneReport, root: Path, meta: dict, image_names: set[str]) -> None:
+    record = anonymisation_record(meta)
+    if record.get("applied"):
+        masks = {p.stem for p in list_images(root / "masks")} if (root / "masks").is_dir() else set()
+        missing = sorted(n for n in image_names if Path(n).stem not in masks)
+        report.add("anonymisation", not missing,
+                   f"masks for all {len(image_names)} images" if not missing else f"no mask for {missing[:3]}")
+    elif record.get("requested") is False and record.get("reason"):
+        report.add("anonymisation", True, f"not anonymised by decision: {record['reason']}")
+    else:
+        report.add("anonymisation", False, "the scene was not anonymised (set anonymise: false only for "
+                   "scenes without people)")
+
+
+def _image_metadata_problems(path: Path) -> list[str]:
+    """JPEG APPn (other than APP0/JFIF) and COM segments, PNG text/EXIF/time chunks."""
+    data = path.read_bytes()
+    found = []
+    if data[:2] == b"\xff\xd8":
+        k = 2
+        while k + 4 <= len(data) and data[k] == 0xFF:
+            marker = data[k + 1]
+            if marker in (0xD9, 0xDA):  # end of image, start of scan: no metadata after this
+                break
+            length = int.from_bytes(data[k + 2:k + 4], "big")
+            if 0xE1 <= marker <= 0xEF or marker == 0xFE:
+                found.append(f"JPEG segment 0x{marker:02X}")
+            k += 2 + length
+    elif data[:8] == b"\x89PNG\r\n\x1a\n":
+        k = 8
+        while k + 8 <= len(data):
+            length = int.from_bytes(data[k:k + 4], "big")
+            kind = data[k + 4:k + 8]
+            if kind in (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME"):
+                found.append(f"PNG chunk {kind.decode()}")
+            k += 12 + length
+    return found
+
+
+def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> None:
+    """Every rule on a folder holding scene.json, images/, sparse/, pairs.txt (and a manifest if packaged)."""
+    from .stages.pairs import covisibility, observations, read_pairs
+
+    if packaged:
+        _check_manifest(root, report)
+    meta_path = root / "scene.json"
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        report.add("scene_json", False, f"unreadable scene.json ({exc})")
+        return
+    if packaged:
+        wrong = [k for k, t in SCENE_JSON_FIELDS.items() if not isinstance(meta.get(k), t)]
+        report.add("scene_json", not wrong, "all fields present" if not wrong else f"missing or wrong: {wrong}")
+    else:
+        report.add("scene_json", isinstance(meta.get("name"), str) and "options" in meta, "working scene.json")
+    try:
+        recon = colmap.read_model(root / "sparse")
+    except (D2PError, ValueError) as exc:
+        report.add("model", False, f"no readable model in sparse/ ({exc})")
+        return
+    cameras = colmap.camera_summaries(recon)
+    bad = [c["camera_id"] for c in cameras if c["model"] != "PINHOLE"]
+    report.add("cameras_pinhole", not bad, f"{len(cameras)} PINHOLE cameras" if not bad else
+               f"cameras {bad} are not PINHOLE")
+    in_model = {recon.image(i).name for i in recon.reg_image_ids()}
+    all_images = {img.name for img in recon.images.values()}
+    on_disk = {p.relative_to(root / "images").as_posix() for p in list_images(root / "images")} \
+        if (root / "images").is_dir() else set()
+    unregistered = sorted(all_images - in_model)
+    missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
+    report.add("images_registered", not (missing or extra or unregistered),
+               f"{len(in_model)} images, all registered and present" if not (missing or extra or unregistered)
+               else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")
+    errors = colmap.reprojection_errors(recon)
+    every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
+    mean = float(every.mean()) if every.size else float("inf")
+    report.add("reprojection_error", mean < MAX_MEAN_ERROR_PX,
+               f"mean {mean:.3f} px over {every.size} observations (must be < {MAX_MEAN_ERROR_PX:g} px)")
+    _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs)
+    _check_anonymisation(report, root, meta, in_model)
+    problems = {p.name: _image_metadata_problems(p) for p in list_images(root / "images")} \
+        if (root / "images").is_dir() else {}
+    dirty = {k: v for k, v in problems.items() if v}
+    report.add("image_metadata", not dirty, f"{len(problems)} images without metadata" if not dirty
+               else f"{len(dirty)} images carry metadata, e.g. {next(iter(dirty.items()))}")
+
+
+def _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs) -> None:
+    pairs_path = root / "pairs.txt"
+    if not pairs_path.is_file():
+        report.add("pairs_overlap", False, "no pairs.txt")
+        return
+    opts = meta.get("options", {}).get("pairs", {})
+    min_overlap, min_cov = opts.get("min_overlap", 0.1), opts.get("min_covisible", 20)
+    pairs = read_pairs(pairs_path)
+    obs = observations(recon)
+    index = {n: k for k, n in enumerate(obs.names)}
+    unknown = [p for p in pairs if p[0] not in index or p[1] not in index]
+    if unknown or not pairs:
+        report.add("pairs_overlap", False, f"pairs naming images not in the model: {unknown[:3]}" if unknown
+                   else "pairs.txt lists no pair")
+        return
+    i, j, count, overlap = covisibility(obs, min_cov, min_overlap)
+    table = {(int(a), int(b)): (int(c), float(o)) for a, b, c, o in zip(i, j, count, overlap)}
+    failing = []
+    worst = 1.0
+    for a, b in pairs:
+        ia, ib = sorted((index[a], index[b]))
+        c, o = table.get((ia, ib), (0, 0.0))
+        worst = min(worst, o)
+        if c < min_cov or o < min_overlap:
+            failing.append(f"{a} {b} ({c} points, {o:.3f})")
+    report.add("pairs_overlap", not failing,
+               f"{len(pairs)} pairs, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
+               if not failing else f"{len(failing)} pairs below the rule: {failing[:3]}")
+
+
+def _check_manifest(root: Path, report: SceneReport) -> None:
+    path = root / MANIFEST_NAME
+    if not path.is_file():
+        report.add("manifest", False, f"no {MANIFEST_NAME}")
+        return
+    try:
+        listed = parse_manifest(path.read_text(encoding="utf-8"))
+    except InputError as exc:
+        report.add("manifest", False, exc.message)
+        return
+    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()} - {MANIFEST_NAME}
+    missing = sorted(set(listed) - present)
+    extra = sorted(present - set(listed))
+    changed = sorted(n for n in set(listed) & present if sha256_file(root / n) != listed[n])
+    ok = not (missing or extra or changed)
+    report.add("manifest", ok, f"{len(listed)} files match their sha256" if ok else
+               f"changed {changed[:3]}, missing {missing[:3]}, not listed {extra[:3]}")
+
+
+def validate_tarball(path: Path) -> SceneReport:
+    report = SceneReport(str(path), "tarball")
+    work = Path(tempfile.mkdtemp(prefix="d2p-validate-"))
+    try:
+        unpacked = safe_unpack(path, work)
+        report.add("tar_members", not unpacked.problems,
+                   "regular files and folders under one folder" if not unpacked.problems
+                   else "; ".join(unpacked.problems[:3]))
+        if unpacked.top is None:
+            return report
+        validate_scene_root(work / unpacked.top, report, packaged=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return report
+
+
+def validate_path(path: Path) -> list[SceneReport]:
+    """A tarball, a scene folder (and its package if built), or a dataset root of either."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path=path)
+    if path.is_file():
+        if not path.name.endswith((".tar.gz", ".tgz", ".tar")):
+            raise InputError("not a scene tarball (.tar.gz)", path=path)
+        return [validate_tarball(path)]
+    if (path / "scene.json").is_file():
+        return _validate_scene_folder(path)
+    reports: list[SceneReport] = []
+    for scene_json in sorted(path.glob("*/*/scene.json")) + sorted(path.glob("*/scene.json")):
+        reports.extend(_validate_scene_folder(scene_json.parent))
+    known = {Path(r.path).resolve() for r in reports}
+    for tarball in sorted(path.rglob("*.tar.gz")):
+        if tarball.resolve() not in known:
+            reports.append(validate_tarball(tarball))
+    if not reports:
+        raise InputError("holds no scene folder and no scene tarball", path=path,
+                         hint="give a scene folder, a .tar.gz, or a dataset root built by 'd2p-data build'")
+    return reports
+
+
+def _validate_scene_folder(root: Path) -> list[SceneReport]:
+    from .scene import SceneDir
+
+    report = SceneReport(str(root), "scene folder")
+    validate_scene_root(root, report, packaged=False)
+    reports = [report]
+    package = SceneDir(root).package_path
+    if package.is_file():
+        reports.append(validate_tarball(package))
+    return reports
