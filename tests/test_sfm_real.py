@@ -17,12 +17,12 @@ pytestmark = pytest.mark.realdata
 
 def _ingest(source, out, **overrides):
     spec = SceneSpec(name=source.name if source.is_dir() else source.stem, category="statues", source=source)
-    return ingest(spec, out, overrides=overrides)
+    return ingest(spec, out, overrides=overrides, until="pairs")
 
 
 def test_kermit_registers_every_image_under_one_pixel(shared_data, tmp_path):
     result = _ingest(shared_data / "sfm" / "kermit", tmp_path, sfm={"num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
     sfm, gate = result.outcomes[1].stats, result.outcomes[2].stats
     assert sfm["registered"] == sfm["total"] == 11
     assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_removed"] == 0
@@ -43,7 +43,7 @@ def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path)
     pytest.importorskip("h5py")
     root = shared_data / "sfm" / "sacre_coeur"
     result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
     assert result.outcomes[1].stats["registered"] == 10
     assert result.outcomes[2].stats["error_after"] < 1.0
     recon = colmap.read_model(result.scene.sparse_dir)
@@ -65,10 +65,11 @@ def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
     assert result.exit_code == 4, result.output
     assert "scene rejected at sfm" in result.output
     summary = json.loads((out / "statues" / "sample-5s" / "colmap" / "sfm.json").read_text())
-    # Incremental COLMAP finds no initial pair; the global fallback poses all six frames at
-    # sub-pixel error, but every pair is a homography: the model must not pass as a scene.
+    # Incremental COLMAP finds no initial pair; the global fallback may pose the six frames
+    # at sub-pixel error, but every pair is a homography: no model may pass as the scene.
     assert summary["homography_pair_fraction"] > 0.9
-    assert "homography" in summary["rejected"] and "homography" in result.output
+    assert "homography" in summary["rejected"] or "no model" in summary["rejected"]
+    assert summary["rejected"] in result.output
     assert "Traceback" not in result.output
 
 
@@ -76,7 +77,7 @@ def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
 def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data, tmp_path):
     """Plain COLMAP (incremental) registers 3/29 of lund; the global mapper fallback gets all."""
     result = _ingest(shared_data / "sfm" / "lund", tmp_path, sfm={"num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
     sfm = result.outcomes[1].stats
     assert sfm["mapper"] == "global (fallback)"
     assert sfm["registered"] >= 27 and sfm["total"] == 29

@@ -37,7 +37,7 @@ def synthetic_scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     truth = synthesize(root / "images")
     spec = SceneSpec(name="synthetic", category="statues", source=root / "images")
-    result = ingest(spec, root / "runs", overrides={
+    result = ingest(spec, root / "runs", until="undistort", overrides={
         "frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}})
     return truth, result
 

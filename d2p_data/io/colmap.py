@@ -25,7 +25,9 @@ def _pycolmap():
 
 
 def version() -> str:
-    return _pycolmap().__version__
+    from importlib.metadata import version as installed_version
+
+    return installed_version("pycolmap")  # without importing it: `frames` alone stays quick
 
 
 _current_log: list[Path] = []

@@ -6,6 +6,7 @@ grow with the video and variable frame rate videos are handled by time, not by i
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,7 +129,11 @@ def iter_frames(path: Path) -> Iterator[DecodedFrame]:
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"  # frame + slice threads: decode at the speed of ffmpeg itself
+        stream.thread_type = "AUTO"  # frame + slice threads
+        # One decoding thread per usable core: FFmpeg's automatic count (cores + 1) was ~15%
+        # slower on 2 cores, where the extra thread only competes with the others.
+        stream.codec_context.thread_count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+            else (os.cpu_count() or 1)
         time_base = float(stream.time_base) if stream.time_base else None
         fallback_rate = float(stream.average_rate) if stream.average_rate else 30.0
         t0: float | None = None

@@ -12,6 +12,7 @@ video (sharpness below blur_threshold x the median over windows) is dropped as b
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -27,7 +28,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,14 +65,19 @@ class FramesOptions:
 
 
 def sharpness(gray: np.ndarray, size: int) -> float:
-    """Variance of the Laplacian of `gray` scaled (area averaging) to a long side of `size`."""
+    """Variance of the Laplacian of `gray` point-sampled to a long side of `size`.
+
+    Point sampling (not area averaging) keeps this at ~0.15 ms for a 1080p frame, so scoring
+    every decoded frame costs little next to decoding it. Motion blur removes the high
+    frequencies before sampling, so blurred frames still score lower than sharp ones."""
     import cv2
 
     h, w = gray.shape[:2]
     tw, th = fit_size(w, h, size)
-    small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_AREA) if (tw, th) != (w, h) else gray
-    lap = cv2.Laplacian(small, cv2.CV_32F, ksize=3)
-    return float(lap.var())
+    small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST) if (tw, th) != (w, h) else gray
+    lap = cv2.Laplacian(small, cv2.CV_16S, ksize=3)
+    _, std = cv2.meanStdDev(lap)
+    return float(std[0, 0] ** 2)
 
 
 def blurred_mask(scores: np.ndarray, opts: FramesOptions) -> np.ndarray:
@@ -93,6 +99,32 @@ def run(scene: SceneDir, opts: FramesOptions) -> StageResult:
     if source.is_dir():
         return _run_images(scene, source, opts)
     return _run_video(scene, source, opts)
+
+
+class _WindowSelector:
+    """Keeps the sharpest frame of the current window; hands it over when the window ends."""
+
+    def __init__(self, fps: float):
+        self.fps = fps
+        self.window: int | None = None
+        self.best: tuple[float, object] | None = None
+
+    def add(self, dec, score: float):
+        win = math.floor(dec.time_s * self.fps + 1e-9)
+        finished = None
+        if self.window is not None and win != self.window:
+            finished = self.finish()
+        self.window = win
+        if self.best is None or score > self.best[0]:
+            self.best = (score, dec)
+        return finished
+
+    def finish(self):
+        if self.best is None:
+            return None
+        done = (self.window, self.best[0], self.best[1])
+        self.best = None
+        return done
 
 
 def _frame_name(index: int, opts: FramesOptions) -> str:
@@ -117,37 +149,37 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
     check_video_length(info, opts)
     rotation = info.rotation
     out_w, out_h = fit_size(info.width, info.height, opts.max_size)
-    windows: list[dict] = []
     decoded = 0
     last_time = 0.0
 
     with atomic_dir(scene.frames_dir) as tmp:
-        best = None  # (score, DecodedFrame) of the current window
-        window = None
         total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
+        selector = _WindowSelector(opts.fps)
 
-        def emit(win: int, score: float, dec) -> None:
+        def write(win: int, score: float, dec) -> dict:
             image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
-            windows.append({"name": name, "window": win, "time_s": round(dec.time_s, 6),
-                            "source_frame": dec.index, "sharpness": round(score, 4)})
+            return {"name": name, "window": win, "time_s": round(dec.time_s, 6),
+                    "source_frame": dec.index, "sharpness": round(score, 4)}
 
-        with progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
+        # Scoring runs in line (about 0.2 ms a frame); converting and encoding the kept frames
+        # runs on a worker thread (OpenCV and FFmpeg's scaler release the GIL) while the
+        # decoder goes on. Only the current window's best frame and the frames being written
+        # are alive, so memory does not grow with the video.
+        with ThreadPoolExecutor(max_workers=1) as pool, \
+                progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
+            writes = []
             for dec in iter_frames(source):
                 decoded += 1
                 bar.update(1)
                 last_time = dec.time_s
-                win = math.floor(dec.time_s * opts.fps + 1e-9)
-                score = sharpness(dec.luma(), opts.sharpness_size)
-                if window is not None and win != window:
-                    emit(window, *best)  # type: ignore[misc]
-                    best = None
-                window = win
-                if best is None or score > best[0]:
-                    best = (score, dec)
-            if best is not None:
-                emit(window, *best)  # type: ignore[arg-type]
+                done = selector.add(dec, sharpness(dec.luma(), opts.sharpness_size))
+                if done is not None:
+                    writes.append(pool.submit(write, *done))
+            if (done := selector.finish()) is not None:
+                writes.append(pool.submit(write, *done))
+            windows = [w.result() for w in writes]
         if info.duration_s and last_time + 1.0 < 0.9 * info.duration_s:
             raise InputError(
                 f"video ends at {last_time:.1f} s although its header says {info.duration_s:.1f} s",

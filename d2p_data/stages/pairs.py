@@ -67,9 +67,8 @@ def observations(recon) -> Observations:
         names.append(image.name)
         sizes.append((image.camera.width, image.camera.height))
         seen = {}
-        for p in image.points2D:
-            if p.has_point3D():
-                seen[point_index[p.point3D_id]] = p.xy  # one observation per point, as a dict does
+        for p in image.get_observation_points2D():  # only keypoints with a 3D point
+            seen[point_index[p.point3D_id]] = p.xy  # one observation per point, as a dict does
         img.extend([n] * len(seen))
         pts.extend(seen.keys())
         xy.extend(seen.values())
@@ -78,38 +77,39 @@ def observations(recon) -> Observations:
 
 
 def covisibility(obs: Observations, min_covisible: int, min_overlap: float):
-    """All pairs (i < j) with their co-visible count and overlap; vectorised per first image."""
+    """Every pair (i < j) that shares at least one point, with its co-visible count and overlap.
+
+    Works over tracks, not pairs: each point contributes every pair of the images observing
+    it (sum of track length squared, small for SfM tracks), then one sort by pair groups the
+    contributions and `reduceat` gives counts and bounding boxes in both images."""
     n = len(obs.names)
-    starts = np.searchsorted(obs.image, np.arange(n + 1))
-    rows_i, rows_j, counts, overlaps = [], [], [], []
-    local = np.full(obs.num_points, -1, np.int64)
-    for i in progress(range(n), desc="pairs", total=n, unit="image"):
-        own = slice(starts[i], starts[i + 1])
-        local[obs.point[own]] = np.arange(starts[i + 1] - starts[i])
-        later = slice(starts[i + 1], len(obs.image))
-        hit = local[obs.point[later]] >= 0
-        j = obs.image[later][hit]
-        if j.size:
-            xy_j = obs.xy[later][hit]
-            xy_i = obs.xy[own][local[obs.point[later][hit]]]
-            cut = np.r_[0, np.flatnonzero(np.diff(j)) + 1]  # j is sorted: one group per partner
-            partners = j[cut]
-            count = np.diff(np.r_[cut, j.size])
-            area_i = _bbox_area(xy_i, cut) / np.prod(obs.sizes[i])
-            area_j = _bbox_area(xy_j, cut) / np.prod(obs.sizes[partners], axis=1)
-            overlap = np.where(count >= 2, np.minimum(area_i, area_j), 0.0)
-            rows_i.append(np.full(partners.size, i))
-            rows_j.append(partners)
-            counts.append(count)
-            overlaps.append(overlap)
-        local[obs.point[own]] = -1
-    if not rows_i:
+    order = np.lexsort((obs.image, obs.point))  # by point, then image
+    img, pts, xy = obs.image[order], obs.point[order], obs.xy[order]
+    cut = np.r_[0, np.flatnonzero(np.diff(pts)) + 1, pts.size]
+    lengths = np.diff(cut)
+    keys, xy_a, xy_b = [], [], []
+    for length in progress(np.unique(lengths[lengths >= 2]), desc="pairs", unit="track length"):
+        starts = cut[:-1][lengths == length]
+        rows = starts[:, None] + np.arange(length)  # (tracks, length) observation indices
+        a, b = np.triu_indices(length, 1)
+        first, second = rows[:, a].ravel(), rows[:, b].ravel()
+        keys.append(img[first] * n + img[second])
+        xy_a.append(xy[first])
+        xy_b.append(xy[second])
+    if not keys:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty, np.zeros(0)
-    i_all, j_all = np.concatenate(rows_i), np.concatenate(rows_j)
-    c_all, o_all = np.concatenate(counts), np.concatenate(overlaps)
-    order = np.lexsort((j_all, i_all))  # itertools.combinations order
-    return i_all[order], j_all[order], c_all[order], o_all[order]
+    key = np.concatenate(keys)
+    by_pair = np.argsort(key, kind="stable")
+    key = key[by_pair]
+    xy_a, xy_b = np.concatenate(xy_a)[by_pair], np.concatenate(xy_b)[by_pair]
+    group = np.r_[0, np.flatnonzero(np.diff(key)) + 1]
+    count = np.diff(np.r_[group, key.size])
+    i, j = key[group] // n, key[group] % n
+    area_i = _bbox_area(xy_a, group) / np.prod(obs.sizes[i], axis=1)
+    area_j = _bbox_area(xy_b, group) / np.prod(obs.sizes[j], axis=1)
+    overlap = np.where(count >= 2, np.minimum(area_i, area_j), 0.0)
+    return i, j, count, overlap  # sorted by (i, j): itertools.combinations order
 
 
 def _bbox_area(xy: np.ndarray, cut: np.ndarray) -> np.ndarray:
