@@ -37,6 +37,23 @@ class FileLogHandler(logging.FileHandler):
         self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
 
 
+class _CurrentStderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at the time of the record (test runners swap it)."""
+
+    def __init__(self):
+        super().__init__()
+
+    @property
+    def stream(self):  # type: ignore[override]
+        import sys
+
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def configure_cli_logging(verbosity: int) -> None:
     """-q: warnings only, default: info, -v: debug. Called once by the CLI."""
     level = logging.WARNING if verbosity < 0 else logging.DEBUG if verbosity > 0 else logging.INFO
@@ -45,7 +62,7 @@ def configure_cli_logging(verbosity: int) -> None:
     for handler in list(logger.handlers):
         if getattr(handler, "_d2p_console", False):
             logger.removeHandler(handler)
-    handler = logging.StreamHandler()
+    handler = _CurrentStderrHandler()
     handler.setLevel(level)
     handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     handler._d2p_console = True  # type: ignore[attr-defined]

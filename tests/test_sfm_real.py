@@ -45,17 +45,23 @@ def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path)
     result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "num_threads": 2})
     assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
     assert result.outcomes[1].stats["registered"] == 10
-    assert result.outcomes[2].stats["error_after"] < 1.0
+    gate = result.outcomes[2].stats
+    assert gate["error_after"] < 1.0
+    # COLMAP's multi-threaded mapper sometimes registers 02928139 from ~10 points with a pose
+    # 50-60 deg off at sub-pixel error; the gate's min_image_observations rule removes it then.
+    assert gate["images_after"] >= 9
     recon = colmap.read_model(result.scene.sparse_dir)
     est = {recon.image(i).name: recon.image(i).cam_from_world().rotation.matrix() for i in recon.reg_image_ids()}
     ref = _reference_rotations(root / "reference")
     names = sorted(set(est) & set(ref))
-    assert len(names) == 10
+    assert len(names) == gate["images_after"]
     errors = [rotation_angle_deg((ref[b] @ ref[a].T).T @ (est[b] @ est[a].T))
               for i, a in enumerate(names) for b in names[i + 1:]]
     median = float(np.median(errors))
-    print(f"sacre_coeur relative rotation error: median {median:.3f} deg, max {max(errors):.3f} deg")
+    print(f"sacre_coeur: {len(names)} images, relative rotation error median {median:.3f} deg, "
+          f"max {max(errors):.3f} deg")
     assert median < 0.3  # plain COLMAP with the same data: 0.16 deg
+    assert max(errors) < 2.0  # no published image may be grossly wrong
 
 
 def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):

@@ -26,7 +26,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,6 +37,9 @@ class GateOptions:
     """An image whose own mean error (px) exceeds this is removed, worst first."""
     soft_sharpness: float = 0.7
     """Images whose sharpness is below this fraction of the scene median are removed first when the model fails."""
+    min_image_observations: int = 30
+    """Remove an image with fewer observations (3D points seen) than this: its pose is too weakly
+    supported to be a reference, whatever its error (COLMAP registers an image with 30 inliers)."""
     max_observation_error: float = 4.0
     """When no image stands out, observations with a larger error (px) are filtered, as COLMAP's mapper does."""
     max_removed_fraction: float = 0.2
@@ -63,6 +66,7 @@ class ErrorStats:
     images: int
     observations: int
     per_image: dict[str, float]
+    per_image_observations: dict[str, int]
 
     def as_dict(self) -> dict:
         return {"mean_error": round(self.mean, 4), "images": self.images, "observations": self.observations}
@@ -73,7 +77,7 @@ def error_stats(recon) -> ErrorStats:
     every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
     per_image = {name: float(e.mean()) if e.size else 0.0 for name, e in errors.items()}
     mean = float(every.mean()) if every.size else float("inf")
-    return ErrorStats(mean, len(errors), int(every.size), per_image)
+    return ErrorStats(mean, len(errors), int(every.size), per_image, {n: int(e.size) for n, e in errors.items()})
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -86,6 +90,10 @@ def soft_frames(scene: SceneDir, threshold: float) -> dict[str, float]:
         return {}
     index = json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
     return {r["name"]: r["sharpness_rel"] for r in index["kept"] if r.get("sharpness_rel", 1.0) < threshold}
+
+
+def weak_images(stats: ErrorStats, opts: GateOptions) -> list[str]:
+    return sorted(n for n, c in stats.per_image_observations.items() if c < opts.min_image_observations)
 
 
 def choose_removal(stats: ErrorStats, soft: dict[str, float], opts: GateOptions) -> tuple[list[str], str]:
@@ -121,19 +129,24 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
                              num_threads=opts.num_threads)
 
     with colmap.colmap_log(scene.stage_log_path("gate")):
-        while current.mean >= opts.max_mean_error:
+        while current.mean >= opts.max_mean_error or weak_images(current, opts):
             if len(steps) >= opts.max_steps:
                 rejected = f"still {current.mean:.3f} px after {len(steps)} steps"
                 break
-            names, why = choose_removal(current, soft, opts)
+            if weak := weak_images(current, opts):
+                names, why = weak, "few_observations"  # however small its error
+            else:
+                names, why = choose_removal(current, soft, opts)
             filtered = 0
             if not names and filtered_once:
                 # Observations were filtered already and no image stands out: give up the worst image.
                 names, why = [max(current.per_image, key=current.per_image.get)], "highest_error"
             if len(removed) + len(names) > budget:
-                rejected = (f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px "
-                            f"and passing would remove more than {opts.max_removed_fraction:.0%} of "
-                            f"{initial.images} images")
+                problem = (f"{len(names)} images have fewer than {opts.min_image_observations} observations"
+                           if why == "few_observations" else
+                           f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px")
+                rejected = (f"{problem} and passing would remove more than {opts.max_removed_fraction:.0%} "
+                            f"of {initial.images} images")
                 break
             before = current
             if names:

@@ -28,7 +28,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,7 +64,9 @@ class SfmOptions:
     min_registered_images: int = 5
     """Reject the scene when the largest model registers fewer images than this."""
     num_threads: int = -1
-    """Threads for extraction, matching and mapping (-1: all cores)."""
+    """Threads for feature extraction and matching (-1: all cores)."""
+    mapper_threads: int = 1
+    """Threads of the mapper. 1 makes the model the same run after run (COLMAP's multi-threaded bundle adjustment is not deterministic); -1 is faster on large scenes."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper."""
 
@@ -153,10 +155,10 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
 def _map(database: Path, image_dir: Path, out: Path, total: int, mapper: str, opts: SfmOptions) -> list:
     out.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
-        found = colmap.map_global(database, image_dir, out, num_threads=opts.num_threads, seed=opts.seed)
+        found = colmap.map_global(database, image_dir, out, num_threads=opts.mapper_threads, seed=opts.seed)
     else:
         with progress_bar(desc="sfm mapping", total=total, unit="image") as bar:
-            found = colmap.map_incremental(database, image_dir, out, num_threads=opts.num_threads,
+            found = colmap.map_incremental(database, image_dir, out, num_threads=opts.mapper_threads,
                                            seed=opts.seed, on_image=lambda: bar.update(1))
     return sorted(found.values(), key=lambda r: r.num_reg_images(), reverse=True)
 
