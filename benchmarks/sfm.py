@@ -4,8 +4,9 @@
 
 1. On a real image set (../shared/data/sfm/kermit by default, or --images DIR) the sfm stage
    (d2p_data.stages.sfm via the runner) against the same pycolmap calls with the same
-   options (extract_features, match_exhaustive, incremental_mapping), interleaved in the same
-   run: prints both wall times and the overhead ratio (goal <= 1.10).
+   options (extract_features, match_exhaustive, incremental_mapping with one mapper thread,
+   the stage's default), interleaved in the same run: prints both wall times and the
+   overhead ratio (goal <= 1.10).
 2. On a 72-frame video scene (the bundled orbit at 2.4 FPS): exhaustive against sequential
    matching (overlap 10, loop closure every 10th frame): sfm wall time, registered frames and
    mean reprojection error of each.
@@ -48,7 +49,7 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int) -
                               verification_options=verification, device=pycolmap.Device.cpu)
     pycolmap.set_random_seed(0)
     mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = threads
+    mapping.num_threads = 1  # the stage's default mapper_threads
     mapping.random_seed = 0
     (work / "models").mkdir()
     models = pycolmap.incremental_mapping(work / "database.db", image_dir, work / "models", options=mapping)
