@@ -122,11 +122,10 @@ def run_stages(
             # Whatever ran downstream was computed from the old output of this stage.
             state.drop(names[names.index(stage.name) :])
             result, seconds = _run_one(scene, state, stage, opts, ohash, inputs_hash)
-            entry = state.get(stage.name)
+            entry = state.get(stage.name) or {}
             outcomes.append(StageOutcome(stage.name, result.status, result.stats, result.reason, seconds=seconds))
             forcing = True  # everything after a rerun stage reruns too
-        assert entry is not None
-        if entry["status"] != "done":
+        if entry.get("status") != "done":
             break
         inputs_hash = _chain_hash(entry)
     return outcomes

@@ -115,8 +115,10 @@ def test_package_is_byte_identical_and_valid(orbit_scene, tmp_path):
     first = sha256_file(orbit_scene.package_path)
     copy = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_scene.root, copy.root)
-    outcome = run_stages(copy, options_from_meta(copy), select=["package"], force=True)[0]
-    assert outcome.status == "done"
+    pairs_before = copy.pairs_path.read_text()
+    outcomes = run_stages(copy, options_from_meta(copy), select=["pairs", "package"], force=True)
+    assert [o.status for o in outcomes] == ["done", "done"]
+    assert copy.pairs_path.read_text() == pairs_before  # the same model and seed give the same pairs
     assert sha256_file(copy.package_path) == first
     with tarfile.open(orbit_scene.package_path) as tar:
         members = tar.getmembers()
@@ -208,6 +210,28 @@ def test_validate_refuses_dotdot_and_links_and_writes_nothing_outside(orbit_scen
     report = validate_tarball(_rewrite(orbit_scene.package_path, tmp_path / "a.tar.gz", absolute))
     assert "absolute member path refused" in _failed(report)["tar_members"]
     assert not outside.exists()
+
+
+def test_unpack_refuses_oversized_members_and_special_files(tmp_path):
+    from d2p_data.io.package import safe_unpack
+
+    tarball = tmp_path / "odd.tar"
+    with tarfile.open(tarball, "w") as tar:
+        big = tarfile.TarInfo("scene/images/big.jpg")
+        big.size = 4096
+        tar.addfile(big, io.BytesIO(bytes(4096)))
+        fifo = tarfile.TarInfo("scene/fifo")
+        fifo.type = tarfile.FIFOTYPE
+        tar.addfile(fifo)
+        small = tarfile.TarInfo("scene/ok.txt")
+        small.size = 2
+        tar.addfile(small, io.BytesIO(b"ok"))
+    dest = tmp_path / "out"
+    dest.mkdir()
+    report = safe_unpack(tarball, dest, max_member=1024)
+    assert any("oversized member refused: scene/images/big.jpg" in p for p in report.problems)
+    assert any("special member" in p for p in report.problems)
+    assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()) == ["scene/ok.txt"]
 
 
 def _damaged_scene(orbit_scene, tmp_path, damage) -> SceneDir:
