@@ -144,7 +144,7 @@ def _run_one(
     base = {"version": stage.version, "options_hash": ohash, "inputs_hash": inputs_hash,
             "options": options_to_dict(opts), "started": now_iso()}
     state.set(stage.name, {**base, "status": "running"})
-    log.info("%s: running with %s", stage.name, options_to_dict(opts))
+    log.debug("%s: running with %s", stage.name, options_to_dict(opts))
     start = time.perf_counter()
     try:
         result = stage.run(scene, opts)
