@@ -21,7 +21,7 @@ from .manifest import SceneSpec
 from .options import options_from_dict, options_to_dict
 from .runner import StageOutcome, run_stages, unavailable_stages
 from .scene import SceneDir
-from .stages import STAGES
+from .stages import STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
 from .state import SceneState, now_iso
 
@@ -127,6 +127,8 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
     ensure_writable_dir(Path(out_root))
     scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
     names = [s.name for s in STAGES]
+    if until:
+        stage_by_name(until)  # an unknown or planned stage is an input error
     select = names[: names.index(until) + 1] if until else names
     try:
         outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
