@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import logging
@@ -108,16 +109,15 @@ def ingest(
         categories = loaded.categories
         if any(s.name == name for s in loaded.scenes):
             found = loaded.scene(name)
-            spec = SceneSpec(**{**found.__dict__, "source": Path(source),
-                                "ground_truth": ground_truth or found.ground_truth})
+            spec = dataclasses.replace(found, source=Path(source), ground_truth=ground_truth or found.ground_truth)
     if anonymise is not None:
-        spec = SceneSpec(**{**spec.__dict__, "anonymise": anonymise})
+        spec = dataclasses.replace(spec, anonymise=anonymise)
     if ground_truth is not None and not Path(ground_truth).is_file():
         raise InputError("ground-truth file not found", path=ground_truth)
     result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
                         from_stage=from_stage, until=until)
     _print_outcomes(result)
-    if spec.ground_truth is not None and not result.rejected:
+    if spec.ground_truth is not None:  # whatever the last stage did, compare the poses there are
         from .report import ground_truth_lines
 
         for line in ground_truth_lines(result.scene, spec.ground_truth):
