@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import D2PError, InputError
 from .io import colmap
-from .io.images import list_images
+from .io.images import list_images, metadata_segments
 from .io.package import MANIFEST_NAME, parse_manifest, safe_unpack
 from .io.hashing import sha256_file
 
@@ -74,31 +74,6 @@ def _check_anonymisation(report: SceneReport, root: Path, meta: dict, image_name
                    "scenes without people)")
 
 
-def _image_metadata_problems(path: Path) -> list[str]:
-    """JPEG APPn (other than APP0/JFIF) and COM segments, PNG text/EXIF/time chunks."""
-    data = path.read_bytes()
-    found = []
-    if data[:2] == b"\xff\xd8":
-        k = 2
-        while k + 4 <= len(data) and data[k] == 0xFF:
-            marker = data[k + 1]
-            if marker in (0xD9, 0xDA):  # end of image, start of scan: no metadata after this
-                break
-            length = int.from_bytes(data[k + 2:k + 4], "big")
-            if 0xE1 <= marker <= 0xEF or marker == 0xFE:
-                found.append(f"JPEG segment 0x{marker:02X}")
-            k += 2 + length
-    elif data[:8] == b"\x89PNG\r\n\x1a\n":
-        k = 8
-        while k + 8 <= len(data):
-            length = int.from_bytes(data[k:k + 4], "big")
-            kind = data[k + 4:k + 8]
-            if kind in (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME"):
-                found.append(f"PNG chunk {kind.decode()}")
-            k += 12 + length
-    return found
-
-
 def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> None:
     """Every rule on a folder holding scene.json, images/, sparse/, pairs.txt (and a manifest if packaged)."""
     from .stages.pairs import covisibility, observations, read_pairs
@@ -141,7 +116,7 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
                f"mean {mean:.3f} px over {every.size} observations (must be < {MAX_MEAN_ERROR_PX:g} px)")
     _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs)
     _check_anonymisation(report, root, meta, in_model)
-    problems = {p.name: _image_metadata_problems(p) for p in list_images(root / "images")} \
+    problems = {p.name: metadata_segments(p.read_bytes()) for p in list_images(root / "images")} \
         if (root / "images").is_dir() else {}
     dirty = {k: v for k, v in problems.items() if v}
     report.add("image_metadata", not dirty, f"{len(problems)} images without metadata" if not dirty

@@ -55,28 +55,43 @@ def rotate_ccw(image: np.ndarray, degrees: int) -> np.ndarray:
     return np.ascontiguousarray(np.rot90(image, k)) if k else image
 
 
-def strip_metadata(data: bytes) -> bytes:
-    """Remove metadata losslessly: JPEG APP1..APP15 and COM segments (EXIF, XMP, ICC, maker
-    notes, comments), PNG tEXt/zTXt/iTXt/eXIf/tIME chunks. Pixel data is not touched."""
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_METADATA_CHUNKS = (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME")
+
+
+def _segments(data: bytes):
+    """Yield (start, end, label or None) for every header segment of a JPEG or PNG file;
+    label names a metadata segment (JPEG APP1..APP15 and COM: EXIF, XMP, ICC, maker notes,
+    comments; PNG text/EXIF/time chunks). A JPEG's entropy-coded data after the start of
+    scan is yielded last as one unlabelled span."""
     if data[:2] == b"\xff\xd8":
-        out = bytearray(data[:2])
+        yield 0, 2, None
         k = 2
         while k + 4 <= len(data) and data[k] == 0xFF:
             marker = data[k + 1]
-            if marker == 0xDA:  # start of scan: the rest is entropy-coded data
+            if marker in (0xD9, 0xDA):  # end of image, start of scan: no metadata after this
                 break
-            length = int.from_bytes(data[k + 2:k + 4], "big")
-            if not (0xE1 <= marker <= 0xEF or marker == 0xFE):
-                out += data[k:k + 2 + length]
-            k += 2 + length
-        return bytes(out + data[k:])
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        out = bytearray(data[:8])
+            end = k + 2 + int.from_bytes(data[k + 2:k + 4], "big")
+            yield k, end, f"JPEG segment 0x{marker:02X}" if 0xE1 <= marker <= 0xEF or marker == 0xFE else None
+            k = end
+        yield k, len(data), None
+    elif data[:8] == _PNG_SIGNATURE:
+        yield 0, 8, None
         k = 8
         while k + 8 <= len(data):
-            length = int.from_bytes(data[k:k + 4], "big")
-            if data[k + 4:k + 8] not in (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME"):
-                out += data[k:k + 12 + length]
-            k += 12 + length
-        return bytes(out)
-    return data
+            end = k + 12 + int.from_bytes(data[k:k + 4], "big")
+            kind = data[k + 4:k + 8]
+            yield k, end, f"PNG chunk {kind.decode('latin-1')}" if kind in _PNG_METADATA_CHUNKS else None
+            k = end
+    else:
+        yield 0, len(data), None
+
+
+def metadata_segments(data: bytes) -> list[str]:
+    """Names of the metadata segments an encoded image carries (empty: none)."""
+    return [label for _, _, label in _segments(data) if label]
+
+
+def strip_metadata(data: bytes) -> bytes:
+    """Remove metadata segments losslessly; pixel data is not touched."""
+    return b"".join(data[start:end] for start, end, label in _segments(data) if not label)
