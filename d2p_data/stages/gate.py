@@ -84,12 +84,12 @@ def outputs(scene: SceneDir) -> list[Path]:
     return [scene.gated_model_dir, scene.gate_report_path]
 
 
-def soft_frames(scene: SceneDir, threshold: float) -> dict[str, float]:
-    """Frames the frames stage kept but measured softer than `threshold` x the median."""
+def frame_sharpness(scene: SceneDir) -> dict[str, float]:
+    """Sharpness of every kept frame relative to the scene median, as the frames stage measured it."""
     if not scene.frames_index_path.is_file():
         return {}
     index = json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
-    return {r["name"]: r["sharpness_rel"] for r in index["kept"] if r.get("sharpness_rel", 1.0) < threshold}
+    return {r["name"]: r.get("sharpness_rel", 1.0) for r in index["kept"]}
 
 
 def weak_images(stats: ErrorStats, opts: GateOptions) -> list[str]:
@@ -114,7 +114,7 @@ def _observation_counts(recon) -> dict[str, int]:
 
 def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     recon = colmap.read_model(scene.sfm_model_dir)
-    sharpness_rel = soft_frames(scene, float("inf"))
+    sharpness_rel = frame_sharpness(scene)
     soft = {n: v for n, v in sharpness_rel.items() if v < opts.soft_sharpness}
     initial = error_stats(recon)
     removed: list[dict] = []
@@ -155,7 +155,7 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
             else:
                 # No single image is bad: filter observations as COLMAP's mapper does, then drop
                 # images that lost most of their observations (their pose is no longer supported).
-                counts = _observation_counts(recon)
+                counts = current.per_image_observations  # the model has not changed since
                 filtered = colmap.filter_observations(recon, opts.max_observation_error)
                 after = _observation_counts(recon)
                 names = sorted(n for n, c in counts.items() if after.get(n, 0) < 0.5 * c)
