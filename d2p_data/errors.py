@@ -43,22 +43,3 @@ class StageError(D2PError):
     """A stage could not finish on valid input (for example COLMAP found no model)."""
 
     exit_code = 1
-
-
-class SceneRejected(D2PError):
-    """The scene ran to the end of a stage but does not meet a rule (for example the 1 px gate)."""
-
-    exit_code = 4
-
-
-def require(module: str, extra: str):
-    """Import an optional module or raise a MissingDependencyError naming the extra to install."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"the optional package '{module}' is needed here but is not installed",
-            hint=f"pip install 'd2p-data[{extra}]'",
-        ) from exc

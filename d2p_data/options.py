@@ -122,9 +122,3 @@ def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "optio
         return cls(**values)
     except (TypeError, ValueError) as exc:
         raise InputError(f"{where}: {exc}") from None
-
-
-def replace_options(opts: O, **changes: Any) -> O:
-    """dataclasses.replace that ignores None (an option the user did not give)."""
-    given = {k: v for k, v in changes.items() if v is not None}
-    return dataclasses.replace(opts, **given) if given else opts  # type: ignore[type-var]

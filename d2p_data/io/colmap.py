@@ -252,10 +252,6 @@ def reprojection_errors(recon) -> dict[str, np.ndarray]:
     return errors
 
 
-def num_observations(recon) -> int:
-    return int(recon.compute_num_observations())
-
-
 def deregister_images(recon, names: Sequence[str]) -> None:
     """Remove images (their frames) from the model; their observations go with them."""
     pc = _pycolmap()

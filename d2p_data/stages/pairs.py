@@ -14,7 +14,6 @@ Pairs are enumerated in image-id order, as itertools.combinations over the model
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,7 +161,3 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
             a, b = line.split()
             pairs.append((a, b))
     return pairs
-
-
-def read_pairs_json(path: Path) -> dict:
-    return json.loads(path.read_text(encoding="utf-8"))
