@@ -54,10 +54,10 @@ class _CurrentStderrHandler(logging.StreamHandler):
         pass
 
 
-def configure_cli_logging(verbosity: int) -> None:
-    """-q: warnings only, default: info, -v: debug. Called once by the CLI."""
+def configure_cli_logging(verbosity: int, package: str = PACKAGE_LOGGER) -> None:
+    """-q: warnings only, default: info, -v: debug. Called once by a CLI for its package's loggers."""
     level = logging.WARNING if verbosity < 0 else logging.DEBUG if verbosity > 0 else logging.INFO
-    logger = logging.getLogger(PACKAGE_LOGGER)
+    logger = logging.getLogger(package)
     logger.setLevel(logging.DEBUG)
     for handler in list(logger.handlers):
         if getattr(handler, "_d2p_console", False):

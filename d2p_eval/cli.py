@@ -1,28 +1,127 @@
-"""d2p-eval command line (this version: metrics over per-pair errors)."""
+"""d2p-eval command line: `run` (evaluate depth maps on D2P scenes), `estimators`, `maa`."""
 
 from __future__ import annotations
 
 import csv
+import functools
+import logging
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
+
+from d2p_data.errors import D2PError, InputError
+from d2p_data.log import configure_cli_logging
 
 from .metrics import maa_steps, pose_auc
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Score depth maps on D2P scenes by relative pose accuracy.")
+                  help="Score depth maps on D2P scenes by the relative poses they help estimate.")
+log = logging.getLogger("d2p_eval.cli")
+
+
+def handle_errors(func):
+    """Project errors become one `error:` line and their exit code (2 bad input, 3 missing dependency)."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except D2PError as exc:
+            typer.echo(f"error: {exc.one_line()}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted; rerun the same command to resume from the cache", err=True)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, typer.BadParameter):
+            raise
+        except Exception as exc:
+            log.debug("internal error", exc_info=True)
+            typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with -v for details)", err=True)
+            raise typer.Exit(1) from None
+
+    return wrapper
 
 
 @app.callback()
-def main_callback() -> None:
-    """d2p-eval."""
+def main_callback(
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output (-v: debug).")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Warnings and errors only.")] = False,
+) -> None:
+    configure_cli_logging(-1 if quiet else verbose, package="d2p_eval")
+
+
+def _split(values: list[str]) -> list[str]:
+    return [v.strip() for value in values for v in value.split(",") if v.strip()]
+
+
+@app.command()
+@handle_errors
+def run(
+    dataset: Annotated[Path, typer.Option(help="A scene (images/ + sparse/), a folder of scenes, or of categories of scenes.")],
+    out: Annotated[Path, typer.Option(help="Output folder: tables, plots, per-pair CSV, caches.")],
+    depth: Annotated[Optional[list[Path]], typer.Option(help="A depth method's folder (repeatable); its name labels the results.")] = None,
+    gt: Annotated[bool, typer.Option(help="Also run with depth triangulated from the reference poses.")] = True,
+    baselines: Annotated[bool, typer.Option(help="Also run the depth-free baselines B and B_f on all matches.")] = True,
+    estimators: Annotated[Optional[list[str]], typer.Option(help="Estimators, comma separated or repeated (see `d2p-eval estimators`). Default: all of the paper's.")] = None,
+    matches: Annotated[Optional[Path], typer.Option(help="Matches in the reference HDF5 layout: a file, or a folder with <scene>*.h5.")] = None,
+    matcher: Annotated[str, typer.Option(help="Matcher when --matches is not given: sift (COLMAP SIFT, cached under OUT/matches).")] = "sift",
+    iterations: Annotated[int, typer.Option(help="RANSAC iterations (exactly this many, as the paper).")] = 1000,
+    sampson_px: Annotated[float, typer.Option(help="Sampson threshold in pixels.")] = 2.0,
+    reproj_px: Annotated[float, typer.Option(help="Reprojection threshold in pixels.")] = 16.0,
+    final_loss: Annotated[str, typer.Option(help="Final refinement loss: cauchy (what the benchmark ran) or truncated_cauchy (what the paper text says).")] = "cauchy",
+    png_scale: Annotated[float, typer.Option(help="Depth per unit of a 16-bit PNG (0.001: millimetres to metres).")] = 0.001,
+    max_pairs: Annotated[int, typer.Option(help="Evaluate only the first N pairs of each scene (0: all).")] = 0,
+    jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
+) -> None:
+    """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
+    from d2p_data.log import progress_bar
+
+    from . import depth as depthmod
+    from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings
+    from .evaluate import RunOptions, run as run_eval
+    from .report import write_reports
+
+    if iterations < 1 or jobs < 1 or max_pairs < 0 or sampson_px <= 0 or reproj_px <= 0:
+        raise InputError("--iterations and --jobs must be >= 1, --max-pairs >= 0, thresholds > 0")
+    if final_loss not in ("cauchy", "truncated_cauchy"):
+        raise InputError(f"unknown --final-loss {final_loss!r}", hint="cauchy or truncated_cauchy")
+    methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else [])
+    methods += [depthmod.DepthMethod(depthmod.GT, None)] if gt else []
+    methods += [depthmod.method_from_path(p, png_scale) for p in depth or []]
+    if not methods:
+        raise InputError("nothing to evaluate", hint="give --depth, or leave --gt / --baselines on")
+    names = [m.name for m in methods]
+    if len(set(names)) != len(names):
+        raise InputError(f"two depth methods share a name ({', '.join(names)})", hint="rename one folder")
+    settings = EstimatorSettings(iterations=iterations, sampson_px=sampson_px, reproj_px=reproj_px,
+                                 final_loss=final_loss)
+    opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
+                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs)
+    records = run_eval(dataset, methods, out, opts, progress=progress_bar)
+    if not records:
+        raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
+    paths = write_reports(records, out)
+    typer.echo(paths["markdown"].read_text(encoding="utf-8").split("## mAA@10, IMC")[0].rstrip())
+    typer.echo(f"\nwrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']}, {paths['latex']} and "
+               f"{sum(1 for k in paths if k.startswith('cdf_'))} CDF plots in {out / 'plots'}")
+
+
+@app.command("estimators")
+def list_estimators() -> None:
+    """List the estimators with what they assume."""
+    from .estimators import catalogue, poselib_monodepth_available
+    for spec in catalogue().values():
+        typer.echo(f"{spec.name:10s} {'depth' if spec.needs_depth else 'no depth':8s} "
+                   f"{'shared focal' if spec.shared_focal else 'known K':12s} {spec.description}")
+    if not poselib_monodepth_available():
+        typer.echo("(PL_* estimators appear when the installed poselib has estimate_monodepth_relative_pose)")
 
 
 @app.command()
 def maa(
     errors_csv: Annotated[Path, typer.Argument(help="CSV with a column of pose errors in degrees.")],
-    column: Annotated[str, typer.Option(help="Name of the error column.")] = "pose_error_deg",
+    column: Annotated[str, typer.Option(help="Name of the error column.")] = "pose_err_deg",
     threshold: Annotated[float, typer.Option(help="Threshold of the AUC in degrees.")] = 10.0,
 ) -> None:
     """Print both mAA definitions (continuous AUC as the paper reports, IMC step mean) for a CSV of errors."""

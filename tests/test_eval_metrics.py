@@ -48,7 +48,7 @@ def test_cli_prints_both_definitions(tmp_path):
     from d2p_eval.cli import app
 
     path = tmp_path / "pairs.csv"
-    path.write_text("pair,pose_error_deg\na,4\nb,20\nc,2\n")
+    path.write_text("pair,pose_err_deg\na,4\nb,20\nc,2\n")
     result = CliRunner().invoke(app, ["maa", str(path)])
     assert result.exit_code == 0, result.output
     assert "53.33" in result.output and "IMC" in result.output

@@ -313,3 +313,51 @@ def undistort(model_dir: Path, image_dir: Path, work_dir: Path, num_threads: int
         elif target.exists():
             target.unlink()
     return images, sparse
+
+
+# ---- evaluator access -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PosedImage:
+    """One registered image as the evaluator needs it: intrinsics, size, world->camera pose."""
+
+    name: str
+    camera_model: str
+    params: tuple[float, ...]
+    width: int
+    height: int
+    R: np.ndarray  # cam_from_world rotation
+    t: np.ndarray  # cam_from_world translation
+
+
+def posed_images(recon) -> dict[str, PosedImage]:
+    out = {}
+    for image_id in sorted(recon.reg_image_ids()):
+        image = recon.image(image_id)
+        cam = image.camera
+        pose = image.cam_from_world()
+        out[image.name] = PosedImage(image.name, cam.model.name, tuple(float(v) for v in cam.params),
+                                     int(cam.width), int(cam.height), np.array(pose.rotation.matrix()),
+                                     np.asarray(pose.translation, dtype=np.float64).copy())
+    return out
+
+
+def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
+    """(name1, name2) -> (M, 4) [x1, y1, x2, y2] of the matcher's matches before geometric
+    verification (the estimators under test do their own robust fitting)."""
+    pc = _pycolmap()
+    out = {}
+    with contextlib.closing(pc.Database.open(database)) as db:
+        ids = {img.name: img.image_id for img in db.read_all_images()}
+        keypoints: dict[int, np.ndarray] = {}
+
+        def kp(image_id: int) -> np.ndarray:
+            if image_id not in keypoints:
+                keypoints[image_id] = np.asarray(db.read_keypoints(image_id))[:, :2]
+            return keypoints[image_id]
+
+        for a, b in pairs:
+            ia, ib = ids[a], ids[b]
+            m = np.asarray(db.read_matches(ia, ib)).reshape(-1, 2) if db.exists_matches(ia, ib) else np.zeros((0, 2), int)
+            out[(a, b)] = np.hstack([kp(ia)[m[:, 0]], kp(ib)[m[:, 1]]]).astype(np.float64)
+    return out

@@ -1,0 +1,142 @@
+"""Depth inputs: a folder per method, read, validated and sampled at keypoints like the reference.
+
+A method folder holds, for scene S and image `frame_00012.jpg`, any of:
+
+* `S/frame_00012.npy` or `frame_00012.npy` — a float (H, W) array (also (1, H, W));
+* `S/frame_00012.npz` — key `depth`;
+* `S/frame_00012.png` — a 16-bit PNG, depth = value x `png_scale` (0 = invalid);
+* `S_depth_<method>.h5` or `S/*.h5` — the reference layout, dataset `images\\frame_00012.jpg_depth`.
+
+Files are looked up under `S/` first, then directly in the folder (a folder for one scene).
+A depth map of another size than its image is accepted when the aspect ratios agree within
+1 %: keypoints are then scaled into the map's grid before the floor (a nearest-neighbour
+resize of the map); any other shape is an error. Values that are NaN, infinite or <= 0 mark
+the keypoint's match as unusable; it is dropped before every estimator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path, PureWindowsPath
+
+import numpy as np
+
+from d2p_data.errors import InputError
+
+GT = "gt"
+NONE = "none"
+
+
+@dataclass
+class DepthMethod:
+    """One method's depth maps; `gt` and `none` are built in (no folder)."""
+
+    name: str
+    root: Path | None
+    png_scale: float = 0.001
+    _h5: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def builtin(self) -> bool:
+        return self.root is None
+
+    def _h5_files(self, scene: str) -> list[Path]:
+        if scene not in self._h5:
+            found = sorted(self.root.glob(f"{scene}_depth_*.h5")) + sorted((self.root / scene).glob("*.h5"))
+            self._h5[scene] = found
+        return self._h5[scene]
+
+    def load(self, scene: str, image: str, size: tuple[int, int]) -> np.ndarray:
+        """The depth map of one image, float64, validated against the image size (w, h)."""
+        stem = Path(image).stem
+        for folder in (self.root / scene, self.root):
+            for candidate in (folder / f"{stem}.npy", folder / f"{image}.npy"):
+                if candidate.is_file():
+                    return _validated(np.load(candidate, allow_pickle=False), candidate, size)
+            candidate = folder / f"{stem}.npz"
+            if candidate.is_file():
+                with np.load(candidate, allow_pickle=False) as z:
+                    if "depth" not in z:
+                        raise InputError(f"has no array 'depth' (found {', '.join(z.files)})", path=candidate)
+                    return _validated(z["depth"], candidate, size)
+            candidate = folder / f"{stem}.png"
+            if candidate.is_file():
+                return _validated(_read_png16(candidate) * self.png_scale, candidate, size, png=True)
+        for h5 in self._h5_files(scene):
+            import h5py
+            with h5py.File(h5, "r") as fh:
+                for key in (str(PureWindowsPath("images", image)), image, stem):
+                    if f"{key}_depth" in fh:
+                        return _validated(np.asarray(fh[f"{key}_depth"]), h5, size)
+        raise InputError(f"no depth map for image {image} of scene {scene}", path=self.root,
+                         hint=f"expected {scene}/{stem}.npy|.npz|.png or {scene}_depth_<method>.h5 (see docs/eval.md)")
+
+
+def _read_png16(path: Path) -> np.ndarray:
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("cannot be read as an image", path=path)
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise InputError(f"is a {img.dtype} image with {1 if img.ndim == 2 else img.shape[2]} channels; depth "
+                         "PNGs must be single-channel 16-bit", path=path)
+    depth = img.astype(np.float64)
+    depth[img == 0] = np.nan
+    return depth
+
+
+def _validated(depth: np.ndarray, path: Path, size: tuple[int, int], png: bool = False) -> np.ndarray:
+    depth = np.asarray(depth)
+    if depth.ndim == 3 and 1 in (depth.shape[0], depth.shape[-1]):
+        depth = depth.reshape(depth.shape[1:] if depth.shape[0] == 1 else depth.shape[:2])
+    if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
+        raise InputError(f"is a {depth.dtype} array of shape {depth.shape}, not an (H, W) depth map", path=path)
+    w, h = size
+    hd, wd = depth.shape
+    if (hd, wd) != (h, w) and abs((wd / hd) / (w / h) - 1.0) > 0.01:
+        raise InputError(f"is {wd}x{hd} but its image is {w}x{h}, with another aspect ratio", path=path,
+                         hint="write depth at the image resolution (or the same aspect ratio)")
+    return depth.astype(np.float64, copy=False)
+
+
+def sample(depth: np.ndarray, kp: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Depth at keypoints: floor of the coordinates (scaled into the map's grid), clipped."""
+    w, h = size
+    hd, wd = depth.shape
+    x = np.floor(kp[:, 0] * (wd / w)).astype(np.int64)
+    y = np.floor(kp[:, 1] * (hd / h)).astype(np.int64)
+    return depth[np.clip(y, 0, hd - 1), np.clip(x, 0, wd - 1)]
+
+
+def usable(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    return np.isfinite(d1) & np.isfinite(d2) & (d1 > 0) & (d2 > 0)
+
+
+def triangulated(x1: np.ndarray, x2: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GT depth: least squares of l2 x2 = l1 R x1 + t per match, t of unit norm, x in normalised
+    homogeneous coordinates (z = 1), so l1, l2 are z-depths in both cameras."""
+    t = t / max(np.linalg.norm(t), 1e-12)
+    X1 = np.c_[x1, np.ones(len(x1))]
+    X2 = np.c_[x2, np.ones(len(x2))]
+    a = X1 @ R.T  # R x1
+    # minimise |l1 a - l2 X2 + t|²: normal equations of [a, -X2] [l1, l2]' = -t
+    aa = np.sum(a * a, 1)
+    bb = np.sum(X2 * X2, 1)
+    ab = -np.sum(a * X2, 1)
+    ra = -(a @ t)
+    rb = X2 @ t
+    det = aa * bb - ab * ab
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l1 = (bb * ra - ab * rb) / det
+        l2 = (aa * rb - ab * ra) / det
+    return l1, l2
+
+
+def method_from_path(path: Path, png_scale: float = 0.001) -> DepthMethod:
+    path = Path(path)
+    if str(path) in (GT, NONE):
+        return DepthMethod(str(path), None)
+    if not path.is_dir():
+        raise InputError("is not a depth folder", path=path,
+                         hint="pass a folder of depth maps, or 'gt' / 'none' for the built-in baselines")
+    return DepthMethod(path.name, path, png_scale)

@@ -1,0 +1,240 @@
+"""`d2p-eval run`: every scene, pair, depth method and estimator; cached, resumable, parallel."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import os
+from collections.abc import Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from d2p_data.errors import InputError
+
+from . import depth as depthmod
+from .dataset import EvalScene, find_scene_dirs, load_scene, relative_gt
+from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings, PairInput, catalogue, make_estimator, normalised
+from .geometry import rotation_error_deg, translation_angle_deg
+
+log = logging.getLogger(__name__)
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    estimators: tuple[str, ...] = DEFAULT_ESTIMATORS
+    settings: EstimatorSettings = field(default_factory=EstimatorSettings)
+    matcher: str = "sift"
+    matches: Path | None = None
+    jobs: int = 1
+    max_pairs: int = 0  # 0: every pair of the scene's list
+
+    def cache_key(self) -> str:
+        text = json.dumps({"v": CACHE_VERSION, "settings": asdict(self.settings),
+                           "matches": str(self.matches) if self.matches else self.matcher}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass
+class PairTask:
+    scene: str
+    category: str
+    method: str
+    image1: str
+    image2: str
+    pair: PairInput
+    estimators: tuple[str, ...]
+    focal_gt: float
+
+
+def _pose_errors(R, t, R_gt, t_gt) -> tuple[float, float, float]:
+    if R is None or t is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+        return 180.0, 180.0, 180.0
+    r = rotation_error_deg(R, R_gt)
+    te = translation_angle_deg(t, t_gt)
+    pose = max(r, te)
+    return r, te, pose if math.isfinite(pose) else 180.0
+
+
+def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
+    """Every estimator on one pair -> one record each (an estimator that raises scores 180 deg)."""
+    records = []
+    for name in task.estimators:
+        record = {"scene": task.scene, "category": task.category, "depth": task.method, "estimator": name,
+                  "image1": task.image1, "image2": task.image2, "num_matches": len(task.pair.kp1),
+                  "focal_gt_px": round(task.focal_gt, 3)}
+        try:
+            est = make_estimator(name, settings)(task.pair)
+            r, te, pose = _pose_errors(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
+            record.update(num_input=est.num_input, num_inliers=est.num_inliers, rot_err_deg=r, t_err_deg=te,
+                          pose_err_deg=pose, runtime_s=est.runtime_s, scale=est.scale, shift1=est.shift1,
+                          shift2=est.shift2, focal_px=est.focal, error="")
+        except Exception as exc:  # the reference counts a failing estimator as 180 deg; keep the reason
+            record.update(num_input=len(task.pair.kp1), num_inliers=0, rot_err_deg=180.0, t_err_deg=180.0,
+                          pose_err_deg=180.0, runtime_s=float("nan"), scale=float("nan"), shift1=float("nan"),
+                          shift2=float("nan"), focal_px=float("nan"), error=f"{type(exc).__name__}: {exc}")
+        records.append(record)
+    return records
+
+
+def _run_chunk(tasks: list[PairTask], settings: EstimatorSettings) -> list[dict]:
+    import zlib  # noqa: F401  (before pycolmap/poselib: see d2p_data/__init__.py)
+    out = []
+    for task in tasks:
+        out.extend(run_pair_task(task, settings))
+    return out
+
+
+class ResultCache:
+    """One JSON-lines file per scene and depth method; a line per (pair, estimator) record.
+    Records made under other settings are ignored, so changing an option recomputes."""
+
+    def __init__(self, path: Path, key: str):
+        self.path, self.key = path, key
+        self.records: dict[tuple[str, str, str], dict] = {}
+        if path.is_file():
+            for line in path.read_text(encoding="utf-8").splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut by an interrupted run
+                if rec.get("_key") == key:
+                    self.records[(rec["image1"], rec["image2"], rec["estimator"])] = rec
+
+    def has(self, a: str, b: str, estimator: str) -> bool:
+        return (a, b, estimator) in self.records
+
+    def add(self, records: Iterable[dict]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            for rec in records:
+                rec = {**rec, "_key": self.key}
+                self.records[(rec["image1"], rec["image2"], rec["estimator"])] = rec
+                fh.write(json.dumps(rec, allow_nan=True) + "\n")
+
+
+def _scene_matches(scene: EvalScene, opts: RunOptions, out: Path) -> dict[tuple[str, str], np.ndarray]:
+    from .matches import find_matches_file, read_h5_matches, sift_matches
+    if opts.matches is not None:
+        return read_h5_matches(find_matches_file(opts.matches, scene.name), scene.pairs)
+    if opts.matcher != "sift":
+        raise InputError(f"unknown matcher {opts.matcher!r}", hint="use 'sift', or --matches with a reference HDF5 file")
+    return sift_matches(scene, out / "matches")
+
+
+def _pair_input(scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmod.DepthMethod,
+                depth_cache: dict) -> PairInput:
+    ia, ib = scene.images[a], scene.images[b]
+    R, t = relative_gt(scene, a, b)
+    kp1, kp2 = m[:, :2], m[:, 2:4]
+    if method.name == depthmod.NONE:
+        d1 = d2 = None
+    elif method.name == depthmod.GT:
+        d1, d2 = depthmod.triangulated(normalised(kp1, ia.K), normalised(kp2, ib.K), R, t)
+    else:
+        for name, img in ((a, ia), (b, ib)):
+            if name not in depth_cache:
+                depth_cache[name] = method.load(scene.name, name, img.size)
+        d1 = depthmod.sample(depth_cache[a], kp1, ia.size)
+        d2 = depthmod.sample(depth_cache[b], kp2, ib.size)
+    if d1 is not None:
+        keep = depthmod.usable(d1, d2)
+        kp1, kp2, d1, d2 = kp1[keep], kp2[keep], d1[keep], d2[keep]
+    return PairInput(kp1, kp2, d1, d2, ia.K, ib.K, ia.size, ib.size, R, t)
+
+
+def validate_estimators(names: Iterable[str]) -> tuple[str, ...]:
+    specs = catalogue()
+    names = tuple(names)
+    unknown = [n for n in names if n not in specs]
+    if unknown:
+        raise InputError(f"unknown estimator(s) {', '.join(unknown)}", hint=f"choose from {', '.join(specs)}")
+    return names
+
+
+def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: RunOptions,
+        progress=None) -> list[dict]:
+    """Evaluate and return every record for the requested scenes, methods and estimators."""
+    specs = catalogue()
+    estimators = validate_estimators(opts.estimators)
+    scenes = [load_scene(p, dataset) for p in find_scene_dirs(dataset)]
+    key = opts.cache_key()
+    results: list[dict] = []
+    for scene in scenes:
+        if opts.max_pairs:
+            scene.pairs = scene.pairs[:opts.max_pairs]
+        if not scene.pairs:
+            log.warning("%s: no pairs to evaluate", scene.name)
+            continue
+        matches = _scene_matches(scene, opts, out)
+        for method in methods:
+            wanted = tuple(e for e in estimators if method.name != depthmod.NONE or not specs[e].needs_depth)
+            if not wanted:
+                continue
+            cache = ResultCache(out / "cache" / scene.name / f"{method.name}.jsonl", key)
+            depth_cache: dict = {}
+            tasks = []
+            for a, b in scene.pairs:
+                todo = tuple(e for e in wanted if not cache.has(a, b, e))
+                if todo:
+                    focal_gt = 0.25 * float(np.trace(scene.images[a].K[:2, :2]) + np.trace(scene.images[b].K[:2, :2]))
+                    tasks.append(PairTask(scene.name, scene.category, method.name, a, b,
+                                          _pair_input(scene, a, b, matches[(a, b)], method, depth_cache), todo,
+                                          focal_gt))
+            log.info("%s / %s: %d pairs to run, %d cached", scene.name, method.name, len(tasks),
+                     len(scene.pairs) - len(tasks))
+            _execute(tasks, opts, cache, progress, f"{scene.name}/{method.name}")
+            for a, b in scene.pairs:
+                results.extend(cache.records[(a, b, e)] for e in wanted)
+    return results
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progress, label: str) -> None:
+    if not tasks:
+        return
+    bar = progress(total=len(tasks), desc=label, unit="pair") if progress else None
+    try:
+        if opts.jobs <= 1:
+            for task in tasks:
+                cache.add(run_pair_task(task, opts.settings))
+                if bar:
+                    bar.update(1)
+            return
+        chunk = max(1, min(8, len(tasks) // (4 * opts.jobs) or 1))
+        groups = [tasks[i:i + chunk] for i in range(0, len(tasks), chunk)]
+        # spawn: COLMAP and BLAS threads in the parent make fork unsafe. One BLAS thread per
+        # worker: the GEMMs are small and jobs x threads would oversubscribe the cores.
+        with _single_threaded_children(), \
+                ProcessPoolExecutor(max_workers=opts.jobs, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_run_chunk, g, opts.settings) for g in groups]
+            for group, future in zip(groups, futures):
+                cache.add(future.result())
+                if bar:
+                    bar.update(len(group))
+    finally:
+        if bar:
+            bar.close()

@@ -1,0 +1,106 @@
+"""Correspondences per pair: read from the reference HDF5 layout, or computed and cached.
+
+Reference layout (formats.md): one HDF5 file per scene, dataset `"<key1>-<key2>"` with rows
+`[x1, y1, x2, y2]` (optionally a 5th score column), keys like `images\\frame_00012.jpg`.
+Computed matches (`sift`: COLMAP SIFT + its nearest-neighbour matcher with ratio and cross
+check, no geometric verification) are written in that same layout to
+`<out>/matches/<scene>_sift.h5`, so a rerun reuses them and the reference can read them.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from pathlib import Path, PureWindowsPath
+
+import numpy as np
+
+from d2p_data.errors import InputError, MissingDependencyError
+
+from .dataset import EvalScene
+
+log = logging.getLogger(__name__)
+
+
+def _keys(name: str) -> list[str]:
+    return [str(PureWindowsPath("images", name)), f"images/{name}", name]
+
+
+def read_h5_matches(path: Path, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
+    import h5py
+    out = {}
+    with h5py.File(path, "r") as fh:
+        for a, b in pairs:
+            found = None
+            for ka in _keys(a):
+                for kb in _keys(b):
+                    if f"{ka}-{kb}" in fh:
+                        found = np.asarray(fh[f"{ka}-{kb}"], dtype=np.float64)[:, :4]
+                    elif f"{kb}-{ka}" in fh:
+                        found = np.asarray(fh[f"{kb}-{ka}"], dtype=np.float64)[:, [2, 3, 0, 1]]
+                    if found is not None:
+                        break
+                if found is not None:
+                    break
+            if found is None:
+                raise InputError(f"holds no matches for pair {a} {b}", path=path,
+                                 hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
+            if found.ndim != 2 or found.shape[1] < 4:
+                raise InputError(f"matches of {a} {b} have shape {found.shape}, expected (N, 4) or (N, 5)", path=path)
+            out[(a, b)] = found
+    return out
+
+
+def write_h5_matches(path: Path, matches: dict[tuple[str, str], np.ndarray], meta: dict) -> None:
+    import h5py
+    tmp = path.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as fh:
+        for (a, b), m in matches.items():
+            fh.create_dataset(f"{_keys(a)[0]}-{_keys(b)[0]}", data=m.astype(np.float32))
+        group = fh.create_group("metadata")
+        for k, v in meta.items():
+            group.attrs[k] = v
+        fh.create_group("completed")
+    tmp.replace(path)
+
+
+def find_matches_file(matches: Path, scene: str) -> Path:
+    matches = Path(matches)
+    if matches.is_file():
+        return matches
+    candidates = sorted(matches.glob(f"{scene}.h5")) + sorted(matches.glob(f"{scene}_*.h5"))
+    candidates = [c for c in candidates if "_depth_" not in c.name]
+    if not candidates:
+        raise InputError(f"holds no matches file for scene {scene}", path=matches,
+                         hint=f"expected {scene}.h5 or {scene}_<matcher>.h5 in the reference layout")
+    return candidates[0]
+
+
+def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,
+                 max_image_size: int = 1600, num_threads: int = 2) -> dict[tuple[str, str], np.ndarray]:
+    """SIFT matches of every pair, computed once with COLMAP and cached in the reference layout."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    cached = cache_dir / f"{scene.name}_sift.h5"
+    if cached.is_file():
+        try:
+            return read_h5_matches(cached, scene.pairs)
+        except InputError:
+            log.info("%s: cached matches do not cover the pairs; recomputing", cached)
+    try:
+        from d2p_data.io import colmap
+    except ImportError as exc:  # pragma: no cover - pycolmap is a core dependency
+        raise MissingDependencyError("pycolmap is needed to compute SIFT matches") from exc
+    names = sorted({n for pair in scene.pairs for n in pair})
+    with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".sift-") as tmp:
+        db = Path(tmp) / "database.db"
+        pairs_txt = Path(tmp) / "pairs.txt"
+        pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in scene.pairs), encoding="utf-8")
+        settings = colmap.SiftSettings(camera_model="PINHOLE", single_camera=False, max_image_size=max_image_size,
+                                       max_num_features=max_num_features, num_threads=num_threads)
+        with colmap.colmap_log(Path(tmp) / "colmap.log"):
+            colmap.extract_sift(db, scene.image_dir, names, settings)
+            colmap.match_pairs_file(db, pairs_txt, num_threads)
+        matches = colmap.raw_matches(db, scene.pairs)
+    write_h5_matches(cached, matches, {"matcher": "sift", "max_num_features": max_num_features,
+                                       "max_image_size": max_image_size})
+    return matches

@@ -1,0 +1,203 @@
+"""Per-pair CSV, per-scene and summary tables (Markdown and LaTeX, shaped like the paper's), CDF plots.
+
+Aggregation as the paper: mAA@10 per scene over its pairs, a category column = mean of its
+scenes, "Mean" = plain mean over all scenes. Two mAA definitions, never mixed:
+`maa_auc` (continuous AUC, what the paper reports) and `maa_steps` (IMC style, 1..10 deg).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from d2p_data.io.fsutil import atomic_write_text
+
+from .estimators import catalogue
+from .metrics import maa_steps, pose_auc
+
+PAIR_COLUMNS = ("scene", "category", "depth", "estimator", "image1", "image2", "num_matches", "num_input",
+                "num_inliers", "rot_err_deg", "t_err_deg", "pose_err_deg", "runtime_s", "scale", "shift1",
+                "shift2", "focal_px", "focal_gt_px", "error")
+
+
+def write_pairs_csv(records: list[dict], path: Path) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=PAIR_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for rec in records:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rec.items()})
+    atomic_write_text(path, buf.getvalue())
+
+
+def scene_metrics(records: list[dict], threshold: float = 10.0) -> list[dict]:
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for rec in records:
+        groups[(rec["category"], rec["scene"], rec["depth"], rec["estimator"])].append(rec)
+    rows = []
+    for (category, scene, method, estimator), recs in sorted(groups.items()):
+        errors = [float(r["pose_err_deg"]) for r in recs]
+        runtimes = [float(r["runtime_s"]) for r in recs if np.isfinite(float(r["runtime_s"]))]
+        rows.append({"category": category, "scene": scene, "depth": method, "estimator": estimator,
+                     "pairs": len(recs), "maa_auc": pose_auc(errors, threshold),
+                     "maa_steps": maa_steps(errors, int(threshold)),
+                     "median_err_deg": float(np.median(errors)),
+                     "median_runtime_s": float(np.median(runtimes)) if runtimes else float("nan")})
+    return rows
+
+
+def _table(rows: list[dict], metric: str):
+    """(row keys, column keys, values): rows = (depth, estimator); columns = scenes by category,
+    category means, then the mean over scenes."""
+    specs = catalogue()
+    order = {name: k for k, name in enumerate(specs)}
+    row_keys = sorted({(r["depth"], r["estimator"]) for r in rows},
+                      key=lambda k: (k[0] != "none", k[0] != "gt", k[0], order.get(k[1], 99)))
+    categories: dict[str, list[str]] = defaultdict(list)
+    for r in rows:
+        if r["scene"] not in categories[r["category"]]:
+            categories[r["category"]].append(r["scene"])
+    value = {(r["depth"], r["estimator"], r["scene"]): r[metric] for r in rows}
+    columns, cells = [], []
+    for category in sorted(categories):
+        columns += [(category, s) for s in sorted(categories[category])]
+    multi = len(categories) > 1
+    if multi:
+        columns += [(c, "mean") for c in sorted(categories)]
+    columns.append(("", "Mean"))
+    for rk in row_keys:
+        row = []
+        for category, scene in columns:
+            if scene == "Mean":
+                vals = [value.get((*rk, s)) for c in categories for s in categories[c]]
+            elif scene == "mean":
+                vals = [value.get((*rk, s)) for s in categories[category]]
+            else:
+                vals = [value.get((*rk, scene))]
+            vals = [v for v in vals if v is not None]
+            row.append(float(np.mean(vals)) if vals else None)
+        cells.append(row)
+    return row_keys, columns, cells
+
+
+def markdown_table(rows: list[dict], metric: str) -> str:
+    row_keys, columns, cells = _table(rows, metric)
+    head = ["depth", "estimator"] + [s if s not in ("mean",) else f"{c} mean" for c, s in columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    best = _best_per_column(cells)
+    for (method, est), row in zip(row_keys, cells):
+        shown = []
+        for k, v in enumerate(row):
+            text = "–" if v is None else f"{v:.2f}"
+            shown.append(f"**{text}**" if v is not None and best[k] == v else text)
+        lines.append("| " + " | ".join([method, est] + shown) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _best_per_column(cells) -> list[float | None]:
+    best = []
+    for k in range(len(cells[0]) if cells else 0):
+        vals = [row[k] for row in cells if row[k] is not None]
+        best.append(max(vals) if vals else None)
+    return best
+
+
+def latex_table(rows: list[dict], metric: str, caption: str) -> str:
+    specs = catalogue()
+    row_keys, columns, cells = _table(rows, metric)
+
+    def esc(text: str) -> str:
+        return text.replace("_", r"\_").replace("&", r"\&").replace("%", r"\%")
+
+    groups = []
+    for category, scene in columns:
+        label = "" if scene == "Mean" else ("mean" if scene == "mean" else category)
+        if groups and groups[-1][0] == label:
+            groups[-1][1] += 1
+        else:
+            groups.append([label, 1])
+    out = [r"\begin{table*}[t]", r"\centering", r"\footnotesize",
+           r"\begin{tabular}{ll" + "r" * len(columns) + "}", r"\toprule"]
+    out.append(" & & " + " & ".join(rf"\multicolumn{{{n}}}{{c}}{{{esc(label)}}}" if label else " & " * (n - 1)
+                                     for label, n in groups) + r" \\")
+    out.append("Depth & Estimator & " + " & ".join(esc(s if s not in ("mean",) else c) for c, s in columns)
+               + r" \\")
+    out.append(r"\midrule")
+    best = _best_per_column(cells)
+    previous = None
+    for (method, est), row in zip(row_keys, cells):
+        if previous is not None and method != previous:
+            out.append(r"\midrule")
+        previous = method
+        vals = []
+        for k, v in enumerate(row):
+            text = "--" if v is None else f"{v:.2f}"
+            vals.append(rf"\textbf{{{text}}}" if v is not None and v == best[k] else text)
+        label = specs[est].latex if est in specs else esc(est)
+        out.append(f"{esc(method)} & {label} & " + " & ".join(vals) + r" \\")
+    out += [r"\bottomrule", r"\end{tabular}", rf"\caption{{{esc(caption)}}}", r"\end{table*}"]
+    return "\n".join(out) + "\n"
+
+
+def cdf_plots(records: list[dict], folder: Path, max_deg: float = 30.0) -> list[Path]:
+    """One PNG per estimator: the fraction of pairs below each pose error, a line per depth method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    by_estimator: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for rec in records:
+        by_estimator[rec["estimator"]][rec["depth"]].append(float(rec["pose_err_deg"]))
+    written = []
+    for estimator, methods in sorted(by_estimator.items()):
+        fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+        for method, errors in sorted(methods.items()):
+            e = np.sort(np.asarray(errors))
+            ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post",
+                    label=f"{method} (mAA@10 {pose_auc(e):.1f})")
+        ax.axvline(10.0, color="grey", lw=0.8, ls="--")
+        ax.set_xlim(0, max_deg)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("pose error max(R, t) [deg]")
+        ax.set_ylabel("fraction of pairs")
+        ax.set_title(f"estimator {estimator}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        path = folder / f"cdf_{estimator}.png"
+        tmp = path.with_name(f".{path.name}.tmp.png")
+        fig.savefig(tmp)
+        plt.close(fig)
+        tmp.replace(path)
+        written.append(path)
+    return written
+
+
+def write_reports(records: list[dict], out: Path) -> dict[str, Path]:
+    rows = scene_metrics(records)
+    paths = {"pairs": out / "pairs.csv", "scenes": out / "scenes.csv", "markdown": out / "summary.md",
+             "latex": out / "summary.tex"}
+    write_pairs_csv(records, paths["pairs"])
+    buf = io.StringIO()
+    cols = ("category", "scene", "depth", "estimator", "pairs", "maa_auc", "maa_steps", "median_err_deg",
+            "median_runtime_s")
+    writer = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(paths["scenes"], buf.getvalue())
+    md = ["# d2p-eval summary", "",
+          "## mAA@10, continuous AUC (the number the D2P paper reports)", "", markdown_table(rows, "maa_auc"),
+          "## mAA@10, IMC steps (mean accuracy at 1..10 deg; not comparable with the AUC)", "",
+          markdown_table(rows, "maa_steps"),
+          "## Median runtime per pair [s]", "", markdown_table(rows, "median_runtime_s").replace("**", "")]
+    atomic_write_text(paths["markdown"], "\n".join(md))
+    atomic_write_text(paths["latex"], latex_table(rows, "maa_auc", "Pose mAA@10 (continuous AUC) per scene.")
+                      + "\n" + latex_table(rows, "maa_steps", "Pose mAA@10 (IMC steps 1..10 deg) per scene."))
+    for path in cdf_plots(records, out / "plots"):
+        paths[path.stem] = path
+    return paths

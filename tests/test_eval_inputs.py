@@ -1,0 +1,139 @@
+"""Depth, matches and scene inputs of d2p-eval: every format, and one test per bad input."""
+
+from __future__ import annotations
+
+from pathlib import PureWindowsPath
+
+import cv2
+import numpy as np
+import pytest
+
+from d2p_data.errors import InputError
+from d2p_eval import depth as depthmod
+from d2p_eval.dataset import load_scene
+from d2p_eval.matches import read_h5_matches
+from d2p_eval.solvers.models import rodrigues
+
+SIZE = (64, 48)  # (w, h)
+
+
+def _map():
+    return np.arange(48 * 64, dtype=np.float64).reshape(48, 64) + 1.0
+
+
+@pytest.mark.parametrize("kind", ["npy", "npy_chw", "npz", "png", "h5"])
+def test_every_depth_format_reads_the_same_map(tmp_path, kind):
+    depth = _map()
+    folder = tmp_path / "mde"
+    (folder / "scene").mkdir(parents=True)
+    if kind == "npy":
+        np.save(folder / "scene" / "img.npy", depth.astype(np.float32))
+    elif kind == "npy_chw":
+        np.save(folder / "img.npy", depth[None])  # a folder for one scene, (1, H, W)
+    elif kind == "npz":
+        np.savez(folder / "scene" / "img.npz", depth=depth)
+    elif kind == "png":
+        cv2.imwrite(str(folder / "scene" / "img.png"), depth.astype(np.uint16))
+    else:
+        import h5py
+        with h5py.File(folder / "scene_depth_mde.h5", "w") as fh:
+            fh.create_dataset(f"{PureWindowsPath('images', 'img.jpg')}_depth", data=depth.astype(np.float16))
+    method = depthmod.method_from_path(folder, png_scale=0.5 if kind == "png" else 0.001)
+    got = method.load("scene", "img.jpg", SIZE)
+    expected = depth * (0.5 if kind == "png" else 1.0)
+    assert got.shape == (48, 64)
+    assert np.allclose(got, expected, rtol=1e-3)
+
+
+def test_sampling_floors_and_scales_into_a_smaller_map():
+    depth = _map()
+    kp = np.array([[0.2, 0.9], [10.99, 5.0], [63.9, 47.9], [70.0, -3.0]])
+    assert list(depthmod.sample(depth, kp, SIZE)) == [depth[0, 0], depth[5, 10], depth[47, 63], depth[0, 63]]
+    half = depth[::2, ::2]  # 32x24, same aspect ratio: keypoints scale by 1/2 before the floor
+    assert depthmod.sample(half, np.array([[10.99, 5.0]]), SIZE)[0] == half[2, 5]
+
+
+def test_unusable_depths_are_dropped():
+    d1 = np.array([1.0, np.nan, 2.0, -1.0, 3.0, np.inf])
+    d2 = np.array([1.0, 1.0, 0.0, 1.0, 2.0, 1.0])
+    assert list(depthmod.usable(d1, d2)) == [True, False, False, False, True, False]
+
+
+def test_gt_depth_is_triangulated_exactly():
+    rng = np.random.default_rng(0)
+    R = rodrigues(rng.normal(size=(1, 3)) * 0.2)[0]
+    t = np.array([0.6, 0.0, 0.8])
+    P1 = rng.uniform(-1, 1, (50, 3)) + [0, 0, 5]
+    P2 = P1 @ R.T + t
+    l1, l2 = depthmod.triangulated(P1[:, :2] / P1[:, 2:], P2[:, :2] / P2[:, 2:], R, t * 3.0)
+    # t is made unit-norm (the true one is): the scale given with it does not matter
+    assert np.allclose(l1, P1[:, 2]) and np.allclose(l2, P2[:, 2])
+
+
+@pytest.mark.parametrize("case,message", [
+    ("missing", "no depth map for image img.jpg of scene scene"),
+    ("aspect", "with another aspect ratio"),
+    ("npz_key", "has no array 'depth'"),
+    ("png8", "must be single-channel 16-bit"),
+    ("rgb", "not an (H, W) depth map"),
+])
+def test_bad_depth_inputs_name_the_file_and_the_fix(tmp_path, case, message):
+    folder = tmp_path / "mde" / "scene"
+    folder.mkdir(parents=True)
+    if case == "aspect":
+        np.save(folder / "img.npy", np.ones((48, 48)))
+    elif case == "npz_key":
+        np.savez(folder / "img.npz", pred=np.ones((48, 64)))
+    elif case == "png8":
+        cv2.imwrite(str(folder / "img.png"), np.ones((48, 64), np.uint8))
+    elif case == "rgb":
+        np.save(folder / "img.npy", np.ones((48, 64, 3)))
+    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")) as err:
+        depthmod.method_from_path(tmp_path / "mde").load("scene", "img.jpg", SIZE)
+    assert err.value.path is not None
+
+
+def test_reference_matches_are_found_in_either_order(tmp_path):
+    import h5py
+    path = tmp_path / "scene_splg_2048_noresize.h5"
+    m = np.array([[1.0, 2.0, 3.0, 4.0, 0.9]])
+    with h5py.File(path, "w") as fh:
+        fh.create_dataset(r"images\b.jpg-images\a.jpg", data=m)
+    got = read_h5_matches(path, [("a.jpg", "b.jpg")])
+    assert got[("a.jpg", "b.jpg")].tolist() == [[3.0, 4.0, 1.0, 2.0]]
+    with pytest.raises(InputError, match="holds no matches for pair a.jpg c.jpg"):
+        read_h5_matches(path, [("a.jpg", "c.jpg")])
+
+
+def _scene_with_camera(tmp_path, model: str, params):
+    import pycolmap
+    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=4,
+                                               num_points3D=200, camera_width=320, camera_height=240,
+                                               camera_model_id=getattr(pycolmap.CameraModelId, model),
+                                               camera_params=params)
+    pycolmap.set_random_seed(1)
+    recon = pycolmap.synthesize_dataset(options)
+    scene = tmp_path / "cat" / "s"
+    (scene / "sparse").mkdir(parents=True)
+    (scene / "images").mkdir()
+    recon.write(scene / "sparse")
+    return scene, recon
+
+
+def test_scene_pairs_come_from_the_reference_list_or_the_sampling_rule(tmp_path):
+    scene, recon = _scene_with_camera(tmp_path, "PINHOLE", [300.0, 300.0, 160.0, 120.0])
+    loaded = load_scene(scene)
+    assert loaded.pairs_source == "sampled" and loaded.pairs and loaded.category == "cat"
+    names = sorted(loaded.images)
+    (scene / "s_image_pairs.txt").write_text(f"images\\{names[0]},images\\{names[2]}\n")
+    again = load_scene(scene)
+    assert again.pairs == [(names[0], names[2])] and again.pairs_source == "s_image_pairs.txt"
+    (scene / "pairs.txt").write_text(f"{names[1]} missing.png\n")
+    with pytest.raises(InputError, match="names an image the model does not hold"):
+        load_scene(scene)
+
+
+def test_distorted_cameras_are_refused_with_the_fix(tmp_path):
+    scene, _ = _scene_with_camera(tmp_path, "SIMPLE_RADIAL", [300.0, 160.0, 120.0, 0.05])
+    with pytest.raises(InputError, match="undistort"):
+        load_scene(scene)

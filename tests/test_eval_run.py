@@ -1,0 +1,154 @@
+"""d2p-eval run end to end: synthetic scene with exact ground truth, and a real scene."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from d2p_eval.cli import app
+
+from eval_fixtures import synthetic_eval_scene
+
+pytest.importorskip("poselib")
+
+
+def _invoke(*args):
+    return CliRunner().invoke(app, [str(a) for a in args], env={"COLUMNS": "400"})
+
+
+def _maa(out, method, estimator):
+    with open(out / "scenes.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row["depth"] == method and row["estimator"] == estimator:
+                return float(row["maa_auc"])
+    raise KeyError((method, estimator))
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    return synthetic_eval_scene(tmp_path_factory.mktemp("eval"))
+
+
+def test_run_scores_good_depth_above_noisy_depth_and_writes_every_output(synth, tmp_path):
+    out = tmp_path / "out"
+    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+                     "--depth", synth["good"], "--depth", synth["noisy"], "--iterations", "200",
+                     "--estimators", "B,H,H_a,H_R")
+    assert result.exit_code == 0, result.output
+    assert "mAA@10" in result.output
+    for name in ("pairs.csv", "scenes.csv", "summary.md", "summary.tex", "plots/cdf_H.png", "plots/cdf_B.png"):
+        assert (out / name).is_file(), name
+    with open(out / "pairs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    # B runs on all matches (none) and on each depth method's usable matches; H on each method
+    assert len(rows) == len(synth["pairs"]) * (1 + 3 * 4)
+    assert {r["category"] for r in rows} == {"statues"}
+    assert _maa(out, "gt", "H") > 80 and _maa(out, "good", "H") > 80
+    assert _maa(out, "good", "H") > _maa(out, "noisy", "H") + 30
+    assert _maa(out, "good", "H_R") > _maa(out, "noisy", "H_R") + 30
+    tex = (out / "summary.tex").read_text()
+    assert r"\begin{tabular}" in tex and r"$\mathbf{H}_{a}$" in tex
+    md = (out / "summary.md").read_text()
+    assert "| good | H |" in md and "continuous AUC" in md and "IMC" in md
+
+
+def test_rerun_resumes_from_the_cache_and_jobs_give_the_same_numbers(synth, tmp_path):
+    out = tmp_path / "out"
+    args = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+            "--iterations", "100", "--estimators", "H,H_af", "--no-baselines"]
+    assert _invoke(*args).exit_code == 0
+
+    def errors(path):
+        with open(path / "pairs.csv", newline="") as fh:
+            return [(r["image1"], r["estimator"], float(r["pose_err_deg"])) for r in csv.DictReader(fh)]
+
+    first = errors(out)
+    cache = out / "cache" / "synth" / "gt.jsonl"
+    lines = cache.read_text().splitlines()
+    cache.write_text("\n".join(lines[:-3]) + "\n" + lines[-3][:20])  # an interrupted run: last line cut
+    start = time.perf_counter()
+    assert _invoke(*args).exit_code == 0
+    assert errors(out) == first
+    assert time.perf_counter() - start < 30
+    parallel = tmp_path / "parallel"
+    args[4] = parallel
+    result = _invoke(*args, "--jobs", "2")
+    assert result.exit_code == 0, result.output
+    assert errors(parallel) == first
+
+
+def test_changed_settings_are_not_served_from_the_cache(synth, tmp_path):
+    out = tmp_path / "out"
+    base = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+            "--estimators", "H", "--no-baselines"]
+    assert _invoke(*base, "--iterations", "50").exit_code == 0
+    assert _invoke(*base, "--iterations", "60").exit_code == 0
+    keys = {json.loads(line)["_key"] for line in (out / "cache" / "synth" / "gt.jsonl").read_text().splitlines()}
+    assert len(keys) == 2
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--estimators", "H,Q"], "unknown estimator(s) Q"),
+    (["--depth", "/nonexistent/depth"], "is not a depth folder"),
+    (["--iterations", "0"], "--iterations"),
+    (["--final-loss", "huber"], "unknown --final-loss"),
+])
+def test_bad_arguments_exit_2_with_one_line(synth, tmp_path, args, message):
+    result = _invoke("run", "--dataset", synth["dataset"], "--out", tmp_path / "o", "--matches", synth["matches"],
+                     *args)
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "Traceback" not in result.output
+
+
+def test_missing_dataset_and_missing_matches_are_input_errors(synth, tmp_path):
+    result = _invoke("run", "--dataset", tmp_path / "nowhere", "--out", tmp_path / "o")
+    assert result.exit_code == 2 and "no such dataset folder" in result.output
+    empty = tmp_path / "nomatches"
+    empty.mkdir()
+    result = _invoke("run", "--dataset", synth["dataset"], "--out", tmp_path / "o", "--matches", empty)
+    assert result.exit_code == 2 and "holds no matches file for scene synth" in result.output
+
+
+def test_estimators_command_lists_the_paper_estimators():
+    result = _invoke("estimators")
+    assert result.exit_code == 0
+    for name in ("B ", "B_f", "H ", "H_a", "H_f", "H_af", "H_R", "H_af_R"):
+        assert name in result.output
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, tmp_path):
+    """sacre_coeur built by d2p-data, SIFT matches computed by the evaluator, depth triangulated
+    from the reference poses against random depth maps."""
+    from PIL import Image
+
+    from d2p_data.manifest import SceneSpec
+    from d2p_data.pipeline import ingest
+
+    spec = SceneSpec(name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images")
+    result = ingest(spec, tmp_path / "ds", overrides={"sfm": {"camera_mode": "per_image", "num_threads": 2}},
+                    until="pairs")
+    assert [o.status for o in result.outcomes] == ["done"] * 5
+    corrupt = tmp_path / "corrupt" / "sacre_coeur"
+    corrupt.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for image in sorted(result.scene.images_dir.iterdir()):
+        w, h = Image.open(image).size
+        np.save(corrupt / f"{image.stem}.npy", rng.uniform(1, 50, (h, w)).astype(np.float32))
+    out = tmp_path / "out"
+    run = _invoke("run", "--dataset", tmp_path / "ds", "--out", out, "--depth", corrupt.parent,
+                  "--estimators", "B,H,H_a,H_R", "--jobs", "2")
+    assert run.exit_code == 0, run.output
+    assert (out / "matches" / "sacre_coeur_sift.h5").is_file()
+    gt_h, bad_h = _maa(out, "gt", "H"), _maa(out, "corrupt", "H")
+    print(f"sacre_coeur mAA@10: B {_maa(out, 'none', 'B'):.1f}, H gt {gt_h:.1f}, H corrupt {bad_h:.1f}, "
+          f"H_R gt {_maa(out, 'gt', 'H_R'):.1f}, H_R corrupt {_maa(out, 'corrupt', 'H_R'):.1f}")
+    assert gt_h > 85 and gt_h > bad_h + 25
+    assert _maa(out, "gt", "H_R") > _maa(out, "corrupt", "H_R") + 50
+    assert "sacre_coeur" in (out / "summary.md").read_text()
