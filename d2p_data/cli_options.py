@@ -22,9 +22,16 @@ def option_parameters(options_type: type) -> list[inspect.Parameter]:
     params = []
     for f in dataclasses.fields(options_type):
         tp = hints[f.name]
+        if not on_command_line(f, tp):
+            continue
         default = f.default
         help_text = f"{field_help(options_type, f.name)} [default: {default}]"
-        if get_origin(tp) is Literal:
+        if get_origin(tp) is tuple:  # a repeatable flag: --person-sizes 640 --person-sizes 1280
+            item = typing.get_args(tp)[0]
+            info = typer.Option(flag_name(f.name), help=help_text + " (repeat the flag for each value)",
+                                show_default=False)
+            annotation = Annotated[Optional[list[item]], info]
+        elif get_origin(tp) is Literal:
             info = typer.Option(flag_name(f.name), help=help_text, show_default=False)
             annotation: Any = Annotated[Optional[tp], info]
         elif tp is bool:
@@ -39,9 +46,15 @@ def option_parameters(options_type: type) -> list[inspect.Parameter]:
     return params
 
 
+def on_command_line(f: dataclasses.Field, tp: Any) -> bool:
+    """Mappings (manifest only) and fields the tool sets itself (metadata cli=False) get no flag."""
+    return f.metadata.get("cli", True) and get_origin(tp) is not dict and tp is not dict
+
+
 def given_values(options_type: type, kwargs: dict[str, Any]) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(options_type)}
-    return {k: v for k, v in kwargs.items() if k in names and v is not None}
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in kwargs.items()
+            if k in names and v is not None and v != []}
 
 
 def parse_set(values: list[str]) -> dict[str, dict[str, Any]]:

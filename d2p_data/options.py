@@ -78,6 +78,10 @@ def coerce_value(tp: Any, value: Any, where: str) -> Any:
         if value not in get_args(tp):
             raise InputError(f"{where}: expected {_type_name(tp)}, got {value!r}")
         return value
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            raise InputError(f"{where}: expected a mapping with string keys, got {value!r}")
+        return dict(value)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise InputError(f"{where}: expected a list, got {value!r}")

@@ -6,6 +6,8 @@ manifest options < command-line values.
 
 from __future__ import annotations
 
+import dataclasses
+
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,11 +69,18 @@ def resolve_options(category: str, *, manifest_categories: dict | None = None,
     return resolved
 
 
+def with_anonymise_flag(options: dict[str, Any], anonymise: bool) -> dict[str, Any]:
+    """The scene-level `anonymise:` switch becomes part of the anonymise options, so flipping it
+    reruns that stage (and everything after it)."""
+    return {**options, "anonymise": dataclasses.replace(options["anonymise"], enabled=bool(anonymise))}
+
+
 def options_from_meta(scene: SceneDir, overrides: dict | None = None) -> dict[str, Any]:
     """Options a scene was created with (scene.json), with command-line overrides on top."""
     meta = scene.read_meta()
-    return resolve_options(meta["category"], manifest_categories={meta["category"]: {}},
-                           scene_options=meta.get("options", {}), overrides=overrides)
+    options = resolve_options(meta["category"], manifest_categories={meta["category"]: {}},
+                              scene_options=meta.get("options", {}), overrides=overrides)
+    return with_anonymise_flag(options, meta.get("anonymise", True))
 
 
 def new_meta(spec: SceneSpec, source_record: dict, options: dict[str, Any]) -> dict[str, Any]:
@@ -124,6 +133,7 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
     """Run every available stage on one scene; a bad input leaves no new scene folder behind."""
     options = resolve_options(spec.category, manifest_categories=manifest_categories,
                               scene_options=spec.options, overrides=overrides)
+    options = with_anonymise_flag(options, spec.anonymise)
     ensure_writable_dir(Path(out_root))
     scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
     names = [s.name for s in STAGES]

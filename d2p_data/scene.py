@@ -119,7 +119,13 @@ class SceneDir:
 
     @property
     def masks_dir(self) -> Path:
+        """One PNG per published image, 0 = masked (a person), 255 = kept (easy-anon's polarity)."""
         return self.root / "masks"
+
+    @property
+    def unmasked_images_dir(self) -> Path:
+        """The undistorted images before anonymisation; private, never packaged."""
+        return self.root / "private" / "unmasked_images"
 
     @property
     def pairs_path(self) -> Path:
@@ -152,6 +158,20 @@ class SceneDir:
     @property
     def report_path(self) -> Path:
         return self.report_dir / "report.md"
+
+    @property
+    def anonymise_report_path(self) -> Path:
+        """Per image: every detection, its model, SfM support, and whether it was kept."""
+        return self.report_dir / "anonymise.json"
+
+    @property
+    def contact_sheet_path(self) -> Path:
+        """Review page: thumbnails with masks overlaid and kept detections boxed."""
+        return self.report_dir / "anonymise.html"
+
+    @property
+    def contact_sheet_dir(self) -> Path:
+        return self.report_dir / "anonymise"
 
     # scene.json: provenance (source, category, device, licence), options, stats.
 

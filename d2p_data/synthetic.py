@@ -104,7 +104,45 @@ def _undistorted_rays(spec: OrbitSpec) -> np.ndarray:
     return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
 
 
-def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True, eq=False)
+class Picture:
+    """A vertical rectangle in the scene showing an image (BGR uint8), e.g. a photographed statue
+    standing in the orbit: static structure that SfM reconstructs like the rest."""
+
+    image: np.ndarray
+    centre: tuple[float, float, float]  # bottom-centre on the ground, metres
+    width: float
+    facing_deg: float  # direction of the picture's normal in the ground plane
+
+    def corners(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bottom-left corner, the width vector and the height vector (world)."""
+        a = np.radians(self.facing_deg)
+        right = np.array([-np.sin(a), np.cos(a), 0.0])
+        height = self.width * self.image.shape[0] / self.image.shape[1]
+        origin = np.array(self.centre, float) - right * self.width / 2
+        return origin, right * self.width, np.array([0.0, 0.0, height])
+
+
+def _hit_picture(pic: Picture, centre: np.ndarray, d: np.ndarray, best_t: np.ndarray, colour: np.ndarray) -> None:
+    origin, wv, hv = pic.corners()
+    normal = np.cross(wv, hv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tp = ((origin - centre) @ normal) / (d @ normal)
+    p = centre + d * np.where(np.isfinite(tp), tp, 0)[:, None]
+    a = (p - origin) @ wv / (wv @ wv)
+    b = (p - origin) @ hv / (hv @ hv)
+    hit = np.isfinite(tp) & (tp > 0) & (tp < best_t) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+    if not hit.any():
+        return
+    h, w = pic.image.shape[:2]
+    col = np.clip((a[hit] * w).astype(np.int64), 0, w - 1)
+    row = np.clip(((1 - b[hit]) * h).astype(np.int64), 0, h - 1)
+    best_t[hit] = tp[hit]
+    colour[hit] = pic.image[row, col, ::-1].astype(np.float32) / 255.0  # BGR picture, RGB buffer
+
+
+def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray,
+           pictures: tuple[Picture, ...] = ()) -> np.ndarray:
     """(H, W, 3) uint8 BGR image of the scene from the camera cam_from_world = (R, t)."""
     centre = -R.T @ t
     d = rays_cam.reshape(-1, 3) @ R  # world directions (R^T applied to each row)
@@ -141,6 +179,8 @@ def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_ca
         shade = np.array([1.0, 0.85, 0.7], np.float32)[ax][:, None]
         tint = np.array([0.9, 0.8, 0.65], np.float32) if b < 3 else np.array([0.6, 0.6, 0.9], np.float32)
         colour[hit] = noise(u, v, tint) * shade
+    for pic in pictures:
+        _hit_picture(pic, centre, d, best_t, colour)
     sky = ~np.isfinite(best_t)
     colour[sky] = np.array([0.95, 0.8, 0.6], np.float32) * (0.8 + 0.2 * d[sky, 2:3].clip(0, 1))
     image = (colour.reshape(spec.height, spec.width, 3) * 255).astype(np.uint8)
@@ -167,7 +207,7 @@ class RenderedFrame:
     blurred: bool
 
 
-def render_orbit(spec: OrbitSpec) -> Iterator[RenderedFrame]:
+def render_orbit(spec: OrbitSpec, pictures: tuple[Picture, ...] = ()) -> Iterator[RenderedFrame]:
     rng = np.random.default_rng(spec.seed + 1)
     noise = _Noise(spec.seed)
     rays = _undistorted_rays(spec)
@@ -175,7 +215,7 @@ def render_orbit(spec: OrbitSpec) -> Iterator[RenderedFrame]:
     for i in range(count):
         time_s = i / spec.fps
         R, t = orbit_pose(spec, time_s)
-        image = render(spec, R, t, noise, rays)
+        image = render(spec, R, t, noise, rays, pictures)
         in_blurred_window = spec.blurred_window is not None and int(time_s) == spec.blurred_window
         blurred = in_blurred_window or (rng.random() < spec.blur_fraction and i % int(spec.fps) != 0)
         if blurred:

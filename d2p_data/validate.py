@@ -51,10 +51,14 @@ class SceneReport:
 
 
 def anonymisation_record(meta: dict) -> dict:
-    """The published record; a working scene.json only says whether it was asked for."""
-    if "anonymisation" in meta:
-        return meta["anonymisation"]
+    """The published record. A working scene.json holds the `anonymise` switch and, once the
+    anonymise stage ran, its record; a record made under the other setting of the switch does
+    not count (the switch was flipped since: the stage has to run again)."""
     requested = meta.get("anonymise", True)
+    if "anonymisation" in meta:
+        record = meta["anonymisation"]
+        if "anonymise" not in meta or bool(record.get("requested", True)) == bool(requested):
+            return record
     if requested:
         return {"applied": False, "requested": True}
     return {"applied": False, "requested": False, "reason": "anonymise: false recorded for this scene (no people in it)"}

@@ -128,7 +128,7 @@ def test_stage_on_a_folder_that_is_not_a_scene(tmp_path, cli):
     _check_error(cli("sfm", tmp_path), "not a scene folder")
 
 
-def test_unknown_or_planned_stage_names(tmp_path, cli, good_video):
+def test_unknown_stage_names(tmp_path, cli, good_video):
     _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--until", "sfmm"), "unknown stage 'sfmm'")
-    _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--from", "anonymise"),
-                 "not available in this version")
+    _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--from", "anonymize"),
+                 "unknown stage 'anonymize'")

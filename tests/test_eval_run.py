@@ -131,10 +131,11 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
     from d2p_data.manifest import SceneSpec
     from d2p_data.pipeline import ingest
 
-    spec = SceneSpec(name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images")
+    spec = SceneSpec(name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images",
+                     anonymise=False)
     result = ingest(spec, tmp_path / "ds", overrides={"sfm": {"camera_mode": "per_image", "num_threads": 2}},
                     until="pairs")
-    assert [o.status for o in result.outcomes] == ["done"] * 5
+    assert [o.status for o in result.outcomes] == ["done"] * 6
     corrupt = tmp_path / "corrupt" / "sacre_coeur"
     corrupt.mkdir(parents=True)
     rng = np.random.default_rng(0)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import textwrap
+import typing
 from pathlib import Path
 
 import pytest
 
+from d2p_data.cli_options import on_command_line
 from d2p_data.errors import InputError, ManifestError
 from d2p_data.manifest import load_manifest
 from d2p_data.options import field_docs, options_from_dict
@@ -110,7 +112,12 @@ def test_cli_help_comes_from_field_docstrings(cli, stage):
     result = cli(stage.name, "--help")
     assert result.exit_code == 0
     text = re.sub(r"[\s│╭╮╰╯─]+", " ", result.output)
+    hints = typing.get_type_hints(stage.options_type)
+    flagged = {f.name for f in dataclasses.fields(stage.options_type) if on_command_line(f, hints[f.name])}
     for name, doc in field_docs(stage.options_type).items():
+        if name not in flagged:  # mappings are manifest-only; the anonymise switch is the scene's
+            assert "--" + name.replace("_", "-") + " " not in text
+            continue
         assert "--" + name.replace("_", "-")[:12] in text
         assert " ".join(doc.split()[:3]) in text, (name, doc)
 

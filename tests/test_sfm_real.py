@@ -16,13 +16,15 @@ pytestmark = pytest.mark.realdata
 
 
 def _ingest(source, out, **overrides):
-    spec = SceneSpec(name=source.name if source.is_dir() else source.stem, category="statues", source=source)
+    # these tests are about SfM; anonymisation has its own tests (test_anonymise*.py)
+    spec = SceneSpec(name=source.name if source.is_dir() else source.stem, category="statues", source=source,
+                     anonymise=False)
     return ingest(spec, out, overrides=overrides, until="pairs")
 
 
 def test_kermit_registers_every_image_under_one_pixel(shared_data, tmp_path):
     result = _ingest(shared_data / "sfm" / "kermit", tmp_path, sfm={"num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     sfm, gate = result.outcomes[1].stats, result.outcomes[2].stats
     assert sfm["registered"] == sfm["total"] == 11
     assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_removed"] == 0
@@ -43,7 +45,7 @@ def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path)
     pytest.importorskip("h5py")
     root = shared_data / "sfm" / "sacre_coeur"
     result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     assert result.outcomes[1].stats["registered"] == 10
     gate = result.outcomes[2].stats
     assert gate["error_after"] < 1.0
@@ -83,7 +85,7 @@ def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
 def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data, tmp_path):
     """Plain COLMAP (incremental) registers 3/29 of lund; the global mapper fallback gets all."""
     result = _ingest(shared_data / "sfm" / "lund", tmp_path, sfm={"num_threads": 2})
-    assert [o.status for o in result.outcomes] == ["done"] * 5, result.outcomes
+    assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     sfm = result.outcomes[1].stats
     assert sfm["mapper"] == "global (fallback)"
     assert sfm["registered"] >= 27 and sfm["total"] == 29

@@ -361,3 +361,29 @@ def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[
             m = np.asarray(db.read_matches(ia, ib)).reshape(-1, 2) if db.exists_matches(ia, ib) else np.zeros((0, 2), int)
             out[(a, b)] = np.hstack([kp(ia)[m[:, 0]], kp(ib)[m[:, 1]]]).astype(np.float64)
     return out
+
+
+def image_points(recon) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """name -> (xy (M, 2), views (M,), parallax_deg (M,)) for every observation with a 3D point:
+    how many images see the point, and the widest angle between two of its viewing rays. Static
+    structure has both; a point that moved with the camera (a companion walking along) is
+    triangulated, if at all, with almost parallel rays."""
+    centres = {i: np.asarray(recon.image(i).projection_center(), np.float64) for i in recon.reg_image_ids()}
+    parallax: dict[int, float] = {}
+    for pid, point in recon.points3D.items():
+        ids = [el.image_id for el in point.track.elements if el.image_id in centres]
+        rays = np.array([centres[i] for i in ids]) - point.xyz
+        rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        cos = np.clip(rays @ rays.T, -1.0, 1.0)
+        parallax[pid] = float(np.degrees(np.arccos(cos.min()))) if len(ids) > 1 else 0.0
+    out = {}
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        xy, views, angle = [], [], []
+        for p in image.get_observation_points2D():
+            xy.append(p.xy)
+            views.append(recon.point3D(p.point3D_id).track.length())
+            angle.append(parallax[p.point3D_id])
+        out[image.name] = (np.array(xy, np.float64).reshape(-1, 2), np.array(views, np.int64),
+                           np.array(angle, np.float64))
+    return out

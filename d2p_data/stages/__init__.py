@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from ..errors import InputError
-from . import frames, gate, package, pairs, sfm, undistort
+from . import anonymise, frames, gate, package, pairs, sfm, undistort
 from .base import Stage, StageResult
 
-# The whole pipeline of the D2P protocol; stages not in STAGES are not implemented yet.
+# The whole pipeline of the D2P protocol (every stage is in STAGES).
 PLANNED_STAGES = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
 
 STAGES: tuple[Stage, ...] = (
@@ -18,6 +18,8 @@ STAGES: tuple[Stage, ...] = (
           "reprojection-error gate: remove bad images and re-adjust until < 1 px"),
     Stage("undistort", undistort.VERSION, undistort.UndistortOptions, undistort.run, undistort.outputs,
           "undistorted PINHOLE images and model"),
+    Stage("anonymise", anonymise.VERSION, anonymise.AnonymiseOptions, anonymise.run, anonymise.outputs,
+          "mask people (faces and whole persons) in every published image, keep statues"),
     Stage("pairs", pairs.VERSION, pairs.PairsOptions, pairs.run, pairs.outputs,
           "image pairs with >= 10% visual overlap, sampled as the D2P reference does"),
     Stage("package", package.VERSION, package.PackageOptions, package.run, package.outputs,

@@ -77,8 +77,8 @@ def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
     if not record.get("applied") and record.get("requested", True):
         return StageResult("rejected", {"packaged": False},
                            "scene is not anonymised: people must be masked before a scene is published "
-                           "(the anonymise stage is not available in this version; for a scene without "
-                           "people set 'anonymise: false' in its manifest entry or pass --no-anonymise)")
+                           "(run the anonymise stage; for a scene without people set 'anonymise: false' "
+                           "in its manifest entry or pass --no-anonymise)")
     files = package_files(scene, opts, meta)
     scene.dist_dir.mkdir(parents=True, exist_ok=True)
     tmp = temp_sibling(scene.package_path)

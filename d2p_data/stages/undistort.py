@@ -65,6 +65,8 @@ def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
                 os.replace(images, tmp_images)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    # These are the new unmasked originals: the anonymise stage's saved copy is stale now.
+    shutil.rmtree(scene.unmasked_images_dir, ignore_errors=True)
     cameras = colmap.camera_summaries(recon)
     scene.update_meta(cameras=cameras)
     log.info("undistort: %d PINHOLE images", recon.num_reg_images())

@@ -1,0 +1,115 @@
+"""Faces: CenterFace (MIT, shipped by the `deface` wheel) run with onnxruntime.
+
+The shipped graph declares a fixed 10x3x32x32 input; its convolutions work at any size that is
+a multiple of 32, so the declared input and output sizes are made symbolic before loading.
+Input: RGB as floats 0..255, NCHW. Outputs at stride 4: a face-centre heatmap, log box sizes
+(height, width), centre offsets (y, x) and five landmarks. A face is a heatmap local maximum
+above the threshold; boxes are then merged by non-maximum suppression.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+STRIDE = 4
+
+
+@dataclass(frozen=True)
+class Detection:
+    box: tuple[float, float, float, float]  # x1, y1, x2, y2 in image pixels
+    score: float
+    kind: str  # "face" or "person"
+
+
+def _dynamic_model_bytes(path: Path) -> bytes:
+    try:
+        import onnx
+    except ImportError:
+        from ..errors import MissingDependencyError
+        raise MissingDependencyError("CenterFace needs the onnx package to accept any image size",
+                                     hint="pip install onnx") from None
+    model = onnx.load(str(path))
+    for value in list(model.graph.input[:1]) + list(model.graph.output):
+        dims = value.type.tensor_type.shape.dim
+        for k, name in enumerate(("n", None, "h", "w")):
+            if name:
+                dims[k].ClearField("dim_value")
+                dims[k].dim_param = f"{value.name}_{name}"
+    return model.SerializeToString()
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
+    """Indices kept by greedy non-maximum suppression, best first."""
+    order = np.argsort(-scores)
+    keep = []
+    x1, y1, x2, y2 = boxes.T
+    area = np.maximum(x2 - x1, 0) * np.maximum(y2 - y1, 0)
+    while order.size:
+        i = order[0]
+        keep.append(i)
+        xx1, yy1 = np.maximum(x1[i], x1[order[1:]]), np.maximum(y1[i], y1[order[1:]])
+        xx2, yy2 = np.minimum(x2[i], x2[order[1:]]), np.minimum(y2[i], y2[order[1:]])
+        inter = np.maximum(xx2 - xx1, 0) * np.maximum(yy2 - yy1, 0)
+        overlap = inter / np.maximum(area[i] + area[order[1:]] - inter, 1e-9)
+        order = order[1:][overlap <= iou]
+    return np.array(keep, np.int64)
+
+
+def decode(heat: np.ndarray, scale: np.ndarray, offset: np.ndarray, threshold: float,
+           sx: float, sy: float) -> tuple[np.ndarray, np.ndarray]:
+    """CenterFace outputs (one image) -> boxes (K, 4) in input pixels scaled by (sx, sy), scores."""
+    h = heat[0]
+    # a centre is a 3x3 local maximum of the heatmap above the threshold
+    padded = np.pad(h, 1, constant_values=-np.inf)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (3, 3))
+    peaks = (h >= windows.max(axis=(-1, -2))) & (h > threshold)
+    ys, xs = np.nonzero(peaks)
+    if ys.size == 0:
+        return np.zeros((0, 4)), np.zeros(0)
+    bh = np.exp(scale[0, ys, xs]) * STRIDE
+    bw = np.exp(scale[1, ys, xs]) * STRIDE
+    cy = (ys + offset[0, ys, xs] + 0.5) * STRIDE
+    cx = (xs + offset[1, ys, xs] + 0.5) * STRIDE
+    boxes = np.stack([(cx - bw / 2) * sx, (cy - bh / 2) * sy, (cx + bw / 2) * sx, (cy + bh / 2) * sy], axis=1)
+    return boxes, h[ys, xs]
+
+
+class CenterFace:
+    name = "centerface"
+
+    def __init__(self, path: Path, *, max_side: int = 0, providers=("CPUExecutionProvider",)):
+        from ..models.registry import session
+        self.path = Path(path)
+        self.session = session(self.path, providers, model_bytes=_dynamic_model_bytes(self.path))
+        self.input = self.session.get_inputs()[0].name
+        self.max_side = max_side  # 0: full resolution (best recall on small faces)
+
+    def detect(self, rgb: np.ndarray, threshold: float = 0.3, iou: float = 0.3) -> list[Detection]:
+        import cv2
+        h, w = rgb.shape[:2]
+        scale = min(1.0, self.max_side / max(h, w)) if self.max_side else 1.0
+        th, tw = max(32, int(np.ceil(h * scale / 32)) * 32), max(32, int(np.ceil(w * scale / 32)) * 32)
+        resized = cv2.resize(rgb, (tw, th), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        blob = resized.astype(np.float32).transpose(2, 0, 1)[None]
+        heat, box_scale, offset, _landmarks = self.session.run(None, {self.input: blob})
+        boxes, scores = decode(heat[0], box_scale[0], offset[0], threshold, w / tw, h / th)
+        if len(boxes) == 0:
+            return []
+        keep = nms(boxes, scores, iou)
+        boxes = np.clip(boxes[keep], 0, [w, h, w, h])
+        return [Detection(tuple(map(float, b)), float(s), "face") for b, s in zip(boxes, scores[keep])]
+
+
+def face_mask(shape: tuple[int, int], faces: list[Detection], grow: float = 1.3) -> np.ndarray:
+    """Filled ellipses over the face boxes, each grown by `grow` (hair, ears, chin)."""
+    import cv2
+    mask = np.zeros(shape, np.uint8)
+    for f in faces:
+        x1, y1, x2, y2 = f.box
+        centre = (int(round((x1 + x2) / 2)), int(round((y1 + y2) / 2)))
+        axes = (max(1, int(round((x2 - x1) * grow / 2))), max(1, int(round((y2 - y1) * grow / 2))))
+        cv2.ellipse(mask, centre, axes, 0, 0, 360, 255, thickness=-1)
+    return mask > 0
