@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import inspect
 import logging
 from pathlib import Path
@@ -13,7 +12,8 @@ import typer
 
 from . import __version__
 from .cli_options import given_values, option_parameters, parse_set
-from .errors import D2PError, InputError
+from .cli_errors import error_handler
+from .errors import InputError
 from .log import configure_cli_logging
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -25,27 +25,7 @@ dependency or model; 4 scene rejected by a rule (too few registered frames, the 
 130 interrupted."""
 
 
-def handle_errors(func):
-    """Map project errors to one line on stderr and an exit code; never a traceback."""
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        try:
-            return func(*args, **kwargs)
-        except D2PError as exc:
-            typer.echo(f"error: {exc.one_line()}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            typer.echo("interrupted; rerun the same command to resume", err=True)
-            raise typer.Exit(130) from None
-        except (typer.Exit, typer.Abort, typer.BadParameter):
-            raise
-        except Exception as exc:  # a bug, not bad input: still one line, details in the log
-            log.debug("internal error", exc_info=True)
-            typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with -v for details)", err=True)
-            raise typer.Exit(1) from None
-
-    return wrapper
+handle_errors = error_handler(log, "interrupted; rerun the same command to resume")
 
 
 def _version(value: bool) -> None:

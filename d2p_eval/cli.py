@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import csv
-import functools
 import logging
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from d2p_data.errors import D2PError, InputError
+from d2p_data.cli_errors import error_handler
+from d2p_data.errors import InputError
 from d2p_data.log import configure_cli_logging
 
 from .metrics import maa_steps, pose_auc
@@ -20,27 +20,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 log = logging.getLogger("d2p_eval.cli")
 
 
-def handle_errors(func):
-    """Project errors become one `error:` line and their exit code (2 bad input, 3 missing dependency)."""
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        try:
-            return func(*args, **kwargs)
-        except D2PError as exc:
-            typer.echo(f"error: {exc.one_line()}", err=True)
-            raise typer.Exit(exc.exit_code) from None
-        except KeyboardInterrupt:
-            typer.echo("interrupted; rerun the same command to resume from the cache", err=True)
-            raise typer.Exit(130) from None
-        except (typer.Exit, typer.Abort, typer.BadParameter):
-            raise
-        except Exception as exc:
-            log.debug("internal error", exc_info=True)
-            typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with -v for details)", err=True)
-            raise typer.Exit(1) from None
-
-    return wrapper
+handle_errors = error_handler(log, "interrupted; rerun the same command to resume from the cache")
 
 
 @app.callback()

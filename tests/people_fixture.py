@@ -4,7 +4,6 @@ frame at moving positions (passers-by: no consistent 3D points)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np

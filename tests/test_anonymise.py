@@ -3,7 +3,6 @@ the model registry (tiny ONNX graphs with the real I/O names), CenterFace decodi
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import replace
 

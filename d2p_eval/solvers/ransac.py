@@ -281,7 +281,7 @@ def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams,
         return refine(m, data, thr, free, w_sampson=max(cfg.weight_sampson, 0.0), loss=lo_loss,
                       max_iterations=cfg.lo_iterations)
 
-    best, best_score, best_count = None, np.inf, 0
+    best, best_score = None, np.inf
     min_score, min_count = np.inf, 0
     starts = np.searchsorted(owner, np.arange(cfg.iterations + 1))
     for it in range(cfg.iterations):
@@ -295,22 +295,22 @@ def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams,
                     min_score = scores[j]
                 pick = j
                 if scores[j] < best_score:
-                    best, best_score, best_count = models[j], scores[j], counts[j]
+                    best, best_score = models[j], scores[j]
         if pick < 0:
             continue
         refined = local_opt(models[pick])
         info.refinements += 1
-        sc, cnt = score_models(refined, data, thr, r_scoring)
+        sc, _ = score_models(refined, data, thr, r_scoring)
         if sc[0] < best_score:
-            best, best_score, best_count = refined, sc[0], cnt[0]
+            best, best_score = refined, sc[0]
     if best is None:
         info.inliers = np.zeros(n, bool)
         return None, info
     refined = local_opt(best)
     info.refinements += 1
-    sc, cnt = score_models(refined, data, thr, r_scoring)
+    sc, _ = score_models(refined, data, thr, r_scoring)
     if sc[0] < best_score:
-        best, best_score, best_count = refined, sc[0], cnt[0]
+        best, best_score = refined, sc[0]
     inl = inlier_mask(best, data, thr, r_scoring)
     if inl.sum() > 3:
         loss = RobustLoss(cfg.final_loss, 0.5 * thr.sampson)
