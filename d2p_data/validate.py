@@ -71,11 +71,45 @@ def _check_anonymisation(report: SceneReport, root: Path, meta: dict, image_name
         missing = sorted(n for n in image_names if Path(n).stem not in masks)
         report.add("anonymisation", not missing,
                    f"masks for all {len(image_names)} images" if not missing else f"no mask for {missing[:3]}")
+        if not missing:
+            _check_masks_applied(report, root, record, image_names)
     elif record.get("requested") is False and record.get("reason"):
         report.add("anonymisation", True, f"not anonymised by decision: {record['reason']}")
     else:
         report.add("anonymisation", False, "the scene was not anonymised (set anonymise: false only for "
                    "scenes without people)")
+
+
+# JPEG ringing reaches a few pixels into a solid fill; compare only well inside each mask.
+_MASK_ERODE_PX = 3
+_MAX_FILL_DEVIATION = 20.0
+
+
+def _check_masks_applied(report: SceneReport, root: Path, record: dict, image_names: set[str]) -> None:
+    """Masks match their images in size and, for a solid fill, the masked pixels hold the fill colour."""
+    import cv2
+    colour = record.get("fill_color")
+    bad_size, unfilled = [], []
+    kernel = np.ones((2 * _MASK_ERODE_PX + 1,) * 2, np.uint8)
+    for name in sorted(image_names):
+        mask = cv2.imread(str(root / "masks" / f"{Path(name).stem}.png"), cv2.IMREAD_GRAYSCALE)
+        image = cv2.imread(str(root / "images" / name), cv2.IMREAD_COLOR)
+        if mask is None or image is None or mask.shape != image.shape[:2]:
+            bad_size.append(name)
+            continue
+        if record.get("fill") == "solid" and colour is not None:
+            inner = cv2.erode((mask < 128).astype(np.uint8), kernel) > 0
+            if inner.any():
+                deviation = float(np.abs(image[inner].astype(np.float64) - np.array(colour[::-1])).mean())
+                if deviation > _MAX_FILL_DEVIATION:
+                    unfilled.append(f"{name} ({deviation:.0f} from the fill colour)")
+    if bad_size:
+        report.add("masks_applied", False, f"masks missing, unreadable or of another size than the image: {bad_size[:3]}")
+    elif unfilled:
+        report.add("masks_applied", False, f"masked pixels are not filled in {unfilled[:3]}")
+    else:
+        what = "masked pixels hold the fill colour" if record.get("fill") == "solid" else f"{record.get('fill')} fill"
+        report.add("masks_applied", True, f"masks match their images; {what}")
 
 
 def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> None:

@@ -151,6 +151,12 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     assert not (scene.root / "private").is_relative_to(scene.images_dir)
     result = cli("validate", scene.root)
     assert result.exit_code == 0, result.output
+    assert "masks_applied" in cli("validate", scene.root, "--json").output
     meta = json.loads(scene.scene_json_path.read_text())
     assert meta["anonymisation"]["applied"] and {m["name"] for m in meta["anonymisation"]["models"]} == {
         "centerface", "yolov5s-seg"}
+    # an unmasked image put back into the scene is caught by validate
+    worst = max(report["images"], key=lambda e: e["masked_fraction"])["image"]
+    (scene.images_dir / worst).write_bytes((scene.unmasked_images_dir / worst).read_bytes())
+    result = cli("validate", scene.root)
+    assert result.exit_code == 4 and "masks_applied" in result.output and worst in result.output

@@ -424,7 +424,7 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
     write_contact_sheet(scene, originals, per_image)
     with_people = sum(1 for e in per_image if e["masked_fraction"] > 0)
     record = {"applied": True, "requested": True, "backends": opts.backend_list, "models": detectors.models,
-              "fill": opts.fill, "images": len(per_image), "images_masked": with_people,
+              "fill": opts.fill, "fill_color": list(opts.fill_color), "images": len(per_image), "images_masked": with_people,
               "kept_for_review": len(kept_for_review), "mask_polarity": "0 = masked, 255 = kept"}
     scene.update_meta(anonymisation=record)
     stats = {"images": len(per_image), "images_masked": with_people,
