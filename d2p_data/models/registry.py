@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, MissingDependencyError, StageError
 from ..io.fsutil import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ class Export:
     """An ONNX export of `source` (a package file) by `function` (module:function)."""
 
     source: PackageFile
-    function: str
+    function: str  # "module:function"; the module runs as `python -m module CHECKPOINT OUT`
     requires: str  # the extra that provides the exporter
 
 
@@ -236,14 +236,25 @@ def export(name: str) -> Path:
 
 
 def _run_export(name: str, src: Export, checkpoint: Path, origin: dict) -> Path:
-    import importlib
-    module, func = src.function.split(":")
-    exporter = getattr(importlib.import_module(module), func)
+    """Run the exporter in its own process: the code that unpickles a checkpoint may patch
+    modules (cv2, torch) at import, and torch's and onnxruntime's thread pools should not share
+    a process. The child prints one JSON line: the export record or the error."""
+    import subprocess
+    import sys
+    module = src.function.split(":")[0]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / spec(name).filename
-        info = exporter(checkpoint, out)
+        log.info("model %s: exporting from %s (a few seconds)", name, checkpoint)
+        done = subprocess.run([sys.executable, "-m", module, str(checkpoint), str(out)], capture_output=True,
+                              text=True, timeout=3600)
+        lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+        result = json.loads(lines[-1]) if lines else {}
+        if done.returncode != 0 or "error" in result or not out.is_file():
+            message = result.get("error") or (done.stderr.strip().splitlines() or ["no output"])[-1]
+            error = MissingDependencyError if result.get("exit_code") == 3 else StageError
+            raise error(f"export of {name} failed: {message}", path=checkpoint, hint=result.get("hint"))
         return _install(name, out, {"source": "export", "from": {**origin, "file": src.source.path,
-                                                                 "sha256": src.source.sha256}, **info})
+                                                                 "sha256": src.source.sha256}, **result})
 
 
 def fetch(name: str, *, timeout: float = 60.0) -> Path:
