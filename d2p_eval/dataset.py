@@ -117,14 +117,12 @@ def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[li
     return [tuple(p) for p in pairs], source
 
 
-def _sample_pairs(recon, max_pairs: int = 250, seed: int = 100) -> list[tuple[str, str]]:
-    from d2p_data.stages.pairs import covisibility, observations, sample_pairs
+def _sample_pairs(recon) -> list[tuple[str, str]]:
+    """The pairs stage's rule with its defaults, which are the reference's."""
+    from d2p_data.stages.pairs import PairsOptions, observations, select_pairs
     obs = observations(recon)
-    i, j, count, overlap = covisibility(obs, 20, 0.1)
-    valid = (count >= 20) & (overlap >= 0.1)
-    vi, vj = i[valid], j[valid]
-    keep = sample_pairs(vi, vj, len(obs.names), max_pairs, seed)
-    return [(obs.names[vi[k]], obs.names[vj[k]]) for k in keep]
+    sel = select_pairs(obs, PairsOptions())
+    return [(obs.names[a], obs.names[b]) for a, b in zip(sel.image1, sel.image2)]
 
 
 def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .solvers.minimal import SOLVERS
-from .solvers.models import PairData
+from .solvers.models import Models, PairData, sampson_sq
 from .solvers.ransac import FreeParams, RansacConfig, Thresholds, lo_ransac
 
 
@@ -85,7 +85,6 @@ def normalised(kp: np.ndarray, K: np.ndarray) -> np.ndarray:
 def gt_consistent(pair: PairInput, max_px: float) -> np.ndarray:
     """Matches whose Sampson error w.r.t. the reference essential matrix is below max_px
     (the oracle filter the reference applies before every R-variant)."""
-    from .solvers.models import Models, sampson_sq
     x1, x2 = normalised(pair.kp1, pair.K1), normalised(pair.kp2, pair.K2)
     f_avg = 0.25 * (pair.K1[0, 0] + pair.K1[1, 1] + pair.K2[0, 0] + pair.K2[1, 1])
     model = Models.one(pair.R_gt, pair.t_gt)

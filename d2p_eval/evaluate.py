@@ -85,7 +85,6 @@ def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
 
 
 def _run_chunk(tasks: list[PairTask], settings: EstimatorSettings) -> list[dict]:
-    import zlib  # noqa: F401  (before pycolmap/poselib: see d2p_data/__init__.py)
     out = []
     for task in tasks:
         out.extend(run_pair_task(task, settings))

@@ -26,28 +26,29 @@ def _keys(name: str) -> list[str]:
     return [str(PureWindowsPath("images", name)), f"images/{name}", name]
 
 
+def _pair_dataset(fh, a: str, b: str):
+    """The dataset holding pair (a, b) under any key spelling, and whether it is stored as b-a."""
+    for ka in _keys(a):
+        for kb in _keys(b):
+            for name, swapped in ((f"{ka}-{kb}", False), (f"{kb}-{ka}", True)):
+                if name in fh:
+                    return fh[name], swapped
+    return None, False
+
+
 def read_h5_matches(path: Path, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
     import h5py
     out = {}
     with h5py.File(path, "r") as fh:
         for a, b in pairs:
-            found = None
-            for ka in _keys(a):
-                for kb in _keys(b):
-                    if f"{ka}-{kb}" in fh:
-                        found = np.asarray(fh[f"{ka}-{kb}"], dtype=np.float64)[:, :4]
-                    elif f"{kb}-{ka}" in fh:
-                        found = np.asarray(fh[f"{kb}-{ka}"], dtype=np.float64)[:, [2, 3, 0, 1]]
-                    if found is not None:
-                        break
-                if found is not None:
-                    break
-            if found is None:
+            dataset, swapped = _pair_dataset(fh, a, b)
+            if dataset is None:
                 raise InputError(f"holds no matches for pair {a} {b}", path=path,
                                  hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
-            if found.ndim != 2 or found.shape[1] < 4:
-                raise InputError(f"matches of {a} {b} have shape {found.shape}, expected (N, 4) or (N, 5)", path=path)
-            out[(a, b)] = found
+            m = np.asarray(dataset, dtype=np.float64)
+            if m.ndim != 2 or m.shape[1] < 4:
+                raise InputError(f"matches of {a} {b} have shape {m.shape}, expected (N, 4) or (N, 5)", path=path)
+            out[(a, b)] = m[:, [2, 3, 0, 1]] if swapped else m[:, :4]
     return out
 
 

@@ -83,11 +83,12 @@ def _table(rows: list[dict], metric: str):
     return row_keys, columns, cells
 
 
-def markdown_table(rows: list[dict], metric: str) -> str:
+def markdown_table(rows: list[dict], metric: str, *, bold_best: bool = True) -> str:
+    """The best (highest) value of each column in bold, unless bold_best is off (e.g. runtimes)."""
     row_keys, columns, cells = _table(rows, metric)
     head = ["depth", "estimator"] + [s if s not in ("mean",) else f"{c} mean" for c, s in columns]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    best = _best_per_column(cells)
+    best = _best_per_column(cells) if bold_best else [None] * len(columns)
     for (method, est), row in zip(row_keys, cells):
         shown = []
         for k, v in enumerate(row):
@@ -194,7 +195,7 @@ def write_reports(records: list[dict], out: Path) -> dict[str, Path]:
           "## mAA@10, continuous AUC (the number the D2P paper reports)", "", markdown_table(rows, "maa_auc"),
           "## mAA@10, IMC steps (mean accuracy at 1..10 deg; not comparable with the AUC)", "",
           markdown_table(rows, "maa_steps"),
-          "## Median runtime per pair [s]", "", markdown_table(rows, "median_runtime_s").replace("**", "")]
+          "## Median runtime per pair [s]", "", markdown_table(rows, "median_runtime_s", bold_best=False)]
     atomic_write_text(paths["markdown"], "\n".join(md))
     atomic_write_text(paths["latex"], latex_table(rows, "maa_auc", "Pose mAA@10 (continuous AUC) per scene.")
                       + "\n" + latex_table(rows, "maa_steps", "Pose mAA@10 (IMC steps 1..10 deg) per scene."))

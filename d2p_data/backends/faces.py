@@ -102,14 +102,3 @@ class CenterFace:
         boxes = np.clip(boxes[keep], 0, [w, h, w, h])
         return [Detection(tuple(map(float, b)), float(s), "face") for b, s in zip(boxes, scores[keep])]
 
-
-def face_mask(shape: tuple[int, int], faces: list[Detection], grow: float = 1.3) -> np.ndarray:
-    """Filled ellipses over the face boxes, each grown by `grow` (hair, ears, chin)."""
-    import cv2
-    mask = np.zeros(shape, np.uint8)
-    for f in faces:
-        x1, y1, x2, y2 = f.box
-        centre = (int(round((x1 + x2) / 2)), int(round((y1 + y2) / 2)))
-        axes = (max(1, int(round((x2 - x1) * grow / 2))), max(1, int(round((y2 - y1) * grow / 2))))
-        cv2.ellipse(mask, centre, axes, 0, 0, 360, 255, thickness=-1)
-    return mask > 0

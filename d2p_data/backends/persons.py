@@ -29,14 +29,6 @@ class Person:
     mask: np.ndarray  # bool, the box's region of the image
     size: int  # the inference size that found it
 
-    @property
-    def area(self) -> int:
-        return int(self.mask.sum())
-
-    def paste(self, full: np.ndarray) -> None:
-        x1, y1, x2, y2 = self.box
-        full[y1:y2, x1:x2] |= self.mask
-
 
 def letterbox(rgb: np.ndarray, size: int) -> tuple[np.ndarray, float, tuple[int, int]]:
     import cv2

@@ -369,21 +369,22 @@ def image_points(recon) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     structure has both; a point that moved with the camera (a companion walking along) is
     triangulated, if at all, with almost parallel rays."""
     centres = {i: np.asarray(recon.image(i).projection_center(), np.float64) for i in recon.reg_image_ids()}
-    parallax: dict[int, float] = {}
+    per_point: dict[int, tuple[int, float]] = {}  # point id -> (views, parallax in degrees)
     for pid, point in recon.points3D.items():
         ids = [el.image_id for el in point.track.elements if el.image_id in centres]
         rays = np.array([centres[i] for i in ids]) - point.xyz
         rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
         cos = np.clip(rays @ rays.T, -1.0, 1.0)
-        parallax[pid] = float(np.degrees(np.arccos(cos.min()))) if len(ids) > 1 else 0.0
+        per_point[pid] = (point.track.length(), float(np.degrees(np.arccos(cos.min()))) if len(ids) > 1 else 0.0)
     out = {}
     for image_id in recon.reg_image_ids():
         image = recon.image(image_id)
         xy, views, angle = [], [], []
         for p in image.get_observation_points2D():
             xy.append(p.xy)
-            views.append(recon.point3D(p.point3D_id).track.length())
-            angle.append(parallax[p.point3D_id])
+            n, a = per_point[p.point3D_id]
+            views.append(n)
+            angle.append(a)
         out[image.name] = (np.array(xy, np.float64).reshape(-1, 2), np.array(views, np.int64),
                            np.array(angle, np.float64))
     return out

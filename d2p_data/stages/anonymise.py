@@ -38,6 +38,7 @@ from ..errors import InputError, StageError
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..io.images import list_images
 from ..log import get_logger, progress
+from ..options import options_to_dict
 from ..scene import SceneDir
 from .base import StageResult
 
@@ -317,8 +318,8 @@ def run_external(command: str, images: Path, names: list[str]) -> dict[str, np.n
     import shlex
 
     import cv2
-    out = Path(tempfile.mkdtemp(prefix="d2p-external-"))
-    try:
+    with tempfile.TemporaryDirectory(prefix="d2p-external-") as tmp:
+        out = Path(tmp)
         argv = [a.replace("{input}", str(images)).replace("{output}", str(out)) for a in shlex.split(command)]
         try:
             done = subprocess.run(argv, capture_output=True, text=True, timeout=24 * 3600)
@@ -334,8 +335,6 @@ def run_external(command: str, images: Path, names: list[str]) -> dict[str, np.n
                 raise StageError(f"external anonymiser wrote no mask for {name}", path=path)
             masks[name] = img < 128
         return masks
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
 
 
 def anonymise_image(bgr: np.ndarray, detectors: Detectors, opts: AnonymiseOptions, *, points=NO_POINTS,
@@ -417,7 +416,7 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
             per_image.append(entry)
             kept_for_review += [{"image": path.name, **r.record()} for r in regions if r.kept]
     scene.report_dir.mkdir(parents=True, exist_ok=True)
-    report = {"options": {k: v for k, v in opts.__dict__.items()}, "models": detectors.models, "images": per_image,
+    report = {"options": options_to_dict(opts), "models": detectors.models, "images": per_image,
               "kept_for_review": kept_for_review,
               "polarity": "masks/*.png: 0 = masked (person), 255 = kept, as easy-anon"}
     atomic_write_json(scene.anonymise_report_path, json.loads(json.dumps(report, default=list)))

@@ -128,6 +128,26 @@ def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, 
     return np.sort(chosen)
 
 
+@dataclass(frozen=True)
+class Selection:
+    """The pairs a model yields under the rule: indices into Observations.names, sampled."""
+
+    image1: np.ndarray
+    image2: np.ndarray
+    covisible: np.ndarray
+    overlap: np.ndarray
+    num_valid: int
+
+
+def select_pairs(obs: Observations, opts: PairsOptions) -> Selection:
+    """Valid pairs (co-visible points and overlap), then the weighted draw down to max_pairs."""
+    i, j, count, overlap = covisibility(obs, opts.min_covisible, opts.min_overlap)
+    valid = (count >= opts.min_covisible) & (overlap >= opts.min_overlap)
+    vi, vj, vc, vo = i[valid], j[valid], count[valid], overlap[valid]
+    keep = sample_pairs(vi, vj, len(obs.names), opts.max_pairs, opts.seed)
+    return Selection(vi[keep], vj[keep], vc[keep], vo[keep], int(valid.sum()))
+
+
 def outputs(scene: SceneDir) -> list[Path]:
     return [scene.pairs_path, scene.pairs_json_path]
 
@@ -135,18 +155,15 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = observations(recon)
-    i, j, count, overlap = covisibility(obs, opts.min_covisible, opts.min_overlap)
-    valid = (count >= opts.min_covisible) & (overlap >= opts.min_overlap)
-    vi, vj, vc, vo = i[valid], j[valid], count[valid], overlap[valid]
-    keep = sample_pairs(vi, vj, len(obs.names), opts.max_pairs, opts.seed)
-    records = [{"image1": obs.names[vi[k]], "image2": obs.names[vj[k]], "covisible": int(vc[k]),
-                "overlap": round(float(vo[k]), 6)} for k in keep]
+    sel = select_pairs(obs, opts)
+    records = [{"image1": obs.names[a], "image2": obs.names[b], "covisible": int(c), "overlap": round(float(o), 6)}
+               for a, b, c, o in zip(sel.image1, sel.image2, sel.covisible, sel.overlap)]
     atomic_write_text(scene.pairs_path, "".join(f"{r['image1']} {r['image2']}\n" for r in records))
     atomic_write_json(scene.pairs_json_path, {"options": {"max_pairs": opts.max_pairs,
                       "min_overlap": opts.min_overlap, "min_covisible": opts.min_covisible, "seed": opts.seed},
-                      "valid_pairs": int(valid.sum()), "pairs": records})
-    stats = {"images": len(obs.names), "valid_pairs": int(valid.sum()), "pairs": len(records),
-             "median_overlap": round(float(np.median(vo[keep])), 4) if len(records) else 0.0}
+                      "valid_pairs": sel.num_valid, "pairs": records})
+    stats = {"images": len(obs.names), "valid_pairs": sel.num_valid, "pairs": len(records),
+             "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0}
     log.info("pairs: %d valid pairs, kept %d", stats["valid_pairs"], stats["pairs"])
     if not records:
         return StageResult("rejected", stats, f"no image pair has {opts.min_overlap:.0%} overlap and "

@@ -26,12 +26,6 @@ class Models:
         return Models(self.R[index], self.t[index], self.s[index], self.u[index], self.v[index], self.q[index])
 
     @staticmethod
-    def concat(batches: list[Models]) -> Models:
-        if not batches:
-            return Models.empty()
-        return Models(*(np.concatenate([getattr(b, f) for b in batches]) for f in ("R", "t", "s", "u", "v", "q")))
-
-    @staticmethod
     def empty() -> Models:
         z = np.zeros(0)
         return Models(np.zeros((0, 3, 3)), np.zeros((0, 3)), z, z.copy(), z.copy(), z.copy())
