@@ -4,12 +4,14 @@
 version: 1
 
 # Category presets on top of the built-in ones (statues: SIFT + exhaustive brute-force matching;
-# vegetation: ALIKED + LightGlue). Any stage option may be set here.
+# vegetation: ALIKED + LightGlue, exhaustive up to 30 frames, else each frame with its next 10).
+# Any stage option may be set here.
 categories:
   statues:
     sfm: {feature_backend: sift, matching: exhaustive}
   vegetation:
-    sfm: {feature_backend: aliked_lightglue, matching: exhaustive}
+    sfm: {feature_backend: aliked_lightglue, matching: auto, exhaustive_max_images: 30}
+    gate: {max_observation_error: 2.0}
 
 scenes:
   - name: orbit

@@ -37,7 +37,11 @@ class StageOutcome:
 
 
 def options_hash(stage: Stage, opts: Any) -> str:
-    return sha256_json({"stage": stage.name, "version": stage.version, "options": options_to_dict(opts)})
+    doc = {"stage": stage.name, "version": stage.version, "options": options_to_dict(opts)}
+    extra = stage.fingerprint(opts) if stage.fingerprint else None
+    if extra:
+        doc["fingerprint"] = extra
+    return sha256_json(doc)
 
 
 def _chain_hash(entry: dict[str, Any]) -> str:

@@ -83,6 +83,11 @@ class SceneDir:
         return self.colmap_dir / "match_pairs.txt"
 
     @property
+    def matched_pairs_path(self) -> Path:
+        """Image pairs that have raw matches, given to COLMAP's verification (learned backends)."""
+        return self.colmap_dir / "matched_pairs.txt"
+
+    @property
     def sfm_models_dir(self) -> Path:
         """Raw mapper output, one numbered folder per model."""
         return self.colmap_dir / "models"

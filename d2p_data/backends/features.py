@@ -13,6 +13,7 @@ from typing import Protocol
 
 from ..errors import InputError
 from ..io import colmap
+from .aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
 
 
 @dataclass(frozen=True)
@@ -25,14 +26,23 @@ class FeatureJob:
     max_image_size: int
     max_num_features: int
     num_threads: int
+    matched_pairs_path: Path | None = None  # where a learned backend lists its matched pairs for verification
+    learned: LearnedSettings = LearnedSettings()  # the learned-feature backend's settings
 
 
 class FeatureBackend(Protocol):
     name: str
 
-    def extract(self, job: FeatureJob) -> None: ...
+    def check(self, job: FeatureJob) -> None:
+        """Fail fast (a missing model) before any extraction."""
 
-    def match(self, job: FeatureJob, pairs_path: Path | None) -> None:
+    def fingerprint(self, settings: LearnedSettings) -> dict:
+        """sha256 of the model files the backend would load ({} when it loads none)."""
+
+    def extract(self, job: FeatureJob) -> dict:
+        """Write keypoints (and descriptors) into the database; returns figures for the summary."""
+
+    def match(self, job: FeatureJob, pairs_path: Path | None) -> dict:
         """Match and verify every pair (pairs_path None) or the pairs listed in pairs_path."""
 
 
@@ -41,22 +51,29 @@ class SiftBackend:
 
     name = "sift"
 
-    def extract(self, job: FeatureJob) -> None:
+    def check(self, job: FeatureJob) -> None:
+        return None
+
+    def fingerprint(self, settings: LearnedSettings) -> dict:
+        return {}
+
+    def extract(self, job: FeatureJob) -> dict:
         colmap.extract_sift(job.database, job.image_dir, job.names, colmap.SiftSettings(
             camera_model=job.camera_model, single_camera=job.single_camera,
             max_image_size=job.max_image_size, max_num_features=job.max_num_features,
             num_threads=job.num_threads))
+        return {}
 
-    def match(self, job: FeatureJob, pairs_path: Path | None) -> None:
+    def match(self, job: FeatureJob, pairs_path: Path | None) -> dict:
         if pairs_path is None:
             colmap.match_exhaustive(job.database, job.num_threads)
         else:
             colmap.match_pairs_file(job.database, pairs_path, job.num_threads)
+        return {}
 
 
-_REGISTRY: dict[str, Callable[[], FeatureBackend]] = {"sift": SiftBackend}
-# Named by the D2P protocol; implemented by the learned-feature backend work.
-_PLANNED = {"aliked_lightglue": "ALIKED + LightGlue through onnxruntime"}
+_REGISTRY: dict[str, Callable[[], FeatureBackend]] = {"sift": SiftBackend,
+                                                      "aliked_lightglue": AlikedLightGlueBackend}
 
 
 def names() -> list[str]:
@@ -66,9 +83,4 @@ def names() -> list[str]:
 def get(name: str) -> FeatureBackend:
     if name in _REGISTRY:
         return _REGISTRY[name]()
-    if name in _PLANNED:
-        raise InputError(
-            f"feature backend {name!r} ({_PLANNED[name]}) is not available in this version",
-            hint="choose feature_backend: sift in scene_manifest.yaml or with --feature-backend sift",
-        )
     raise InputError(f"unknown feature backend {name!r}", hint="choose from: " + ", ".join(names()))

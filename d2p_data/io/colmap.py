@@ -103,6 +103,66 @@ def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftS
                         reader_options=reader, extraction_options=options, device=pc.Device.cpu)
 
 
+def import_images(database: Path, image_dir: Path, names: Sequence[str], camera_model: str,
+                  single_camera: bool) -> dict[str, tuple[int, int, int]]:
+    """Create the camera(s), frames and images (no features) as feature extraction would;
+    returns name -> (image_id, width, height) of the images' cameras."""
+    pc = _pycolmap()
+    reader = pc.ImageReaderOptions()
+    reader.camera_model = camera_model
+    mode = pc.CameraMode.SINGLE if single_camera else pc.CameraMode.PER_IMAGE
+    with contextlib.closing(pc.Database.open(database)):
+        pass  # creates the database file and its tables; import_images needs it to exist
+    pc.import_images(database, image_dir, camera_mode=mode, image_names=list(names), options=reader)
+    return database_images(database)
+
+
+def database_images(database: Path) -> dict[str, tuple[int, int, int]]:
+    """name -> (image_id, width, height of its camera)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        return {img.name: (img.image_id, cameras[img.camera_id].width, cameras[img.camera_id].height)
+                for img in db.read_all_images()}
+
+
+_DESCRIPTOR_TYPES = {"aliked-n16rot": "ALIKED_N16ROT", "aliked-n32": "ALIKED_N32"}
+
+
+def write_features(database: Path, features: dict[int, tuple[np.ndarray, np.ndarray]], extractor: str) -> None:
+    """Keypoints ([N, 2] in COLMAP image coordinates: the top-left corner of the first pixel is 0)
+    and float descriptors per image id, with the descriptor type COLMAP knows them by."""
+    pc = _pycolmap()
+    kind = getattr(pc.FeatureExtractorType, _DESCRIPTOR_TYPES.get(extractor, "UNDEFINED"))
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for image_id, (keypoints, descriptors) in features.items():
+            db.write_keypoints(image_id, np.ascontiguousarray(keypoints, dtype=np.float32))
+            floats = pc.FeatureDescriptorsFloat(kind, np.ascontiguousarray(descriptors, dtype=np.float32))
+            db.write_descriptors(image_id, pc.FeatureDescriptors.from_float(floats))
+
+
+def read_features(database: Path, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints [N, 2] (COLMAP coordinates) and float descriptors written by write_features."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        keypoints = np.asarray(db.read_keypoints(image_id))[:, :2]
+        descriptors = np.asarray(db.read_descriptors(image_id).to_float().data)
+    return keypoints, descriptors
+
+
+def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.ndarray],
+                             names: dict[int, str], pairs_path: Path) -> None:
+    """Store raw matches per image pair, then COLMAP's geometric verification of those pairs
+    (the same verification the SIFT path runs after matching)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for (id0, id1), pair_matches in matches.items():
+            db.write_matches(id0, id1, np.ascontiguousarray(pair_matches, dtype=np.uint32))
+    pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in matches), encoding="utf-8")
+    _, verification = _matching_options(-1)
+    pc.verify_matches(database, pairs_path, options=verification)
+
+
 def _matching_options(num_threads: int):
     pc = _pycolmap()
     matching = pc.FeatureMatchingOptions()

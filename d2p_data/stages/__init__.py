@@ -13,7 +13,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("frames", frames.VERSION, frames.FramesOptions, frames.run, frames.outputs,
           "sample sharp frames at a fixed rate"),
     Stage("sfm", sfm.VERSION, sfm.SfmOptions, sfm.run, sfm.outputs,
-          "COLMAP features, matching and mapping; keep the largest model"),
+          "COLMAP features, matching and mapping; keep the largest model", sfm.fingerprint),
     Stage("gate", gate.VERSION, gate.GateOptions, gate.run, gate.outputs,
           "reprojection-error gate: remove bad images and re-adjust until < 1 px"),
     Stage("undistort", undistort.VERSION, undistort.UndistortOptions, undistort.run, undistort.outputs,

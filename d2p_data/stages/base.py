@@ -27,3 +27,6 @@ class Stage:
     run: Callable[[SceneDir, Any], StageResult]
     outputs: Callable[[SceneDir], list[Path]]
     summary: str
+    # What else the result depends on besides options and upstream outputs (e.g. the sha256 of
+    # the model files a backend loads); mixed into the options hash so a new model reruns.
+    fingerprint: Callable[[Any], dict[str, Any]] | None = None

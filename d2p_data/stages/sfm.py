@@ -42,7 +42,21 @@ class SfmOptions:
     max_image_size: int = 1600
     """Longest image side used for feature extraction."""
     max_num_features: int = 8192
-    """Most keypoints per image."""
+    """Most SIFT keypoints per image."""
+    aliked_model: Literal["aliked-n16rot", "aliked-n32"] = "aliked-n16rot"
+    """aliked_lightglue: the ALIKED model (n16rot: rotation-robust, the one LightGlue was trained for; n32 is weaker with LightGlue)."""
+    aliked_max_image_size: int = 1024
+    """aliked_lightglue: longest image side given to ALIKED (the image is resized, keypoints scaled back)."""
+    aliked_max_keypoints: int = 2048
+    """aliked_lightglue: most keypoints per image (LightGlue's cost grows with its square)."""
+    aliked_min_score: float = 0.2
+    """aliked_lightglue: keypoint detection score threshold."""
+    lightglue_min_score: float = 0.1
+    """aliked_lightglue: a LightGlue match is kept when its score is above this."""
+    lightglue_adaptive: bool = True
+    """aliked_lightglue: LightGlue's early stopping and point pruning (2-3x faster on a CPU); false runs all layers."""
+    onnx_device: Literal["cpu", "cuda"] = "cpu"
+    """aliked_lightglue: onnxruntime device; cuda uses the CUDA provider when onnxruntime has it, else the CPU."""
     matching: Literal["auto", "exhaustive", "sequential"] = "auto"
     """exhaustive: every pair; sequential: neighbours in time; auto: exhaustive up to exhaustive_max_images."""
     exhaustive_max_images: int = 150
@@ -75,6 +89,22 @@ class SfmOptions:
             raise ValueError("min_registered_fraction must be in (0, 1]")
         if self.sequential_overlap < 1 or self.loop_closure_stride < 0 or self.max_image_size < 64:
             raise ValueError("sequential_overlap >= 1, loop_closure_stride >= 0, max_image_size >= 64")
+        if self.aliked_max_image_size < 64 or self.aliked_max_keypoints < 2:
+            raise ValueError("aliked_max_image_size >= 64 and aliked_max_keypoints >= 2")
+        if not 0 <= self.aliked_min_score < 1 or not 0 <= self.lightglue_min_score < 1:
+            raise ValueError("aliked_min_score and lightglue_min_score must be in [0, 1)")
+
+    def learned(self) -> features.LearnedSettings:
+        return features.LearnedSettings(
+            extractor=self.aliked_model, max_image_size=self.aliked_max_image_size,
+            max_keypoints=self.aliked_max_keypoints, min_score=self.aliked_min_score,
+            matcher_min_score=self.lightglue_min_score, adaptive=self.lightglue_adaptive,
+            device=self.onnx_device, threads=self.num_threads)
+
+
+def fingerprint(opts: SfmOptions) -> dict:
+    """The model files the backend would load (their sha256): a new model reruns the stage."""
+    return features.get(opts.feature_backend).fingerprint(opts.learned())
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -117,9 +147,11 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         job = features.FeatureJob(
             database=database, image_dir=scene.frames_dir, names=names, camera_model=opts.camera_model,
             single_camera=opts.camera_mode == "single", max_image_size=opts.max_image_size,
-            max_num_features=opts.max_num_features, num_threads=opts.num_threads)
+            max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.learned(),
+            matched_pairs_path=work / scene.matched_pairs_path.name)
+        backend.check(job)
         log.info("sfm: %s features on %d frames", backend.name, len(names))
-        backend.extract(job)
+        feature_stats = backend.extract(job)
         pairs_path = None
         if mode == "sequential":
             pairs = sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
@@ -128,16 +160,18 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
             log.info("sfm: sequential matching of %d pairs", len(pairs))
         else:
             log.info("sfm: exhaustive matching of %d pairs", len(names) * (len(names) - 1) // 2)
-        backend.match(job, pairs_path)
+        feature_stats.update(backend.match(job, pairs_path))
         models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)
         summary = _summarise(database, models, names, mode, opts.mapper, opts)
+        summary["features"] = feature_stats
         if summary["too_few_registered"] and opts.mapper == "incremental" and opts.global_fallback:
             log.info("sfm: incremental mapper registered %d/%d frames; trying the global mapper",
                      summary["registered"], summary["total"])
             fallback = _map(database, scene.frames_dir, work / scene.sfm_fallback_models_dir.name, len(names), "global", opts)
             if fallback and (not models or fallback[0].num_reg_images() > models[0].num_reg_images()):
                 models = fallback
-                summary = _summarise(database, models, names, mode, "global (fallback)", opts)
+                summary = {**_summarise(database, models, names, mode, "global (fallback)", opts),
+                           "features": feature_stats}
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         if summary["model_index"] is not None:
             colmap.write_model(models[summary["model_index"]], work / scene.sfm_model_dir.name)
