@@ -16,7 +16,7 @@ from d2p_data.backends.lightglue_runner import LightGlueRunner
 
 pytestmark = pytest.mark.realdata
 
-MODELS = ("aliked-n16rot", "aliked-lightglue-adaptive", "aliked-lightglue")
+MODELS = ("aliked-lightglue-adaptive", "aliked-n16rot", "aliked-lightglue")  # longest first
 
 
 @pytest.fixture(scope="session")
@@ -32,8 +32,10 @@ def learned_models_dir(tmp_path_factory):
     saved = os.environ.get("D2P_MODELS_DIR")
     os.environ["D2P_MODELS_DIR"] = str(folder)
     try:
-        for name in MODELS:
-            registry.export(name)
+        # each export runs in a process of its own; two at a time overlap their Python tracing
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            list(pool.map(registry.export, MODELS))
     finally:
         if saved is None:
             os.environ.pop("D2P_MODELS_DIR", None)
@@ -188,13 +190,17 @@ def test_vegetation_scene_end_to_end_on_real_frames(shared_data, learned_models,
 
 @pytest.mark.slow
 def test_lund_forward_motion_registers_with_learned_features(shared_data, learned_models, tmp_path):
-    """sfm/lund: 29 street images, forward motion, where plain COLMAP SIFT registers 3/29."""
+    """sfm/lund: 29 real street images, forward motion, where plain COLMAP SIFT registers 3/29.
+    Each image is matched with its next 6 (1024 keypoints) to keep the run near two minutes."""
     from d2p_data.manifest import SceneSpec
     from d2p_data.pipeline import ingest
     spec = SceneSpec(name="lund", category="vegetation", source=shared_data / "sfm" / "lund", anonymise=False)
     result = ingest(spec, tmp_path, overrides={"sfm": {"num_threads": 2, "matching": "sequential",
-                                                       "sequential_overlap": 8}}, until="gate")
+                                                       "sequential_overlap": 6, "aliked_max_keypoints": 1024}},
+                    until="gate")
     sfm = json.loads(result.scene.sfm_summary_path.read_text())
+    gate = result.outcomes[2].stats
     print("lund, aliked_lightglue:", {k: sfm[k] for k in ("registered", "mean_reprojection_error", "mapper")},
-          sfm["features"])
-    assert sfm["registered"] >= 24
+          sfm["features"], gate)
+    assert sfm["registered"] >= 26
+    assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_after"] >= 24
