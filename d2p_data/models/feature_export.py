@@ -25,7 +25,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
-from ..errors import D2PError, MissingDependencyError, StageError
+from ..errors import MissingDependencyError, StageError
 
 ALIKED_CONFIG = {"aliked-n16rot": "aliked-n16rot", "aliked-n32": "aliked-n32"}
 OPSET = 19  # ALIKED: DeformConv-19
@@ -221,17 +221,15 @@ EXPORTERS = {
 }
 
 
+def _export_from_args(args: list[str]) -> dict:
+    if len(args) != 3 or args[0] not in EXPORTERS:
+        raise StageError(f"usage: python -m d2p_data.models.feature_export {{{','.join(EXPORTERS)}}} CHECKPOINT OUT")
+    return EXPORTERS[args[0]](Path(args[1]), Path(args[2]))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    try:
-        if len(args) != 3 or args[0] not in EXPORTERS:
-            raise StageError(f"usage: python -m {__name__} {{{','.join(EXPORTERS)}}} CHECKPOINT OUT")
-        info = EXPORTERS[args[0]](Path(args[1]), Path(args[2]))
-    except D2PError as exc:
-        print(json.dumps({"error": exc.message, "hint": exc.hint, "exit_code": exc.exit_code}))
-        return exc.exit_code
-    print(json.dumps(info))
-    return 0
+    from .registry import exporter_main
+    return exporter_main(_export_from_args, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

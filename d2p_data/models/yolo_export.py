@@ -105,18 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     """`python -m d2p_data.models.yolo_export CHECKPOINT OUT`: the export in a process of its own
     (the checkpoint's package patches cv2 and torch state at import; none of it may leak into
     the caller). Prints one JSON line: the export record, or the error."""
-    import json
-
-    from ..errors import D2PError
-
-    args = sys.argv[1:] if argv is None else argv
-    try:
-        info = export_yolov5_seg(Path(args[0]), Path(args[1]))
-    except D2PError as exc:
-        print(json.dumps({"error": exc.message, "hint": exc.hint, "exit_code": exc.exit_code}))
-        return exc.exit_code
-    print(json.dumps(info))
-    return 0
+    from .registry import exporter_main
+    return exporter_main(lambda args: export_yolov5_seg(Path(args[0]), Path(args[1])),
+                         sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":
