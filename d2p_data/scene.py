@@ -88,6 +88,17 @@ class SceneDir:
         return self.colmap_dir / "matched_pairs.txt"
 
     @property
+    def features_h5_path(self) -> Path:
+        """Learned backends: keypoints and their detection scores per image (COLMAP's database
+        has no column for scores)."""
+        return self.colmap_dir / "features.h5"
+
+    @property
+    def matches_h5_path(self) -> Path:
+        """Learned backends: the matches of each image pair with their matcher scores."""
+        return self.colmap_dir / "matches.h5"
+
+    @property
     def sfm_models_dir(self) -> Path:
         """Raw mapper output, one numbered folder per model."""
         return self.colmap_dir / "models"

@@ -189,8 +189,8 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
     job = features.FeatureJob(
         database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
         camera_model="RADIAL", single_camera=True, max_image_size=1600, max_num_features=8192, num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt",
-        learned=al.LearnedSettings(matcher_min_score=0.0, adaptive=False))
+        matched_pairs_path=tmp_path / "colmap" / "matched.txt", features_h5=tmp_path / "colmap" / "features.h5",
+        matches_h5=tmp_path / "colmap" / "matches.h5", learned=al.LearnedSettings(matcher_min_score=0.0, adaptive=False))
     backend = features.get("aliked_lightglue")
     backend.check(job)
     stats = backend.extract(job)
@@ -213,6 +213,13 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
         for a, b in written:
             assert db.exists_two_view_geometry(images[a], images[b])
     assert job.matched_pairs_path.read_text().splitlines() == ["a.png b.png", "a.png c.png", "b.png c.png"]
+    # the scores COLMAP's database has no place for
+    import h5py
+    with h5py.File(job.features_h5) as fh:
+        assert np.allclose(fh["a.png/scores"][()], [0.9, 0.9]) and fh["a.png/keypoints"].shape == (2, 2)
+    with h5py.File(job.matches_h5) as fh:
+        assert fh["a.png/b.png/matches"][()].tolist() == [[0, 0], [1, 1]]
+        assert np.allclose(fh["a.png/b.png/scores"][()], 1.0) and fh.attrs["matcher"] == "aliked-lightglue"
 
 
 def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):

@@ -162,7 +162,7 @@ class AlikedLightGlueBackend:
         extractor_path = registry.resolve(s.extractor)
         extractor = AlikedExtractor(extractor_path, threads=s.threads, providers=s.providers)
         images = colmap.import_images(job.database, job.image_dir, job.names, job.camera_model, job.single_camera)
-        features = {}
+        features, keypoint_scores = {}, {}
         counts = []
         start = time.perf_counter()
         with progress_bar(desc="sfm ALIKED", total=len(job.names), unit="image") as bar:
@@ -172,12 +172,16 @@ class AlikedLightGlueBackend:
                 if rgb.shape[1] != cam_w or rgb.shape[0] != cam_h:
                     raise InputError(f"image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is {cam_w}x{cam_h}",
                                      path=job.image_dir / name, hint="all frames of a scene need the camera's size")
-                points, descriptors, _ = extractor.extract(rgb, max_side=s.max_image_size,
-                                                           max_keypoints=s.max_keypoints, min_score=s.min_score)
+                points, descriptors, scores = extractor.extract(rgb, max_side=s.max_image_size,
+                                                                max_keypoints=s.max_keypoints, min_score=s.min_score)
                 features[image_id] = (points, descriptors)
+                keypoint_scores[name] = (points, scores)
                 counts.append(len(points))
                 bar.update(1)
         colmap.write_features(job.database, features, s.extractor)
+        if job.features_h5 is not None:
+            _write_h5(job.features_h5, keypoint_scores, ("keypoints", "scores"),
+                      {"extractor": s.extractor, "coordinates": "COLMAP: the first pixel spans [0, 1)"})
         seconds = time.perf_counter() - start
         log.info("sfm: ALIKED %d keypoints per image (median), %.2f s per image", int(np.median(counts)),
                  seconds / max(1, len(counts)))
@@ -200,7 +204,7 @@ class AlikedLightGlueBackend:
                 cache[name] = (points - 0.5, descriptors)  # LightGlue: pixel centres at integers
             return cache[name]
 
-        matches, stops = {}, []
+        matches, stops, scored = {}, [], {}
         start = time.perf_counter()
         with progress_bar(desc="sfm LightGlue", total=len(pairs), unit="pair") as bar:
             for a, b in pairs:
@@ -209,16 +213,32 @@ class AlikedLightGlueBackend:
                 stops.append(result.stop_layer)
                 if len(result.matches):
                     matches[(images[a][0], images[b][0])] = result.matches
+                    scored[f"{a}/{b}"] = (result.matches.astype(np.int32), result.scores)
                 bar.update(1)
         seconds = time.perf_counter() - start
         names = {image_id: name for name, (image_id, _, _) in images.items()}
         colmap.write_matches_and_verify(job.database, matches, names, job.matched_pairs_path)
+        if job.matches_h5 is not None:
+            _write_h5(job.matches_h5, scored, ("matches", "scores"),
+                      {"matcher": matcher_name, "min_score": s.matcher_min_score})
         log.info("sfm: LightGlue (%s) on %d pairs, %.2f s per pair, mean stop layer %.1f", matcher_name,
                  len(pairs), seconds / max(1, len(pairs)), float(np.mean(stops)) if stops else 0.0)
         return {"matcher": matcher_name, "matcher_sha256": registry.sha256_of(matcher_path),
                 "pairs_matched": len(pairs), "pairs_with_matches": len(matches),
                 "mean_stop_layer": round(float(np.mean(stops)), 2) if stops else None,
                 "match_seconds": round(seconds, 2)}
+
+
+def _write_h5(path: Path, groups: dict[str, tuple[np.ndarray, np.ndarray]], names: tuple[str, str],
+              attrs: dict) -> None:
+    """One group per image ("name") or pair ("name0/name1") with two datasets."""
+    import h5py
+    with h5py.File(path, "w") as fh:
+        fh.attrs.update(attrs)
+        for key, (first, second) in groups.items():
+            group = fh.require_group(key)
+            group.create_dataset(names[0], data=first)
+            group.create_dataset(names[1], data=second)
 
 
 def _pairs(names, pairs_path: Path | None) -> list[tuple[str, str]]:

@@ -27,6 +27,8 @@ class FeatureJob:
     max_num_features: int
     num_threads: int
     matched_pairs_path: Path | None = None  # where a learned backend lists its matched pairs for verification
+    features_h5: Path | None = None  # where a learned backend keeps keypoint scores
+    matches_h5: Path | None = None  # ... and match scores
     learned: LearnedSettings = LearnedSettings()  # the learned-feature backend's settings
 
 

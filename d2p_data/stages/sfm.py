@@ -148,7 +148,8 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
             database=database, image_dir=scene.frames_dir, names=names, camera_model=opts.camera_model,
             single_camera=opts.camera_mode == "single", max_image_size=opts.max_image_size,
             max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.learned(),
-            matched_pairs_path=work / scene.matched_pairs_path.name)
+            matched_pairs_path=work / scene.matched_pairs_path.name,
+            features_h5=work / scene.features_h5_path.name, matches_h5=work / scene.matches_h5_path.name)
         backend.check(job)
         log.info("sfm: %s features on %d frames", backend.name, len(names))
         feature_stats = backend.extract(job)
