@@ -164,6 +164,7 @@ def lightglue_bundle(layers: int = 9) -> bytes:
     import math
     manifest = {"format": "d2p-lightglue-adaptive/1", "layers": layers,
                 "confidence_thresholds": [0.8 + 0.1 * math.exp(-4.0 * i / layers) for i in range(layers)],
+                "depth_confidence": 0.95, "width_confidence": 0.99,
                 "inputs": ["kpts0", "kpts1", "desc0", "desc1", "image_size0", "image_size1"],
                 "outputs": ["matches0", "mscores0"]}
     buffer = io.BytesIO()

@@ -21,9 +21,6 @@ import numpy as np
 
 from ..errors import InputError
 
-DEPTH_CONFIDENCE = 0.95
-WIDTH_CONFIDENCE = 0.99
-
 
 @dataclass(frozen=True)
 class MatchResult:
@@ -52,6 +49,11 @@ class LightGlueRunner:
                 if "manifest.json" not in names:
                     raise InputError("is a zip without manifest.json, not a LightGlue bundle", path=path)
                 self.manifest = json.loads(zf.read("manifest.json"))
+                absent = [k for k in ("layers", "confidence_thresholds", "depth_confidence", "width_confidence")
+                          if k not in self.manifest]
+                if absent:
+                    raise InputError(f"LightGlue bundle manifest lacks {absent}", path=path,
+                                     hint="export it again: d2p-data models export aliked-lightglue-adaptive")
                 layers = self.manifest["layers"]
                 wanted = ["encoder.onnx"] + [f"layer{i}.onnx" for i in range(layers)] + \
                     [f"assign{i}.onnx" for i in range(layers)]
@@ -62,7 +64,10 @@ class LightGlueRunner:
                 self.encoder = _session(zf.read("encoder.onnx"), threads, providers)
                 self.layers = [_session(zf.read(f"layer{i}.onnx"), threads, providers) for i in range(layers)]
                 self.assign = [_session(zf.read(f"assign{i}.onnx"), threads, providers) for i in range(layers)]
+            # LightGlue's stopping and pruning settings, written by the exporter from the model code
             self.thresholds = self.manifest["confidence_thresholds"]
+            self.depth_confidence = self.manifest["depth_confidence"]
+            self.width_confidence = self.manifest["width_confidence"]
         else:
             self.graph = _session(path, threads, providers)
 
@@ -107,10 +112,10 @@ class LightGlueRunner:
             c0, c1, match0, match1 = out[2:]
             threshold = self.thresholds[i]
             # LightGlue counts unconfident points against the original m + n, pruned or not.
-            if 1.0 - ((c0 < threshold).sum() + (c1 < threshold).sum()) / (m + n) > DEPTH_CONFIDENCE:
+            if 1.0 - ((c0 < threshold).sum() + (c1 < threshold).sum()) / (m + n) > self.depth_confidence:
                 break
-            keep0 = np.nonzero((match0 > 1 - WIDTH_CONFIDENCE) | (c0 <= threshold))[0]
-            keep1 = np.nonzero((match1 > 1 - WIDTH_CONFIDENCE) | (c1 <= threshold))[0]
+            keep0 = np.nonzero((match0 > 1 - self.width_confidence) | (c0 <= threshold))[0]
+            keep1 = np.nonzero((match1 > 1 - self.width_confidence) | (c1 <= threshold))[0]
             if len(keep0) < 2 or len(keep1) < 2:
                 return np.full(m, -1), np.zeros(m, np.float32), i + 1
             ind0, ind1 = ind0[keep0], ind1[keep1]

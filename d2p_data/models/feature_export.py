@@ -27,7 +27,6 @@ from pathlib import Path
 
 from ..errors import MissingDependencyError, StageError
 
-ALIKED_CONFIG = {"aliked-n16rot": "aliked-n16rot", "aliked-n32": "aliked-n32"}
 OPSET = 19  # ALIKED: DeformConv-19
 LIGHTGLUE_OPSET = 23  # scaled_dot_product_attention -> ONNX Attention (fused on onnxruntime's CPU)
 
@@ -74,7 +73,7 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
     from torch.export import Dim
 
     from . import aliked_net
-    model = aliked_net.load(checkpoint, ALIKED_CONFIG[model_name])
+    model = aliked_net.load(checkpoint, model_name)  # the model names are ALIKED's configuration names
     torch.manual_seed(0)  # the example's values reach the graph through data-dependent shapes' hints
     example = (torch.rand(1, 3, 256, 320), torch.tensor(2048), torch.tensor(0.2))
     dims = ({2: Dim("h32", min=2, max=512) * 32, 3: Dim("w32", min=2, max=512) * 32}, None, None)
@@ -161,6 +160,8 @@ def export_lightglue_adaptive(checkpoint: Path, out: Path) -> dict:
                 ({1: n0}, {1: n1}), opset=LIGHTGLUE_OPSET)
     manifest = {"format": "d2p-lightglue-adaptive/1", "layers": model.n_layers,
                 "confidence_thresholds": [float(t) for t in model.confidence_thresholds()],
+                "depth_confidence": lightglue_net.DEPTH_CONFIDENCE,
+                "width_confidence": lightglue_net.WIDTH_CONFIDENCE,
                 "inputs": list(lightglue_net.INPUTS), "outputs": ["matches0", "mscores0"]}
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as zf:

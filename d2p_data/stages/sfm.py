@@ -164,15 +164,14 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         feature_stats.update(backend.match(job, pairs_path))
         models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)
         summary = _summarise(database, models, names, mode, opts.mapper, opts)
-        summary["features"] = feature_stats
         if summary["too_few_registered"] and opts.mapper == "incremental" and opts.global_fallback:
             log.info("sfm: incremental mapper registered %d/%d frames; trying the global mapper",
                      summary["registered"], summary["total"])
             fallback = _map(database, scene.frames_dir, work / scene.sfm_fallback_models_dir.name, len(names), "global", opts)
             if fallback and (not models or fallback[0].num_reg_images() > models[0].num_reg_images()):
                 models = fallback
-                summary = {**_summarise(database, models, names, mode, "global (fallback)", opts),
-                           "features": feature_stats}
+                summary = _summarise(database, models, names, mode, "global (fallback)", opts)
+        summary["features"] = feature_stats
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         if summary["model_index"] is not None:
             colmap.write_model(models[summary["model_index"]], work / scene.sfm_model_dir.name)
