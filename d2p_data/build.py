@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 from .errors import D2PError
 from .log import get_logger, progress_bar
 from .manifest import Manifest, SceneSpec
+from .parallel import available_cores
 
 log = get_logger(__name__)
 
@@ -31,7 +31,7 @@ def _build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force
     from .pipeline import ingest
 
     start = time.perf_counter()
-    overrides = {stage: {"num_threads": threads} for stage in ("sfm", "gate", "undistort")}
+    overrides = {stage: {"num_threads": threads} for stage in ("sfm", "undistort")}
     for stage, values in spec.options.items():  # a thread count set in the manifest wins
         if "num_threads" in values:
             overrides.get(stage, {}).pop("num_threads", None)
@@ -54,7 +54,7 @@ def _build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force
 def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[str] | None = None,
                   force: bool = False) -> list[SceneOutcome]:
     specs = [manifest.scene(name) for name in scenes] if scenes else manifest.scenes
-    threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
+    threads = max(1, available_cores() // max(1, jobs))
     outcomes: list[SceneOutcome] = []
     with progress_bar(desc="build", total=len(specs), unit="scene") as bar:
         if jobs <= 1:

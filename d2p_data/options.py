@@ -24,6 +24,17 @@ def options_to_dict(opts: Any) -> dict[str, Any]:
     return {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
 
 
+def runtime_option(default: Any) -> Any:
+    """A field that says how to run, not what to compute (a thread count): changing it must
+    not change a result, so it is left out of the options hash and never reruns a stage."""
+    return dataclasses.field(default=default, metadata={"runtime": True})
+
+
+def result_options(opts: Any) -> dict[str, Any]:
+    """The options a stage's result depends on: every field but the runtime ones."""
+    return {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts) if not f.metadata.get("runtime")}
+
+
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """Attribute docstrings of a dataclass, by field name."""

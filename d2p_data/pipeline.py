@@ -20,7 +20,7 @@ from .io.fsutil import ensure_writable_dir
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
 from .manifest import SceneSpec
-from .options import options_from_dict, options_to_dict
+from .options import options_from_dict, result_options
 from .runner import StageOutcome, run_stages, unavailable_stages
 from .scene import SceneDir
 from .stages import STAGES, stage_by_name
@@ -92,7 +92,8 @@ def new_meta(spec: SceneSpec, source_record: dict, options: dict[str, Any]) -> d
         "created": now_iso(), "source": source_record, "device": spec.device, "licence": spec.licence,
         "anonymise": spec.anonymise,
         "ground_truth": str(spec.ground_truth) if spec.ground_truth else None,
-        "options": {name: options_to_dict(opts) for name, opts in options.items()},
+        # What the result depends on: thread counts are not recorded (nor published).
+        "options": {name: result_options(opts) for name, opts in options.items()},
     }
 
 

@@ -17,7 +17,7 @@ from .errors import D2PError, InputError
 from .io.fsutil import remove_stale_temps
 from .io.hashing import sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
-from .options import options_to_dict
+from .options import options_to_dict, result_options
 from .scene import SceneDir
 from .stages import PLANNED_STAGES, STAGES, Stage, stage_by_name
 from .stages.base import StageResult
@@ -37,7 +37,7 @@ class StageOutcome:
 
 
 def options_hash(stage: Stage, opts: Any) -> str:
-    doc = {"stage": stage.name, "version": stage.version, "options": options_to_dict(opts)}
+    doc = {"stage": stage.name, "version": stage.version, "options": result_options(opts)}
     extra = stage.fingerprint(opts) if stage.fingerprint else None
     if extra:
         doc["fingerprint"] = extra

@@ -138,6 +138,7 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
     bad = [c["camera_id"] for c in cameras if c["model"] != "PINHOLE"]
     report.add("cameras_pinhole", not bad, f"{len(cameras)} PINHOLE cameras" if not bad else
                f"cameras {bad} are not PINHOLE")
+    _check_cameras_plausible(report, recon, meta)
     in_model = {recon.image(i).name for i in recon.reg_image_ids()}
     all_images = {img.name for img in recon.images.values()}
     on_disk = {p.relative_to(root / "images").as_posix() for p in list_images(root / "images")} \
@@ -159,6 +160,37 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
     dirty = {k: v for k, v in problems.items() if v}
     report.add("image_metadata", not dirty, f"{len(problems)} images without metadata" if not dirty
                else f"{len(dirty)} images carry metadata, e.g. {next(iter(dirty.items()))}")
+
+
+def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
+    """d2p_data/cameras.py's rule, again, on the distorted cameras recorded by the gate, and
+    the published PINHOLE cameras must be what undistortion makes of them."""
+    from . import cameras as camera_rule
+
+    recorded = {c.get("camera_id"): c for c in (meta.get("gate") or {}).get("cameras") or []}
+    published = {c["camera_id"]: c for c in colmap.camera_summaries(recon)}
+    problems = []
+    for cid in colmap.cameras_in_use(recon):
+        record = recorded.get(cid)
+        if record is None:
+            problems.append(f"camera {cid}: scene.json records no source camera (gate.cameras)")
+            continue
+        try:
+            check = camera_rule.check_recorded(record)
+            expected = colmap.undistorted_size(colmap.camera_from_record(record))
+        except (ValueError, KeyError, TypeError) as exc:
+            problems.append(f"camera {cid}: unreadable source camera record ({exc})")
+            continue
+        if not check.plausible:
+            problems.append(check.reason())
+        size = (published[cid]["width"], published[cid]["height"])
+        if size != expected:
+            problems.append(f"camera {cid}: published {size[0]}x{size[1]}, but undistorting its source camera "
+                            f"gives {expected[0]}x{expected[1]}")
+    report.add("cameras_plausible", not problems,
+               f"{len(recorded)} source cameras invertible over the image, undistorted within "
+               f"{camera_rule.MIN_AREA_RATIO:g}-{camera_rule.MAX_AREA_RATIO:g}x of their size"
+               if not problems else "; ".join(problems[:3]))
 
 
 def _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs) -> None:

@@ -96,7 +96,8 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
         db = Path(tmp) / "database.db"
         pairs_txt = Path(tmp) / "pairs.txt"
         pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in scene.pairs), encoding="utf-8")
-        settings = colmap.SiftSettings(camera_model="PINHOLE", single_camera=False, max_image_size=max_image_size,
+        settings = colmap.SiftSettings(camera=colmap.CameraSettings("PINHOLE", single_camera=False),
+                                       max_image_size=max_image_size,
                                        max_num_features=max_num_features, num_threads=num_threads)
         with colmap.colmap_log(Path(tmp) / "colmap.log"):
             colmap.extract_sift(db, scene.image_dir, names, settings)

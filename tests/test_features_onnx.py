@@ -11,6 +11,7 @@ import pytest
 from d2p_data.backends import aliked_lightglue as al
 from d2p_data.backends.lightglue_runner import LightGlueRunner
 from d2p_data.errors import InputError, MissingDependencyError
+from d2p_data.io import colmap
 
 import onnx_fixtures
 
@@ -188,7 +189,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
     (tmp_path / "colmap").mkdir()
     job = features.FeatureJob(
         database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
-        camera_model="RADIAL", single_camera=True, max_image_size=1600, max_num_features=8192, num_threads=1,
+        camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
         matched_pairs_path=tmp_path / "colmap" / "matched.txt", features_h5=tmp_path / "colmap" / "features.h5",
         matches_h5=tmp_path / "colmap" / "matches.h5", learned=al.LearnedSettings(matcher_min_score=0.0, adaptive=False))
     backend = features.get("aliked_lightglue")
@@ -231,7 +232,7 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
     pairs.write_text("a.png b.png\nb.png c.png\n")
     job = features.FeatureJob(
         database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
-        camera_model="RADIAL", single_camera=True, max_image_size=1600, max_num_features=8192, num_threads=1,
+        camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
         matched_pairs_path=tmp_path / "colmap" / "matched.txt", learned=al.LearnedSettings(matcher_min_score=0.0))
     backend = features.get("aliked_lightglue")
     backend.extract(job)
@@ -242,8 +243,8 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
 def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path, monkeypatch):
     from d2p_data.backends import features
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "empty"))
-    job = features.FeatureJob(database=tmp_path / "db.db", image_dir=tmp_path, names=[], camera_model="RADIAL",
-                              single_camera=True, max_image_size=1600, max_num_features=10, num_threads=1)
+    job = features.FeatureJob(database=tmp_path / "db.db", image_dir=tmp_path, names=[],
+                              camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=10, num_threads=1)
     with pytest.raises(MissingDependencyError) as info:
         features.get("aliked_lightglue").check(job)
     text = str(info.value) + " " + (info.value.hint or "")

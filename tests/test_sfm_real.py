@@ -73,12 +73,31 @@ def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
     assert result.exit_code == 4, result.output
     assert "scene rejected at sfm" in result.output
     summary = json.loads((out / "statues" / "sample-5s" / "colmap" / "sfm.json").read_text())
-    # Incremental COLMAP finds no initial pair; the global fallback may pose the six frames
-    # at sub-pixel error, but every pair is a homography: no model may pass as the scene.
-    assert summary["homography_pair_fraction"] > 0.9
-    assert "homography" in summary["rejected"] or "no model" in summary["rejected"]
-    assert summary["rejected"] in result.output
+    # The camera turns (and moves a little): features move between frames, so the early check
+    # lets it through; then either no model has an initial pair with parallax, or a model's
+    # tracks are explained by a camera that only turns, or its triangulation angles are small.
+    assert not summary["frame_motion"]["static"]
+    rejected = summary["rejected"]
+    assert "no model" in rejected or "only turns" in rejected or "triangulation angle" in rejected, rejected
+    assert "turn" in rejected
+    assert rejected in result.output
     assert "Traceback" not in result.output
+
+
+def test_static_camera_is_rejected_before_matching(shared_data, tmp_path, cli):
+    """vtest.avi: a fixed camera over a campus path with pedestrians. Exhaustive matching of its
+    80 frames took 714 s before sfm rejected it; the frame check needs seconds."""
+    out = tmp_path / "runs"
+    result = cli("ingest", shared_data / "video" / "vtest.avi", "--out", out, "--no-anonymise")
+    assert result.exit_code == 4, result.output
+    assert "the camera does not move" in result.output
+    scene = out / "statues" / "vtest"
+    summary = json.loads((scene / "colmap" / "sfm.json").read_text())
+    motion = summary["frame_motion"]
+    assert motion["static"] and motion["matched_pairs"] == motion["pairs"] > 50
+    assert motion["max_median_displacement"] < motion["static_limit"] / 5  # far from the edge
+    state = json.loads((scene / "state.json").read_text())
+    assert state["stages"]["sfm"]["seconds"] < 60
 
 
 @pytest.mark.slow

@@ -161,7 +161,7 @@ class AlikedLightGlueBackend:
         s: LearnedSettings = job.learned
         extractor_path = registry.resolve(s.extractor)
         extractor = AlikedExtractor(extractor_path, threads=s.threads, providers=s.providers)
-        images = colmap.import_images(job.database, job.image_dir, job.names, job.camera_model, job.single_camera)
+        images = colmap.import_images(job.database, job.image_dir, job.names, job.camera)
         features, keypoint_scores = {}, {}
         counts = []
         start = time.perf_counter()

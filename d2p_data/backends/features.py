@@ -21,8 +21,7 @@ class FeatureJob:
     database: Path
     image_dir: Path
     names: Sequence[str]
-    camera_model: str
-    single_camera: bool
+    camera: colmap.CameraSettings
     max_image_size: int
     max_num_features: int
     num_threads: int
@@ -61,8 +60,7 @@ class SiftBackend:
 
     def extract(self, job: FeatureJob) -> dict:
         colmap.extract_sift(job.database, job.image_dir, job.names, colmap.SiftSettings(
-            camera_model=job.camera_model, single_camera=job.single_camera,
-            max_image_size=job.max_image_size, max_num_features=job.max_num_features,
+            camera=job.camera, max_image_size=job.max_image_size, max_num_features=job.max_num_features,
             num_threads=job.num_threads))
         return {}
 

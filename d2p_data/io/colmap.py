@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import MissingDependencyError, StageError
+from ..parallel import resolve_threads
 
 
 def _pycolmap():
@@ -82,38 +83,80 @@ def colmap_log(path: Path) -> Iterator[None]:
 
 
 @dataclass(frozen=True)
-class SiftSettings:
-    camera_model: str
+class CameraSettings:
+    """How the image reader creates the scene's camera(s)."""
+
+    model: str
     single_camera: bool
+    params: str = ""  # COLMAP's ImageReader.camera_params: "" estimates them from the image size
+
+
+@dataclass(frozen=True)
+class SiftSettings:
+    camera: CameraSettings
     max_image_size: int
     max_num_features: int
     num_threads: int
 
 
+def _reader(camera: CameraSettings):
+    pc = _pycolmap()
+    reader = pc.ImageReaderOptions()
+    reader.camera_model = camera.model
+    reader.camera_params = camera.params
+    mode = pc.CameraMode.SINGLE if camera.single_camera else pc.CameraMode.PER_IMAGE
+    return reader, mode
+
+
 def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings) -> None:
     pc = _pycolmap()
+    # Images first, one at a time in name order: the threaded extractor would number them in
+    # the order its threads finish, and image ids decide the mapper's choices downstream.
+    import_images(database, image_dir, names, s.camera)
     options = pc.FeatureExtractionOptions()
     options.max_image_size = s.max_image_size
-    options.num_threads = s.num_threads
+    options.num_threads = resolve_threads(s.num_threads)
     options.sift.max_num_features = s.max_num_features
-    reader = pc.ImageReaderOptions()
-    reader.camera_model = s.camera_model
-    mode = pc.CameraMode.SINGLE if s.single_camera else pc.CameraMode.PER_IMAGE
+    reader, mode = _reader(s.camera)
     pc.extract_features(database, image_dir, image_names=list(names), camera_mode=mode,
                         reader_options=reader, extraction_options=options, device=pc.Device.cpu)
 
 
-def import_images(database: Path, image_dir: Path, names: Sequence[str], camera_model: str,
-                  single_camera: bool) -> dict[str, tuple[int, int, int]]:
-    """Create the camera(s), frames and images (no features) as feature extraction would;
-    returns name -> (image_id, width, height) of the images' cameras."""
+@dataclass(frozen=True)
+class CameraModelInfo:
+    """A COLMAP camera model's parameters: their names in COLMAP's order, which are focal
+    lengths and which the principal point."""
+
+    names: tuple[str, ...]
+    focal: tuple[int, ...]
+    principal_point: tuple[int, ...]
+
+
+def camera_model_info(model: str) -> CameraModelInfo:
     pc = _pycolmap()
-    reader = pc.ImageReaderOptions()
-    reader.camera_model = camera_model
-    mode = pc.CameraMode.SINGLE if single_camera else pc.CameraMode.PER_IMAGE
+    try:
+        camera = pc.Camera.create_from_model_name(1, model, 1.0, 2, 2)
+    except (ValueError, RuntimeError) as exc:
+        raise ValueError(f"unknown COLMAP camera model {model!r}") from exc
+    return CameraModelInfo(tuple(n.strip() for n in camera.params_info.split(",")),
+                           tuple(camera.focal_length_idxs()), tuple(camera.principal_point_idxs()))
+
+
+def create_database(database: Path) -> None:
+    """An empty COLMAP database with its tables."""
+    pc = _pycolmap()
     with contextlib.closing(pc.Database.open(database)):
-        pass  # creates the database file and its tables; import_images needs it to exist
-    pc.import_images(database, image_dir, camera_mode=mode, image_names=list(names), options=reader)
+        pass
+
+
+def import_images(database: Path, image_dir: Path, names: Sequence[str],
+                  camera: CameraSettings) -> dict[str, tuple[int, int, int]]:
+    """Create the camera(s), frames and images (no features), in name order (so image ids
+    follow the names); returns name -> (image_id, width, height) of the images' cameras."""
+    pc = _pycolmap()
+    reader, mode = _reader(camera)
+    create_database(database)  # import_images needs the file and its tables
+    pc.import_images(database, image_dir, camera_mode=mode, image_names=sorted(names), options=reader)
     return database_images(database)
 
 
@@ -159,14 +202,14 @@ def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.n
         for (id0, id1), pair_matches in matches.items():
             db.write_matches(id0, id1, np.ascontiguousarray(pair_matches, dtype=np.uint32))
     pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in matches), encoding="utf-8")
-    _, verification = _matching_options(-1)
+    _, verification = _matching_options(-1)  # verification runs on COLMAP's own thread pool
     pc.verify_matches(database, pairs_path, options=verification)
 
 
 def _matching_options(num_threads: int):
     pc = _pycolmap()
     matching = pc.FeatureMatchingOptions()
-    matching.num_threads = num_threads
+    matching.num_threads = resolve_threads(num_threads)
     verification = pc.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
     return matching, verification
@@ -189,23 +232,39 @@ def match_pairs_file(database: Path, pairs_path: Path, num_threads: int) -> None
                          verification_options=verification, device=pc.Device.cpu)
 
 
-def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, num_threads: int, seed: int,
-                    on_image=None) -> dict[int, Any]:
+# Every bundle adjustment runs on one thread. Ceres sums a multi-threaded problem's
+# Jacobian blocks in the order its threads finish, so above COLMAP's 50,000 residuals (where
+# it starts using threads) the same model came out different run after run (the orbit demo's
+# model, adjusted 4 times with 2 threads: 4 different files; with 1 thread: identical).
+# Mapping and the gate cost the same as before on scenes of D2P's size (docs/stages.md).
+_BA_THREADS = 1
+
+
+def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
+                    refine_intrinsics: bool = True, on_image=None) -> dict[int, Any]:
     pc = _pycolmap()
     pc.set_random_seed(seed)
     options = pc.IncrementalPipelineOptions()
-    options.num_threads = num_threads
+    options.num_threads = _BA_THREADS
     options.random_seed = seed
+    options.ba_refine_focal_length = refine_intrinsics
+    options.ba_refine_extra_params = refine_intrinsics
+    options.ba_refine_principal_point = False
     return pc.incremental_mapping(database, image_dir, output_dir, options=options,
                                   next_image_callback=on_image)
 
 
-def map_global(database: Path, image_dir: Path, output_dir: Path, *, num_threads: int, seed: int) -> dict[int, Any]:
+def map_global(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
+               refine_intrinsics: bool = True) -> dict[int, Any]:
     pc = _pycolmap()
     pc.set_random_seed(seed)
     options = pc.GlobalPipelineOptions()
-    options.num_threads = num_threads
+    options.num_threads = _BA_THREADS
     options.random_seed = seed
+    ba = options.mapper.bundle_adjustment
+    ba.refine_focal_length = refine_intrinsics
+    ba.refine_extra_params = refine_intrinsics
+    ba.refine_principal_point = False
     return pc.global_mapping(database, image_dir, output_dir, options=options)
 
 
@@ -248,18 +307,86 @@ def database_image_stats(database: Path) -> list[DatabaseImageStats]:
                 for i, name in sorted(images.items(), key=lambda kv: kv[1])]
 
 
-def homography_pair_fraction(database: Path) -> float:
-    """Fraction of verified pairs whose motion COLMAP explains by a homography (planar or
-    panoramic): close to 1 for a video that only pans, where no depth can be triangulated."""
+def two_view_configurations(database: Path) -> dict[str, int]:
+    """How many verified pairs COLMAP labelled with each two-view configuration (CALIBRATED,
+    PLANAR_OR_PANORAMIC, ...). Evidence only: a plane seen with parallax and a rotating camera
+    both come out PLANAR_OR_PANORAMIC."""
     pc = _pycolmap()
-    homography = {pc.TwoViewGeometryConfiguration.PLANAR, pc.TwoViewGeometryConfiguration.PANORAMIC,
-                  pc.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC}
     with contextlib.closing(pc.Database.open(database)) as db:
         _, geometries = db.read_two_view_geometries()
-    verified = [g for g in geometries if len(g.inlier_matches) > 0]
-    if not verified:
+    counts: dict[str, int] = {}
+    for g in geometries:
+        if len(g.inlier_matches) > 0:
+            name = pc.TwoViewGeometryConfiguration(g.config).name
+            counts[name] = counts.get(name, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+@dataclass(frozen=True)
+class SharedObservations:
+    """Pixel observations of the same 3D points in pairs of images (one shared camera)."""
+
+    pairs: list[tuple[np.ndarray, np.ndarray]]
+    principal_point: np.ndarray
+    half_diagonal: float
+    focal: float
+    median_error: float  # the model's median reprojection error over these observations
+
+
+def shared_observations(recon, max_pairs: int, max_points: int, min_shared: int) -> SharedObservations:
+    """Image pairs sharing at least min_shared points, the ones sharing most first (ties by
+    image ids), each with at most max_points of them spread over the point ids."""
+    ids = sorted(recon.reg_image_ids())
+    observed: dict[int, dict[int, np.ndarray]] = {}
+    errors: dict[int, dict[int, float]] = {}
+    for image_id in ids:
+        image = recon.image(image_id)
+        points = image.get_observation_points2D()
+        observed[image_id] = {p.point3D_id: np.asarray(p.xy, np.float64) for p in points}
+        xyz = np.array([recon.points3D[p.point3D_id].xyz for p in points], np.float64).reshape(-1, 3)
+        if len(points):
+            cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
+            err = np.linalg.norm(image.camera.img_from_cam(cam, check_cheirality=False)
+                                 - np.array([p.xy for p in points]), axis=1)
+            errors[image_id] = dict(zip((p.point3D_id for p in points), err.tolist()))
+    candidates = []
+    for k, a in enumerate(ids):
+        for b in ids[k + 1:]:
+            shared = sorted(observed[a].keys() & observed[b].keys())
+            if len(shared) >= min_shared:
+                candidates.append((-len(shared), a, b, shared))
+    candidates.sort(key=lambda c: c[:3])
+    pairs, used_errors = [], []
+    for _, a, b, shared in candidates[:max_pairs]:
+        chosen = shared[:: max(1, len(shared) // max_points)][:max_points]
+        pairs.append((np.array([observed[a][p] for p in chosen]), np.array([observed[b][p] for p in chosen])))
+        used_errors.extend(errors[a][p] for p in chosen)
+        used_errors.extend(errors[b][p] for p in chosen)
+    camera = recon.image(ids[0]).camera if ids else None
+    return SharedObservations(
+        pairs, np.array([camera.principal_point_x, camera.principal_point_y]) if camera else np.zeros(2),
+        float(np.hypot(camera.width, camera.height) / 2) if camera else 1.0,
+        float(camera.mean_focal_length()) if camera else 1.0,
+        float(np.median(used_errors)) if used_errors else 0.0)
+
+
+def baseline_to_depth(recon) -> float:
+    """Largest distance between two camera centres over the median depth of the points in
+    the cameras that see them: about 0 for a camera that only turns, of order 1 for an orbit."""
+    centres = np.array([recon.image(i).projection_center() for i in recon.reg_image_ids()], np.float64)
+    if len(centres) < 2:
         return 0.0
-    return sum(g.config in homography for g in verified) / len(verified)
+    depths = []
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        xyz = np.array([recon.points3D[p.point3D_id].xyz for p in image.get_observation_points2D()], np.float64)
+        if xyz.size:
+            depths.append((image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T)[2])
+    if not depths:
+        return 0.0
+    depth = float(np.median(np.concatenate(depths)))
+    spread = float(np.max(np.linalg.norm(centres[:, None] - centres[None], axis=2)))
+    return spread / depth if depth > 0 else 0.0
 
 
 def triangulation_angles(recon) -> np.ndarray:
@@ -292,12 +419,80 @@ def triangulation_angles(recon) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(min_dot, -1.0, 1.0)))
 
 
+# ---- cameras ------------------------------------------------------------------------------
+
+def cameras_in_use(recon) -> list[int]:
+    """Ids of the cameras of the registered images, sorted."""
+    return sorted({recon.image(i).camera_id for i in recon.reg_image_ids()})
+
+
+def camera_model_name(camera) -> str:
+    return camera.model.name
+
+
+def camera_is_undistorted(camera) -> bool:
+    return camera.model.name in ("SIMPLE_PINHOLE", "PINHOLE")
+
+
+def project_normalised(camera, rays: np.ndarray) -> np.ndarray:
+    """(N, 3) rays in the camera frame -> (N, 2) pixels through the camera's distortion."""
+    return camera.img_from_cam(np.ascontiguousarray(rays, dtype=np.float64), check_cheirality=False)
+
+
+def undistorted_camera(camera):
+    """The PINHOLE camera COLMAP's undistorter (default options, as the undistort stage runs
+    it) makes of `camera`."""
+    pc = _pycolmap()
+    return pc.undistort_camera(pc.UndistortCameraOptions(), camera)
+
+
+def undistorted_size(camera) -> tuple[int, int]:
+    undistorted = undistorted_camera(camera)
+    return int(undistorted.width), int(undistorted.height)
+
+
+def camera_from_record(record: dict):
+    """A camera from {camera_id, model, width, height, params} (camera_summaries' form)."""
+    pc = _pycolmap()
+    camera = pc.Camera.create_from_model_name(int(record["camera_id"]), str(record["model"]), 1.0,
+                                              int(record["width"]), int(record["height"]))
+    params = [float(v) for v in record["params"]]
+    if len(params) != len(camera.params):
+        raise ValueError(f"camera {record['camera_id']}: {record['model']} takes {len(camera.params)} "
+                         f"parameters, the record has {len(params)}")
+    camera.params = params
+    return camera
+
+
+def simplify_camera(recon, camera_id: int, model: str) -> None:
+    """Give camera `camera_id` the simpler COLMAP model `model`, keeping the focal length,
+    the principal point and the leading distortion parameters it shares with the old one."""
+    pc = _pycolmap()
+    camera = recon.cameras[camera_id]
+    target = pc.Camera.create_from_model_name(camera_id, model, camera.mean_focal_length(),
+                                              camera.width, camera.height)
+    params = np.array(target.params, dtype=np.float64)
+    params[list(target.focal_length_idxs())] = camera.mean_focal_length()
+    params[list(target.principal_point_idxs())] = [camera.principal_point_x, camera.principal_point_y]
+    old_extra, new_extra = list(camera.extra_params_idxs()), list(target.extra_params_idxs())
+    for new_i, old_i in zip(new_extra, old_extra):
+        params[new_i] = camera.params[old_i]
+    camera.model = target.model
+    camera.params = params.tolist()
+
+
 # ---- model statistics and editing (gate) ----------------------------------------------
 
-def reprojection_errors(recon) -> dict[str, np.ndarray]:
-    """Per registered image name: the reprojection error (px) of each of its observations."""
+def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.ndarray]:
+    """Per registered image name: the reprojection error (px) of each of its observations.
+
+    undistorted: measured in the PINHOLE model COLMAP's undistorter makes of this one (the
+    published model): observations go through the camera's inverse distortion into the
+    undistorted camera, as the undistorter moves them, and the errors are that camera's
+    pixels. It is the error `validate` measures on a package."""
     errors: dict[str, np.ndarray] = {}
     points = recon.points3D
+    pinhole = {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items()} if undistorted else {}
     for image_id in recon.reg_image_ids():
         image = recon.image(image_id)
         obs = [(p.xy, points[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
@@ -307,7 +502,13 @@ def reprojection_errors(recon) -> dict[str, np.ndarray]:
         xy = np.array([o[0] for o in obs], dtype=np.float64)
         xyz = np.array([o[1] for o in obs], dtype=np.float64)
         cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
-        proj = image.camera.img_from_cam(cam, check_cheirality=False)
+        if undistorted:
+            target = pinhole[image.camera_id]
+            xy = target.img_from_cam(np.c_[image.camera.cam_from_img(xy), np.ones(len(xy))],
+                                     check_cheirality=False)
+            proj = target.img_from_cam(cam, check_cheirality=False)
+        else:
+            proj = image.camera.img_from_cam(cam, check_cheirality=False)
         errors[image.name] = np.linalg.norm(proj - xy, axis=1)
     return errors
 
@@ -329,13 +530,13 @@ def filter_observations(recon, max_error: float, min_tri_angle_deg: float = 1.5)
     return int(manager.filter_all_points3D(max_error, min_tri_angle_deg))
 
 
-def bundle_adjust(recon, *, refine_focal: bool, refine_extra: bool, num_threads: int) -> None:
+def bundle_adjust(recon, *, refine_focal: bool, refine_extra: bool) -> None:
     pc = _pycolmap()
     options = pc.BundleAdjustmentOptions()
     options.refine_focal_length = refine_focal
     options.refine_extra_params = refine_extra
     options.print_summary = False
-    options.ceres.solver_options.num_threads = num_threads
+    options.ceres.solver_options.num_threads = _BA_THREADS
     with _native_stderr_to_log():
         pc.bundle_adjustment(recon, options)
 
@@ -362,7 +563,8 @@ def world_from_cam_poses(recon) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 def undistort(model_dir: Path, image_dir: Path, work_dir: Path, num_threads: int) -> tuple[Path, Path]:
     """Undistort to PINHOLE; returns (images folder, sparse folder) inside work_dir."""
     pc = _pycolmap()
-    pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP", num_threads=num_threads)
+    pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP",
+                        num_threads=resolve_threads(num_threads))
     images, sparse = work_dir / "images", work_dir / "sparse"
     if not images.is_dir() or not sparse.is_dir():
         raise StageError("COLMAP undistortion wrote no images/sparse folders", path=work_dir)

@@ -6,7 +6,6 @@ grow with the video and variable frame rate videos are handled by time, not by i
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..parallel import available_cores
 
 # Planar formats whose first plane is the 8-bit luma: read it without any conversion.
 _LUMA_FIRST = {"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"}
@@ -132,8 +132,7 @@ def iter_frames(path: Path) -> Iterator[DecodedFrame]:
         stream.thread_type = "AUTO"  # frame + slice threads
         # One decoding thread per usable core: FFmpeg's automatic count (cores + 1) was ~15%
         # slower on 2 cores, where the extra thread only competes with the others.
-        stream.codec_context.thread_count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
-            else (os.cpu_count() or 1)
+        stream.codec_context.thread_count = available_cores()
         time_base = float(stream.time_base) if stream.time_base else None
         fallback_rate = float(stream.average_rate) if stream.average_rate else 30.0
         t0: float | None = None

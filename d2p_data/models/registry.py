@@ -34,6 +34,7 @@ from pathlib import Path
 
 from ..errors import InputError, MissingDependencyError, StageError
 from ..io.fsutil import atomic_write_text
+from ..parallel import resolve_threads
 
 log = logging.getLogger(__name__)
 
@@ -435,7 +436,7 @@ def session(path: Path | None, providers: tuple[str, ...] = ("CPUExecutionProvid
     if "CPUExecutionProvider" not in chosen:
         chosen.append("CPUExecutionProvider")
     options = _quiet_options()
-    options.intra_op_num_threads = threads if threads > 0 else max(1, (os.cpu_count() or 2))
+    options.intra_op_num_threads = resolve_threads(threads)
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     return ort.InferenceSession(model_bytes if model_bytes is not None else str(path), options, providers=chosen)

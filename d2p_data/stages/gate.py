@@ -1,6 +1,15 @@
-"""gate: the pose reference must have a mean reprojection error below 1 px.
+"""gate: the pose reference must have a mean reprojection error below 1 px, with plausible cameras.
 
-Reads: sfm_model_dir, frames_index_path. Writes: gated_model_dir, gate_report_path.
+Reads: sfm_model_dir, sfm_summary_path, frames_index_path. Writes: gated_model_dir, gate_report_path.
+
+The error is the published model's: measured in the undistorted PINHOLE cameras the
+undistort stage will make of this model (colmap.reprojection_errors(undistorted=True)), so
+a scene that passes the gate passes validate's error check after undistortion.
+
+A camera that fails d2p_data/cameras.py's rule (a distortion that folds over inside the
+image, or an undistorted image far from the original's size) is refit first with the next
+simpler model (RADIAL -> SIMPLE_RADIAL -> SIMPLE_PINHOLE) and the model re-adjusted; a
+camera whose intrinsics sfm held fixed is not refit, the scene is rejected instead.
 
 While the model fails, one step at a time: images flagged soft by the frames stage are
 removed first, then the image with the highest mean error while it is above
@@ -19,14 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import cameras
 from ..io import colmap
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
 from ..scene import SceneDir
 from .base import StageResult
+from .sfm import intrinsics_fixed
 
 log = get_logger(__name__)
-VERSION = 2
+VERSION = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,11 +58,9 @@ class GateOptions:
     max_steps: int = 30
     """Most removal steps before the scene is rejected."""
     refine_focal: bool = True
-    """Refine the focal length in the gate's bundle adjustment."""
+    """Refine the focal length in the gate's bundle adjustment (never when sfm held the intrinsics fixed)."""
     refine_distortion: bool = True
-    """Refine the distortion parameters in the gate's bundle adjustment."""
-    num_threads: int = -1
-    """Threads of the bundle adjustment (-1: all cores)."""
+    """Refine the distortion parameters in the gate's bundle adjustment (never when sfm held the intrinsics fixed)."""
 
     def __post_init__(self) -> None:
         if self.max_mean_error <= 0 or self.max_image_error <= 0 or self.max_observation_error <= 0:
@@ -73,7 +82,8 @@ class ErrorStats:
 
 
 def error_stats(recon) -> ErrorStats:
-    errors = colmap.reprojection_errors(recon)
+    """The published (undistorted) model's errors; see the module docstring."""
+    errors = colmap.reprojection_errors(recon, undistorted=True)
     every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
     per_image = {name: float(e.mean()) if e.size else 0.0 for name, e in errors.items()}
     mean = float(every.mean()) if every.size else float("inf")
@@ -112,8 +122,21 @@ def _observation_counts(recon) -> dict[str, int]:
     return {name: int(e.size) for name, e in colmap.reprojection_errors(recon).items()}
 
 
+def _refit_cameras(recon, failing: list[cameras.CameraCheck]) -> list[dict]:
+    """Each failing camera gets the next simpler model; returns what changed."""
+    changes = []
+    for check in failing:
+        simpler = cameras.SIMPLER.get(check.model)
+        if simpler is None:  # cannot happen for a model with distortion; no-distortion models pass
+            continue
+        colmap.simplify_camera(recon, check.camera_id, simpler)
+        changes.append({**check.as_dict(), "refit_model": simpler})
+    return changes
+
+
 def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     recon = colmap.read_model(scene.sfm_model_dir)
+    fixed = intrinsics_fixed(scene)
     sharpness_rel = frame_sharpness(scene)
     soft = {n: v for n, v in sharpness_rel.items() if v < opts.soft_sharpness}
     initial = error_stats(recon)
@@ -125,14 +148,32 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     rejected = None
 
     def adjust() -> None:
-        colmap.bundle_adjust(recon, refine_focal=opts.refine_focal, refine_extra=opts.refine_distortion,
-                             num_threads=opts.num_threads)
+        colmap.bundle_adjust(recon, refine_focal=opts.refine_focal and not fixed,
+                             refine_extra=opts.refine_distortion and not fixed)
 
+    failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
     with colmap.colmap_log(scene.stage_log_path("gate")):
-        while current.mean >= opts.max_mean_error or weak_images(current, opts):
+        while failing or current.mean >= opts.max_mean_error or weak_images(current, opts):
             if len(steps) >= opts.max_steps:
                 rejected = f"still {current.mean:.3f} px after {len(steps)} steps"
                 break
+            if failing:
+                if fixed:
+                    rejected = ("the given intrinsics (held fixed) are implausible: "
+                                + "; ".join(c.reason() for c in failing))
+                    break
+                before = current
+                changes = _refit_cameras(recon, failing)
+                adjust()
+                current = error_stats(recon)
+                steps.append({"reason": "implausible_camera", "cameras": changes, "removed_images": [],
+                              "images_removed": 0, "observations_removed": before.observations - current.observations,
+                              "observations_filtered": 0, "before": before.as_dict(), "after": current.as_dict()})
+                log.info("gate: step %d refit %s; %.3f -> %.3f px", len(steps),
+                         ", ".join(f"camera {c['camera_id']} {c['model']} -> {c['refit_model']}" for c in changes),
+                         before.mean, current.mean)
+                failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
+                continue
             if weak := weak_images(current, opts):
                 names, why = weak, "few_observations"  # however small its error
             else:
@@ -172,6 +213,7 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
                 removed.append({"name": name, "reason": why, "image_error": round(before.per_image[name], 4),
                                 "sharpness_rel": sharpness_rel.get(name)})
             current = error_stats(recon)
+            failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
             step = {"reason": why, "removed_images": names, "images_removed": len(names),
                     "observations_removed": before.observations - current.observations,
                     "observations_filtered": filtered, "before": before.as_dict(), "after": current.as_dict()}
@@ -179,15 +221,21 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
             log.info("gate: step %d (%s) removed %d images, %d observations; %.3f -> %.3f px", len(steps),
                      why, len(names), step["observations_removed"], before.mean, current.mean)
     passed = rejected is None
-    report = {"passed": passed, "threshold_px": opts.max_mean_error, "initial": initial.as_dict(),
-              "final": current.as_dict(), "removed": removed, "steps": steps, "rejected": rejected,
+    checks = {c.camera_id: c.as_dict() for c in cameras.check_cameras(recon)}
+    report = {"passed": passed, "threshold_px": opts.max_mean_error, "error": "undistorted (published) model",
+              "initial": initial.as_dict(), "final": current.as_dict(), "removed": removed, "steps": steps,
+              "rejected": rejected, "intrinsics_fixed": fixed,
+              # The distorted cameras the published PINHOLE ones are made from, with the rule's
+              # verdict: validate checks the rule again from these parameters.
+              "cameras": [{**c, "check": checks[c["camera_id"]]} for c in colmap.camera_summaries(recon)
+                          if c["camera_id"] in checks],
               "per_image_error": {k: round(v, 4) for k, v in sorted(current.per_image.items())}}
     with atomic_dir(scene.gated_model_dir) as tmp:
         if passed:
             colmap.write_model(recon, tmp)
     atomic_write_json(scene.gate_report_path, report)
     scene.update_meta(gate={k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
-                                                   "rejected")})
+                                                   "rejected", "cameras")})
     stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
              "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
              "observations_removed": initial.observations - current.observations}

@@ -5,8 +5,12 @@ sfm_model_dir, sfm_summary_path, match_pairs_path).
 
 One shared camera with a radial distortion model per scene (the D2P capture protocol: a
 video has one fixed focal length); image folders shot with several cameras use
-camera_mode per_image. A model that registers too few of the frames rejects the scene with
-the reason for each missing frame, instead of passing off a few images as the scene.
+camera_mode per_image. Calibrated cameras give their intrinsics (camera_model,
+camera_params) and may hold them fixed (refine_intrinsics false) through mapping, gate and
+undistortion. A model that registers too few of the frames rejects the scene with the reason
+for each missing frame, instead of passing off a few images as the scene; one without
+parallax is rejected by the rule in d2p_data/parallax.py, a camera that never moves before
+any matching.
 """
 
 from __future__ import annotations
@@ -17,28 +21,35 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 
+from .. import parallax
 from ..backends import features
-from ..errors import InputError
+from ..errors import InputError, StageError
 from ..io import colmap
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger, progress_bar
+from ..options import runtime_option
 from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 2
+VERSION = 3
+
+CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
 
 
 @dataclass(frozen=True, kw_only=True)
 class SfmOptions:
     feature_backend: str = "sift"
     """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue."""
-    camera_model: Literal["SIMPLE_RADIAL", "RADIAL"] = "RADIAL"
-    """COLMAP camera model with radial distortion."""
+    camera_model: CameraModel = "auto"
+    """COLMAP camera model; auto: RADIAL for one shared camera, SIMPLE_RADIAL (one distortion parameter) per image."""
     camera_mode: Literal["single", "per_image"] = "single"
     """single: one shared camera per scene (videos); per_image: a camera per image (photo collections)."""
+    camera_params: str = ""
+    """Known intrinsics, comma-separated in COLMAP's order for camera_model (PINHOLE: fx,fy,cx,cy; RADIAL: f,cx,cy,k1,k2); empty: estimated."""
+    refine_intrinsics: bool = True
+    """false holds the given camera_params fixed through mapping, gate and undistortion (a calibrated camera)."""
     max_image_size: int = 1600
     """Longest image side used for feature extraction."""
     max_num_features: int = 8192
@@ -71,16 +82,14 @@ class SfmOptions:
     """When the incremental mapper registers too few frames, also run the global mapper and keep the larger model."""
     min_triangulation_angle: float = 3.0
     """Reject a model whose median triangulation angle (deg) is smaller: too little parallax for reliable poses."""
-    max_homography_pairs: float = 0.9
-    """Reject a scene in which more than this fraction of verified pairs is explained by a homography (a pan)."""
+    motion_check: bool = True
+    """Before matching, reject a scene whose camera does not move (seconds on a few hundred features per frame)."""
     min_registered_fraction: float = 0.8
     """Reject the scene when the largest model registers fewer than this fraction of the frames."""
     min_registered_images: int = 5
     """Reject the scene when the largest model registers fewer images than this."""
-    num_threads: int = -1
-    """Threads for feature extraction and matching (-1: all cores)."""
-    mapper_threads: int = 1
-    """Threads of the mapper. 1 makes the model the same run after run (COLMAP's multi-threaded bundle adjustment is not deterministic); -1 is faster on large scenes."""
+    num_threads: int = runtime_option(-1)
+    """Threads for feature extraction and matching (-1: the cores this process may use); never changes the result."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapper."""
 
@@ -93,6 +102,44 @@ class SfmOptions:
             raise ValueError("aliked_max_image_size >= 64 and aliked_max_keypoints >= 2")
         if not 0 <= self.aliked_min_score < 1 or not 0 <= self.lightglue_min_score < 1:
             raise ValueError("aliked_min_score and lightglue_min_score must be in [0, 1)")
+        if self.camera_params.strip():
+            self.given_params()  # raises on a wrong count or value
+        elif not self.refine_intrinsics:
+            raise ValueError("refine_intrinsics false holds camera_params fixed: give camera_params too")
+
+    @property
+    def resolved_camera_model(self) -> str:
+        if self.camera_model != "auto":
+            return self.camera_model
+        return "RADIAL" if self.camera_mode == "single" else "SIMPLE_RADIAL"
+
+    def given_params(self) -> tuple[float, ...] | None:
+        """The camera_params as numbers, checked against the camera model's parameter list."""
+        if not self.camera_params.strip():
+            return None
+        if self.camera_model == "auto":
+            raise ValueError("camera_params need the camera_model they are for (e.g. camera_model PINHOLE "
+                             "with fx,fy,cx,cy)")
+        info = colmap.camera_model_info(self.camera_model)
+        names = ", ".join(info.names)
+        try:
+            values = tuple(float(v) for v in self.camera_params.split(","))
+        except ValueError:
+            raise ValueError(f"camera_params {self.camera_params!r} are not comma-separated numbers "
+                             f"({self.camera_model}: {names})") from None
+        if len(values) != len(info.names):
+            raise ValueError(f"camera_model {self.camera_model} takes {len(info.names)} camera_params "
+                             f"({names}), got {len(values)}")
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"camera_params must be finite numbers, got {self.camera_params!r}")
+        if any(values[i] <= 0 for i in info.focal):
+            raise ValueError(f"the focal length in camera_params must be > 0 ({self.camera_model}: {names})")
+        return values
+
+    def camera(self) -> colmap.CameraSettings:
+        params = self.given_params()
+        return colmap.CameraSettings(self.resolved_camera_model, self.camera_mode == "single",
+                                     ",".join(repr(v) for v in params) if params else "")
 
     def learned(self) -> features.LearnedSettings:
         return features.LearnedSettings(
@@ -111,11 +158,45 @@ def outputs(scene: SceneDir) -> list[Path]:
     return [scene.sfm_model_dir, scene.sfm_summary_path, scene.database_path]
 
 
-def frame_names(scene: SceneDir) -> list[str]:
+def _frames_index(scene: SceneDir) -> dict:
     if not scene.frames_index_path.is_file():
         raise InputError("no frames index", path=scene.frames_index_path, hint="run the frames stage first")
-    index = json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
-    return [record["name"] for record in index["kept"]]
+    return json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
+
+
+def frame_names(scene: SceneDir) -> list[str]:
+    return [record["name"] for record in _frames_index(scene)["kept"]]
+
+
+def frame_sizes(scene: SceneDir) -> dict[str, tuple[int, int]]:
+    """name -> (width, height) of every kept frame, as the frames stage wrote it."""
+    index = _frames_index(scene)
+    default = index.get("frame_size")
+    return {r["name"]: tuple(r.get("size") or default or (0, 0)) for r in index["kept"]}
+
+
+def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, frames_dir: Path) -> None:
+    """One shared camera (or one calibration) needs one image size: refuse at once, naming
+    the sizes, rather than let COLMAP drop the odd images silently."""
+    by_size: dict[tuple[int, int], list[str]] = {}
+    for name, size in sorted(sizes.items()):
+        by_size.setdefault(size, []).append(name)
+    if len(by_size) > 1 and (opts.camera_mode == "single" or opts.camera_params.strip()):
+        listed = "; ".join(f"{w}x{h}: {len(n)} ({', '.join(n[:3])}{', ...' if len(n) > 3 else ''})"
+                           for (w, h), n in sorted(by_size.items(), key=lambda kv: -len(kv[1])))
+        why = "one shared camera" if opts.camera_mode == "single" else "one set of camera_params"
+        raise InputError(f"the images have {len(by_size)} different sizes, but {why} needs one size: {listed}",
+                         path=frames_dir, hint="for photos from several cameras use --set sfm.camera_mode=per_image "
+                         "(without camera_params); for one camera, give images of one size")
+    params = opts.given_params()
+    if params:
+        info = colmap.camera_model_info(opts.camera_model)
+        (w, h), = by_size
+        cx, cy = (params[i] for i in info.principal_point)
+        if not (0 < cx < w and 0 < cy < h):
+            raise InputError(f"camera_params put the principal point at ({cx:g}, {cy:g}), outside the "
+                             f"{w}x{h} images", path=frames_dir,
+                             hint=f"{opts.camera_model} takes {', '.join(info.names)} in pixels of these images")
 
 
 def sequential_pairs(names: list[str], overlap: int, loop_stride: int) -> list[tuple[str, str]]:
@@ -141,18 +222,28 @@ def matching_mode(num_images: int, opts: SfmOptions) -> str:
 def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     backend = features.get(opts.feature_backend)
     names = frame_names(scene)
+    check_camera_sizes(frame_sizes(scene), opts, scene.frames_dir)
     mode = matching_mode(len(names), opts)
+    motion = None
+    if opts.motion_check and opts.camera_mode == "single" and len(names) > 1:
+        motion = parallax.frame_motion([scene.frames_dir / n for n in names], opts.min_triangulation_angle)
+        log.info("sfm: features move at most %.2f%% of the image between frames (static below %.2f%%)",
+                 100 * motion.max_median_displacement, 100 * motion.static_limit)
+        if motion.static:
+            return _reject_early(scene, names, mode, motion, opts)
+    camera = opts.camera()
     with atomic_dir(scene.colmap_dir) as work, colmap.colmap_log(scene.stage_log_path("sfm")):
         database = work / scene.database_path.name
         job = features.FeatureJob(
-            database=database, image_dir=scene.frames_dir, names=names, camera_model=opts.camera_model,
-            single_camera=opts.camera_mode == "single", max_image_size=opts.max_image_size,
+            database=database, image_dir=scene.frames_dir, names=names, camera=camera,
+            max_image_size=opts.max_image_size,
             max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.learned(),
             matched_pairs_path=work / scene.matched_pairs_path.name,
             features_h5=work / scene.features_h5_path.name, matches_h5=work / scene.matches_h5_path.name)
         backend.check(job)
         log.info("sfm: %s features on %d frames", backend.name, len(names))
         feature_stats = backend.extract(job)
+        _check_all_imported(database, names, scene.frames_dir)
         pairs_path = None
         if mode == "sequential":
             pairs = sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
@@ -172,11 +263,16 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
                 models = fallback
                 summary = _summarise(database, models, names, mode, "global (fallback)", opts)
         summary["features"] = feature_stats
+        summary["frame_motion"] = motion.as_dict() if motion else None
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         if summary["model_index"] is not None:
             colmap.write_model(models[summary["model_index"]], work / scene.sfm_model_dir.name)
         else:
             (work / scene.sfm_model_dir.name).mkdir()
+    return _result(summary)
+
+
+def _result(summary: dict) -> StageResult:
     stats = {k: summary[k] for k in ("registered", "total", "num_models", "matching", "mapper",
                                      "mean_reprojection_error", "median_triangulation_angle_deg")}
     log.info("sfm: registered %d/%d frames in the largest of %d models", summary["registered"],
@@ -186,15 +282,53 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     return StageResult("done", stats)
 
 
+def _reject_early(scene: SceneDir, names: list[str], mode: str, motion: parallax.FrameMotion,
+                  opts: SfmOptions) -> StageResult:
+    """A camera that never moves: rejected before features go into a database."""
+    summary = {**_header(mode, opts.mapper, opts), "total": len(names), "registered": 0, "num_models": 0,
+               "model_sizes": [], "model_index": None, "mean_reprojection_error": None,
+               "median_triangulation_angle_deg": None, "parallax": None, "frame_motion": motion.as_dict(),
+               "unregistered": {}, "rejected": motion.reason(), "too_few_registered": True}
+    with atomic_dir(scene.colmap_dir) as work:
+        atomic_write_json(work / scene.sfm_summary_path.name, summary)
+        (work / scene.sfm_model_dir.name).mkdir()
+        colmap.create_database(work / scene.database_path.name)  # an empty database: outputs stay complete
+    return _result(summary)
+
+
+def _check_all_imported(database: Path, names: list[str], frames_dir: Path) -> None:
+    """COLMAP's image reader skips an image it cannot read or size: never lose one silently."""
+    missing = sorted(set(names) - set(colmap.database_images(database)))
+    if missing:
+        raise StageError(f"COLMAP did not import {len(missing)} of {len(names)} frames: {', '.join(missing[:5])}",
+                         path=frames_dir, hint="see logs/sfm.log for COLMAP's reason")
+
+
 def _map(database: Path, image_dir: Path, out: Path, total: int, mapper: str, opts: SfmOptions) -> list:
     out.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
-        found = colmap.map_global(database, image_dir, out, num_threads=opts.mapper_threads, seed=opts.seed)
+        found = colmap.map_global(database, image_dir, out, seed=opts.seed, refine_intrinsics=opts.refine_intrinsics)
     else:
         with progress_bar(desc="sfm mapping", total=total, unit="image") as bar:
-            found = colmap.map_incremental(database, image_dir, out, num_threads=opts.mapper_threads,
-                                           seed=opts.seed, on_image=lambda: bar.update(1))
+            found = colmap.map_incremental(database, image_dir, out, seed=opts.seed,
+                                           refine_intrinsics=opts.refine_intrinsics, on_image=lambda: bar.update(1))
+    # Largest first; equal sizes in COLMAP's order (sorted is stable), which is deterministic.
     return sorted(found.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def _header(mode: str, mapper: str, opts: SfmOptions) -> dict:
+    return {"pycolmap": colmap.version(), "feature_backend": opts.feature_backend, "matching": mode,
+            "mapper": mapper, "camera_mode": opts.camera_mode, "camera_model": opts.resolved_camera_model,
+            "intrinsics": {"given": list(opts.given_params()) if opts.camera_params.strip() else None,
+                           "refined": opts.refine_intrinsics}}
+
+
+def intrinsics_fixed(scene: SceneDir) -> bool:
+    """Whether sfm held the given intrinsics fixed (the gate then holds them too)."""
+    if not scene.sfm_summary_path.is_file():
+        return False
+    summary = json.loads(scene.sfm_summary_path.read_text(encoding="utf-8"))
+    return not summary.get("intrinsics", {}).get("refined", True)
 
 
 def _summarise(database: Path, models: list, names: list[str], mode: str, mapper: str, opts: SfmOptions) -> dict:
@@ -220,37 +354,30 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, mapper
                                   f"best {stat.max_inliers} inliers)")
     count = len(registered)
     rejected = None
-    too_few = False
-    homography_fraction = colmap.homography_pair_fraction(database)
-    angles = colmap.triangulation_angles(best) if best is not None else None
-    median_angle = float(np.median(angles)) if angles is not None and angles.size else 0.0
+    evidence = parallax.model_parallax(best, database, opts.min_triangulation_angle,
+                                       shared_camera=opts.camera_mode == "single") if best is not None else None
     if best is None:
-        rejected = (f"COLMAP reconstructed no model from {total} frames (no initial image pair with "
-                    "enough parallax and inlier matches; a video that only pans or rotates in place "
-                    "cannot be reconstructed)")
+        configurations = colmap.two_view_configurations(database)
+        rejected = (f"COLMAP reconstructed no model from {total} frames: no initial image pair with enough "
+                    f"inlier matches and parallax ({sum(configurations.values())} verified pairs: "
+                    + (", ".join(f"{n} {k}" for k, n in configurations.items()) or "none")
+                    + "); a camera that only turns in place cannot be reconstructed")
     else:
         needed = max(opts.min_registered_images, math.ceil(opts.min_registered_fraction * total - 1e-9))
         if count < needed:
-            too_few = True
             rejected = (f"largest model registers only {count}/{total} frames, {needed} needed "
                         f"(min_registered_fraction {opts.min_registered_fraction:g}, "
                         f"min_registered_images {opts.min_registered_images})")
-    if best is None:
-        too_few = True
-    if rejected is None and homography_fraction > opts.max_homography_pairs:
-        rejected = (f"{homography_fraction:.0%} of the verified image pairs are explained by a homography: "
-                    "the camera only pans or films a plane, so the poses have no parallax to rest on")
-    if rejected is None and median_angle < opts.min_triangulation_angle:
-        rejected = (f"median triangulation angle {median_angle:.2f} deg < {opts.min_triangulation_angle:g} deg: "
-                    "too little parallax (move the camera around the object, do not only turn it)")
+    too_few = best is None or rejected is not None
+    if rejected is None:
+        rejected = parallax.rejection(evidence, opts.min_triangulation_angle)
     return {
-        "pycolmap": colmap.version(), "feature_backend": opts.feature_backend, "matching": mode,
-        "mapper": mapper, "camera_mode": opts.camera_mode, "camera_model": opts.camera_model,
+        **_header(mode, mapper, opts),
         "total": total, "registered": count, "num_models": len(models),
         "model_sizes": [m.num_reg_images() for m in models],
         "model_index": 0 if best is not None else None,
         "mean_reprojection_error": round(float(best.compute_mean_reprojection_error()), 4) if best else None,
-        "median_triangulation_angle_deg": round(median_angle, 3),
-        "homography_pair_fraction": round(homography_fraction, 4),
+        "median_triangulation_angle_deg": round(evidence.median_angle_deg, 3) if evidence else 0.0,
+        "parallax": evidence.as_dict() if evidence else None,
         "unregistered": reasons, "rejected": rejected, "too_few_registered": too_few,
     }

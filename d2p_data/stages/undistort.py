@@ -16,6 +16,7 @@ from ..io import colmap
 from ..io.fsutil import atomic_dir, temp_sibling
 from ..io.images import list_images, strip_metadata
 from ..log import get_logger
+from ..options import runtime_option
 from ..scene import SceneDir
 from .base import StageResult
 
@@ -25,8 +26,8 @@ VERSION = 2
 
 @dataclass(frozen=True, kw_only=True)
 class UndistortOptions:
-    num_threads: int = -1
-    """Threads for image warping (-1: all cores)."""
+    num_threads: int = runtime_option(-1)
+    """Threads for image warping (-1: the cores this process may use); never changes the result."""
 
 
 def outputs(scene: SceneDir) -> list[Path]:

@@ -1,0 +1,101 @@
+"""Plausible cameras: the rule every published camera meets, and the simpler models a failing
+camera is refit with.
+
+A camera model can reach a sub-pixel reprojection error with a distortion no lens has: on
+`sfm/sacre_coeur` with a camera per photo, k2 between -36 and -152 bent the edges of four
+photos back towards their centre, and their undistorted images came out twice the size, as
+mirror balls. Such a camera is only defined where it has observations; it is no reference.
+
+The rule, on the distorted camera the model was adjusted with:
+
+- **invertible over the whole image**: along every direction from the principal point, the
+  distorted image radius grows with the undistorted one until it leaves the image. Where it
+  stops growing inside the image, two rays meet at one pixel (a fold-over) and undistortion
+  has no single answer;
+- **close to its size when undistorted**: COLMAP's undistorter (the form D2P publishes) keeps
+  the pixel count within [MIN_AREA_RATIO, MAX_AREA_RATIO] of the original's.
+
+The gate refits a failing camera with the next simpler model (SIMPLER) and `validate` checks
+the same rule on the cameras recorded in the published scene.json.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .io import colmap
+
+MAX_AREA_RATIO = 1.25
+MIN_AREA_RATIO = 0.8
+# Refit order: each model keeps the parameters of the next (f, cx, cy, then k1).
+SIMPLER = {"FULL_OPENCV": "OPENCV", "OPENCV": "RADIAL", "RADIAL": "SIMPLE_RADIAL",
+           "SIMPLE_RADIAL": "SIMPLE_PINHOLE"}
+# Directions and radial steps of the invertibility scan; rays up to 80 deg off the axis.
+_DIRECTIONS = 72
+_STEPS = 2000
+_MAX_RAY_ANGLE_DEG = 80.0
+
+
+@dataclass(frozen=True)
+class CameraCheck:
+    camera_id: int
+    model: str
+    invertible: bool
+    area_ratio: float
+
+    @property
+    def plausible(self) -> bool:
+        return self.invertible and MIN_AREA_RATIO <= self.area_ratio <= MAX_AREA_RATIO
+
+    def reason(self) -> str:
+        if not self.invertible:
+            return f"camera {self.camera_id} ({self.model}): the distortion folds over inside the image"
+        return (f"camera {self.camera_id} ({self.model}): undistorted it has {self.area_ratio:.2f}x the pixels "
+                f"of the original (allowed {MIN_AREA_RATIO:g}-{MAX_AREA_RATIO:g}x)")
+
+    def as_dict(self) -> dict:
+        return {"camera_id": self.camera_id, "model": self.model, "invertible": self.invertible,
+                "undistorted_area_ratio": round(self.area_ratio, 4), "plausible": self.plausible}
+
+
+def invertible(camera) -> bool:
+    """Whether the distorted radius grows monotonically along every direction until the
+    image border (see the module docstring)."""
+    if colmap.camera_is_undistorted(camera):
+        return True
+    width, height = camera.width, camera.height
+    cx, cy = camera.principal_point_x, camera.principal_point_y
+    reach = np.tan(np.radians(_MAX_RAY_ANGLE_DEG))
+    radii = np.linspace(0.0, reach, _STEPS)[1:]
+    for theta in np.linspace(0.0, 2 * np.pi, _DIRECTIONS, endpoint=False):
+        direction = np.array([np.cos(theta), np.sin(theta)])
+        rays = np.c_[radii[:, None] * direction, np.ones(len(radii))]
+        pixels = colmap.project_normalised(camera, rays)
+        along = (pixels - [cx, cy]) @ direction
+        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= width) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= height)
+        # The scan covers the image along this direction up to the first point outside it.
+        outside = np.flatnonzero(~inside)
+        if outside.size == 0:
+            return False  # the image edge is beyond 80 deg off the axis: no real lens here
+        covered = along[: outside[0] + 1]
+        if np.any(np.diff(covered) <= 0):
+            return False
+    return True
+
+
+def check_camera(camera) -> CameraCheck:
+    width, height = colmap.undistorted_size(camera)
+    return CameraCheck(int(camera.camera_id), colmap.camera_model_name(camera), invertible(camera),
+                       width * height / float(camera.width * camera.height))
+
+
+def check_cameras(recon) -> list[CameraCheck]:
+    """The rule on every camera that a registered image uses."""
+    return [check_camera(recon.cameras[cid]) for cid in colmap.cameras_in_use(recon)]
+
+
+def check_recorded(record: dict) -> CameraCheck:
+    """The rule on a camera recorded as {camera_id, model, width, height, params}."""
+    return check_camera(colmap.camera_from_record(record))
