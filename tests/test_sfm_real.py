@@ -41,17 +41,34 @@ def _reference_rotations(folder):
 
 
 @pytest.mark.slow
-def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path):
+@pytest.mark.parametrize("camera_model", ["auto", "RADIAL"])
+def test_sacre_coeur_per_image_has_plausible_cameras_and_reference_rotations(shared_data, tmp_path, camera_model):
+    """A camera per photo: the default (auto: SIMPLE_RADIAL) and RADIAL, whose two distortion
+    parameters four of the photos cannot constrain (k2 of -36 to -152 before the camera rule:
+    mirror balls when undistorted); the gate refits those, and the poses stay as good."""
     pytest.importorskip("h5py")
+    from d2p_data import cameras
+    from d2p_data.validate import validate_path
+
     root = shared_data / "sfm" / "sacre_coeur"
-    result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "num_threads": 2})
+    result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "camera_model": camera_model,
+                                                      "num_threads": 2})
     assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     assert result.outcomes[1].stats["registered"] == 10
     gate = result.outcomes[2].stats
     assert gate["error_after"] < 1.0
-    # COLMAP's multi-threaded mapper sometimes registers 02928139 from ~10 points with a pose
-    # 50-60 deg off at sub-pixel error; the gate's min_image_observations rule removes it then.
+    # COLMAP's multi-threaded mapper sometimes registered 02928139 from ~10 points with a pose
+    # 50-60 deg off at sub-pixel error; the gate's min_image_observations rule removes such one.
     assert gate["images_after"] >= 9
+    report = json.loads(result.scene.gate_report_path.read_text())
+    assert all(c["check"]["plausible"] for c in report["cameras"])
+    gated, published = colmap.read_model(result.scene.gated_model_dir), colmap.read_model(result.scene.sparse_dir)
+    for image_id in published.reg_image_ids():
+        before, after = gated.image(image_id).camera, published.image(image_id).camera
+        assert after.width * after.height <= cameras.MAX_AREA_RATIO * before.width * before.height
+    if camera_model == "RADIAL":
+        refits = [c for step in report["steps"] if step["reason"] == "implausible_camera" for c in step["cameras"]]
+        assert refits and all(c["refit_model"] == "SIMPLE_RADIAL" for c in refits)
     recon = colmap.read_model(result.scene.sparse_dir)
     est = {recon.image(i).name: recon.image(i).cam_from_world().rotation.matrix() for i in recon.reg_image_ids()}
     ref = _reference_rotations(root / "reference")
@@ -60,10 +77,23 @@ def test_sacre_coeur_matches_reference_relative_rotations(shared_data, tmp_path)
     errors = [rotation_angle_deg((ref[b] @ ref[a].T).T @ (est[b] @ est[a].T))
               for i, a in enumerate(names) for b in names[i + 1:]]
     median = float(np.median(errors))
-    print(f"sacre_coeur: {len(names)} images, relative rotation error median {median:.3f} deg, "
+    print(f"sacre_coeur ({camera_model}): {len(names)} images, relative rotation error median {median:.3f} deg, "
           f"max {max(errors):.3f} deg")
-    assert median < 0.3  # plain COLMAP with the same data: 0.16 deg
-    assert max(errors) < 2.0  # no published image may be grossly wrong
+    # Measured: auto 0.076 (max 0.188), RADIAL refit 0.069 (max 0.186); with the implausible
+    # cameras it was 0.068 (max 0.196), plain COLMAP 0.16.
+    assert median < 0.1
+    assert max(errors) < 0.3
+    assert all(r.passed for r in validate_path(result.scene.root)), [
+        (c.name, c.detail) for r in validate_path(result.scene.root) for c in r.checks if not c.passed]
+
+
+def test_sacre_coeur_with_one_shared_camera_is_refused_naming_the_sizes(shared_data, tmp_path, cli):
+    """Ten photos of ten sizes: refused at once (it used to register 0/10 'because the video pans')."""
+    result = cli("ingest", shared_data / "sfm" / "sacre_coeur" / "images", "--out", tmp_path / "runs",
+                 "--no-anonymise")
+    assert result.exit_code == 2, result.output
+    assert "10 different sizes" in result.output and "camera_mode=per_image" in result.output
+    assert "parallax" not in result.output and "pans" not in result.output
 
 
 def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):

@@ -158,3 +158,99 @@ def test_sequential_pairs_and_auto_mode():
     assert matching_mode(150, SfmOptions()) == "exhaustive"
     assert matching_mode(151, SfmOptions()) == "sequential"
     assert matching_mode(10, SfmOptions(matching="sequential")) == "sequential"
+
+
+def test_gate_measures_the_published_model(synthetic_scene):
+    """The gate's final error is the error validate measures on the undistorted PINHOLE model."""
+    _, result = synthetic_scene
+    report = json.loads(result.scene.gate_report_path.read_text())
+    published = colmap.reprojection_errors(colmap.read_model(result.scene.sparse_dir))
+    every = np.concatenate(list(published.values()))
+    assert report["error"] == "undistorted (published) model"
+    assert report["final"]["mean_error"] == pytest.approx(float(every.mean()), abs=1e-4)
+    assert report["final"]["observations"] == every.size
+    assert [c["check"]["plausible"] for c in report["cameras"]] == [True]
+
+
+def test_gate_refits_an_implausible_camera_with_a_simpler_model(synthetic_scene, tmp_path):
+    truth, result = synthetic_scene
+    scene = _copy_scene(result.scene, tmp_path / "scene")
+    recon = colmap.read_model(scene.sfm_model_dir)
+    camera = recon.cameras[1]
+    f, cx, cy, k = camera.params
+    camera.model = pycolmap_model("RADIAL")
+    camera.params = [f, cx, cy, k, -60.0]  # folds over inside the image: a mirror ball when undistorted
+    shutil.rmtree(scene.sfm_model_dir)
+    colmap.write_model(recon, scene.sfm_model_dir)
+    assert _run_gate(scene).status == "done"
+    report = json.loads(scene.gate_report_path.read_text())
+    step = report["steps"][0]
+    assert step["reason"] == "implausible_camera"
+    assert step["cameras"][0]["model"] == "RADIAL" and step["cameras"][0]["refit_model"] == "SIMPLE_RADIAL"
+    assert not step["cameras"][0]["invertible"]
+    gated = colmap.camera_summaries(colmap.read_model(scene.gated_model_dir))
+    assert gated[0]["model"] == "SIMPLE_RADIAL" and gated[0]["params"][0] == pytest.approx(1228.8, rel=0.01)
+    assert report["final"]["mean_error"] < 1.0 and report["final"]["images"] == 10
+    assert report["cameras"][0]["check"]["plausible"]
+
+
+def pycolmap_model(name: str):
+    import pycolmap
+
+    return getattr(pycolmap.CameraModelId, name)
+
+
+def test_validate_checks_the_recorded_source_cameras(synthetic_scene):
+    from d2p_data.validate import SceneReport, _check_cameras_plausible
+
+    _, result = synthetic_scene
+    published = colmap.read_model(result.scene.sparse_dir)
+    meta = result.scene.read_meta()
+
+    def verdict(gate_cameras):
+        report = SceneReport("x", "scene folder")
+        _check_cameras_plausible(report, published, {"gate": {"cameras": gate_cameras}})
+        return report.checks[0]
+
+    good = meta["gate"]["cameras"]
+    assert verdict(good).passed, verdict(good)
+    mirror = [{**good[0], "model": "RADIAL", "params": good[0]["params"] + [-80.0]}]
+    assert not verdict(mirror).passed and "folds over" in verdict(mirror).detail
+    assert not verdict([]).passed and "records no source camera" in verdict([]).detail
+    wider = [{**good[0], "params": [good[0]["params"][0], *good[0]["params"][1:3], -0.2]}]
+    assert not verdict(wider).passed and "undistorting its source camera gives" in verdict(wider).detail
+
+
+def _synthesize_off_centre(folder: Path):
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=10, num_points3D=100,
+        camera_width=1024, camera_height=768, camera_model_id=pycolmap.CameraModelId.PINHOLE,
+        camera_params=[1228.8, 1228.8, 512.0 + 40.0, 384.0 - 30.0])
+    pycolmap.set_random_seed(3)
+    truth = pycolmap.synthesize_dataset(options)
+    folder.mkdir(parents=True)
+    pycolmap.synthesize_images(pycolmap.SyntheticImageOptions(), truth, folder)
+    return truth
+
+
+def test_known_intrinsics_held_fixed_beat_a_centred_principal_point(tmp_path):
+    """A principal point 50 px off centre: estimated SfM holds it at the centre; the true
+    calibration, given and held fixed, gives far better relative rotations."""
+    truth = _synthesize_off_centre(tmp_path / "images")
+    errors = {}
+    for label, sfm in {"estimated": {"camera_model": "SIMPLE_RADIAL"},
+                       "calibrated": {"camera_model": "PINHOLE", "camera_params": "1228.8,1228.8,552,354",
+                                      "refine_intrinsics": False}}.items():
+        spec = SceneSpec(name=label, category="statues", source=tmp_path / "images", anonymise=False)
+        result = ingest(spec, tmp_path / "runs", until="undistort",
+                        overrides={"frames": {"image_format": "png"}, "sfm": {**sfm, "num_threads": 2}})
+        assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
+        est = colmap.world_from_cam_poses(colmap.read_model(result.scene.sparse_dir))
+        errors[label] = compare_poses(est, colmap.world_from_cam_poses(truth)).summary()["relative_rotation_median_deg"]
+        if label == "calibrated":
+            gated = colmap.camera_summaries(colmap.read_model(result.scene.gated_model_dir))
+            assert gated[0]["model"] == "PINHOLE" and gated[0]["params"] == [1228.8, 1228.8, 552.0, 354.0]
+            assert json.loads(result.scene.gate_report_path.read_text())["intrinsics_fixed"]
+    assert errors["calibrated"] < 0.5 * errors["estimated"], errors

@@ -182,8 +182,9 @@ def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, fram
     for name, size in sorted(sizes.items()):
         by_size.setdefault(size, []).append(name)
     if len(by_size) > 1 and (opts.camera_mode == "single" or opts.camera_params.strip()):
+        groups = sorted(by_size.items(), key=lambda kv: (-len(kv[1]), kv[0]))
         listed = "; ".join(f"{w}x{h}: {len(n)} ({', '.join(n[:3])}{', ...' if len(n) > 3 else ''})"
-                           for (w, h), n in sorted(by_size.items(), key=lambda kv: -len(kv[1])))
+                           for (w, h), n in groups[:4]) + (f"; {len(groups) - 4} more sizes" if len(groups) > 4 else "")
         why = "one shared camera" if opts.camera_mode == "single" else "one set of camera_params"
         raise InputError(f"the images have {len(by_size)} different sizes, but {why} needs one size: {listed}",
                          path=frames_dir, hint="for photos from several cameras use --set sfm.camera_mode=per_image "
