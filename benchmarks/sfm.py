@@ -49,7 +49,7 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int) -
                               verification_options=verification, device=pycolmap.Device.cpu)
     pycolmap.set_random_seed(0)
     mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = 1  # the stage's default mapper_threads
+    mapping.num_threads = 1  # the stage maps on one thread (deterministic bundle adjustment)
     mapping.random_seed = 0
     (work / "models").mkdir()
     models = pycolmap.incremental_mapping(work / "database.db", image_dir, work / "models", options=mapping)

@@ -288,7 +288,8 @@ def _reject_early(scene: SceneDir, names: list[str], mode: str, motion: parallax
     """A camera that never moves: rejected before features go into a database."""
     summary = {**_header(mode, opts.mapper, opts), "total": len(names), "registered": 0, "num_models": 0,
                "model_sizes": [], "model_index": None, "mean_reprojection_error": None,
-               "median_triangulation_angle_deg": None, "parallax": None, "frame_motion": motion.as_dict(),
+               "median_triangulation_angle_deg": None, "parallax": None, "features": None,
+               "frame_motion": motion.as_dict(),
                "unregistered": {}, "rejected": motion.reason(), "too_few_registered": True}
     with atomic_dir(scene.colmap_dir) as work:
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
