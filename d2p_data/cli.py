@@ -170,13 +170,17 @@ def build(
 def export(
     dataset: Annotated[Path, typer.Argument(help="Dataset root built by 'd2p-data build' (or one scene folder).")],
     out: Annotated[Path, typer.Option(help="Folder for the reference evaluator's layout.")] = Path("reference"),
-    group: Annotated[str, typer.Option(help="Benchmark group name in the config JSON.")] = "d2p",
-    max_pairs: Annotated[int, typer.Option(help="max_pairs written into the benchmark JSON.")] = 250,
+    group: Annotated[Optional[str], typer.Option(
+        help="Benchmark group for every scene (default: each scene's category, as the reference groups).")] = None,
+    max_pairs: Annotated[int, typer.Option(
+        help="max_pairs written into the benchmark JSON (default 0: each scene's own pair setting).")] = 0,
 ) -> None:
-    """Write scenes in the layout and files the D2P reference evaluator reads."""
+    """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
     from .export import export_reference
 
-    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs)
+    if max_pairs < 0:
+        raise InputError("--max-pairs must be >= 0")
+    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None)
     for line in summary:
         typer.echo(line)
 

@@ -19,6 +19,7 @@ from .io import colmap
 from .io.images import list_images, metadata_segments
 from .io.package import MANIFEST_NAME, parse_manifest, safe_unpack
 from .io.hashing import sha256_file
+from .names import is_safe
 
 MAX_MEAN_ERROR_PX = 1.0
 SCENE_JSON_FIELDS = {"schema": int, "name": str, "category": str, "tool": dict, "source": dict,
@@ -145,6 +146,9 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
         if (root / "images").is_dir() else set()
     unregistered = sorted(all_images - in_model)
     missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
+    unsafe = sorted(n for n in all_images if not is_safe(n))
+    report.add("image_names", not unsafe, f"{len(all_images)} names in the safe alphabet (d2p_data/names.py)"
+               if not unsafe else f"names outside the safe alphabet: {unsafe[:3]}")
     report.add("images_registered", not (missing or extra or unregistered),
                f"{len(in_model)} images, all registered and present" if not (missing or extra or unregistered)
                else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")

@@ -51,7 +51,8 @@ def run(
     reproj_px: Annotated[float, typer.Option(help="Reprojection threshold in pixels.")] = 16.0,
     final_loss: Annotated[str, typer.Option(help="Final refinement loss: cauchy (what the benchmark ran) or truncated_cauchy (what the paper text says).")] = "cauchy",
     png_scale: Annotated[float, typer.Option(help="Depth per unit of a 16-bit PNG (0.001: millimetres to metres).")] = 0.001,
-    max_pairs: Annotated[int, typer.Option(help="Evaluate only the first N pairs of each scene (0: all).")] = 0,
+    max_pairs: Annotated[int, typer.Option(help="A scene's pair list longer than N is drawn down to N as the reference draws from a fixed list (0: the whole list).")] = 0,
+    first: Annotated[int, typer.Option(help="Then evaluate only the first N pairs of each list, in the order drawn (the reference's --first; 0: all).")] = 0,
     jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
 ) -> None:
     """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
@@ -62,8 +63,8 @@ def run(
     from .evaluate import RunOptions, run as run_eval
     from .report import write_reports
 
-    if iterations < 1 or jobs < 1 or max_pairs < 0 or sampson_px <= 0 or reproj_px <= 0:
-        raise InputError("--iterations and --jobs must be >= 1, --max-pairs >= 0, thresholds > 0")
+    if iterations < 1 or jobs < 1 or max_pairs < 0 or first < 0 or sampson_px <= 0 or reproj_px <= 0:
+        raise InputError("--iterations and --jobs must be >= 1, --max-pairs and --first >= 0, thresholds > 0")
     if final_loss not in ("cauchy", "truncated_cauchy"):
         raise InputError(f"unknown --final-loss {final_loss!r}", hint="cauchy or truncated_cauchy")
     methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else [])
@@ -77,7 +78,7 @@ def run(
     settings = EstimatorSettings(iterations=iterations, sampson_px=sampson_px, reproj_px=reproj_px,
                                  final_loss=final_loss)
     opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
-                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs)
+                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first)
     records = run_eval(dataset, methods, out, opts, progress=progress_bar)
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")

@@ -34,7 +34,8 @@ class RunOptions:
     matcher: str = "sift"
     matches: Path | None = None
     jobs: int = 1
-    max_pairs: int = 0  # 0: every pair of the scene's list
+    max_pairs: int = 0  # a longer list is drawn down to this as the reference does (0: the whole list)
+    first: int = 0  # then only the first N pairs of the list (the reference's --first; 0: all)
 
     def cache_key(self) -> str:
         text = json.dumps({"v": CACHE_VERSION, "settings": asdict(self.settings),
@@ -161,14 +162,17 @@ def validate_estimators(names: Iterable[str]) -> tuple[str, ...]:
 def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: RunOptions,
         progress=None) -> list[dict]:
     """Evaluate and return every record for the requested scenes, methods and estimators."""
+    from d2p_data.stages.pairs import redraw  # the reference's draw from a fixed list: one home
+
     specs = catalogue()
     estimators = validate_estimators(opts.estimators)
     scenes = [load_scene(p, dataset) for p in find_scene_dirs(dataset)]
     key = opts.cache_key()
     results: list[dict] = []
     for scene in scenes:
-        if opts.max_pairs:
-            scene.pairs = scene.pairs[:opts.max_pairs]
+        scene.pairs = redraw(scene.pairs, opts.max_pairs)
+        if opts.first:
+            scene.pairs = scene.pairs[:opts.first]
         if not scene.pairs:
             log.warning("%s: no pairs to evaluate", scene.name)
             continue

@@ -65,16 +65,37 @@ def write_h5_matches(path: Path, matches: dict[tuple[str, str], np.ndarray], met
     tmp.replace(path)
 
 
+def holds_matches(path: Path) -> bool:
+    """Whether an HDF5 file is a matches file, by its content: datasets named '<key1>-<key2>'
+    of shape (N, 4) or (N, 5). A scene file (<scene>.h5: '<key>_R', '_K', ...) or a depth file
+    ('<key>_depth') has none, whatever its file name."""
+    import h5py
+    try:
+        with h5py.File(path, "r") as fh:
+            for name in fh:
+                item = fh[name]
+                if isinstance(item, h5py.Dataset) and item.ndim == 2 and item.shape[1] in (4, 5) and "-" in name \
+                        and not name.endswith(("_R", "_T", "_K", "_size", "_depth")):
+                    return True
+    except OSError:
+        return False
+    return False
+
+
 def find_matches_file(matches: Path, scene: str) -> Path:
+    """A file as given; in a folder, the scene's matches file among `<scene>*.h5`, in the
+    folder itself or in the scene's own work folder `<scene>/` (the reference layout)."""
     matches = Path(matches)
     if matches.is_file():
         return matches
-    candidates = sorted(matches.glob(f"{scene}.h5")) + sorted(matches.glob(f"{scene}_*.h5"))
-    candidates = [c for c in candidates if "_depth_" not in c.name]
-    if not candidates:
+    candidates = []
+    for folder in (matches, matches / scene):
+        candidates += sorted(folder.glob(f"{scene}.h5")) + sorted(folder.glob(f"{scene}_*.h5"))
+    found = [c for c in candidates if holds_matches(c)]
+    if not found:
         raise InputError(f"holds no matches file for scene {scene}", path=matches,
-                         hint=f"expected {scene}.h5 or {scene}_<matcher>.h5 in the reference layout")
-    return candidates[0]
+                         hint=f"expected {scene}_<matcher>.h5 (datasets '<key1>-<key2>', N x 4) in it or in {scene}/")
+    return found[0]
 
 
 def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,

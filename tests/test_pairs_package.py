@@ -8,7 +8,7 @@ import itertools
 import json
 import shutil
 import tarfile
-from pathlib import Path
+from pathlib import Path, PureWindowsPath
 
 import numpy as np
 import pytest
@@ -88,8 +88,8 @@ def test_sampling_is_deterministic_and_balanced():
     freq = np.bincount(i, minlength=30) + np.bincount(j, minlength=30)
     w = 1.0 / (freq[i] + freq[j])
     np.random.seed(100)
-    reference = np.sort(np.random.choice(len(i), size=250, replace=False, p=w / w.sum()))
-    assert np.array_equal(first, reference)
+    reference = np.random.choice(len(i), size=250, replace=False, p=w / w.sum())
+    assert np.array_equal(first, reference)  # in the order drawn: the reference's --first N
     assert np.array_equal(sample_pairs(i[:10], j[:10], 30, 250, seed=100), np.arange(10))
 
 
@@ -325,33 +325,94 @@ def _read_images_bin(path: Path) -> dict:
     return out
 
 
-def test_export_for_the_reference_evaluator(orbit_scene, tmp_path, cli):
+def reference_scenes(root: Path, config_name: str = "d2p_benchmark.json") -> dict:
+    """Load an export as the reference evaluator's documented data path does (formats.md),
+    nothing more: the config's groups, `path` / `work_path` joined with each scene name, the
+    fixed image and pair lists split the way it splits them, the GT h5 read by key."""
     import h5py
 
-    result = cli("export", orbit_scene.root, "--out", tmp_path / "ref")
-    assert result.exit_code == 0, result.output
-    config = json.loads((tmp_path / "ref" / "d2p_benchmark.json").read_text())
-    group = config["d2p"]
-    assert group["single_scene_subsets"] is True
-    assert group["subsets"]["orbit"] == {"max_pairs": 250, "cameras": "shared"}
-    data = Path(group["path"]) / "orbit"
-    work = Path(group["work_path"])
-    keys = (work / "orbit_image_list.txt").read_text().split()
-    assert keys[0].startswith("images\\") and len(keys) == len(list((data / "images").iterdir()))
-    pairs = [line.split(",") for line in (work / "orbit_image_pairs.txt").read_text().splitlines()]
-    assert pairs and all(a in keys and b in keys for a, b in pairs)
-    images = _read_images_bin(data / "sparse" / "images.bin")
-    with h5py.File(work / "orbit.h5", "r") as fh:
-        assert "completed" in fh
-        for key in keys:
-            name = key.split("\\", 1)[1]
-            R, T, K = fh[f"{key}_R"][()], fh[f"{key}_T"][()], fh[f"{key}_K"][()]
-            qw, qx, qy, qz = images[name][0]
-            R_bin = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-                              [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-                              [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
-            assert np.allclose(R, R_bin, atol=1e-9) and np.allclose(T, images[name][1])
-            import cv2
+    config = json.loads((root / config_name).read_text())
+    scenes = {}
+    for group, entry in config.items():
+        assert entry["single_scene_subsets"] is True
+        for name, subset in entry["subsets"].items():
+            data, work = root / entry["path"] / name, root / entry["work_path"] / name
+            keys = (work / f"{name}_image_list.txt").read_text().splitlines()
+            pairs = []
+            for line in (work / f"{name}_image_pairs.txt").read_text().splitlines():
+                a, b = line.split(",")  # the reference unpacks exactly two keys
+                pairs.append((a, b))
+            with h5py.File(work / f"{name}.h5", "r") as fh:
+                gt = {k: {f: fh[f"{k}_{f}"][()] for f in ("R", "T", "K", "size", "K_orig", "size_orig")} for k in keys}
+                assert "completed" in fh
+            for key in keys:
+                assert (data / Path(PureWindowsPath(key))).is_file(), key
+            assert all(a in gt and b in gt for a, b in pairs)
+            assert (data / "sparse" / "images.bin").is_file()
+            assert (data / f"{name}_image_pairs.txt").read_text() == (work / f"{name}_image_pairs.txt").read_text()
+            scenes[(group, name)] = {"data": data, "work": work, "keys": keys, "pairs": pairs, "gt": gt,
+                                     "max_pairs": subset["max_pairs"], "cameras": subset["cameras"]}
+    return scenes
 
-            height, width = cv2.imread(str(data / "images" / name)).shape[:2]
-            assert K[2, 2] == 1 and K[0, 0] > 0 and list(fh[f"{key}_size"][()]) == [width, height]
+
+def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
+    dataset = tmp_path / "ds"
+    shutil.copytree(orbit_scene.root, dataset / "statues" / "orbit")
+    second = dataset / "vegetation" / "orbit_v"
+    shutil.copytree(orbit_scene.root, second)
+    meta = json.loads((second / "scene.json").read_text())
+    (second / "scene.json").write_text(json.dumps({**meta, "name": "orbit_v", "category": "vegetation"}))
+    out = tmp_path / "ref"
+    result = cli("export", dataset, "--out", out)
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "d2p_benchmark.json").read_text())
+    assert sorted(config) == ["statues", "vegetation"]  # one group per category, in one file
+    assert config["statues"]["path"] == "data/statues" and config["statues"]["work_path"] == "work/statues"
+    # The work folder is <work_path>/<scene>/ (the reference's layout), never flat.
+    assert not list((out / "work" / "statues").glob("*.h5"))
+    moved = tmp_path / "moved"
+    shutil.move(str(out), moved)  # relative paths: an export can be moved or shared
+    scenes = reference_scenes(moved)
+    assert set(scenes) == {("statues", "orbit"), ("vegetation", "orbit_v")}
+    orbit = scenes[("statues", "orbit")]
+    ours = [tuple(line.split()) for line in (orbit_scene.pairs_path).read_text().splitlines()]
+    assert orbit["pairs"] == [(rf"images\{a}", rf"images\{b}") for a, b in ours]  # same pairs, same order
+    recorded = json.loads(orbit_scene.pairs_json_path.read_text())["options"]["max_pairs"]
+    assert orbit["max_pairs"] == recorded and len(orbit["pairs"]) <= orbit["max_pairs"]
+    images = _read_images_bin(orbit["data"] / "sparse" / "images.bin")
+    for key, gt in orbit["gt"].items():
+        name = PureWindowsPath(key).name
+        qw, qx, qy, qz = images[name][0]
+        R_bin = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                          [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                          [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+        assert np.allclose(gt["R"], R_bin, atol=1e-9) and np.allclose(gt["T"], images[name][1])
+        import cv2
+
+        height, width = cv2.imread(str(orbit["data"] / "images" / name)).shape[:2]
+        assert gt["K"][2, 2] == 1 and gt["K"][0, 0] > 0 and list(gt["size"]) == [width, height]
+    # A second export with another group merges into the same JSON instead of replacing it.
+    again = cli("export", dataset / "statues" / "orbit", "--out", moved, "--group", "extra", "--max-pairs", "7")
+    assert again.exit_code == 0, again.output
+    merged = reference_scenes(moved)
+    assert set(merged) == {("statues", "orbit"), ("vegetation", "orbit_v"), ("extra", "orbit")}
+    assert merged[("extra", "orbit")]["max_pairs"] == 7 and "draws 7" in again.output
+
+
+def test_a_longer_fixed_list_is_drawn_as_the_reference_draws(orbit_scene):
+    from d2p_data.stages.pairs import redraw
+
+    pairs = [tuple(line.split()) for line in orbit_scene.pairs_path.read_text().splitlines()]
+    assert redraw(pairs, 0) == pairs and redraw(pairs, len(pairs)) == pairs
+    drawn = redraw(pairs, 7)
+    assert len(drawn) == 7 == len(set(drawn)) and set(drawn) <= set(pairs)
+    assert drawn == redraw(pairs, 7)  # seed 100, as the reference
+    # The reference: np.random.seed(100); np.random.choice(len, size, replace=False, p=1/(freq_i+freq_j))
+    freq = {}
+    for a, b in pairs:
+        freq[a] = freq.get(a, 0) + 1
+        freq[b] = freq.get(b, 0) + 1
+    w = np.array([1.0 / (freq[a] + freq[b]) for a, b in pairs])
+    np.random.seed(100)
+    assert drawn == [pairs[k] for k in np.random.choice(len(pairs), size=7, replace=False, p=w / w.sum())]
+

@@ -7,6 +7,8 @@ k <= t * fps < k + 1, so variable frame rate videos are sampled evenly in time. 
 window the frame with the highest sharpness (variance of the Laplacian of a downscaled
 luma image) is kept. A window whose best frame is still much softer than the rest of the
 video (sharpness below blur_threshold x the median over windows) is dropped as blurred.
+Images of a folder keep their names where d2p_data/names.py's alphabet allows, and get the
+nearest safe name otherwise (the source's own name is recorded as `source_name`).
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ from ..io.fsutil import atomic_dir, atomic_write_json
 from ..io.images import fit_size, list_images, read_bgr, rotate_ccw, write_image
 from ..io.video import iter_frames, probe_video
 from ..log import get_logger, progress_bar
+from ..names import safe_stems
 from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 2
+VERSION = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -211,9 +214,10 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
             f"folder holds {len(paths)} images, at least {opts.min_frames} are needed", path=source
         )
     records = []
+    published = safe_stems(stems)  # the source's names may hold commas, spaces, a leading dash
     with atomic_dir(scene.frames_dir) as tmp:
         with progress_bar(desc=f"frames {source.name}", total=len(paths), unit="image") as bar:
-            for i, path in enumerate(paths):
+            for i, (path, stem) in enumerate(zip(paths, published)):
                 import cv2
 
                 image = read_bgr(path)
@@ -222,7 +226,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
                 if (tw, th) != (w, h):
                     image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
                 score = sharpness(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), opts.sharpness_size)
-                name = f"{path.stem}.{opts.image_format}"
+                name = f"{stem}.{opts.image_format}"
                 write_image(tmp / name, image, opts.jpeg_quality)
                 records.append({"name": name, "window": i, "source_name": path.name,
                                 "size": [tw, th], "sharpness": round(score, 4)})

@@ -8,8 +8,9 @@ it has at least `min_covisible` of them and `overlap` = min over the two images 
 the bounding box of the co-visible observations / image area) is at least `min_overlap`.
 When there are more valid pairs than `max_pairs`, `max_pairs` are drawn without replacement
 with weights 1 / (freq(i) + freq(j)), freq = the number of valid pairs an image is in, by
-numpy's legacy RandomState(seed) as the reference's np.random.seed(100) + np.random.choice.
-Pairs are enumerated in image-id order, as itertools.combinations over the model's images.
+numpy's legacy RandomState(seed) as the reference's np.random.seed(100) + np.random.choice,
+and kept in the order drawn. Pairs are enumerated in image-id order, as
+itertools.combinations over the model's images.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -118,14 +119,25 @@ def _bbox_area(xy: np.ndarray, cut: np.ndarray) -> np.ndarray:
 
 
 def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, seed: int) -> np.ndarray:
-    """Indices of the valid pairs to keep (sorted), balanced by 1 / (freq(i) + freq(j))."""
+    """Indices of the valid pairs to keep, in the order they are drawn (as the reference keeps
+    them: its `--first N` takes the first N drawn), balanced by 1 / (freq(i) + freq(j))."""
     if max_pairs == 0 or i.size <= max_pairs:
         return np.arange(i.size)
     freq = np.bincount(i, minlength=num_images) + np.bincount(j, minlength=num_images)
     weights = 1.0 / (freq[i] + freq[j])
     weights /= weights.sum()
-    chosen = np.random.RandomState(seed).choice(i.size, size=max_pairs, replace=False, p=weights)
-    return np.sort(chosen)
+    return np.random.RandomState(seed).choice(i.size, size=max_pairs, replace=False, p=weights)
+
+
+def redraw(pairs: list[tuple[str, str]], max_pairs: int, seed: int = 100) -> list[tuple[str, str]]:
+    """A fixed pair list longer than max_pairs, drawn down as the reference draws from it:
+    the same weighted draw, with frequencies counted over the list."""
+    if max_pairs == 0 or len(pairs) <= max_pairs:
+        return list(pairs)
+    index = {name: k for k, name in enumerate(sorted({n for pair in pairs for n in pair}))}
+    i = np.array([index[a] for a, _ in pairs])
+    j = np.array([index[b] for _, b in pairs])
+    return [pairs[k] for k in sample_pairs(i, j, len(index), max_pairs, seed)]
 
 
 @dataclass(frozen=True)
