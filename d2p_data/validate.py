@@ -17,7 +17,7 @@ import numpy as np
 from .errors import D2PError, InputError
 from .io import colmap
 from .io.images import list_images, metadata_segments
-from .io.package import MANIFEST_NAME, parse_manifest, safe_unpack
+from .io.package import MANIFEST_NAME, REQUIRED_MEMBERS, allowed_member, parse_manifest, safe_unpack
 from .io.hashing import sha256_file
 from .names import is_safe
 
@@ -119,6 +119,7 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
 
     if packaged:
         _check_manifest(root, report)
+        _check_members(root, report)
     meta_path = root / "scene.json"
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
@@ -146,6 +147,7 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
         if (root / "images").is_dir() else set()
     unregistered = sorted(all_images - in_model)
     missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
+    _check_images_decode(report, root, recon)
     unsafe = sorted(n for n in all_images if not is_safe(n))
     report.add("image_names", not unsafe, f"{len(all_images)} names in the safe alphabet (d2p_data/names.py)"
                if not unsafe else f"names outside the safe alphabet: {unsafe[:3]}")
@@ -227,6 +229,40 @@ def _check_pairs(root, recon, report, meta, observations, covisibility, read_pai
                if not failing else f"{len(failing)} pairs below the rule: {failing[:3]}")
 
 
+def _check_members(root: Path, report: SceneReport) -> None:
+    """The files of a package against the published format (io/package.py)."""
+    present = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    missing = [m for m in REQUIRED_MEMBERS if m not in present]
+    if not any(m.startswith("images/") for m in present):
+        missing.append("images/*")
+    foreign = [m for m in present if not allowed_member(m)]
+    report.add("members", not (missing or foreign),
+               f"{len(present)} files, all of the published format" if not (missing or foreign)
+               else f"missing {missing[:3]}, not part of the format {foreign[:3]}")
+
+
+def _check_images_decode(report: SceneReport, root: Path, recon) -> None:
+    """Every image decodes to its last byte and has its camera's size."""
+    from PIL import Image
+
+    sizes = {recon.image(i).name: (recon.image(i).camera.width, recon.image(i).camera.height)
+             for i in recon.reg_image_ids()}
+    bad = []
+    for path in list_images(root / "images") if (root / "images").is_dir() else []:
+        name = path.relative_to(root / "images").as_posix()
+        try:
+            with Image.open(path) as image:
+                image.load()  # a truncated JPEG or PNG raises here (PIL never pads it silently)
+                size = image.size
+        except (OSError, SyntaxError, ValueError) as exc:
+            bad.append(f"{name} does not decode ({exc})")
+            continue
+        if name in sizes and size != sizes[name]:
+            bad.append(f"{name} is {size[0]}x{size[1]}, its camera {sizes[name][0]}x{sizes[name][1]}")
+    report.add("images_decode", not bad, "every image decodes fully and has its camera's size" if not bad
+               else "; ".join(bad[:3]))
+
+
 def _check_manifest(root: Path, report: SceneReport) -> None:
     path = root / MANIFEST_NAME
     if not path.is_file():
@@ -250,11 +286,17 @@ def validate_tarball(path: Path) -> SceneReport:
     report = SceneReport(str(path), "tarball")
     work = Path(tempfile.mkdtemp(prefix="d2p-validate-"))
     try:
-        unpacked = safe_unpack(path, work)
+        try:
+            unpacked = safe_unpack(path, work)
+        except InputError as exc:  # not a tarball at all: one failed check, not an error
+            report.add("tar_members", False, exc.message)
+            return report
         report.add("tar_members", not unpacked.problems,
-                   "regular files and folders under one folder" if not unpacked.problems
-                   else "; ".join(unpacked.problems[:3]))
+                   "regular files and folders under one folder, listed in the manifest that comes first"
+                   if not unpacked.problems else "; ".join(unpacked.problems[:3]))
         if unpacked.top is None:
+            report.add("scene_folder", False, "the package holds no scene folder" if unpacked.tops == 0
+                       else f"the package holds {unpacked.tops} top-level folders, not one scene folder")
             return report
         validate_scene_root(work / unpacked.top, report, packaged=True)
     finally:

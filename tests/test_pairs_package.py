@@ -172,7 +172,8 @@ def test_validate_catches_missing_and_extra_files(orbit_scene, tmp_path):
             yield extra, b"hello"
 
     failed = _failed(validate_tarball(_rewrite(orbit_scene.package_path, tmp_path / "e.tar.gz", add)))
-    assert "not listed ['notes.txt']" in failed["manifest"]
+    # an unlisted member is refused unwritten, so it can never pass as part of the scene
+    assert "member not listed in MANIFEST.sha256 refused: orbit/notes.txt" in failed["tar_members"]
 
 
 def test_validate_refuses_dotdot_and_links_and_writes_nothing_outside(orbit_scene, tmp_path):
@@ -217,21 +218,26 @@ def test_unpack_refuses_oversized_members_and_special_files(tmp_path):
 
     tarball = tmp_path / "odd.tar"
     with tarfile.open(tarball, "w") as tar:
-        big = tarfile.TarInfo("scene/images/big.jpg")
-        big.size = 4096
-        tar.addfile(big, io.BytesIO(bytes(4096)))
+        listing = ("0" * 64 + "  ok.txt\n" + "0" * 64 + "  images/big.jpg\n").encode()
+        manifest = tarfile.TarInfo("scene/MANIFEST.sha256")
+        manifest.size = len(listing)
+        tar.addfile(manifest, io.BytesIO(listing))
         fifo = tarfile.TarInfo("scene/fifo")
         fifo.type = tarfile.FIFOTYPE
         tar.addfile(fifo)
         small = tarfile.TarInfo("scene/ok.txt")
         small.size = 2
         tar.addfile(small, io.BytesIO(b"ok"))
+        big = tarfile.TarInfo("scene/images/big.jpg")
+        big.size = 4096
+        tar.addfile(big, io.BytesIO(bytes(4096)))
     dest = tmp_path / "out"
     dest.mkdir()
     report = safe_unpack(tarball, dest, max_member=1024)
-    assert any("oversized member refused: scene/images/big.jpg" in p for p in report.problems)
+    assert any("member refused: scene/images/big.jpg (4096 bytes)" in p for p in report.problems)
     assert any("special member" in p for p in report.problems)
-    assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()) == ["scene/ok.txt"]
+    assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()) == [
+        "scene/MANIFEST.sha256", "scene/ok.txt"]
 
 
 def _damaged_scene(orbit_scene, tmp_path, damage) -> SceneDir:

@@ -269,9 +269,17 @@ def map_global(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
 
 
 def read_model(path: Path):
+    """A COLMAP model folder; a binary model is checked record by record first
+    (io/model_files.py), so a crafted file fails in seconds instead of exhausting memory."""
+    from .model_files import check_binary_model, has_binary_model
+
     pc = _pycolmap()
     if not path.is_dir():
         raise StageError("COLMAP model folder is missing", path=path)
+    if has_binary_model(path):
+        problems = check_binary_model(path)
+        if problems:
+            raise StageError("malformed COLMAP model: " + "; ".join(problems[:3]), path=path)
     return pc.Reconstruction(path)
 
 

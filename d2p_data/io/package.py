@@ -12,13 +12,31 @@ from __future__ import annotations
 import gzip
 import hashlib
 import io
+import shutil
 import tarfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from ..errors import InputError
 
 MANIFEST_NAME = "MANIFEST.sha256"
+# The published format: these files, images (jpg/png) in images/, their masks in masks/, the
+# model's binary files in sparse/, and nothing else (docs/package-format.md).
+REQUIRED_MEMBERS = (MANIFEST_NAME, "scene.json", "pairs.txt", "pairs.json", "sparse/cameras.bin",
+                    "sparse/images.bin", "sparse/points3D.bin")
+_OPTIONAL_MODEL_FILES = ("sparse/rigs.bin", "sparse/frames.bin")
+
+
+def allowed_member(name: str) -> bool:
+    """Whether a file (path relative to the scene folder) belongs to the published format."""
+    if name in REQUIRED_MEMBERS or name in _OPTIONAL_MODEL_FILES:
+        return True
+    folder, _, file = name.partition("/")
+    if "/" in file or not file:
+        return False
+    suffix = PurePosixPath(file).suffix.lower()
+    return (folder == "images" and suffix in (".jpg", ".jpeg", ".png")) or (folder == "masks" and suffix == ".png")
 MAX_MEMBER_BYTES = 2 << 30
 MAX_TOTAL_BYTES = 32 << 30
 
@@ -77,62 +95,118 @@ def write_tarball(path: Path, top: str, files: dict[str, bytes | Path]) -> None:
 class UnpackReport:
     top: str | None
     problems: list[str]
+    tops: int = 0  # how many top-level folders the members named
+
+
+# Real packages expand by 1.03-1.19x when unpacked (JPEG images do not compress): a tarball
+# may unpack to at most this many times its own size (plus a floor for tiny scenes), so a
+# 9 MB file of gzipped zeros cannot write gigabytes. Free space is checked before each write.
+MAX_EXPANSION = 8
+MIN_BUDGET_BYTES = 64 << 20
+FREE_SPACE_RESERVE = 64 << 20
+MAX_MANIFEST_BYTES = 4 << 20
+
+
+def _member_problem(m: tarfile.TarInfo) -> str | None:
+    name = m.name
+    parts = PurePosixPath(name).parts
+    if name.startswith("/") or PurePosixPath(name).is_absolute() or ":" in (parts[0] if parts else ""):
+        return f"absolute member path refused: {name}"
+    if ".." in parts or not parts:
+        return f"member path with '..' refused: {name}"
+    if m.issym() or m.islnk():
+        return f"link member refused: {name} -> {m.linkname}"
+    if not (m.isfile() or m.isdir()):
+        return f"special member (device, FIFO) refused: {name}"
+    return None
 
 
 def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES,
                 max_total: int = MAX_TOTAL_BYTES) -> UnpackReport:
-    """Unpack regular files and folders only; every refused member is reported, none written."""
+    """Unpack regular files and folders only; every refused member is reported, none written.
+
+    The package's manifest comes first: MANIFEST.sha256 must be its first file, and a later
+    file it does not list, or one named twice, is refused unwritten. What may be written is
+    bounded by MAX_EXPANSION times the tarball's size and by the free space."""
     problems: list[str] = []
     tops: set[str] = set()
-    total = 0
     dest = dest.resolve()
+    budget = min(max_total, max(MIN_BUDGET_BYTES, MAX_EXPANSION * Path(tarball).stat().st_size))
+    written = 0
+    listed: dict[str, str] | None = None
+    seen: set[str] = set()
     try:
         tar = tarfile.open(tarball, mode="r:*")
     except (tarfile.TarError, OSError, EOFError) as exc:
         raise InputError(f"not a readable tarball ({exc})", path=tarball) from None
     with tar:
         try:
-            members = tar.getmembers()
-        except (tarfile.TarError, EOFError, OSError) as exc:
-            raise InputError(f"tarball is corrupt or truncated ({exc})", path=tarball) from None
-        for m in members:
-            name = m.name
-            parts = PurePosixPath(name).parts
-            if name.startswith("/") or PurePosixPath(name).is_absolute() or ":" in (parts[0] if parts else ""):
-                problems.append(f"absolute member path refused: {name}")
-                continue
-            if ".." in parts or not parts:
-                problems.append(f"member path with '..' refused: {name}")
-                continue
-            if m.issym() or m.islnk():
-                problems.append(f"link member refused: {name} -> {m.linkname}")
-                continue
-            if not (m.isfile() or m.isdir()):
-                problems.append(f"special member (device, FIFO) refused: {name}")
-                continue
-            if m.size > max_member:
-                problems.append(f"oversized member refused: {name} ({m.size} bytes)")
-                continue
-            total += m.size
-            if total > max_total:
-                problems.append("tarball content exceeds the size limit; stopped")
-                break
-            tops.add(parts[0])
-            target = (dest / name).resolve()
-            if dest not in target.parents and target != dest:
-                problems.append(f"member escapes the target folder: {name}")
-                continue
-            if m.isdir():
-                target.mkdir(parents=True, exist_ok=True)
-                continue
-            target.parent.mkdir(parents=True, exist_ok=True)
-            source = tar.extractfile(m)
-            if source is None:
-                problems.append(f"member without data: {name}")
-                continue
-            with source, open(target, "wb") as out:
-                while chunk := source.read(1 << 20):
-                    out.write(chunk)
+            for m in tar:
+                problem = _member_problem(m)
+                if problem:
+                    problems.append(problem)
+                    continue
+                parts = PurePosixPath(m.name).parts
+                tops.add(parts[0])
+                target = (dest / m.name).resolve()
+                if dest not in target.parents and target != dest:
+                    problems.append(f"member escapes the target folder: {m.name}")
+                    continue
+                if m.isdir():
+                    if target.exists() and not target.is_dir():
+                        problems.append(f"member names a folder and a file: {m.name}")
+                        continue
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                inner = "/".join(parts[1:])
+                if m.name in seen:
+                    problems.append(f"duplicate member refused: {m.name}")
+                    continue
+                seen.add(m.name)
+                if listed is None:
+                    if inner != MANIFEST_NAME or len(parts) != 2:
+                        problems.append(f"the first file is {m.name}, not {MANIFEST_NAME}: the package is "
+                                        "not in the published format; nothing was unpacked")
+                        break
+                    if m.size > MAX_MANIFEST_BYTES:
+                        problems.append(f"{MANIFEST_NAME} of {m.size} bytes refused")
+                        break
+                elif inner not in listed:
+                    problems.append(f"member not listed in {MANIFEST_NAME} refused: {m.name}")
+                    continue
+                if m.size > max_member or written + m.size > budget:
+                    problems.append(f"member refused: {m.name} ({m.size} bytes) would take the package past "
+                                    f"{budget} bytes unpacked ({MAX_EXPANSION}x the tarball's size)")
+                    break
+                free = shutil.disk_usage(dest).free
+                if m.size + FREE_SPACE_RESERVE > free:
+                    problems.append(f"not enough free space to unpack {m.name} ({m.size} bytes, {free} free "
+                                    f"in {dest})")
+                    break
+                if target.exists() or (target.parent.exists() and not target.parent.is_dir()):
+                    problems.append(f"member names a folder and a file: {m.name}")
+                    continue
+                try:
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                except (FileExistsError, NotADirectoryError):
+                    problems.append(f"member names a folder and a file: {m.name}")
+                    continue
+                source = tar.extractfile(m)
+                if source is None:
+                    problems.append(f"member without data: {m.name}")
+                    continue
+                with source, open(target, "wb") as out:
+                    while chunk := source.read(1 << 20):
+                        out.write(chunk)
+                written += m.size
+                if listed is None:
+                    try:
+                        listed = parse_manifest(target.read_text(encoding="utf-8"))
+                    except (InputError, UnicodeDecodeError) as exc:
+                        problems.append(f"unreadable {MANIFEST_NAME}: {exc}")
+                        break
+        except (tarfile.TarError, EOFError, OSError, zlib.error) as exc:
+            problems.append(f"tarball is corrupt or truncated ({exc})")
     if len(tops) > 1:
         problems.append(f"members under several top-level folders: {sorted(tops)}")
-    return UnpackReport(next(iter(tops)) if len(tops) == 1 else None, problems)
+    return UnpackReport(next(iter(tops)) if len(tops) == 1 else None, problems, len(tops))
