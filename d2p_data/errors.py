@@ -33,6 +33,12 @@ class ManifestError(InputError):
     """A problem in scene_manifest.yaml, located by file, key and line."""
 
 
+class NoSpaceError(D2PError):
+    """The disk (or quota) is full: what was finished is kept, the stage can be rerun."""
+
+    exit_code = 2
+
+
 class MissingDependencyError(D2PError):
     """An optional package or model file is not installed."""
 

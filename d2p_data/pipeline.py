@@ -16,7 +16,7 @@ from typing import Any
 from . import __version__
 from .categories import CATEGORY_DEFAULTS
 from .errors import InputError
-from .io.fsutil import ensure_writable_dir
+from .io.fsutil import ensure_writable_dir, exclusive_lock
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
 from .manifest import SceneSpec
@@ -117,7 +117,7 @@ def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any
     scene.json; True if this call created it."""
     record = describe_source(spec.source, options["frames"])
     scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(out_root, spec.category, spec.name)
-    created = not scene.root.exists()
+    created = not scene.scene_json_path.exists()  # the folder itself may hold just the run's lock
     ensure_writable_dir(scene.root)
     meta = new_meta(spec, record, options)
     if scene.exists():
@@ -136,6 +136,13 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
                               scene_options=spec.options, overrides=overrides)
     options = with_anonymise_flag(options, spec.anonymise)
     ensure_writable_dir(Path(out_root))
+    scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(Path(out_root), spec.category, spec.name)
+    with exclusive_lock(scene.lock_path, f"scene {spec.name}"):
+        return _ingest_locked(spec, Path(out_root), options, scene_root, force, from_stage, until)
+
+
+def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], scene_root: Path | None,
+                   force: bool, from_stage: str | None, until: str | None) -> IngestResult:
     scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
     names = [s.name for s in STAGES]
     if until:

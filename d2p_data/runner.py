@@ -1,7 +1,10 @@
 """Run stages in order, skip the unchanged ones, invalidate what lies downstream of a change.
 
 A stage is skipped when its last status is done/rejected, its options hash and inputs hash
-are unchanged and its outputs exist. The inputs hash of a stage chains the hashes of the
+are unchanged and its outputs are the ones it recorded (files by size and, up to
+FULL_HASH_BYTES, sha256; folders by their files' names, sizes and modification times): a
+flipped byte in a package or a deleted frame reruns the stage. One run owns a scene at a
+time (an OS lock on scene.lock_path). The inputs hash of a stage chains the hashes of the
 stage before it (and, for the first stage, the sha256 of the source), so a change anywhere
 upstream reruns everything after it.
 """
@@ -14,8 +17,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import D2PError, InputError
-from .io.fsutil import remove_stale_temps
-from .io.hashing import sha256_json
+from .io.fsutil import exclusive_lock, is_disk_full, no_space_error, remove_stale_temps
+from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
 from .options import options_to_dict, result_options
 from .scene import SceneDir
@@ -53,6 +56,26 @@ def _source_hash(scene: SceneDir) -> str:
     return sha256_json({"source": meta["source"].get("sha256")})
 
 
+FULL_HASH_BYTES = 512 << 20
+
+
+def outputs_fingerprint(scene: SceneDir, paths: list) -> dict[str, Any]:
+    """What a stage's outputs are now, to compare with what it recorded when it finished."""
+    out: dict[str, Any] = {}
+    for path in paths:
+        key = path.relative_to(scene.root).as_posix() if path.is_relative_to(scene.root) else str(path)
+        if path.is_file():
+            size = path.stat().st_size
+            out[key] = {"bytes": size, "sha256": sha256_file(path) if size <= FULL_HASH_BYTES else None}
+        elif path.is_dir():
+            files = sorted(p for p in path.rglob("*") if p.is_file())
+            out[key] = sha256_json([[p.relative_to(path).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
+                                    for p in files])
+        else:
+            out[key] = None
+    return out
+
+
 def unavailable_stages() -> list[str]:
     have = {s.name for s in STAGES}
     return [name for name in PLANNED_STAGES if name not in have]
@@ -80,6 +103,12 @@ def run_stages(
         stage_by_name(name)  # raises InputError on an unknown name
     if from_stage and from_stage not in selected:
         raise InputError(f"--from {from_stage} is not among the stages being run: {', '.join(selected)}")
+    with exclusive_lock(scene.lock_path, f"scene {scene.name}"):
+        return _run_locked(scene, options, names, selected, force, from_stage)
+
+
+def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], selected: list[str],
+                force: bool, from_stage: str | None) -> list[StageOutcome]:
     first = names.index(selected[0])
     state = SceneState.load(scene)
     remove_stale_temps(scene.root)
@@ -116,7 +145,11 @@ def run_stages(
             and entry.get("options_hash") == ohash
             and entry.get("inputs_hash") == inputs_hash
             and all(p.exists() for p in stage.outputs(scene))
+            and entry.get("outputs") == outputs_fingerprint(scene, stage.outputs(scene))
         )
+        if entry is not None and not unchanged and entry.get("options_hash") == ohash \
+                and entry.get("inputs_hash") == inputs_hash and entry.get("status") in ("done", "rejected"):
+            log.info("%s: its outputs changed since it ran; running it again", stage.name)
         if unchanged and not forcing:
             log.info("%s: unchanged, skipped (%s)", stage.name, entry["status"])
             outcomes.append(
@@ -153,16 +186,20 @@ def _run_one(
     try:
         result = stage.run(scene, opts)
     except BaseException as exc:
-        reason = exc.one_line() if isinstance(exc, D2PError) else f"{type(exc).__name__}: {exc}"
+        error = no_space_error(exc, scene.root) if is_disk_full(exc) else exc
+        reason = error.one_line() if isinstance(error, D2PError) else f"{type(exc).__name__}: {exc}"
         state.set(stage.name, {**base, "status": "failed", "reason": reason, "finished": now_iso()})
         log.debug("%s failed", stage.name, exc_info=True)
+        if error is not exc:
+            raise error from None
         raise
     finally:
         pkg_logger.removeHandler(handler)
         handler.close()
     seconds = time.perf_counter() - start
     state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
-                           "finished": now_iso(), "seconds": round(seconds, 3)})
+                           "finished": now_iso(), "seconds": round(seconds, 3),
+                           "outputs": outputs_fingerprint(scene, stage.outputs(scene))})
     _record_stats(scene, stage.name, result)
     return result, seconds
 

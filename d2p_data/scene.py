@@ -164,6 +164,11 @@ class SceneDir:
     def logs_dir(self) -> Path:
         return self.root / "logs"
 
+    @property
+    def lock_path(self) -> Path:
+        """Held (an OS file lock, with the holder's pid) while a run owns the scene."""
+        return self.root / ".lock"
+
     def stage_log_path(self, stage: str) -> Path:
         return self.logs_dir / f"{stage}.log"
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import D2PError, InputError
 from .io import colmap
-from .io.images import list_images, metadata_segments
+from .io.images import decoded_size, list_images, metadata_segments
 from .io.package import MANIFEST_NAME, REQUIRED_MEMBERS, allowed_member, parse_manifest, safe_unpack
 from .io.hashing import sha256_file
 from .names import is_safe
@@ -243,19 +243,15 @@ def _check_members(root: Path, report: SceneReport) -> None:
 
 def _check_images_decode(report: SceneReport, root: Path, recon) -> None:
     """Every image decodes to its last byte and has its camera's size."""
-    from PIL import Image
-
     sizes = {recon.image(i).name: (recon.image(i).camera.width, recon.image(i).camera.height)
              for i in recon.reg_image_ids()}
     bad = []
     for path in list_images(root / "images") if (root / "images").is_dir() else []:
         name = path.relative_to(root / "images").as_posix()
         try:
-            with Image.open(path) as image:
-                image.load()  # a truncated JPEG or PNG raises here (PIL never pads it silently)
-                size = image.size
-        except (OSError, SyntaxError, ValueError) as exc:
-            bad.append(f"{name} does not decode ({exc})")
+            size = decoded_size(path)
+        except InputError as exc:
+            bad.append(f"{name} does not decode ({exc.message})")
             continue
         if name in sizes and size != sizes[name]:
             bad.append(f"{name} is {size[0]}x{size[1]}, its camera {sizes[name][0]}x{sizes[name][1]}")

@@ -15,6 +15,20 @@ def list_images(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
+def decoded_size(path: Path) -> tuple[int, int]:
+    """(width, height) after decoding the whole file: OpenCV pads a truncated JPEG with grey
+    (libjpeg only warns, naming no file), PIL raises on it, and so does this."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            image.load()
+            return image.size
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise InputError(f"image does not decode to its end ({exc})", path=path,
+                         hint="the file is truncated or corrupt; replace it or remove it from the folder") from None
+
+
 def read_bgr(path: Path) -> np.ndarray:
     """Read an image as (H, W, 3) uint8 BGR with its EXIF orientation applied."""
     import cv2

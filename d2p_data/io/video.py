@@ -30,6 +30,8 @@ class VideoInfo:
     average_fps: float | None
     codec: str
     container: str
+    frame_count: int | None = None
+    """Frames the container's index declares (None where it has no count)."""
 
 
 @dataclass
@@ -114,6 +116,7 @@ def probe_video(path: Path) -> VideoInfo:
             average_fps=fps,
             codec=stream.codec_context.name,
             container=container.format.name,
+            frame_count=int(stream.frames) if stream.frames and stream.frames > 0 else None,
         )
     finally:
         container.close()

@@ -22,8 +22,8 @@ from typing import Literal
 import numpy as np
 
 from ..errors import InputError
-from ..io.fsutil import atomic_dir, atomic_write_json
-from ..io.images import fit_size, list_images, read_bgr, rotate_ccw, write_image
+from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
+from ..io.images import decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
 from ..io.video import iter_frames, probe_video
 from ..log import get_logger, progress_bar
 from ..names import safe_stems
@@ -147,11 +147,29 @@ def check_video_length(info, opts: FramesOptions) -> None:
             )
 
 
+# A container's frame count may be off by a frame or two (edit lists, a last B-frame); a
+# truncated file loses far more (an AVI cut in half: 391 of 795).
+_FRAME_COUNT_TOLERANCE = 0.02
+
+
+def check_frame_count(source: Path, decoded: int, declared: int | None) -> None:
+    """A video that decodes fewer frames than its container declares is truncated."""
+    if declared and decoded < (1 - _FRAME_COUNT_TOLERANCE) * declared - 1:
+        raise InputError(f"video decodes {decoded} of the {declared} frames its container declares",
+                         path=source, hint="the file is truncated; re-copy or re-export it")
+
+
 def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResult:
     info = probe_video(source)
     check_video_length(info, opts)
     rotation = info.rotation
     out_w, out_h = fit_size(info.width, info.height, opts.max_size)
+    if info.duration_s:
+        # A JPEG at quality 95 took 0.26-0.43 bytes a pixel (the orbit demo, 1080p park
+        # footage); a PNG takes under three.
+        per_pixel = 0.6 if opts.image_format == "jpg" else 3.0
+        require_free_space(scene.root, int(math.ceil(info.duration_s * opts.fps) * out_w * out_h * per_pixel),
+                           "the frames")
     decoded = 0
     last_time = 0.0
 
@@ -189,6 +207,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
                 path=source,
                 hint="the file is truncated; re-copy or re-export it",
             )
+        check_frame_count(source, decoded, info.frame_count)
         kept, dropped = _drop_blurred(tmp, windows, opts)
         _check_enough(source, kept, dropped, opts)
         index = {
@@ -220,6 +239,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
             for i, (path, stem) in enumerate(zip(paths, published)):
                 import cv2
 
+                decoded_size(path)  # a truncated file is refused, naming it
                 image = read_bgr(path)
                 h, w = image.shape[:2]
                 tw, th = fit_size(w, h, opts.max_size)

@@ -12,10 +12,11 @@ same scene gives a byte-identical tarball.
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..io.fsutil import temp_sibling
+from ..io.fsutil import require_free_space, temp_sibling
 from ..io.hashing import canonical_json
 from ..io.images import list_images
 from ..io.package import MANIFEST_NAME, manifest_text, write_tarball
@@ -80,6 +81,10 @@ def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
                            "(run the anonymise stage; for a scene without people set 'anonymise: false' "
                            "in its manifest entry or pass --no-anonymise)")
     files = package_files(scene, opts, meta)
+    # The tarball (about the size of its files), and its validation unpacks it once more.
+    payload = sum(len(v) if isinstance(v, bytes) else v.stat().st_size for v in files.values())
+    require_free_space(scene.root, int(1.1 * payload), "the package")
+    require_free_space(Path(tempfile.gettempdir()), int(1.1 * payload), "validating the package")
     scene.dist_dir.mkdir(parents=True, exist_ok=True)
     tmp = temp_sibling(scene.package_path)
     try:

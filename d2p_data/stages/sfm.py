@@ -26,7 +26,7 @@ from .. import parallax
 from ..backends import features
 from ..errors import InputError, StageError
 from ..io import colmap
-from ..io.fsutil import atomic_dir, atomic_write_json
+from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ..log import get_logger, progress_bar
 from ..options import runtime_option
 from ..scene import SceneDir
@@ -233,6 +233,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         if motion.static:
             return _reject_early(scene, names, mode, motion, opts)
     camera = opts.camera()
+    require_free_space(scene.root, database_bytes(len(names), mode, opts), "the COLMAP database")
     with atomic_dir(scene.colmap_dir) as work, colmap.colmap_log(scene.stage_log_path("sfm")):
         database = work / scene.database_path.name
         job = features.FeatureJob(
@@ -271,6 +272,19 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         else:
             (work / scene.sfm_model_dir.name).mkdir()
     return _result(summary)
+
+
+def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
+    """About what the database will hold: keypoints (24 B) and descriptors (SIFT 128 B, ALIKED
+    512 B) of every image, and matches plus verified inliers (16 B a match, ~2000 a pair) of
+    every matched pair. COLMAP aborts the process when SQLite meets a full disk, so this is
+    checked first."""
+    sift = opts.feature_backend == "sift"
+    keypoints = opts.max_num_features if sift else opts.aliked_max_keypoints
+    pairs = (num_images * (num_images - 1) // 2 if mode == "exhaustive"
+             else num_images * (opts.sequential_overlap + (num_images // opts.loop_closure_stride
+                                                           if opts.loop_closure_stride else 0)))
+    return num_images * keypoints * (24 + (128 if sift else 512)) + pairs * 2000 * 16
 
 
 def _result(summary: dict) -> StageResult:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..errors import StageError
 from ..io import colmap
-from ..io.fsutil import atomic_dir, temp_sibling
+from ..io.fsutil import atomic_dir, require_free_space, temp_sibling, tree_bytes
 from ..io.images import list_images, strip_metadata
 from ..log import get_logger
 from ..options import runtime_option
@@ -49,6 +49,9 @@ def check_consistent(recon, images_dir: Path) -> None:
 
 
 def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
+    # Undistorted JPEGs are re-encoded at most a little larger than the frames; the model twice.
+    require_free_space(scene.root, int(1.5 * tree_bytes(scene.frames_dir)) + 2 * tree_bytes(scene.gated_model_dir),
+                       "the undistorted images and model")
     work = temp_sibling(scene.root / "undistort")
     work.mkdir(parents=True)
     try:
