@@ -9,6 +9,7 @@ from pathlib import Path
 
 from .errors import D2PError
 from .log import get_logger, progress_bar
+from .io.fsutil import ensure_writable_dir
 from .manifest import Manifest, SceneSpec
 from .parallel import available_cores
 
@@ -53,6 +54,7 @@ def _build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force
 
 def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[str] | None = None,
                   force: bool = False) -> list[SceneOutcome]:
+    ensure_writable_dir(Path(out))  # one line and exit 2 before any scene starts
     specs = [manifest.scene(name) for name in scenes] if scenes else manifest.scenes
     threads = max(1, available_cores() // max(1, jobs))
     outcomes: list[SceneOutcome] = []

@@ -123,6 +123,10 @@ def load_manifest(path: Path) -> Manifest:
     categories: dict[str, dict[str, dict[str, Any]]] = {}
     if "categories" in top:
         for name, node in reader.mapping(top["categories"], "categories").items():
+            try:
+                check_name("category", name)  # it becomes a folder: OUT/<category>/<scene>
+            except InputError as exc:
+                raise reader.fail(node, f"categories: {exc.message} ({exc.hint})") from None
             categories[name] = reader.stage_options(node, f"categories.{name}")
     if "scenes" not in top:
         raise reader.fail(root, "manifest: missing key 'scenes'")

@@ -250,7 +250,8 @@ def package_file(src: PackageFile) -> Path | None:
     return None
 
 
-def _from_package(name: str, src: PackageFile) -> Path | None:
+def _shipped(src: PackageFile) -> Path | None:
+    """The file an installed distribution ships, checked against its pinned sha256."""
     path = package_file(src)
     if path is None:
         return None
@@ -258,19 +259,27 @@ def _from_package(name: str, src: PackageFile) -> Path | None:
     if digest != src.sha256:
         raise InputError(f"{src.distribution} ships {src.path} with sha256 {digest[:12]}…, expected "
                          f"{src.sha256[:12]}…", path=path, hint=f"reinstall it: {src.install}")
-    return _install(name, path, {"source": "package", "distribution": src.distribution,
-                                 "version": importlib.metadata.version(src.distribution), "file": src.path})
+    return path
+
+
+def _shipped_file(name: str) -> tuple[PackageFile, Path] | None:
+    for src in spec(name).sources:
+        if isinstance(src, PackageFile) and (path := _shipped(src)) is not None:
+            return src, path
+    return None
 
 
 def _from_packages(name: str) -> Path | None:
-    """Copy the model into the cache from the first installed package that ships it."""
-    for src in spec(name).sources:
-        if isinstance(src, PackageFile):
-            found = _from_package(name, src)
-            if found:
-                log.info("model %s: copied from the %s package into %s", name, src.distribution, found)
-                return found
-    return None
+    """Copy the model into the cache from the first installed package that ships it (what
+    `models fetch` does; stages read the shipped file in place, see resolve)."""
+    found = _shipped_file(name)
+    if found is None:
+        return None
+    src, path = found
+    cached = _install(name, path, {"source": "package", "distribution": src.distribution,
+                                   "version": importlib.metadata.version(src.distribution), "file": src.path})
+    log.info("model %s: copied from the %s package into %s", name, src.distribution, cached)
+    return cached
 
 
 def missing_message(name: str) -> MissingDependencyError:
@@ -290,13 +299,15 @@ def missing_message(name: str) -> MissingDependencyError:
 
 
 def resolve(name: str) -> Path:
-    """The model file to load. Never downloads: the cache, else a package that ships it."""
+    """The model file to load: the cache, else the file an installed package ships, read in
+    place (sha256 checked). Never downloads and never writes the cache: that is `models
+    fetch`, which a stage never runs."""
     path = cached_path(name)
     if path.is_file():
         return path
-    found = _from_packages(name)
+    found = _shipped_file(name)
     if found:
-        return found
+        return found[1]
     raise missing_message(name)
 
 

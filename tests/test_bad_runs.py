@@ -1,0 +1,189 @@
+"""Inputs that must never half-succeed and runs that must not corrupt each other: truncated
+files, a tampered package, two runs on one scene, a full disk, and the small cases."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from d2p_data.io import fsutil
+from d2p_data.scene import SceneDir
+
+from test_bad_input import _check_error, _no_scene_left
+
+REPO = Path(__file__).resolve().parents[1]
+ORBIT = REPO / "examples" / "orbit" / "orbit.mp4"
+MANIFEST = REPO / "scene_manifest.yaml"
+
+
+def _photos(folder: Path, count: int = 6) -> Path:
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for k in range(count):
+        cv2.imwrite(str(folder / f"p{k}.jpg"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    return folder
+
+
+def test_a_truncated_jpeg_in_a_folder_is_refused_naming_it(tmp_path, cli):
+    folder = _photos(tmp_path / "photos")
+    victim = folder / "p3.jpg"
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    out = tmp_path / "runs"
+    _check_error(cli("ingest", folder, "--out", out, "--no-anonymise"), "p3.jpg", "does not decode to its end")
+    _no_scene_left(out)
+
+
+@pytest.mark.realdata
+def test_a_truncated_video_is_refused(shared_data, tmp_path, cli):
+    half = tmp_path / "half.avi"
+    data = (shared_data / "video" / "vtest.avi").read_bytes()
+    half.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "runs"
+    _check_error(cli("ingest", half, "--out", out, "--no-anonymise"), "half.avi", "frames its container declares")
+    _no_scene_left(out)
+
+
+@pytest.fixture(scope="module")
+def orbit_built(tmp_path_factory) -> SceneDir:
+    out = tmp_path_factory.mktemp("orbit")
+    from typer.testing import CliRunner
+
+    from d2p_data.cli import app
+
+    result = CliRunner().invoke(app, ["ingest", str(ORBIT), "--out", str(out), "--manifest", str(MANIFEST),
+                                      "--fps", "0.5"])
+    assert result.exit_code == 0, result.output
+    return SceneDir(out / "statues" / "orbit")
+
+
+def test_a_tampered_package_is_rebuilt_on_rerun(orbit_built, tmp_path, cli):
+    scene = SceneDir(tmp_path / "statues" / "orbit")
+    shutil.copytree(orbit_built.root, scene.root)
+    good = scene.package_path.read_bytes()
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 1
+    scene.package_path.write_bytes(bytes(flipped))
+    result = cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5")
+    assert result.exit_code == 0, result.output
+    assert "package: its outputs changed since it ran" in result.output
+    assert scene.package_path.read_bytes() == good
+    # A frame deleted behind the run's back reruns the stages from frames on, too.
+    next(scene.frames_dir.iterdir()).unlink()
+    again = cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5")
+    assert again.exit_code == 0 and "frames: its outputs changed" in again.output, again.output
+    assert scene.package_path.read_bytes() == good
+
+
+def test_a_second_run_on_a_scene_exits_at_once_naming_the_first(orbit_built, tmp_path, cli):
+    scene = SceneDir(tmp_path / "statues" / "orbit")
+    shutil.copytree(orbit_built.root, scene.root)
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {str(REPO)!r})
+        from d2p_data.io.fsutil import exclusive_lock
+        with exclusive_lock({str(scene.lock_path)!r}, "scene orbit"):
+            print("locked", flush=True)
+            time.sleep(30)
+        """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        start = time.perf_counter()
+        result = cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5")
+        assert time.perf_counter() - start < 10
+        _check_error(result, "being built by another process", f"pid {holder.pid}")
+        assert scene.package_path.is_file()  # nothing of the first run's scene was touched
+    finally:
+        holder.kill()
+        holder.wait()
+    # The kernel released the killed holder's lock: the scene can be built again.
+    assert cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5").exit_code == 0
+
+
+def test_disk_full_inside_a_stage_is_one_line_and_a_failed_state(orbit_built, tmp_path, cli, monkeypatch):
+    import errno
+
+    from d2p_data.stages import pairs
+
+    scene = SceneDir(tmp_path / "statues" / "orbit")
+    shutil.copytree(orbit_built.root, scene.root)
+
+    def full(path, text):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(pairs, "atomic_write_text", full)
+    result = cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5", "--from", "pairs")
+    _check_error(result, "pairs.txt", "no space left on device")
+    state = json.loads(scene.state_path.read_text())
+    assert state["stages"]["pairs"]["status"] == "failed"
+    assert "no space left" in state["stages"]["pairs"]["reason"]
+
+
+def _unshare_tmpfs_works() -> bool:
+    if not shutil.which("unshare") or sys.platform != "linux":
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt && true"],
+                           capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.parametrize("size, stage", [("1m", "frames"), ("12m", "sfm")])
+def test_a_full_disk_stops_with_one_line_before_the_big_write(tmp_path, size, stage):
+    if not _unshare_tmpfs_works():
+        pytest.skip("needs root and unshare -m to mount a small tmpfs")
+    mount = tmp_path / "small"
+    mount.mkdir()
+    script = (f"mount -t tmpfs -o size={size} tmpfs {mount} && cd {REPO} && "
+              f"{sys.executable} -m d2p_data ingest {ORBIT} --out {mount}/runs --manifest {MANIFEST}; "
+              f"echo exit=$?; cat {mount}/runs/statues/orbit/state.json 2>/dev/null")
+    run = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=300)
+    output = run.stdout + run.stderr
+    errors = [line for line in output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "no space left" in errors[0], output
+    assert "exit=2" in output and "Traceback" not in output and "Aborted" not in output
+    if stage != "frames":  # frames fails before any stage finished: no scene is left, no state
+        state = json.loads(run.stdout.split("exit=2", 1)[1])
+        assert state["stages"][stage]["status"] == "failed", state
+
+
+def test_small_input_classes(tmp_path, cli):
+    out = tmp_path / "runs"
+    _check_error(cli("ingest", ORBIT, "--out", out, "--fps", "inf"), "fps must be a finite number")
+    evil = tmp_path / "evil.yaml"
+    evil.write_text("version: 1\ncategories:\n  ../evil:\n    sfm: {matching: exhaustive}\nscenes:\n"
+                    f"  - {{name: orbit, category: statues, source: {ORBIT}}}\n")
+    _check_error(cli("build", evil, "--out", out), "invalid category name '../evil'")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    _check_error(cli("build", MANIFEST, "--out", blocker / "runs"), "output folder is not writable")
+
+
+def test_stages_read_shipped_models_in_place_and_never_fill_the_cache(tmp_path, monkeypatch):
+    from d2p_data.models import registry
+
+    monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "cache"))
+    try:
+        path = registry.resolve("centerface")
+    except Exception as exc:  # noqa: BLE001 - the deface wheel is an optional test install
+        pytest.skip(f"deface is not installed ({exc})")
+    assert path.is_file() and "site-packages" in str(path)
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def test_require_free_space_names_the_folder(tmp_path, monkeypatch):
+    from d2p_data.errors import NoSpaceError
+
+    monkeypatch.setattr(fsutil.shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10, 9, 1 << 20))
+    with pytest.raises(NoSpaceError) as info:
+        fsutil.require_free_space(tmp_path / "not" / "yet", 5 << 20, "the frames")
+    assert info.value.exit_code == 2 and "no space left for the frames" in info.value.one_line()
+    assert str(tmp_path / "not" / "yet") in info.value.one_line()
