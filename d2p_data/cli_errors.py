@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import functools
 import logging
+from pathlib import Path
 
 import typer
 
 from .errors import D2PError
+from .io.fsutil import is_disk_full, no_space_error
 
 
 def error_handler(log: logging.Logger, interrupted: str):
@@ -28,6 +30,10 @@ def error_handler(log: logging.Logger, interrupted: str):
             except (typer.Exit, typer.Abort, typer.BadParameter):
                 raise
             except Exception as exc:  # a bug, not bad input: still one line, details in the log
+                if is_disk_full(exc):  # a full disk met outside a stage (validate, export)
+                    error = no_space_error(exc, Path.cwd())
+                    typer.echo(f"error: {error.one_line()}", err=True)
+                    raise typer.Exit(error.exit_code) from None
                 log.debug("internal error", exc_info=True)
                 typer.echo(f"internal error: {type(exc).__name__}: {exc} (rerun with -v for details)", err=True)
                 raise typer.Exit(1) from None

@@ -9,6 +9,7 @@ inside the target folder (tarfile.extractall is never used).
 
 from __future__ import annotations
 
+import errno
 import gzip
 import hashlib
 import io
@@ -206,7 +207,10 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
                         problems.append(f"unreadable {MANIFEST_NAME}: {exc}")
                         break
         except (tarfile.TarError, EOFError, OSError, zlib.error) as exc:
-            problems.append(f"tarball is corrupt or truncated ({exc})")
+            if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                problems.append(f"no space left on device while unpacking into {dest}")
+            else:
+                problems.append(f"tarball is corrupt or truncated ({exc})")
     if len(tops) > 1:
         problems.append(f"members under several top-level folders: {sorted(tops)}")
     return UnpackReport(next(iter(tops)) if len(tops) == 1 else None, problems, len(tops))
