@@ -200,8 +200,21 @@ def _run_one(
     state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
                            "finished": now_iso(), "seconds": round(seconds, 3),
                            "outputs": outputs_fingerprint(scene, stage.outputs(scene))})
+    _refresh_rewritten_outputs(scene, state, stage)
     _record_stats(scene, stage.name, result)
     return result, seconds
+
+
+def _refresh_rewritten_outputs(scene: SceneDir, state: SceneState, stage: Stage) -> None:
+    """A stage may rewrite an earlier stage's output on purpose (anonymise masks the images
+    undistort wrote): what is there now is what the earlier stage's entry must expect."""
+    written = set(stage.outputs(scene))
+    for earlier in STAGES[: [s.name for s in STAGES].index(stage.name)]:
+        entry = state.get(earlier.name)
+        shared = [p for p in earlier.outputs(scene) if p in written]
+        if entry and shared and "outputs" in entry:
+            entry["outputs"] = {**entry["outputs"], **outputs_fingerprint(scene, shared)}
+            state.set(earlier.name, entry)
 
 
 def _record_stats(scene: SceneDir, stage: str, result: StageResult) -> None:

@@ -187,3 +187,25 @@ def test_require_free_space_names_the_folder(tmp_path, monkeypatch):
         fsutil.require_free_space(tmp_path / "not" / "yet", 5 << 20, "the frames")
     assert info.value.exit_code == 2 and "no space left for the frames" in info.value.one_line()
     assert str(tmp_path / "not" / "yet") in info.value.one_line()
+
+
+def test_a_rerun_of_an_anonymised_scene_skips_every_stage(tmp_path):
+    """anonymise rewrites the images undistort wrote: that is no tampering, nothing reruns."""
+    from d2p_data.manifest import SceneSpec
+    from d2p_data.pipeline import ingest
+
+    script = tmp_path / "fake_anon.py"
+    script.write_text("import sys, pathlib, cv2, numpy as np\n"
+                      "src, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])\n"
+                      "for p in sorted(src.iterdir()):\n"
+                      "    h, w = cv2.imread(str(p)).shape[:2]\n"
+                      "    m = np.full((h, w), 255, np.uint8); m[10:40, 10:40] = 0\n"
+                      "    cv2.imwrite(str(out / (p.stem + '.png')), m)\n")
+    spec = SceneSpec(name="orbit", category="statues", source=ORBIT, anonymise=True)
+    overrides = {"frames": {"fps": 0.5}, "anonymise": {
+        "backends": "external", "external_command": f"{sys.executable} {script} {{input}} {{output}}"}}
+    first = ingest(spec, tmp_path / "runs", overrides=overrides)
+    assert [o.status for o in first.outcomes] == ["done"] * 7, first.outcomes
+    again = ingest(spec, tmp_path / "runs", overrides=overrides)
+    assert [o.status for o in again.outcomes] == ["skipped"] * 7, again.outcomes
+    assert first.scene.package_path.read_bytes() == again.scene.package_path.read_bytes()
