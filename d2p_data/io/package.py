@@ -177,7 +177,8 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
                     continue
                 if m.size > max_member or written + m.size > budget:
                     problems.append(f"member refused: {m.name} ({m.size} bytes) would take the package past "
-                                    f"{budget} bytes unpacked ({MAX_EXPANSION}x the tarball's size)")
+                                    f"{budget} bytes unpacked ({MAX_EXPANSION}x the tarball's size, at least "
+                                    f"{MIN_BUDGET_BYTES >> 20} MiB)")
                     break
                 free = shutil.disk_usage(dest).free
                 if m.size + FREE_SPACE_RESERVE > free:
