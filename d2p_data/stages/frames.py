@@ -56,7 +56,7 @@ class FramesOptions:
 
     def __post_init__(self) -> None:
         if not (self.fps > 0 and math.isfinite(self.fps)):
-            raise ValueError(f"fps must be a finite number > 0, got {self.fps}")
+            raise ValueError(f"fps must be > 0 and finite, got {self.fps}")
         if self.image_format not in ("jpg", "png"):
             raise ValueError(f"image_format must be jpg or png, got {self.image_format!r}")
         if not 1 <= self.jpeg_quality <= 100:
