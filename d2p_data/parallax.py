@@ -246,7 +246,7 @@ class ModelParallax:
 def model_parallax(recon, database: Path, min_angle_deg: float, *, shared_camera: bool) -> ModelParallax:
     angles = colmap.triangulation_angles(recon)
     per_image = colmap.image_points(recon)
-    medians = [float(np.median(a)) for _, _, a in per_image.values() if a.size]
+    medians = [float(np.median(p.parallax)) for p in per_image.values() if p.parallax.size]
     quartiles = (float(np.percentile(angles, 25)), float(np.percentile(angles, 75))) if angles.size else (0.0, 0.0)
     rotation = None
     if shared_camera:

@@ -11,81 +11,166 @@ import pytest
 
 from d2p_data.backends.faces import decode, nms
 from d2p_data.errors import InputError, MissingDependencyError
-from d2p_data.stages.anonymise import (AnonymiseOptions, Region, apply_fill, decide, final_mask, is_static,
-                                       static_support)
+from d2p_data.io.colmap import ImagePoints
+from d2p_data.stages.anonymise import AnonymiseOptions, Region, SceneImage, apply_fill, decide_scene, final_mask
 
 OPTS = AnonymiseOptions(dilate=0.0)
 SHAPE = (100, 200)
+VIEWS = 5  # every synthetic point is seen in the five images
 
 
-def _grid_points(x1, y1, x2, y2, step, views, parallax):
-    xs, ys = np.meshgrid(np.arange(x1, x2, step) + 0.5, np.arange(y1, y2, step) + 0.5)
-    xy = np.stack([xs.ravel(), ys.ravel()], 1)
-    return xy, np.full(len(xy), views), np.full(len(xy), float(parallax))
-
-
-def _points(*parts):
-    return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))
-
-
-def _person(box):
+def _person(box, mask=None):
     x1, y1, x2, y2 = box
-    return Region("person", box, 0.9, "test", mask=np.ones((y2 - y1, x2 - x1), bool))
+    return Region("person", box, 0.9, "test", mask=np.ones((y2 - y1, x2 - x1), bool) if mask is None else mask)
 
 
-def test_a_well_reconstructed_detection_is_static_and_a_poorly_reconstructed_one_is_not():
-    background = _grid_points(0, 0, 200, 100, 10, 5, 20.0)
-    statue = _grid_points(20, 20, 60, 90, 4, 12, 60.0)  # denser, longer tracks, wider baseline
-    walker = _grid_points(120, 20, 160, 90, 8, 3, 8.0)  # short, low-parallax tracks
-    regions = [_person((20, 20, 60, 90)), _person((120, 20, 160, 90))]
-    decide(regions, _points(background, statue, walker), {}, OPTS, SHAPE)
-    assert [r.kept for r in regions] == ["static", None]
-    assert regions[0].points > OPTS.statue_min_points and regions[1].parallax_ratio < 1.0
-    mask = final_mask(regions, SHAPE, OPTS)
-    assert not mask[20:90, 20:60].any() and mask[20:90, 120:160].all()
+class Scene:
+    """Five views of a static scene whose points are given directly in each image: a
+    background grid, a statue at a place that shifts a little from view to view, and
+    whatever a test adds. Detections are placed per image by the test."""
+
+    def __init__(self, images: int = 5):
+        self.images = images
+        self.xy: dict[int, list] = {k: [] for k in range(images)}
+        self.parallax: dict[int, float] = {}
+        self.next_id = 0
+
+    def add(self, x1, y1, x2, y2, step, *, parallax=20.0, shift=4.0, only=None) -> None:
+        xs, ys = np.meshgrid(np.arange(x1, x2, step) + 0.5, np.arange(y1, y2, step) + 0.5)
+        for x, y in zip(xs.ravel(), ys.ravel()):
+            pid, self.next_id = self.next_id, self.next_id + 1
+            self.parallax[pid] = parallax
+            for k in range(self.images):
+                if only is None or k in only:
+                    self.xy[k].append((pid, x + shift * k, y))
+
+    def occlude(self, k: int, box) -> None:
+        """Image k does not see the points behind `box` (someone stands in front of them)."""
+        x1, y1, x2, y2 = box
+        self.xy[k] = [(p, x, y) for p, x, y in self.xy[k] if not (x1 <= x < x2 and y1 <= y < y2)]
+
+    def points(self, k: int) -> ImagePoints:
+        rows = [(pid, x, y) for pid, x, y in self.xy[k] if 0 <= x < SHAPE[1] and 0 <= y < SHAPE[0]]
+        ids = np.array([r[0] for r in rows], np.int64)
+        xy = np.array([r[1:] for r in rows], float).reshape(-1, 2)
+        return ImagePoints(xy, np.full(len(ids), VIEWS), np.array([self.parallax[i] for i in ids]), ids,
+                           np.full(len(ids), 0.5))
+
+    def decide(self, detections: dict[int, list[Region]], opts=OPTS, overrides=None) -> list[SceneImage]:
+        images = [SceneImage(f"f{k}", detections.get(k, []), self.points(k), (overrides or {}).get(k, {}), SHAPE)
+                  for k in range(self.images)]
+        decide_scene(images, opts)
+        return images
+
+
+def _statue_scene() -> Scene:
+    scene = Scene()
+    scene.add(-20, 0, 200, 100, 10)  # background, over the whole image in every view
+    scene.add(20, 20, 60, 90, 4)  # the statue
+    return scene
+
+
+def _on_statue(k: int, box=(20, 20, 60, 90)) -> Region:
+    x1, y1, x2, y2 = box
+    return _person((x1 + 4 * k, y1, x2 + 4 * k, y2))
+
+
+def test_every_detection_of_a_statue_gets_the_objects_decision():
+    """The reproduced failure: three detections cover the statue in one view, one of them with
+    ratios right at the old thresholds. The object's pooled evidence keeps all of them."""
+    scene = _statue_scene()
+    low = _on_statue(2, (20, 55, 60, 90))  # the lower half, where the old ratios sat on the edge
+    upper = _on_statue(2, (20, 20, 60, 60))
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    detections[2] += [low, upper]
+    images = scene.decide(detections)
+    regions = [r for im in images for r in im.regions]
+    assert all(r.kept == "static" for r in regions), [r.record() for r in regions]
+    assert len({r.object for r in regions}) == 1
+    assert all(r.codetected > 0.9 and r.rule.startswith("static:") for r in regions)
+    assert not final_mask(images[2].regions, SHAPE, OPTS).any()
+
+
+def test_a_passer_by_is_masked_in_every_view():
+    """A detection at another place in each view of a static scene: the points inside it are
+    the background behind it, which no other view detects."""
+    scene = _statue_scene()
+    walker = {k: [_person((65 + 28 * k, 10, 85 + 28 * k, 90))] for k in range(5)}  # walks past, 28 px a view
+    images = scene.decide(walker)
+    for im in images:
+        (r,) = im.regions
+        assert r.kept is None and r.points > OPTS.statue_min_points, r.record()
+        assert r.codetected < 0.3 and "co-detected" in r.rule
+        assert final_mask(im.regions, SHAPE, OPTS)[r.box[1]:r.box[3], r.box[0]:r.box[2]].all()
+
+
+def test_a_companion_moving_with_the_camera_is_masked():
+    """Detected in every view at the same place with points of its own: but they have no
+    parallax (they move with the camera)."""
+    scene = _statue_scene()
+    scene.add(120, 20, 150, 90, 4, parallax=0.5, shift=0.0)
+    images = scene.decide({k: [_person((120, 20, 150, 90))] for k in range(5)})
+    assert all(im.regions[0].kept is None and "parallax" in im.regions[0].rule for im in images)
+
+
+def test_a_detection_mostly_covered_by_a_kept_one_is_kept_with_it():
+    scene = _statue_scene()
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    inner = _person((40, 30, 52, 46))  # a second detection on the statue: too few points to be judged alone
+    detections[2].append(inner)
+    images = scene.decide(detections)
+    assert inner.points < OPTS.statue_min_points and inner.object is None
+    assert inner.kept == "static" and "covered" in inner.rule
+    assert not final_mask(images[2].regions, SHAPE, OPTS).any()
 
 
 def test_statue_rule_can_be_switched_off_and_faces_follow_their_statue():
-    background = _grid_points(0, 0, 200, 100, 10, 5, 20.0)
-    statue = _grid_points(20, 20, 60, 90, 4, 12, 60.0)
+    scene = _statue_scene()
     face = Region("face", (30, 22, 45, 35), 0.8, "test", mask=np.ones((13, 15), bool))
-    regions = [_person((20, 20, 60, 90)), face]
-    decide(regions, _points(background, statue), {}, OPTS, SHAPE)
-    assert regions[1].kept == "static"  # a statue's face is kept with the statue
-    regions = [_person((20, 20, 60, 90))]
-    decide(regions, _points(background, statue), {}, replace(OPTS, statue_min_points=0), SHAPE)
-    assert regions[0].kept is None
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    detections[0].append(face)
+    scene.decide(detections)
+    assert face.kept == "static"  # a statue's face is kept with the statue
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    images = scene.decide(detections, replace(OPTS, statue_min_points=0))
+    assert all(im.regions[0].kept is None for im in images)
 
 
 def test_a_face_in_both_a_kept_and_a_masked_person_is_masked():
-    background = _grid_points(0, 0, 200, 100, 10, 5, 20.0)
-    statue = _grid_points(20, 20, 65, 90, 4, 12, 60.0)
-    moving = _grid_points(65, 20, 80, 90, 8, 3, 8.0)
-    walker = _person((50, 20, 80, 90))  # a passer-by in front of the statue
+    scene = _statue_scene()
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    walker = _person((45, 20, 60, 90))
+    face = Region("face", (48, 22, 58, 34), 0.8, "test", mask=np.ones((12, 10), bool))
     walker.mask[:] = False
-    walker.mask[:, 15:] = True
-    face = Region("face", (66, 22, 78, 34), 0.8, "test", mask=np.ones((12, 12), bool))
-    regions = [_person((20, 20, 80, 90)), walker, face]
-    decide(regions, _points(background, statue, moving), {}, OPTS, SHAPE)
-    assert regions[0].kept == "static" and regions[1].kept is None and regions[2].kept is None
+    walker.mask[:, 10:] = True
+    scene.occlude(0, (55, 20, 60, 90))  # standing in front of the statue: its points are hidden there
+    detections[0] += [walker, face]
+    scene.decide(detections)
+    assert detections[0][0].kept == "static" and walker.kept is None and face.kept is None
+
+
+def test_one_image_alone_has_no_evidence_and_is_masked():
+    scene = Scene(images=1)
+    scene.add(0, 0, 200, 100, 4)
+    (im,) = scene.decide({0: [_person((20, 20, 60, 90))]})
+    assert im.regions[0].kept is None and "one image" in im.regions[0].rule
 
 
 def test_manifest_keep_and_mask_boxes():
     regions = [_person((20, 20, 60, 90)), Region("forced", (150, 10, 190, 40), 1.0, "manifest")]
-    no_points = (np.zeros((0, 2)), np.zeros(0, int), np.zeros(0))
-    decide(regions, no_points, {"keep": [[10, 10, 70, 95]]}, OPTS, SHAPE)
+    decide_scene([SceneImage("a", regions, ImagePoints.empty(), {"keep": [[10, 10, 70, 95]]}, SHAPE)], OPTS)
     assert regions[0].kept == "manifest" and regions[1].kept is None
     mask = final_mask(regions, SHAPE, OPTS)
     assert mask[10:40, 150:190].all() and not mask[20:90, 20:60].any()
 
 
 def test_support_counts_points_inside_the_mask_not_the_box():
-    xy = np.array([[25.5, 25.5], [55.5, 85.5]])
-    region = Region("person", (20, 20, 60, 90), 0.9, "t", mask=np.zeros((70, 40), bool))
-    region.mask[:10, :10] = True  # only the top-left corner is the person
-    s = static_support(region, (xy, np.array([9, 9]), np.array([30.0, 30.0])), OPTS, 200 * 100)
-    assert s.points == 1
-    assert not is_static(s, OPTS)
+    scene = _statue_scene()
+    mask = np.zeros((70, 40), bool)
+    mask[:10, :10] = True  # only the top-left corner is the person
+    region = _person((20, 20, 60, 90), mask)
+    scene.decide({0: [region]})
+    assert 0 < region.points <= (10 // 4 + 1) ** 2 + (10 // 10 + 1) ** 2
 
 
 @pytest.mark.parametrize("fill", ["solid", "blur", "average_border"])

@@ -633,11 +633,26 @@ def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[
     return out
 
 
-def image_points(recon) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """name -> (xy (M, 2), views (M,), parallax_deg (M,)) for every observation with a 3D point:
-    how many images see the point, and the widest angle between two of its viewing rays. Static
-    structure has both; a point that moved with the camera (a companion walking along) is
-    triangulated, if at all, with almost parallel rays."""
+@dataclass(frozen=True)
+class ImagePoints:
+    """One image's observations that have a 3D point, as parallel arrays."""
+
+    xy: np.ndarray  # (M, 2) pixel positions
+    views: np.ndarray  # (M,) how many images see the point (track length)
+    parallax: np.ndarray  # (M,) widest angle (deg) between two of the point's viewing rays
+    ids: np.ndarray  # (M,) the point's id
+    error: np.ndarray  # (M,) the point's mean reprojection error (px)
+
+    @classmethod
+    def empty(cls) -> ImagePoints:
+        return cls(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
+
+
+def image_points(recon) -> dict[str, ImagePoints]:
+    """name -> its observations with a 3D point: how many images see each point, and the
+    widest angle between two of its viewing rays. Static structure has both; a point that moved
+    with the camera (a companion walking along) is triangulated, if at all, with almost
+    parallel rays."""
     centres = {i: np.asarray(recon.image(i).projection_center(), np.float64) for i in recon.reg_image_ids()}
     per_point: dict[int, tuple[int, float]] = {}  # point id -> (views, parallax in degrees)
     for pid, point in recon.points3D.items():
@@ -649,12 +664,15 @@ def image_points(recon) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     out = {}
     for image_id in recon.reg_image_ids():
         image = recon.image(image_id)
-        xy, views, angle = [], [], []
+        xy, views, angle, ids, error = [], [], [], [], []
         for p in image.get_observation_points2D():
             xy.append(p.xy)
             n, a = per_point[p.point3D_id]
             views.append(n)
             angle.append(a)
-        out[image.name] = (np.array(xy, np.float64).reshape(-1, 2), np.array(views, np.int64),
-                           np.array(angle, np.float64))
+            ids.append(p.point3D_id)
+            error.append(recon.points3D[p.point3D_id].error)
+        out[image.name] = ImagePoints(np.array(xy, np.float64).reshape(-1, 2), np.array(views, np.int64),
+                                      np.array(angle, np.float64), np.array(ids, np.int64),
+                                      np.array(error, np.float64))
     return out

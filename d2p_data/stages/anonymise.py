@@ -9,14 +9,18 @@ Masks follow easy-anon's polarity, so masks of either tool are interchangeable:
 **0 (black) = masked (a person), 255 (white) = kept.**
 
 Per image: faces (CenterFace), whole persons (YOLOv5s-seg at each of `person_sizes`, union),
-an optional external tool's masks (e.g. easy-anon), manual `overrides`. A detection is judged
-*static structure* (a statue) when SfM reconstructs its pixels at least as well as the rest of
-the image: at least `statue_min_points` points seen in `statue_min_views` images inside its
-mask, at a density, median track length and median parallax no lower than the image's (each
-by its own ratio option). A passer-by gets few, short, low-parallax tracks, and only while it
-happens to move with the camera; the subject of a statue scene is its best-reconstructed part. Such detections are left
-unmasked and listed for review. A person standing still the whole video looks static too —
-which is why the list and the contact sheet exist, and why `overrides` can force a mask.
+an optional external tool's masks (e.g. easy-anon), manual `overrides`. Every image is
+detected first; then `decide_scene` judges *objects*: a person detection and its detections in
+the other images, linked by the SfM points they share. An object is static structure (a
+statue) when it has `statue_min_points` points seen in `statue_min_views` images, is detected
+in two images or more, most of its points' views in the other images lie inside a detection
+there (a statue is detected in every view; the points inside a passer-by's box are the
+background behind it, undetected elsewhere), and its points' tracks and parallax are like the
+scene's (a companion moving with the camera has no parallax). Every detection of the object
+gets that decision, so one statue is never half masked; the evidence and the rule that decided
+are recorded per region. Kept detections are listed for review. A person standing still the
+whole video looks static too — which is why the list and the contact sheet exist, and why
+`overrides` can force a mask.
 
 Fails closed: a missing model raises MissingDependencyError (exit 3); the package stage
 refuses a scene that asked for anonymisation and did not get it.
@@ -35,6 +39,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..errors import InputError, StageError
+from ..io.colmap import ImagePoints
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..io.images import list_images
 from ..log import get_logger, progress
@@ -43,9 +48,8 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2
 BACKENDS = ("faces", "persons", "external")
-NO_POINTS = (np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,15 +73,15 @@ class AnonymiseOptions:
     fill_color: tuple[int, ...] = (0, 0, 0)
     """RGB colour of the solid fill."""
     statue_min_points: int = 15
-    """A detection with at least this many well-observed SfM points inside is static structure (a statue) and stays unmasked; 0 masks every detection."""
+    """An object (a person detection and its detections in other images, linked by shared SfM points) with at least this many well-observed points can be static structure (a statue); 0 masks every detection."""
     statue_min_views: int = 4
     """SfM points count for the statue rule only when seen in at least this many images."""
-    statue_min_density: float = 0.5
-    """... their density inside the detection is at least this times the image's average ..."""
-    statue_min_track_ratio: float = 1.0
-    """... the median number of views of the points inside is at least this times the image's median ..."""
-    statue_min_parallax_ratio: float = 1.0
-    """... and their median parallax (widest angle between viewing rays) at least this times the image's median."""
+    statue_min_codetection: float = 0.5
+    """... at least this share of those points' views in other images lie inside a detection there (a statue: about 1; a passer-by's background: about 0) ..."""
+    statue_min_track_ratio: float = 0.5
+    """... the points' median track length is at least this times the scene's ..."""
+    statue_min_parallax_ratio: float = 0.5
+    """... and their median parallax (widest angle between viewing rays) at least this times the scene's (a companion moving with the camera: about 0)."""
     external_command: str = ""
     """Command for the external backend, run once per scene with {input} (image folder) and {output} (mask folder, PNG per image stem, 0 = masked), e.g. an easy-anon call."""
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
@@ -123,18 +127,22 @@ class Region:
     box: tuple[int, int, int, int]
     score: float
     model: str
-    points: int = 0
-    density_ratio: float = 0.0
-    views_ratio: float = 0.0
-    parallax_ratio: float = 0.0
+    points: int = 0  # SfM points inside its mask seen in >= statue_min_views images
+    codetected: float = 0.0  # share of those points' views in other images that lie inside a detection there
+    views_ratio: float = 0.0  # median track length inside / the scene's
+    parallax_ratio: float = 0.0  # median parallax inside / the scene's
+    error_px: float = 0.0  # median reprojection error of the points inside
+    object: int | None = None  # the object (across images) it belongs to
     kept: str | None = None  # why it stays unmasked: "static" (SfM) or "manifest"
+    rule: str = ""  # the rule that decided, in words
     mask: np.ndarray | None = field(default=None, repr=False)  # bool, the box's region
+    point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
     def record(self) -> dict:
         return {"kind": self.kind, "box": list(self.box), "score": round(self.score, 3), "model": self.model,
-                "sfm_points": self.points, "density_ratio": round(self.density_ratio, 2),
+                "sfm_points": self.points, "codetected": round(self.codetected, 3),
                 "views_ratio": round(self.views_ratio, 2), "parallax_ratio": round(self.parallax_ratio, 2),
-                "kept": self.kept}
+                "error_px": round(self.error_px, 3), "object": self.object, "kept": self.kept, "rule": self.rule}
 
 
 def _box_int(box, w: int, h: int) -> tuple[int, int, int, int]:
@@ -142,77 +150,220 @@ def _box_int(box, w: int, h: int) -> tuple[int, int, int, int]:
     return (int(max(0, np.floor(x1))), int(max(0, np.floor(y1))), int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2))))
 
 
-@dataclass(frozen=True)
-class Support:
-    """How well SfM reconstructs the pixels of a detection, relative to the whole image."""
-
-    points: int  # points inside seen in >= statue_min_views images
-    density_ratio: float  # their density inside / the image's
-    views_ratio: float  # median track length inside / the image's
-    parallax_ratio: float  # median parallax inside / the image's
+def _inside(box, keep_boxes) -> bool:
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    return any(k[0] <= cx <= k[2] and k[1] <= cy <= k[3] for k in keep_boxes)
 
 
-def static_support(region: Region, points: tuple[np.ndarray, np.ndarray, np.ndarray], opts: AnonymiseOptions,
-                   image_area: int) -> Support:
-    xy, views, parallax = points
+def _observations_inside(region: Region, points: ImagePoints) -> np.ndarray:
+    """Bool per observation of the image: inside the region's mask (its box when it has none)."""
+    xy = points.xy
     if len(xy) == 0:
-        return Support(0, 0.0, 0.0, 0.0)
+        return np.zeros(0, bool)
     x1, y1, x2, y2 = region.box
     ix, iy = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
     inside = (ix >= x1) & (ix < x2) & (iy >= y1) & (iy < y2)
     if region.mask is not None:
         sel = np.flatnonzero(inside)
         inside[sel] = region.mask[iy[sel] - y1, ix[sel] - x1]
-        area = int(region.mask.sum())
+    return inside
+
+
+@dataclass
+class SceneImage:
+    """One image as the statue rule sees it: its detections, its SfM observations, its overrides."""
+
+    name: str
+    regions: list[Region]
+    points: ImagePoints
+    override: dict
+    shape: tuple[int, int]
+
+
+# Detection kinds that say "a person is here" in an image (the co-detection evidence).
+_DETECTIONS = ("person", "face", "external")
+# Two detections in different images are one object when they share this many of their points
+# (and at least this share of the smaller set).
+_LINK_POINTS, _LINK_SHARE = 3, 0.2
+# A person detection this much covered by regions kept as static in its image is kept with them.
+_COVERED = 0.7
+
+
+def _measure(images: list[SceneImage], opts: AnonymiseOptions) -> None:
+    """Each candidate region's evidence: its good SfM points, how often those points are inside
+    a detection in the other images that see them, their track lengths, parallax and errors
+    against the scene's."""
+    every_views = np.concatenate([im.points.views for im in images]) if images else np.zeros(0)
+    every_parallax = np.concatenate([im.points.parallax for im in images]) if images else np.zeros(0)
+    scene_views = max(float(np.median(every_views)), 1.0) if every_views.size else 1.0
+    scene_parallax = max(float(np.median(every_parallax)), 1e-6) if every_parallax.size else 1e-6
+    # point id -> [views in any image, of which inside a detection]
+    seen: dict[int, list[int]] = {}
+    for im in images:
+        detected = np.zeros(len(im.points.ids), bool)
+        for r in im.regions:
+            if r.kind in _DETECTIONS:
+                detected |= _observations_inside(r, im.points)
+        for pid, hit in zip(im.points.ids.tolist(), detected.tolist()):
+            entry = seen.setdefault(pid, [0, 0])
+            entry[0] += 1
+            entry[1] += hit
+    for im in images:
+        for r in im.regions:
+            if r.kind not in ("person", "face"):
+                continue
+            inside = _observations_inside(r, im.points)
+            good = inside & (im.points.views >= opts.statue_min_views)
+            r.point_ids = np.unique(im.points.ids[good])
+            r.points = int(r.point_ids.size)
+            if inside.any():
+                r.views_ratio = float(np.median(im.points.views[inside]) / scene_views)
+                r.parallax_ratio = float(np.median(im.points.parallax[inside]) / scene_parallax)
+                r.error_px = float(np.median(im.points.error[inside]))
+            # The views of these points in the other images (this image's own view left out).
+            others = sum(seen[p][0] - 1 for p in r.point_ids.tolist())
+            hits = sum(seen[p][1] - 1 for p in r.point_ids.tolist())  # this view is inside r itself
+            r.codetected = hits / others if others else 0.0
+
+
+def _objects(images: list[SceneImage], opts: AnonymiseOptions) -> list[list[tuple[int, Region]]]:
+    """Person detections of different images that share SfM points, grouped (union-find).
+    Only a detection with enough points of its own takes part: a few statue points at the
+    edge of a passer-by's mask must not make the passer-by part of the statue."""
+    least = max(1, opts.statue_min_points)
+    candidates = [(k, r) for k, im in enumerate(images) for r in im.regions
+                  if r.kind == "person" and not r.kept and r.points >= least]
+    parent = list(range(len(candidates)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    by_point: dict[int, list[int]] = {}
+    for i, (_, r) in enumerate(candidates):
+        for pid in r.point_ids.tolist():
+            by_point.setdefault(pid, []).append(i)
+    shared: dict[tuple[int, int], int] = {}
+    for members in by_point.values():
+        for a in members:
+            for b in members:
+                if a < b and candidates[a][0] != candidates[b][0]:
+                    shared[(a, b)] = shared.get((a, b), 0) + 1
+    for (a, b), count in sorted(shared.items()):
+        smaller = min(candidates[a][1].points, candidates[b][1].points)
+        if count >= max(_LINK_POINTS, _LINK_SHARE * smaller):
+            parent[root(a)] = root(b)
+    groups: dict[int, list[tuple[int, Region]]] = {}
+    for i, item in enumerate(candidates):
+        groups.setdefault(root(i), []).append(item)
+    return sorted(groups.values(), key=lambda g: (g[0][0], g[0][1].box))
+
+
+def _static_object(members: list[tuple[int, Region]], opts: AnonymiseOptions) -> tuple[bool, str]:
+    """The rule, on the pooled evidence of one object's detections."""
+    ids = np.unique(np.concatenate([r.point_ids for _, r in members]))
+    weight = np.array([r.points for _, r in members], float)
+    codetected = float(np.average([r.codetected for _, r in members], weights=weight))
+    views = float(np.average([r.views_ratio for _, r in members], weights=weight))
+    parallax = float(np.average([r.parallax_ratio for _, r in members], weights=weight))
+    frames = len({k for k, _ in members})
+    evidence = (f"{ids.size} points in {frames} images, {codetected:.0%} of their other views inside detections, "
+                f"track length {views:.2f}x and parallax {parallax:.2f}x the scene's")
+    if opts.statue_min_points <= 0:
+        return False, "masked: the statue rule is off (statue_min_points 0)"
+    failed = []
+    if ids.size < opts.statue_min_points:
+        failed.append(f"fewer than {opts.statue_min_points} points")
+    if frames < 2:
+        failed.append("seen as a detection in one image only")
+    if codetected < opts.statue_min_codetection:
+        failed.append(f"under {opts.statue_min_codetection:.0%} co-detected (a passer-by's points are the "
+                      "background, undetected in other views)")
+    if views < opts.statue_min_track_ratio:
+        failed.append(f"tracks under {opts.statue_min_track_ratio:g}x the scene's")
+    if parallax < opts.statue_min_parallax_ratio:
+        failed.append(f"parallax under {opts.statue_min_parallax_ratio:g}x the scene's (moves with the camera)")
+    if failed:
+        return False, f"masked: {evidence}; " + ", ".join(failed)
+    return True, f"static: {evidence}"
+
+
+def decide_scene(images: list[SceneImage], opts: AnonymiseOptions) -> None:
+    """Mark the regions of every image that stay unmasked, with the rule that decided.
+
+    Manifest keep boxes first. Then a person detection is static structure (a statue) when
+    the object it belongs to (its detections in all images, linked by shared SfM points) has
+    enough well-observed points, seen as a detection in several images, whose views in the
+    other images lie inside detections there (a statue is detected in every view; the points
+    inside a passer-by's box are the background behind them, undetected elsewhere), with
+    tracks and parallax like the scene's (a companion moving with the camera has none). The
+    decision is the object's: every detection of one statue gets the same. A detection mostly
+    covered by regions kept as static in its image is kept with them; a face inside a kept
+    person is kept unless a masked person holds it too. Everything else is masked."""
+    for im in images:
+        keep_boxes = im.override.get("keep", [])
+        for r in im.regions:
+            if r.kind not in ("forced", "external") and _inside(r.box, keep_boxes):
+                r.kept, r.rule = "manifest", "kept: inside a manifest keep box"
+    _measure(images, opts)
+    for number, members in enumerate(_objects(images, opts)):
+        static, rule = _static_object(members, opts)
+        for _, r in members:
+            r.object, r.rule = number, rule
+            r.kept = "static" if static else None
+    for im in images:
+        _covered_and_faces(im)
+
+
+def _density(points: ImagePoints, area: np.ndarray) -> float:
+    """Observed SfM points per pixel of `area` (a full-image bool mask)."""
+    if not area.any() or not len(points.xy):
+        return 0.0
+    ix = np.floor(points.xy[:, 0]).astype(int).clip(0, area.shape[1] - 1)
+    iy = np.floor(points.xy[:, 1]).astype(int).clip(0, area.shape[0] - 1)
+    return float(area[iy, ix].sum()) / float(area.sum())
+
+
+def _covered_and_faces(im: SceneImage) -> None:
+    h, w = im.shape
+    static = np.zeros((h, w), bool)
+    for r in im.regions:
+        if r.kept == "static" and r.kind == "person":
+            _paint(static, r)
+    if static.any():
+        static_density = _density(im.points, static)
+        for r in im.regions:
+            if r.kind == "person" and not r.kept:
+                area = np.zeros((h, w), bool)
+                _paint(area, r)
+                # Covered, and showing the kept structure itself: a person standing in front of
+                # a statue hides its points, so its own pixels carry (almost) none.
+                if (area.any() and (area & static).sum() >= _COVERED * area.sum()
+                        and _density(im.points, area) >= 0.5 * static_density):
+                    r.kept, r.rule = "static", (f"static: {_COVERED:.0%} or more covered by regions kept as "
+                                                "static, with SfM points as dense as theirs")
+    kept_people = [r.box for r in im.regions if r.kind == "person" and r.kept]
+    masked_people = [r.box for r in im.regions if r.kind == "person" and not r.kept]
+    for r in im.regions:
+        if r.kind == "face" and not r.kept:
+            if _inside(r.box, kept_people) and not _inside(r.box, masked_people):
+                r.kept, r.rule = "static", "kept: the face of a kept person"
+            elif not r.rule:
+                r.rule = "masked: a face" + (" also inside a masked person" if _inside(r.box, kept_people) else "")
+    for r in im.regions:
+        if not r.kept and not r.rule:
+            r.rule = {"forced": "masked: a manifest mask box", "external": "masked: the external tool's mask"}.get(
+                r.kind, "masked: no SfM evidence of static structure")
+
+
+def _paint(canvas: np.ndarray, r: Region) -> None:
+    x1, y1, x2, y2 = r.box
+    if r.mask is None:
+        canvas[y1:y2, x1:x2] = True
     else:
-        area = (x2 - x1) * (y2 - y1)
-    good = views >= opts.statue_min_views
-    n = int((inside & good).sum())
-    if not inside.any() or not good.any():
-        return Support(n, 0.0, 0.0, 0.0)
-    density = (n / max(area, 1)) / (good.sum() / image_area)
-    views_ratio = float(np.median(views[inside]) / max(np.median(views), 1))
-    parallax_ratio = float(np.median(parallax[inside]) / max(np.median(parallax), 1e-6))
-    return Support(n, float(density), views_ratio, parallax_ratio)
-
-
-def is_static(s: Support, opts: AnonymiseOptions) -> bool:
-    """The subject of a scene is reconstructed at least as well as the rest of the image: many
-    points, seen as often and with as wide a baseline as the image's typical point. A passer-by
-    gets few, short, low-parallax tracks (only while it happens to move with the camera)."""
-    return (opts.statue_min_points > 0 and s.points >= opts.statue_min_points
-            and s.density_ratio >= opts.statue_min_density and s.views_ratio >= opts.statue_min_track_ratio
-            and s.parallax_ratio >= opts.statue_min_parallax_ratio)
-
-
-def _inside(box, keep_boxes) -> bool:
-    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
-    return any(k[0] <= cx <= k[2] and k[1] <= cy <= k[3] for k in keep_boxes)
-
-
-def decide(regions: list[Region], points: tuple[np.ndarray, np.ndarray, np.ndarray], override: dict, opts: AnonymiseOptions,
-           shape: tuple[int, int]) -> None:
-    """Mark the regions that stay unmasked: inside a manifest keep box, or backed by static SfM structure."""
-    h, w = shape
-    keep_boxes = override.get("keep", [])
-    for r in regions:
-        if r.kind in ("forced", "external"):  # a manifest box or another tool's mask: always masked
-            continue
-        support = static_support(r, points, opts, h * w)
-        r.points, r.density_ratio = support.points, support.density_ratio
-        r.views_ratio, r.parallax_ratio = support.views_ratio, support.parallax_ratio
-        if _inside(r.box, keep_boxes):
-            r.kept = "manifest"
-        elif is_static(support, opts):
-            r.kept = "static"
-    # A face inside a kept person (a statue's face) is kept with it, unless it is also inside a
-    # person detection that is masked: then the evidence conflicts and privacy wins.
-    kept_people = [r.box for r in regions if r.kind == "person" and r.kept]
-    masked_people = [r.box for r in regions if r.kind == "person" and not r.kept]
-    for r in regions:
-        if (r.kind == "face" and not r.kept and _inside(r.box, kept_people)
-                and not _inside(r.box, masked_people)):
-            r.kept = "static"
+        canvas[y1:y2, x1:x2] |= r.mask
 
 
 def final_mask(regions: list[Region], shape: tuple[int, int], opts: AnonymiseOptions) -> np.ndarray:
@@ -221,13 +372,8 @@ def final_mask(regions: list[Region], shape: tuple[int, int], opts: AnonymiseOpt
     h, w = shape
     mask = np.zeros(shape, bool)
     for r in regions:
-        if r.kept:
-            continue
-        x1, y1, x2, y2 = r.box
-        if r.mask is None:
-            mask[y1:y2, x1:x2] = True
-        else:
-            mask[y1:y2, x1:x2] |= r.mask
+        if not r.kept:
+            _paint(mask, r)
     radius = int(round(opts.dilate * max(h, w)))
     if radius > 0 and mask.any():
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
@@ -337,10 +483,9 @@ def run_external(command: str, images: Path, names: list[str]) -> dict[str, np.n
         return masks
 
 
-def anonymise_image(bgr: np.ndarray, detectors: Detectors, opts: AnonymiseOptions, *, points=NO_POINTS,
-                    override: dict | None = None, external: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, list[Region]]:
-    """One image: every detection with its decision, and the final mask (True = masked)."""
+def detect_image(bgr: np.ndarray, detectors: Detectors, *, override: dict | None = None,
+                 external: np.ndarray | None = None) -> list[Region]:
+    """Every region of one image: detections, the external tool's mask, manifest mask boxes."""
     h, w = bgr.shape[:2]
     override = override or {}
     regions = detectors.regions(np.ascontiguousarray(bgr[..., ::-1]))
@@ -348,11 +493,31 @@ def anonymise_image(bgr: np.ndarray, detectors: Detectors, opts: AnonymiseOption
         regions.append(Region("external", (0, 0, w, h), 1.0, "external", mask=external))
     for box in override.get("mask", []):
         regions.append(Region("forced", _box_int(box, w, h), 1.0, "manifest"))
-    decide(regions, points, override, opts, (h, w))
+    return regions
+
+
+def anonymise_image(bgr: np.ndarray, detectors: Detectors, opts: AnonymiseOptions, *,
+                    override: dict | None = None, external: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, list[Region]]:
+    """One image on its own: every detection with its decision, and the final mask (True =
+    masked). Without other views there is no evidence of static structure: every detection
+    outside a manifest keep box is masked (fail closed)."""
+    h, w = bgr.shape[:2]
+    regions = detect_image(bgr, detectors, override=override, external=external)
+    decide_scene([SceneImage("image", regions, ImagePoints.empty(), override or {}, (h, w))], opts)
     return final_mask(regions, (h, w), opts), regions
 
 
 # ---------------------------------------------------------------- the stage
+
+
+def _read(path: Path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise StageError("cannot read image", path=path)
+    return bgr
 
 
 def _originals(scene: SceneDir) -> Path:
@@ -390,19 +555,24 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
         raise InputError(f"anonymise overrides name images the scene does not have: {unknown[:3]}",
                          hint="use the names in images/")
     external = run_external(opts.external_command, originals, names) if "external" in opts.backend_list else {}
+    # Detect in every image first: the statue rule decides per object, across the images.
+    images = []
+    for path in progress(paths, desc="anonymise: detect", unit="image"):
+        bgr = _read(path)
+        h, w = bgr.shape[:2]
+        ext = external.get(path.name)
+        if ext is not None and ext.shape != (h, w):
+            raise StageError(f"external mask is {ext.shape[1]}x{ext.shape[0]}, image {w}x{h}", path=path)
+        override = opts.overrides.get(path.name, {})
+        images.append(SceneImage(path.name, detect_image(bgr, detectors, override=override, external=ext),
+                                 points.get(path.name, ImagePoints.empty()), override, (h, w)))
+    decide_scene(images, opts)
     per_image, kept_for_review = [], []
     masked_fraction = []
     with atomic_dir(scene.images_dir) as out_images, atomic_dir(scene.masks_dir) as out_masks:
-        for path in progress(paths, desc="anonymise", unit="image"):
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise StageError("cannot read image", path=path)
-            h, w = bgr.shape[:2]
-            ext = external.get(path.name)
-            if ext is not None and ext.shape != (h, w):
-                raise StageError(f"external mask is {ext.shape[1]}x{ext.shape[0]}, image {w}x{h}", path=path)
-            mask, regions = anonymise_image(bgr, detectors, opts, points=points.get(path.name, NO_POINTS),
-                                            override=opts.overrides.get(path.name, {}), external=ext)
+        for path, image in zip(progress(paths, desc="anonymise: mask", unit="image"), images):
+            bgr, regions = _read(path), image.regions
+            mask = final_mask(regions, image.shape, opts)
             masked_fraction.append(float(mask.mean()))
             cv2.imwrite(str(out_masks / f"{path.stem}.png"), np.where(mask, 0, 255).astype(np.uint8))
             if mask.any():
