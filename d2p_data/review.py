@@ -38,7 +38,9 @@ def _thumbnail(original: Path, mask_png: Path, regions: list[dict]) -> np.ndarra
 
 def write_contact_sheet(scene: SceneDir, originals: Path, per_image: list[dict]) -> Path:
     import cv2
-    order = sorted(per_image, key=lambda e: (-sum(1 for r in e["regions"] if r["kept"]), -e["masked_fraction"],
+    # The largest masks first (a false alarm on an object shows as a big mask in a scene without
+    # people), then the images with detections kept unmasked (a statue, or a person kept wrongly).
+    order = sorted(per_image, key=lambda e: (-e["masked_fraction"], -sum(1 for r in e["regions"] if r["kept"]),
                                              e["image"]))
     cards = []
     with atomic_dir(scene.contact_sheet_dir) as thumbs:
@@ -49,10 +51,13 @@ def write_contact_sheet(scene: SceneDir, originals: Path, per_image: list[dict])
             cv2.imwrite(str(thumbs / thumb_name), thumb, [cv2.IMWRITE_JPEG_QUALITY, 85])
             kept = [r for r in entry["regions"] if r["kept"]]
             found = [r for r in entry["regions"] if not r["kept"]]
-            notes = "".join(
+            notes = f"<li>{entry['masked_fraction']:.1%} of the image masked</li>"
+            notes += "".join(
                 f"<li class='kept'>kept ({html.escape(r['kept'])}): {html.escape(r['kind'])} {r['box']} "
-                f"score {r['score']}, {r['sfm_points']} SfM points</li>" for r in kept)
-            notes += f"<li>{len(found)} masked detections, {entry['masked_fraction']:.1%} of the image</li>"
+                f"score {r['score']}, {r['sfm_points']} SfM points; {html.escape(r.get('rule', ''))}</li>" for r in kept)
+            notes += "".join(
+                f"<li>masked: {html.escape(r['kind'])} <code>{r['box']}</code> score {r['score']}; "
+                f"{html.escape(r.get('rule', ''))}</li>" for r in found)
             cards.append(f"<figure><img src='anonymise/{html.escape(thumb_name)}' alt='{html.escape(name)}'>"
                          f"<figcaption><b>{html.escape(name)}</b><ul>{notes}</ul></figcaption></figure>")
     page = f"""<!doctype html>
@@ -67,8 +72,12 @@ li.kept {{ color: #0a0; font-weight: bold; }}
 <h1>{html.escape(scene.name)}: anonymisation review</h1>
 <p>Red: masked pixels (masks/*.png, 0 = masked). Green box: a detection kept unmasked because SfM
 points back it (static structure, e.g. a statue). Cyan box: kept by a manifest keep box. Blue box:
-masked by a manifest mask box. Images with kept detections come first: check that each is not a
-person; add a <code>mask</code> box to the scene's <code>anonymise.overrides</code> in the manifest if it is.</p>
+masked by a manifest mask box. Images come by masked fraction, largest first, then those with kept
+detections. A mask on something that is not a person (an object, a poster): release it with a
+<code>keep</code> box around the detection's centre, by image, in the scene's
+<code>anonymise.overrides</code> in the manifest (<code>{{image: {{keep: [[x1, y1, x2, y2]]}}}}</code>, the
+boxes are listed under each image). A kept detection that is a person: add a <code>mask</code> box
+there instead.</p>
 {''.join(cards)}
 </body></html>
 """

@@ -66,6 +66,8 @@ class AnonymiseOptions:
     """YOLO person score threshold (objectness x p(person))."""
     person_sizes: tuple[int, ...] = (640, 1280)
     """Inference sizes (long side, px) whose person masks are united: small sizes catch close people, large ones distant people."""
+    zoom_pass: Literal["tiles", "full"] = "tiles"
+    """tiles: the larger person_sizes look only at the tiles where the smallest found a small person or a face without a body; full: the whole image (about 4x the cost)."""
     dilate: float = 0.005
     """Grow the final mask by this fraction of the image's long side."""
     fill: Literal["solid", "blur", "average_border"] = "solid"
@@ -433,6 +435,10 @@ class Detectors:
                 "licence": registry.spec(name).licence}
 
     def regions(self, rgb: np.ndarray) -> list[Region]:
+        """Faces at full resolution; persons at the smallest of person_sizes over the whole
+        image, then at each larger size only in the tiles where the small pass may have missed
+        someone (zoom_tiles): a tile of 1/z of the image run at the small size sees at z times
+        the resolution, as the whole image at the larger size would, for the cost of one tile."""
         h, w = rgb.shape[:2]
         out: list[Region] = []
         if self.faces:
@@ -440,10 +446,67 @@ class Detectors:
                 box, mask = face_region(f.box, self.opts.face_grow, w, h)
                 out.append(Region("face", box, f.score, "centerface", mask=mask))
         if self.persons:
-            for size in self.opts.person_sizes:
-                for p in self.persons.detect(rgb, size, self.opts.person_threshold):
-                    out.append(Region("person", p.box, p.score, f"yolov5s-seg@{size}", mask=p.mask))
+            sizes = sorted(self.opts.person_sizes)
+            # One pass also yields the weak candidates (a fifth of the threshold): where the small
+            # size half sees someone, the larger one looks (NMS keeps every strong box first).
+            weak = []
+            for p in self.persons.detect(rgb, sizes[0], self.opts.person_threshold * WEAK_FRACTION):
+                if p.score >= self.opts.person_threshold:
+                    out.append(Region("person", p.box, p.score, f"yolov5s-seg@{sizes[0]}", mask=p.mask))
+                else:
+                    weak.append(p.box)
+            for size in sizes[1:]:
+                if self.opts.zoom_pass == "full":
+                    tiles = [(0, 0, w, h)]
+                else:
+                    tiles = zoom_tiles(out, weak, (h, w), sizes[0], size / sizes[0])
+                for x1, y1, x2, y2 in tiles:
+                    # the tile at the resolution the whole image would have at `size`
+                    tile_size = max(STRIDE_PX, int(round(size * max(x2 - x1, y2 - y1) / max(h, w) / STRIDE_PX)) * STRIDE_PX)
+                    for p in self.persons.detect(np.ascontiguousarray(rgb[y1:y2, x1:x2]), tile_size,
+                                                 self.opts.person_threshold):
+                        bx1, by1, bx2, by2 = p.box
+                        out.append(Region("person", (bx1 + x1, by1 + y1, bx2 + x1, by2 + y1), p.score,
+                                          f"yolov5s-seg@{size}", mask=p.mask))
         return out
+
+
+# A person the small pass finds at under this height (its own pixels) is near the limit of what
+# it can see: others like it may be missed, so the larger size looks around it.
+SMALL_PERSON_PX = 48
+WEAK_FRACTION = 0.2
+TILE_OVERLAP = 0.25
+STRIDE_PX = 32  # YOLO input sizes are multiples of its stride
+
+
+def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape: tuple[int, int], base: int,
+               zoom: float) -> list[tuple[int, int, int, int]]:
+    """The tiles of a zoom x zoom grid (overlapping by TILE_OVERLAP) that hold a reason to look
+    closer: a small person of the first pass, a weak candidate of it (under the threshold), or
+    a face outside every person it found (someone the person pass missed). An image without
+    any costs no second pass at all."""
+    h, w = shape
+    scale = base / max(h, w)  # the first pass's pixels per image pixel
+    persons = [r.box for r in found if r.kind == "person"]
+    spots = [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in persons if (b[3] - b[1]) * scale < SMALL_PERSON_PX]
+    spots += [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in weak]
+    spots += [((r.box[0] + r.box[2]) / 2, (r.box[1] + r.box[3]) / 2) for r in found
+              if r.kind == "face" and not _inside(r.box, persons)]
+    if not spots or zoom <= 1:
+        return []
+    count = int(np.ceil(zoom))
+    tw, th = int(np.ceil(w / zoom)), int(np.ceil(h / zoom))
+    tiles = []
+    for gy in range(count):
+        for gx in range(count):
+            x1 = int(round(gx * (w - tw) / max(count - 1, 1)))
+            y1 = int(round(gy * (h - th) / max(count - 1, 1)))
+            x1, y1 = max(0, x1 - int(TILE_OVERLAP * tw / 2)), max(0, y1 - int(TILE_OVERLAP * th / 2))
+            x2 = min(w, x1 + int(tw * (1 + TILE_OVERLAP)))
+            y2 = min(h, y1 + int(th * (1 + TILE_OVERLAP)))
+            if any(x1 <= x < x2 and y1 <= y < y2 for x, y in spots):
+                tiles.append((x1, y1, x2, y2))
+    return tiles
 
 
 def face_region(box, grow: float, w: int, h: int) -> tuple[tuple[int, int, int, int], np.ndarray]:
