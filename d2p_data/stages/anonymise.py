@@ -189,6 +189,9 @@ _DETECTIONS = ("person", "face", "external")
 _LINK_POINTS, _LINK_SHARE = 3, 0.2
 # A person detection this much covered by regions kept as static in its image is kept with them.
 _COVERED = 0.7
+# A point counts for the statue rule only with a reprojection error within this factor of the
+# scene's median.
+_ERROR_FACTOR = 2.0
 
 
 def _measure(images: list[SceneImage], opts: AnonymiseOptions) -> None:
@@ -197,8 +200,10 @@ def _measure(images: list[SceneImage], opts: AnonymiseOptions) -> None:
     against the scene's."""
     every_views = np.concatenate([im.points.views for im in images]) if images else np.zeros(0)
     every_parallax = np.concatenate([im.points.parallax for im in images]) if images else np.zeros(0)
+    every_error = np.concatenate([im.points.error for im in images]) if images else np.zeros(0)
     scene_views = max(float(np.median(every_views)), 1.0) if every_views.size else 1.0
     scene_parallax = max(float(np.median(every_parallax)), 1e-6) if every_parallax.size else 1e-6
+    scene_error = max(float(np.median(every_error)), 1e-6) if every_error.size else 1e-6
     # point id -> [views in any image, of which inside a detection]
     seen: dict[int, list[int]] = {}
     for im in images:
@@ -215,7 +220,13 @@ def _measure(images: list[SceneImage], opts: AnonymiseOptions) -> None:
             if r.kind not in ("person", "face"):
                 continue
             inside = _observations_inside(r, im.points)
-            good = inside & (im.points.views >= opts.statue_min_views)
+            # The points that look like static structure one by one: seen often enough, fitting
+            # the static model like the scene's points do, with parallax. Features on someone
+            # moving slowly can still be triangulated, but fit badly (pasted walkers in the
+            # test scene: 1.3-1.5 px median error against the statue's 0.5-0.6 px).
+            good = (inside & (im.points.views >= opts.statue_min_views)
+                    & (im.points.error <= _ERROR_FACTOR * scene_error)
+                    & (im.points.parallax >= opts.statue_min_parallax_ratio * scene_parallax))
             r.point_ids = np.unique(im.points.ids[good])
             r.points = int(r.point_ids.size)
             if inside.any():
@@ -319,31 +330,23 @@ def decide_scene(images: list[SceneImage], opts: AnonymiseOptions) -> None:
         _covered_and_faces(im)
 
 
-def _density(points: ImagePoints, area: np.ndarray) -> float:
-    """Observed SfM points per pixel of `area` (a full-image bool mask)."""
-    if not area.any() or not len(points.xy):
-        return 0.0
-    ix = np.floor(points.xy[:, 0]).astype(int).clip(0, area.shape[1] - 1)
-    iy = np.floor(points.xy[:, 1]).astype(int).clip(0, area.shape[0] - 1)
-    return float(area[iy, ix].sum()) / float(area.sum())
-
-
 def _covered_and_faces(im: SceneImage) -> None:
     h, w = im.shape
     static = np.zeros((h, w), bool)
-    for r in im.regions:
-        if r.kept == "static" and r.kind == "person":
-            _paint(static, r)
+    kept = [r for r in im.regions if r.kept == "static" and r.kind == "person"]
+    for r in kept:
+        _paint(static, r)
     if static.any():
-        static_density = _density(im.points, static)
+        # good points per pixel of the kept regions (overlaps counted once is close enough)
+        static_density = sum(r.points for r in kept) / float(static.sum())
         for r in im.regions:
             if r.kind == "person" and not r.kept:
                 area = np.zeros((h, w), bool)
                 _paint(area, r)
-                # Covered, and showing the kept structure itself: a person standing in front of
-                # a statue hides its points, so its own pixels carry (almost) none.
+                # Covered, and showing the kept structure itself: someone in front of a statue
+                # hides its points, and their own pixels carry (almost) no static-like points.
                 if (area.any() and (area & static).sum() >= _COVERED * area.sum()
-                        and _density(im.points, area) >= 0.5 * static_density):
+                        and r.points / float(area.sum()) >= 0.5 * static_density):
                     r.kept, r.rule = "static", (f"static: {_COVERED:.0%} or more covered by regions kept as "
                                                 "static, with SfM points as dense as theirs")
     kept_people = [r.box for r in im.regions if r.kind == "person" and r.kept]
