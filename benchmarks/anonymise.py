@@ -28,22 +28,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 import d2p_data  # noqa: E402,F401  (loads zlib before pycolmap)
+from d2p_data.io.video import sample_frames  # noqa: E402
 from d2p_data.stages.anonymise import AnonymiseOptions, Detectors, anonymise_image  # noqa: E402
-
-
-def video_frames(path: Path, count: int = 2) -> list[np.ndarray]:
-    from d2p_data.io.video import iter_frames, probe_video
-
-    info = probe_video(path)
-    total = int((info.duration_s or 1) * (info.average_fps or 25))
-    wanted = {int(total * (k + 1) / (count + 1)) for k in range(count)}
-    frames = []
-    for frame in iter_frames(path):
-        if frame.index in wanted:
-            frames.append(frame.bgr(info.width, info.height))
-        if len(frames) == count:
-            break
-    return frames
 
 
 def main() -> None:
@@ -57,8 +43,8 @@ def main() -> None:
     if not photos:
         raise SystemExit(f"no photos in {args.data / 'people'}")
     sets = {"people photos": photos,
-            "video frames": video_frames(args.data / "video" / "sample-5s.mp4")
-            + video_frames(args.data / "video" / "vtest.avi")}
+            "video frames": sample_frames(args.data / "video" / "sample-5s.mp4", 2)
+            + sample_frames(args.data / "video" / "vtest.avi", 2)}
     opts = AnonymiseOptions()
     full = replace(opts, zoom_pass="full")
     det, det_full = Detectors(opts), Detectors(full)

@@ -66,7 +66,10 @@ class Scene:
 def _statue_scene() -> Scene:
     scene = Scene()
     scene.add(-20, 0, 200, 100, 10)  # background, over the whole image in every view
-    scene.add(20, 20, 60, 90, 4)  # the statue
+    scene.add(20, 20, 60, 55, 4)  # the statue's upper half
+    # Its lower half: parallax a little under the scene's median (0.95x), where the per-detection
+    # rule this replaces (ratios >= 1 for each detection on its own) masked a detection of it.
+    scene.add(20, 55, 60, 90, 4, parallax=19.0)
     return scene
 
 
@@ -88,6 +91,7 @@ def test_every_detection_of_a_statue_gets_the_objects_decision():
     assert all(r.kept == "static" for r in regions), [r.record() for r in regions]
     assert len({r.object for r in regions}) == 1
     assert all(r.codetected > 0.9 and r.rule.startswith("static:") for r in regions)
+    assert low.parallax_ratio < 1.0  # the figure the old rule flipped on, recorded as evidence
     assert not final_mask(images[2].regions, SHAPE, OPTS).any()
 
 

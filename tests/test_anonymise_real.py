@@ -160,3 +160,24 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     (scene.images_dir / worst).write_bytes((scene.unmasked_images_dir / worst).read_bytes())
     result = cli("validate", scene.root)
     assert result.exit_code == 4 and "masks_applied" in result.output and worst in result.output
+
+
+def test_passers_by_in_vtest_frames_are_masked(shared_data, models):
+    """vtest.avi's pedestrians, through the stage's own functions (the static video never
+    reaches the stage: sfm rejects it): without SfM evidence every detection is masked."""
+    from d2p_data.io.colmap import ImagePoints
+    from d2p_data.stages.anonymise import SceneImage, decide_scene, detect_image, final_mask
+
+    from d2p_data.io.video import sample_frames
+
+    frames = sample_frames(shared_data / "video" / "vtest.avi", 4)
+    images = [SceneImage(f"f{k}", detect_image(bgr, models), ImagePoints.empty(), {}, bgr.shape[:2])
+              for k, bgr in enumerate(frames)]
+    decide_scene(images, AnonymiseOptions())
+    for image in images:
+        people = [r for r in image.regions if r.kind == "person"]
+        assert len(people) >= 3 and not any(r.kept for r in image.regions)
+        mask = final_mask(image.regions, image.shape, AnonymiseOptions())
+        for r in people:
+            x1, y1, x2, y2 = r.box
+            assert mask[y1:y2, x1:x2][r.mask].all()

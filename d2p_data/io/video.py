@@ -159,3 +159,17 @@ def iter_frames(path: Path) -> Iterator[DecodedFrame]:
             ) from None
     finally:
         container.close()
+
+
+def sample_frames(path: Path, count: int) -> list[np.ndarray]:
+    """`count` BGR frames spread evenly through a video (for benchmarks and tests)."""
+    info = probe_video(Path(path))
+    total = int((info.duration_s or 1) * (info.average_fps or 25))
+    wanted = {int(total * (k + 1) / (count + 1)) for k in range(count)}
+    frames = []
+    for frame in iter_frames(Path(path)):
+        if frame.index in wanted:
+            frames.append(frame.bgr(info.width, info.height))
+        if len(frames) == count:
+            break
+    return frames
