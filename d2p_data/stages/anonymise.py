@@ -62,6 +62,8 @@ class AnonymiseOptions:
     """CenterFace heatmap threshold (deface uses 0.2: more faces, more false alarms)."""
     face_grow: float = 1.3
     """Face ellipses are the detected box grown by this factor (hair, ears, chin)."""
+    face_max_size: int = 1280
+    """CenterFace sees images at most this long side (px; 0: full resolution): on a 1080p frame it cost 3-4 YOLO passes at 640 at full size; faces too small at this size lie inside person masks."""
     person_threshold: float = 0.25
     """YOLO person score threshold (objectness x p(person))."""
     person_sizes: tuple[int, ...] = (640, 1280)
@@ -422,7 +424,7 @@ class Detectors:
         if "faces" in opts.backend_list:
             from ..backends.faces import CenterFace
             path = registry.resolve("centerface")
-            self.faces = CenterFace(path, providers=opts.providers)
+            self.faces = CenterFace(path, max_side=opts.face_max_size, providers=opts.providers)
             self.models.append(self._model_record("centerface", path))
         if "persons" in opts.backend_list:
             from ..backends.persons import YoloSeg
