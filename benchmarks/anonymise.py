@@ -5,9 +5,9 @@ same run, and what the default's targeted large pass costs in recall.
 
 Images: every photo in <data>/people (0.26-0.91 MP) and two frames of each shared video
 (`video/sample-5s.mp4`, 1080p; `video/vtest.avi`, 768x576 with pedestrians). After one warm-up
-call per case: CenterFace at full resolution, YOLOv5s-seg at 640 and at 1280, the default
-(faces at most 1280 px long, persons at 640 with the 1280 pass on tiles only) and the previous
-default (faces at full resolution, the 1280 pass over the whole image: `face_max_size: 0`,
+call per case: CenterFace at full resolution and at most 1280 px long (`face_max_size: 1280`),
+YOLOv5s-seg at 640 and at 1280, the default (faces at full resolution, persons at 640 with the
+1280 pass on tiles only) and the previous default (the 1280 pass over the whole image,
 `zoom_pass: full`). Reported per image set: the
 median seconds per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the
 default is at most 2x). Recall of the default against `zoom_pass: full`: the share of the full
@@ -47,15 +47,16 @@ def main() -> None:
             "video frames": sample_frames(args.data / "video" / "sample-5s.mp4", 2)
             + sample_frames(args.data / "video" / "vtest.avi", 2)}
     opts = AnonymiseOptions()
-    full = replace(opts, zoom_pass="full", face_max_size=0)
+    full = replace(opts, zoom_pass="full")
     det, det_full = Detectors(opts), Detectors(full)
+    det_small_faces = Detectors(replace(opts, face_max_size=1280))
     cases = {
         "faces (CenterFace, full res)": lambda bgr: det_full.faces.detect(np.ascontiguousarray(bgr[..., ::-1]), opts.face_threshold),
-        "faces (CenterFace, <= 1280)": lambda bgr: det.faces.detect(np.ascontiguousarray(bgr[..., ::-1]), opts.face_threshold),
+        "faces (CenterFace, <= 1280)": lambda bgr: det_small_faces.faces.detect(np.ascontiguousarray(bgr[..., ::-1]), opts.face_threshold),
         "persons (YOLOv5s-seg @640)": lambda bgr: det.persons.detect(np.ascontiguousarray(bgr[..., ::-1]), 640),
         "persons (YOLOv5s-seg @1280)": lambda bgr: det.persons.detect(np.ascontiguousarray(bgr[..., ::-1]), 1280),
-        "default (1280 on tiles, faces <= 1280)": lambda bgr: anonymise_image(bgr, det, opts),
-        "previous default (full-res faces, 1280 whole image)": lambda bgr: anonymise_image(bgr, det_full, full),
+        "default (1280 on tiles)": lambda bgr: anonymise_image(bgr, det, opts),
+        "previous default (1280 whole image)": lambda bgr: anonymise_image(bgr, det_full, full),
     }
     for label, images in sets.items():
         results = {}

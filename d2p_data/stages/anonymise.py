@@ -62,8 +62,8 @@ class AnonymiseOptions:
     """CenterFace heatmap threshold (deface uses 0.2: more faces, more false alarms)."""
     face_grow: float = 1.3
     """Face ellipses are the detected box grown by this factor (hair, ears, chin)."""
-    face_max_size: int = 1280
-    """CenterFace sees images at most this long side (px; 0: full resolution): on a 1080p frame it cost 3-4 YOLO passes at 640 at full size; faces too small at this size lie inside person masks."""
+    face_max_size: int = 0
+    """CenterFace sees images at most this long side (px; 0: full resolution, the default). 1280 costs a third on 1080p frames but missed faces on crowds (docs/anonymise.md)."""
     person_threshold: float = 0.25
     """YOLO person score threshold (objectness x p(person))."""
     person_sizes: tuple[int, ...] = (640, 1280)
