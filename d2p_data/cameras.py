@@ -44,6 +44,7 @@ class CameraCheck:
     model: str
     invertible: bool
     area_ratio: float
+    undistorted_size: tuple[int, int] = (0, 0)  # (width, height) COLMAP's undistorter gives it
 
     @property
     def plausible(self) -> bool:
@@ -88,7 +89,7 @@ def invertible(camera) -> bool:
 def check_camera(camera) -> CameraCheck:
     width, height = colmap.undistorted_size(camera)
     return CameraCheck(int(camera.camera_id), colmap.camera_model_name(camera), invertible(camera),
-                       width * height / float(camera.width * camera.height))
+                       width * height / float(camera.width * camera.height), (width, height))
 
 
 def check_cameras(recon) -> list[CameraCheck]:

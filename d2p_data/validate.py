@@ -183,13 +183,12 @@ def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
             continue
         try:
             check = camera_rule.check_recorded(record)
-            expected = colmap.undistorted_size(colmap.camera_from_record(record))
         except (ValueError, KeyError, TypeError) as exc:
             problems.append(f"camera {cid}: unreadable source camera record ({exc})")
             continue
         if not check.plausible:
             problems.append(check.reason())
-        size = (published[cid]["width"], published[cid]["height"])
+        size, expected = (published[cid]["width"], published[cid]["height"]), check.undistorted_size
         if size != expected:
             problems.append(f"camera {cid}: published {size[0]}x{size[1]}, but undistorting its source camera "
                             f"gives {expected[0]}x{expected[1]}")

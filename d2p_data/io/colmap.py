@@ -345,18 +345,14 @@ def shared_observations(recon, max_pairs: int, max_points: int, min_shared: int)
     """Image pairs sharing at least min_shared points, the ones sharing most first (ties by
     image ids), each with at most max_points of them spread over the point ids."""
     ids = sorted(recon.reg_image_ids())
+    per_image = reprojection_errors(recon)  # in the order of the image's points2D with a 3D point
     observed: dict[int, dict[int, np.ndarray]] = {}
     errors: dict[int, dict[int, float]] = {}
     for image_id in ids:
         image = recon.image(image_id)
-        points = image.get_observation_points2D()
+        points = [p for p in image.points2D if p.has_point3D()]
         observed[image_id] = {p.point3D_id: np.asarray(p.xy, np.float64) for p in points}
-        xyz = np.array([recon.points3D[p.point3D_id].xyz for p in points], np.float64).reshape(-1, 3)
-        if len(points):
-            cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
-            err = np.linalg.norm(image.camera.img_from_cam(cam, check_cheirality=False)
-                                 - np.array([p.xy for p in points]), axis=1)
-            errors[image_id] = dict(zip((p.point3D_id for p in points), err.tolist()))
+        errors[image_id] = dict(zip((p.point3D_id for p in points), per_image[image.name].tolist()))
     candidates = []
     for k, a in enumerate(ids):
         for b in ids[k + 1:]:
