@@ -1,19 +1,21 @@
 """Seconds per megapixel of each anonymise backend and of the stage's combinations, same images,
-same run, and what the default's targeted large pass costs in recall.
+same run, and what the default's targeted zoom pass costs in recall.
 
     python benchmarks/anonymise.py [--data ../shared/data] [--repeat 3]
 
 Images: every photo in <data>/people (0.26-0.91 MP) and two frames of each shared video
 (`video/sample-5s.mp4`, 1080p; `video/vtest.avi`, 768x576 with pedestrians). After one warm-up
-call per case: CenterFace at full resolution and at most 1280 px long (`face_max_size: 1280`),
-YOLOv5s-seg at 640 and at 1280, the default (faces at full resolution, persons at 640 with the
-1280 pass on tiles only) and the previous default (the 1280 pass over the whole image,
-`zoom_pass: full`). Reported per image set: the
-median seconds per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the
-default is at most 2x). Recall of the default against `zoom_pass: full`: the share of the full
-pass's masked pixels the default masks too, per image (worst and mean), and the IoU of both
-with easy-anon's reference mask of the quidditch photo. Models come from the registry
-(d2p-data models fetch / export first).
+call per case: CenterFace at full resolution and at 640 px long, YOLOv5s-seg at 640 and at 1280,
+the default (faces at 640 px, persons at 640, the zoom pass with persons at 1280 and faces at
+full resolution on the tiles that need it), the default with faces at full resolution
+everywhere (`face_max_size: 0`, the previous default) and the reference (`zoom_pass: full`,
+`face_max_size: 0`: every pass over the whole image). Reported per image set: the median seconds
+per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the default is at most
+2x). Recall of the default against the reference, per image: the share of the reference's
+masked pixels, of each reference person's mask (worst person) and of the reference's faces
+(a face counts when 90 % of its ellipse is masked); and the IoU of both with easy-anon's
+reference mask of the quidditch photo. Models come from the registry (d2p-data models fetch /
+export first).
 """
 
 from __future__ import annotations
@@ -43,21 +45,28 @@ def main() -> None:
     photos = [cv2.imread(str(p)) for p in sorted((args.data / "people").glob("*.jpg"))]
     if not photos:
         raise SystemExit(f"no photos in {args.data / 'people'}")
-    sets = {"people photos": photos,
-            "video frames": sample_frames(args.data / "video" / "sample-5s.mp4", 2)
-            + sample_frames(args.data / "video" / "vtest.avi", 2)}
+    frames = {video: sample_frames(args.data / "video" / video, 2) for video in ("sample-5s.mp4", "vtest.avi")}
+    sets = {"people photos": photos, "video frames": [f for v in frames.values() for f in v]}
+    names = {"people photos": [p.name for p in sorted((args.data / "people").glob("*.jpg"))],
+             "video frames": [f"{v} #{k}" for v, fs in frames.items() for k in range(len(fs))]}
     opts = AnonymiseOptions()
-    full = replace(opts, zoom_pass="full")
-    det, det_full = Detectors(opts), Detectors(full)
-    det_small_faces = Detectors(replace(opts, face_max_size=1280))
+    configs = {"default": opts, "faces at full resolution": replace(opts, face_max_size=0),
+               "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0)}
+    detectors = {name: Detectors(o) for name, o in configs.items()}
+    faces, persons = detectors["default"].faces, detectors["default"].persons
+
+    def rgb_of(bgr):
+        return np.ascontiguousarray(bgr[..., ::-1])
+
     cases = {
-        "faces (CenterFace, full res)": lambda bgr: det_full.faces.detect(np.ascontiguousarray(bgr[..., ::-1]), opts.face_threshold),
-        "faces (CenterFace, <= 1280)": lambda bgr: det_small_faces.faces.detect(np.ascontiguousarray(bgr[..., ::-1]), opts.face_threshold),
-        "persons (YOLOv5s-seg @640)": lambda bgr: det.persons.detect(np.ascontiguousarray(bgr[..., ::-1]), 640),
-        "persons (YOLOv5s-seg @1280)": lambda bgr: det.persons.detect(np.ascontiguousarray(bgr[..., ::-1]), 1280),
-        "default (1280 on tiles)": lambda bgr: anonymise_image(bgr, det, opts),
-        "previous default (1280 whole image)": lambda bgr: anonymise_image(bgr, det_full, full),
+        "faces (CenterFace, full res)": lambda bgr: faces.detect(rgb_of(bgr), opts.face_threshold),
+        "faces (CenterFace, 640)": lambda bgr: faces.detect(rgb_of(bgr), opts.face_threshold,
+                                                            scale=640 / max(bgr.shape[:2])),
+        "persons (YOLOv5s-seg @640)": lambda bgr: persons.detect(rgb_of(bgr), 640),
+        "persons (YOLOv5s-seg @1280)": lambda bgr: persons.detect(rgb_of(bgr), 1280),
     }
+    cases.update({name: (lambda bgr, d=detectors[name], o=o: anonymise_image(bgr, d, o))
+                  for name, o in configs.items()})
     for label, images in sets.items():
         results = {}
         for name, fn in cases.items():
@@ -75,21 +84,36 @@ def main() -> None:
         print(f"{'case':38s} {'s/MP':>7s} {'vs YOLO@640':>12s}")
         for name, value in results.items():
             print(f"{name:38s} {value:7.2f} {value / base:12.2f}")
-        shares = []
-        for bgr in images:
-            mask, _ = anonymise_image(bgr, det, opts)
-            reference, _ = anonymise_image(bgr, det_full, full)
-            if reference.any():
-                shares.append(float((mask & reference).sum() / reference.sum()))
-        if shares:
-            print(f"recall of the default against the whole-image 1280 pass: worst {min(shares):.3f}, "
-                  f"mean {np.mean(shares):.3f} over {len(shares)} images with masks")
+        print("recall of the default against the reference, per image:")
+        print(f"{'image':24s} {'masked':>7s} {'ref':>7s} {'pixels':>7s} {'persons':>8s} {'faces':>7s}")
+        for k, bgr in enumerate(images):
+            mask, _ = anonymise_image(bgr, detectors["default"], opts)
+            reference, regions = anonymise_image(bgr, detectors["reference (every pass whole)"],
+                                                 configs["reference (every pass whole)"])
+            print(f"{names[label][k][:24]:24s} {mask.mean():7.3f} {reference.mean():7.3f} "
+                  + " ".join(f"{v:>7s}" for v in recall(mask, reference, regions)))
     quidditch = args.data / "people" / "quidditch_vancouver.jpg"
     reference = cv2.imread(str(args.data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
     bgr = cv2.imread(str(quidditch))
-    for name, (d, o) in {"default": (det, opts), "previous default": (det_full, full)}.items():
-        mask, _ = anonymise_image(bgr, d, o)
+    for name, o in configs.items():
+        mask, _ = anonymise_image(bgr, detectors[name], o)
         print(f"quidditch IoU with easy-anon, {name}: {(mask & reference).sum() / (mask | reference).sum():.3f}")
+
+
+def recall(mask: np.ndarray, reference: np.ndarray, regions) -> list[str]:
+    """Shares of the reference the mask covers: its masked pixels, its worst-covered person
+    mask, and its faces (counted when 90 % of the ellipse is masked), with the counts."""
+    out = [f"{(mask & reference).sum() / reference.sum():.3f}" if reference.any() else "-"]
+    persons = [r for r in regions if r.kind == "person"]
+    shares = []
+    for r in persons:
+        x1, y1, x2, y2 = r.box
+        shares.append(mask[y1:y2, x1:x2][r.mask].mean())
+    out.append(f"{min(shares):.3f}" if shares else "-")
+    faces = [r for r in regions if r.kind == "face" and r.model == "centerface"]
+    covered = sum(mask[r.box[1]:r.box[3], r.box[0]:r.box[2]][r.mask].mean() >= 0.9 for r in faces)
+    out.append(f"{covered}/{len(faces)}" if faces else "-")
+    return out
 
 
 if __name__ == "__main__":

@@ -322,3 +322,92 @@ def test_external_backend_reads_easy_anon_polarity(tmp_path):
     assert masks["a.jpg"].sum() == 25 and masks["a.jpg"][7, 7]
     with pytest.raises(InputError, match="not found"):
         run_external("no-such-anonymiser {input} {output}", images, ["a.jpg"])
+
+
+# ---------------------------------------------------------------- the zoom pass
+
+
+def test_zoom_tiles_look_only_where_the_first_pass_may_have_missed_someone():
+    from d2p_data.stages.anonymise import zoom_tiles
+    shape = (1080, 1920)  # the first pass at 640 sees a third of each side
+    big = _person((100, 100, 400, 900))  # 267 px tall at 640: nobody small near it
+    assert zoom_tiles([big], [], shape, 640, 2.0) == []
+    small = _person((1500, 800, 1530, 900))  # 33 px tall at 640
+    tiles = zoom_tiles([big, small], [], shape, 640, 2.0)
+    assert len(tiles) == 1 and tiles[0][0] <= 1515 < tiles[0][2] and tiles[0][1] <= 850 < tiles[0][3]
+    assert (tiles[0][2] - tiles[0][0]) * (tiles[0][3] - tiles[0][1]) < 0.5 * 1080 * 1920
+    # a weak candidate, and a face outside every person, are reasons too; a face on a person is not
+    assert len(zoom_tiles([big], [(200, 800, 260, 900)], shape, 640, 2.0)) == 1
+    face_on_body = Region("face", (200, 120, 260, 180), 0.9, "test")
+    assert zoom_tiles([big, face_on_body], [], shape, 640, 2.0) == []
+    face_alone = Region("face", (1700, 100, 1760, 160), 0.9, "test")
+    assert len(zoom_tiles([big, face_alone], [], shape, 640, 2.0)) == 1
+
+
+def test_zoom_tiles_that_would_cost_more_than_the_whole_image_give_the_whole_image():
+    from d2p_data.stages.anonymise import zoom_tiles
+    h, w = shape = (1080, 1920)
+    corners = [_person((x, y, x + 20, y + 60)) for x in (100, 1700) for y in (100, 900)]
+    assert zoom_tiles(corners, [], shape, 640, 2.0) == [(0, 0, w, h)]
+    # two tiles (two corners) cost less than the whole image: the tiles, not the image
+    assert len(zoom_tiles(corners[:2], [], shape, 640, 2.0)) == 2
+
+
+class _FakeFaces:
+    def __init__(self):
+        self.calls = []
+
+    def detect(self, rgb, threshold, *, scale=1.0):
+        from d2p_data.backends.faces import Detection
+        h, w = rgb.shape[:2]
+        self.calls.append(((h, w), scale))
+        # one face on the small person's head, 110 px from the bottom right corner of any input
+        return [Detection((w - 110.0, h - 110.0, w - 95.0, h - 90.0), 0.9, "face")]
+
+
+class _FakePersons:
+    """One small person (found at 640 only over the whole image) in the bottom right corner."""
+
+    def __init__(self):
+        self.calls = []
+
+    def detect_with_candidates(self, rgb, size, threshold, candidate_threshold):
+        from d2p_data.backends.persons import Person
+        self.calls.append((rgb.shape[:2], size))
+        return [Person((1800, 950, 1830, 1040), 0.8, np.ones((90, 30), bool), size)], []
+
+    def detect(self, rgb, size, threshold):
+        from d2p_data.backends.persons import Person
+        self.calls.append((rgb.shape[:2], size))
+        return [Person((5, 5, 25, 65), 0.7, np.ones((60, 20), bool), size)]
+
+
+def _fake_detectors(opts):
+    from d2p_data.stages.anonymise import Detectors
+    det = Detectors.__new__(Detectors)
+    det.opts, det.faces, det.persons, det.models = opts, _FakeFaces(), _FakePersons(), []
+    return det
+
+
+def test_faces_see_the_whole_image_small_and_the_zoom_tiles_at_full_resolution():
+    det = _fake_detectors(AnonymiseOptions())
+    rgb = np.zeros((1080, 1920, 3), np.uint8)
+    regions = det.regions(rgb)
+    (whole, s_whole), (tile, s_tile) = det.faces.calls
+    assert whole == (1080, 1920) and s_whole == pytest.approx(640 / 1920)
+    assert s_tile == 1.0 and tile[0] < 1080 and tile[1] < 1920  # one tile, around the small person
+    # the tile (the bottom right one) gives its detections in the whole image's pixels
+    tile_x1, tile_y1 = 1920 - tile[1], 1080 - tile[0]
+    faces = [r for r in regions if r.kind == "face"]
+    assert [r.model for r in faces] == ["centerface@640", "centerface"]
+    assert faces[0].box == faces[1].box
+    zoomed = [r for r in regions if r.model == "yolov5s-seg@1280"]
+    assert len(zoomed) == 1 and zoomed[0].box == (tile_x1 + 5, tile_y1 + 5, tile_x1 + 25, tile_y1 + 65)
+    # the tile is seen as the whole image would be at 1280: its long side at 2/3 of its pixels
+    assert det.persons.calls[1][1] == pytest.approx(1280 * tile[1] / 1920, abs=32)
+
+
+def test_full_resolution_faces_need_no_second_face_pass():
+    det = _fake_detectors(AnonymiseOptions(face_max_size=0))
+    det.regions(np.zeros((1080, 1920, 3), np.uint8))
+    assert [s for _, s in det.faces.calls] == [1.0]

@@ -80,17 +80,19 @@ def decode(heat: np.ndarray, scale: np.ndarray, offset: np.ndarray, threshold: f
 class CenterFace:
     name = "centerface"
 
-    def __init__(self, path: Path, *, max_side: int = 0, providers=("CPUExecutionProvider",)):
+    def __init__(self, path: Path, *, providers=("CPUExecutionProvider",)):
         from ..models.registry import session
         self.path = Path(path)
         self.session = session(self.path, providers, model_bytes=_dynamic_model_bytes(self.path))
         self.input = self.session.get_inputs()[0].name
-        self.max_side = max_side  # 0: full resolution (best recall on small faces)
 
-    def detect(self, rgb: np.ndarray, threshold: float = 0.3, iou: float = 0.3) -> list[Detection]:
+    def detect(self, rgb: np.ndarray, threshold: float = 0.3, iou: float = 0.3, *,
+               scale: float = 1.0) -> list[Detection]:
+        """Faces in an RGB image seen at `scale` (1: full resolution, best on small faces; its
+        cost is proportional to the pixels seen), as boxes in the image's own pixels."""
         import cv2
         h, w = rgb.shape[:2]
-        scale = min(1.0, self.max_side / max(h, w)) if self.max_side else 1.0
+        scale = min(1.0, scale)
         th, tw = max(32, int(np.ceil(h * scale / 32)) * 32), max(32, int(np.ceil(w * scale / 32)) * 32)
         resized = cv2.resize(rgb, (tw, th), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
         blob = resized.astype(np.float32).transpose(2, 0, 1)[None]

@@ -42,6 +42,14 @@ def letterbox(rgb: np.ndarray, size: int) -> tuple[np.ndarray, float, tuple[int,
     return canvas, r, (left, top)
 
 
+def _image_box(box: np.ndarray, r: float, pad: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A letterboxed box back in image pixels: the whole pixels it touches, clipped to the image."""
+    left, top = pad
+    h, w = shape
+    x1, y1, x2, y2 = (box - [left, top, left, top]) / r
+    return int(max(0, np.floor(x1))), int(max(0, np.floor(y1))), int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2)))
+
+
 class YoloSeg:
     name = "yolov5s-seg"
 
@@ -51,30 +59,44 @@ class YoloSeg:
         self.session = session(self.path, providers)
 
     def detect(self, rgb: np.ndarray, size: int, threshold: float = 0.25, iou: float = 0.5) -> list[Person]:
-        import cv2
+        return self.detect_with_candidates(rgb, size, threshold, threshold, iou)[0]
+
+    def detect_with_candidates(self, rgb: np.ndarray, size: int, threshold: float, candidate_threshold: float,
+                               iou: float = 0.5) -> tuple[list[Person], list[tuple[int, int, int, int]]]:
+        """Persons scoring above `threshold` with their masks, and the boxes (image pixels) of the
+        weaker candidates above `candidate_threshold`, after one NMS over both (a strong box
+        suppresses the weak ones on it). Candidates get no mask: only where they are matters."""
         h, w = rgb.shape[:2]
         canvas, r, (left, top) = letterbox(rgb, size)
         blob = (canvas.astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
         pred, proto = self.session.run(["output0", "output1"], {"images": blob})
         pred, proto = pred[0], proto[0]
         score = pred[:, 4] * pred[:, 5]
-        keep = score > threshold
+        keep = score > min(threshold, candidate_threshold)
         pred, score = pred[keep], score[keep]
         if pred.shape[0] == 0:
-            return []
+            return [], []
         cx, cy, bw, bh = pred[:, 0], pred[:, 1], pred[:, 2], pred[:, 3]
         boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
         order = nms(boxes, score, iou)
-        boxes, score, coef = boxes[order], score[order], pred[order, 85:117]
+        strong = order[score[order] > threshold]
+        candidates = [b for b in (_image_box(box, r, (left, top), (h, w)) for box in boxes[order[score[order] <= threshold]])
+                      if b[2] > b[0] and b[3] > b[1]]
+        return self._with_masks(boxes[strong], score[strong], pred[strong, 85:117], proto, r, (left, top), (h, w), size), candidates
+
+    @staticmethod
+    def _with_masks(boxes: np.ndarray, score: np.ndarray, coef: np.ndarray, proto: np.ndarray, r: float,
+                    pad: tuple[int, int], shape: tuple[int, int], size: int) -> list[Person]:
+        import cv2
+        if len(boxes) == 0:
+            return []
+        left, top = pad
         ph, pw = proto.shape[1:]
         logits = coef @ proto.reshape(32, -1)
         masks = (1.0 / (1.0 + np.exp(-logits))).reshape(-1, ph, pw)
         people = []
         for box, s, m in zip(boxes, score, masks):
-            # box in image pixels
-            x1, y1, x2, y2 = (box - [left, top, left, top]) / r
-            ix1, iy1 = int(max(0, np.floor(x1))), int(max(0, np.floor(y1)))
-            ix2, iy2 = int(min(w, np.ceil(x2))), int(min(h, np.ceil(y2)))
+            ix1, iy1, ix2, iy2 = _image_box(box, r, pad, shape)
             if ix2 <= ix1 or iy2 <= iy1:
                 continue
             # the prototype region of this box, upsampled to the box in image pixels

@@ -48,7 +48,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 2
+VERSION = 3
 BACKENDS = ("faces", "persons", "external")
 
 
@@ -62,14 +62,14 @@ class AnonymiseOptions:
     """CenterFace heatmap threshold (deface uses 0.2: more faces, more false alarms)."""
     face_grow: float = 1.3
     """Face ellipses are the detected box grown by this factor (hair, ears, chin)."""
-    face_max_size: int = 0
-    """CenterFace sees images at most this long side (px; 0: full resolution, the default). 1280 costs a third on 1080p frames but missed faces on crowds (docs/anonymise.md)."""
+    face_max_size: int = 640
+    """CenterFace sees the whole image at most this long side (px; 0: full resolution); the zoom pass's regions it sees at full resolution, so small faces in crowds are still found."""
     person_threshold: float = 0.25
     """YOLO person score threshold (objectness x p(person))."""
     person_sizes: tuple[int, ...] = (640, 1280)
     """Inference sizes (long side, px) whose person masks are united: small sizes catch close people, large ones distant people."""
     zoom_pass: Literal["tiles", "full"] = "tiles"
-    """tiles: the larger person_sizes look only at the tiles where the smallest found a small person or a face without a body; full: the whole image (about 4x the cost)."""
+    """tiles: the larger person_sizes (and full-resolution faces) look only at the tiles where the smallest found a small person, a weak candidate or a face without a body, or at the whole image when those tiles would cost more; full: always the whole image."""
     dilate: float = 0.005
     """Grow the final mask by this fraction of the image's long side."""
     fill: Literal["solid", "blur", "average_border"] = "solid"
@@ -424,7 +424,7 @@ class Detectors:
         if "faces" in opts.backend_list:
             from ..backends.faces import CenterFace
             path = registry.resolve("centerface")
-            self.faces = CenterFace(path, max_side=opts.face_max_size, providers=opts.providers)
+            self.faces = CenterFace(path, providers=opts.providers)
             self.models.append(self._model_record("centerface", path))
         if "persons" in opts.backend_list:
             from ..backends.persons import YoloSeg
@@ -440,39 +440,57 @@ class Detectors:
                 "licence": registry.spec(name).licence}
 
     def regions(self, rgb: np.ndarray) -> list[Region]:
-        """Faces at full resolution; persons at the smallest of person_sizes over the whole
-        image, then at each larger size only in the tiles where the small pass may have missed
-        someone (zoom_tiles): a tile of 1/z of the image run at the small size sees at z times
-        the resolution, as the whole image at the larger size would, for the cost of one tile."""
+        """Two passes. The first sees the whole image at the smallest of person_sizes, and
+        faces at face_max_size: near people, and the spots where it may have missed someone
+        (small persons, weak candidates, faces without a body). The zoom pass then looks at
+        those spots only (zoom_tiles), at each larger person size and with faces at full
+        resolution: a tile of 1/z of the image run at the small size sees at z times the
+        resolution, as the whole image at the larger size would, for the cost of one tile.
+        An image without such spots costs one pass of each detector at the small scale."""
         h, w = rgb.shape[:2]
         out: list[Region] = []
+        face_scale = min(1.0, self.opts.face_max_size / max(h, w)) if self.opts.face_max_size else 1.0
         if self.faces:
-            for f in self.faces.detect(rgb, self.opts.face_threshold):
-                box, mask = face_region(f.box, self.opts.face_grow, w, h)
-                out.append(Region("face", box, f.score, "centerface", mask=mask))
-        if self.persons:
-            sizes = sorted(self.opts.person_sizes)
-            # One pass also yields the weak candidates (a fifth of the threshold): where the small
-            # size half sees someone, the larger one looks (NMS keeps every strong box first).
-            weak = []
-            for p in self.persons.detect(rgb, sizes[0], self.opts.person_threshold * WEAK_FRACTION):
-                if p.score >= self.opts.person_threshold:
-                    out.append(Region("person", p.box, p.score, f"yolov5s-seg@{sizes[0]}", mask=p.mask))
-                else:
-                    weak.append(p.box)
-            for size in sizes[1:]:
-                if self.opts.zoom_pass == "full":
-                    tiles = [(0, 0, w, h)]
-                else:
-                    tiles = zoom_tiles(out, weak, (h, w), sizes[0], size / sizes[0])
-                for x1, y1, x2, y2 in tiles:
-                    # the tile at the resolution the whole image would have at `size`
-                    tile_size = max(STRIDE_PX, int(round(size * max(x2 - x1, y2 - y1) / max(h, w) / STRIDE_PX)) * STRIDE_PX)
-                    for p in self.persons.detect(np.ascontiguousarray(rgb[y1:y2, x1:x2]), tile_size,
-                                                 self.opts.person_threshold):
-                        bx1, by1, bx2, by2 = p.box
-                        out.append(Region("person", (bx1 + x1, by1 + y1, bx2 + x1, by2 + y1), p.score,
-                                          f"yolov5s-seg@{size}", mask=p.mask))
+            out += self._faces(rgb, (0, 0), face_scale, (h, w))
+        if not self.persons:
+            return out
+        sizes = sorted(self.opts.person_sizes)
+        # One pass also yields the weak candidates (a fifth of the threshold): where the small
+        # size half sees someone, the larger one looks (NMS keeps every strong box first).
+        found, weak = self.persons.detect_with_candidates(rgb, sizes[0], self.opts.person_threshold,
+                                                          self.opts.person_threshold * WEAK_FRACTION)
+        out += [Region("person", p.box, p.score, f"yolov5s-seg@{sizes[0]}", mask=p.mask) for p in found]
+        zoomed: list[tuple[int, int, int, int]] = []
+        for size in sizes[1:]:
+            if self.opts.zoom_pass == "full":
+                tiles = [(0, 0, w, h)]
+            else:
+                tiles = zoom_tiles(out, weak, (h, w), sizes[0], size / sizes[0])
+            for x1, y1, x2, y2 in tiles:
+                # the tile at the resolution the whole image would have at `size`
+                tile_size = max(STRIDE_PX, int(round(size * max(x2 - x1, y2 - y1) / max(h, w) / STRIDE_PX)) * STRIDE_PX)
+                for p in self.persons.detect(np.ascontiguousarray(rgb[y1:y2, x1:x2]), tile_size,
+                                             self.opts.person_threshold):
+                    bx1, by1, bx2, by2 = p.box
+                    out.append(Region("person", (bx1 + x1, by1 + y1, bx2 + x1, by2 + y1), p.score,
+                                      f"yolov5s-seg@{size}", mask=p.mask))
+            zoomed += [t for t in tiles if t not in zoomed]
+        if self.faces and face_scale < 1.0:
+            for x1, y1, x2, y2 in zoomed:
+                out += self._faces(np.ascontiguousarray(rgb[y1:y2, x1:x2]), (x1, y1), 1.0, (h, w))
+        return out
+
+    def _faces(self, rgb: np.ndarray, origin: tuple[int, int], scale: float, shape: tuple[int, int]) -> list[Region]:
+        """CenterFace on an image or a tile of it (at `origin`) seen at `scale`, as face regions
+        in the pixels of the whole image (`shape`)."""
+        h, w = shape
+        ox, oy = origin
+        model = "centerface" if scale >= 1.0 else f"centerface@{round(scale * max(h, w))}"
+        out = []
+        for f in self.faces.detect(rgb, self.opts.face_threshold, scale=scale):
+            x1, y1, x2, y2 = f.box
+            box, mask = face_region((x1 + ox, y1 + oy, x2 + ox, y2 + oy), self.opts.face_grow, w, h)
+            out.append(Region("face", box, f.score, model, mask=mask))
         return out
 
 
@@ -489,7 +507,8 @@ def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape
     """The tiles of a zoom x zoom grid (overlapping by TILE_OVERLAP) that hold a reason to look
     closer: a small person of the first pass, a weak candidate of it (under the threshold), or
     a face outside every person it found (someone the person pass missed). An image without
-    any costs no second pass at all."""
+    any costs no second pass at all; tiles that together cost more than the whole image give
+    the whole image."""
     h, w = shape
     scale = base / max(h, w)  # the first pass's pixels per image pixel
     persons = [r.box for r in found if r.kind == "person"]
@@ -501,7 +520,7 @@ def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape
         return []
     count = int(np.ceil(zoom))
     tw, th = int(np.ceil(w / zoom)), int(np.ceil(h / zoom))
-    tiles = []
+    tiles: list[tuple[int, int, int, int]] = []
     for gy in range(count):
         for gx in range(count):
             x1 = int(round(gx * (w - tw) / max(count - 1, 1)))
@@ -511,6 +530,9 @@ def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape
             y2 = min(h, y1 + int(th * (1 + TILE_OVERLAP)))
             if any(x1 <= x < x2 and y1 <= y < y2 for x, y in spots):
                 tiles.append((x1, y1, x2, y2))
+    # the tiles overlap: when they would cost more than the whole image, it is cheaper to run that
+    if sum((x2 - x1) * (y2 - y1) for x1, y1, x2, y2 in tiles) >= w * h:
+        return [(0, 0, w, h)]
     return tiles
 
 
