@@ -72,4 +72,18 @@ def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[
                     outcomes.append(future.result())
                     bar.update(1)
     order = {spec.name: k for k, spec in enumerate(specs)}
+    write_dataset_report(Path(out))
     return sorted(outcomes, key=lambda o: order[o.scene])
+
+
+def write_dataset_report(out: Path) -> Path | None:
+    """<out>/index.html over every scene there (each scene's own report is written by its ingest)."""
+    from .scene_report import render_dataset
+
+    try:
+        path = render_dataset(out, scenes_too=False)
+    except Exception as exc:  # noqa: BLE001  (no page is a warning, not a failed build)
+        log.warning("dataset report: not written (%s: %s)", type(exc).__name__, exc)
+        return None
+    log.info("dataset report: %s", path)
+    return path

@@ -142,6 +142,18 @@ def validate(
         raise typer.Exit(4)
 
 
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def report(
+    path: Annotated[Path, typer.Argument(help="A scene folder, a dataset root or a scene tarball (.tar.gz).")],
+    out: Annotated[Optional[Path], typer.Option(help="For a tarball: the folder to write the report to [default: <tarball>_report next to it].")] = None,
+) -> None:
+    """Write the HTML report of a scene (report/index.html), of a dataset (index.html, with every scene's) or of a tarball, and print its path."""
+    from .scene_report import render_path
+
+    typer.echo(str(render_path(path, out)))
+
+
 @app.command(epilog="Exit codes: 0 every scene done; 4 some scene was rejected or failed; 2 bad manifest.")
 @handle_errors
 def build(

@@ -40,6 +40,8 @@ class PoseComparison:
     """(N,) camera-centre distance after alignment, relative to the true cameras' extent."""
     relative_rotation_error_deg: np.ndarray
     """(M,) for every image pair: angle of R_true_ij^T R_est_ij (independent of the alignment)."""
+    names: tuple[str, ...] = ()
+    """(N,) the images compared, in the order of the per-image errors."""
 
     def summary(self) -> dict[str, float]:
         return {
@@ -73,4 +75,4 @@ def compare_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
             Ri_e, Rj_e = est[names[i]][0], est[names[j]][0]
             Ri_t, Rj_t = true[names[i]][0], true[names[j]][0]
             rel.append(rotation_angle_deg((Ri_t.T @ Rj_t).T @ (Ri_e.T @ Rj_e)))
-    return PoseComparison(len(names), np.array(rot_err), np.array(pos_err), np.array(rel))
+    return PoseComparison(len(names), np.array(rot_err), np.array(pos_err), np.array(rel), tuple(names))

@@ -19,6 +19,7 @@ from .errors import InputError
 from .io.fsutil import ensure_writable_dir, exclusive_lock
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
+from .log import get_logger
 from .manifest import SceneSpec
 from .options import options_from_dict, result_options
 from .runner import StageOutcome, run_stages, unavailable_stages
@@ -26,6 +27,8 @@ from .scene import SceneDir
 from .stages import STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
 from .state import SceneState, now_iso
+
+log = get_logger(__name__)
 
 META_SCHEMA = 1
 
@@ -150,12 +153,29 @@ def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], sce
     select = names[: names.index(until) + 1] if until else names
     try:
         outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
-    except BaseException:
+    except BaseException as exc:
         # A scene this call created and that never finished a stage is not left behind.
         if created and not _any_stage_done(scene):
             _remove_new_scene(scene, Path(out_root))
+        elif isinstance(exc, Exception):
+            write_report(scene)  # where it stopped, and why, is what its report is most needed for
         raise
+    write_report(scene)
     return IngestResult(scene, outcomes, unavailable_stages())
+
+
+def write_report(scene: SceneDir) -> Path | None:
+    """The scene's HTML report; a report that cannot be written is a warning, never the
+    reason a scene fails."""
+    from .scene_report import render_scene
+
+    try:
+        path = render_scene(scene)
+    except Exception as exc:  # noqa: BLE001
+        log.warning("report: not written (%s: %s)", type(exc).__name__, exc)
+        return None
+    log.info("report: %s", path)
+    return path
 
 
 def _remove_new_scene(scene: SceneDir, out_root: Path) -> None:

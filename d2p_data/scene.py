@@ -11,7 +11,7 @@
         masks/              one PNG per published image (anonymise stage)
         pairs.txt           overlapping pairs (pairs stage)
         logs/<stage>.log    stage and COLMAP logs
-        report/             human-readable reports (gate report, review sheets)
+        report/             human-readable reports: index.html (+ assets/), review sheets
 
 docs/scene-format.md is the long form of this table.
 """
@@ -177,8 +177,14 @@ class SceneDir:
         return self.root / "report"
 
     @property
-    def report_path(self) -> Path:
-        return self.report_dir / "report.md"
+    def report_index_path(self) -> Path:
+        """The scene's HTML report (d2p-data report), written at the end of every ingest."""
+        return self.report_dir / "index.html"
+
+    @property
+    def report_assets_dir(self) -> Path:
+        """Thumbnails and plots of the HTML report, written as a whole."""
+        return self.report_dir / "assets"
 
     @property
     def anonymise_report_path(self) -> Path:

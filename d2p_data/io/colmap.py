@@ -393,6 +393,15 @@ def baseline_to_depth(recon) -> float:
     return spread / depth if depth > 0 else 0.0
 
 
+def point_cloud(recon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3D points in id order: (P, 3) positions, (P,) track lengths, (P,) mean reprojection
+    errors (px), aligned with triangulation_angles."""
+    ids = list(recon.point3D_ids())
+    xyz = np.array([recon.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)
+    return (xyz, np.array([recon.points3D[p].track.length() for p in ids], np.int64),
+            np.array([recon.points3D[p].error for p in ids], np.float64))
+
+
 def triangulation_angles(recon) -> np.ndarray:
     """(P,) per 3D point, the largest angle (deg) between the rays of the cameras observing it.
 
@@ -466,6 +475,19 @@ def camera_from_record(record: dict):
                          f"parameters, the record has {len(params)}")
     camera.params = params
     return camera
+
+
+def radial_displacement(record: dict, samples: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """A camera record's distortion along the image's x axis: undistorted radii (px) from the
+    principal point to the farthest corner, and the distorted radius minus each (px). Zero
+    everywhere for a pinhole camera."""
+    cam = camera_from_record(record)
+    cx, cy = cam.principal_point_x, cam.principal_point_y
+    corner = max(np.hypot(x - cx, y - cy) for x in (0, record["width"]) for y in (0, record["height"]))
+    radius = np.linspace(0.0, corner, samples)
+    rays = np.stack([radius / float(cam.focal_length_x), np.zeros_like(radius), np.ones_like(radius)], axis=1)
+    pixels = project_normalised(cam, rays)
+    return radius, np.hypot(pixels[:, 0] - cx, pixels[:, 1] - cy) - radius
 
 
 def simplify_camera(recon, camera_id: int, model: str) -> None:

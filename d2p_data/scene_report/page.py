@@ -1,0 +1,411 @@
+"""The scene report (`report/index.html`) and the dataset page (`<dataset>/index.html`).
+
+Self-contained and offline: no scripts, no external links; thumbnails and SVG plots are files in
+`report/assets/`, written as a whole beside the page. The report is a maintainer's page, never
+packaged: its frame strip shows the sampled frames before masking.
+"""
+
+from __future__ import annotations
+
+import html
+import shutil
+import tempfile
+from pathlib import Path
+from urllib.parse import quote
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.fsutil import atomic_dir, atomic_write_text
+from ..log import get_logger, progress
+from ..scene import SceneDir
+from . import plots
+from .facts import BLURRED, PUBLISHED, REMOVED, UNREGISTERED, SceneFacts, distortion_curve, gather
+
+log = get_logger(__name__)
+THUMB_WIDTH = 200
+COMPARE_WIDTH = 320
+COVER_WIDTH = 240
+DATASET_PAGE = "index.html"
+
+STYLE = """
+:root { --ink: #1f2328; --muted: #656d76; --line: #d0d7de; --ok: #1a7f37; --bad: #d1242f; --warn: #9a6700;
+        --accent: #1f6feb; --paper: #ffffff; --tint: #f6f8fa; }
+* { box-sizing: border-box; }
+body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; color: var(--ink); margin: 0;
+       background: var(--tint); }
+header { background: var(--paper); border-bottom: 1px solid var(--line); padding: 16px 28px; }
+header h1 { margin: 0 0 4px; font-size: 22px; }
+nav { margin-top: 8px; } nav a { margin-right: 14px; color: var(--accent); text-decoration: none; }
+main { padding: 8px 28px 40px; max-width: 1400px; }
+section { background: var(--paper); border: 1px solid var(--line); border-radius: 8px; padding: 14px 18px;
+          margin: 16px 0; }
+section h2 { margin: 0 0 10px; font-size: 17px; }
+.verdict { display: inline-block; padding: 3px 10px; border-radius: 12px; font-weight: 600; color: #fff; }
+.verdict.ok { background: var(--ok); } .verdict.rejected { background: var(--bad); }
+.verdict.failed { background: var(--bad); } .verdict.incomplete { background: var(--warn); }
+table { border-collapse: collapse; margin: 6px 0 10px; }
+td, th { border-bottom: 1px solid var(--line); padding: 4px 10px 4px 0; text-align: left; vertical-align: top; }
+th { color: var(--muted); font-weight: 600; }
+td.num { font-variant-numeric: tabular-nums; white-space: nowrap; }
+.grid { display: flex; flex-wrap: wrap; gap: 14px; align-items: flex-start; }
+figure { margin: 0; }
+figure img.plot { max-width: 100%; border: 1px solid var(--line); border-radius: 6px; background: #fff; }
+.strip { display: flex; flex-wrap: wrap; gap: 8px; }
+.frame { width: 206px; border: 3px solid var(--line); border-radius: 6px; padding: 0; background: #fff;
+         font-size: 12px; overflow: hidden; }
+.frame img { width: 100%; display: block; }
+.frame .cap { padding: 3px 6px; }
+.frame.published { border-color: var(--ok); } .frame.dropped { border-color: var(--muted); opacity: 0.75; }
+.frame.removed, .frame.unregistered { border-color: var(--bad); }
+.status { font-weight: 600; }
+.muted { color: var(--muted); }
+code { font-size: 12px; background: var(--tint); padding: 1px 4px; border-radius: 4px; word-break: break-all; }
+.pair img { width: 320px; max-width: 100%; border: 1px solid var(--line); }
+.stage-done { color: var(--ok); } .stage-rejected, .stage-failed { color: var(--bad); font-weight: 600; }
+"""
+
+
+def _esc(value) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def _src(relative: str) -> str:
+    return _esc(quote(relative))
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return str(value)
+
+
+def _write_thumb(source: Path, target: Path, width: int) -> bool:
+    import cv2
+
+    bgr = cv2.imread(str(source), cv2.IMREAD_COLOR) if source.is_file() else None
+    if bgr is None:
+        return False
+    scale = width / bgr.shape[1]
+    small = cv2.resize(bgr, (width, max(1, round(bgr.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+    return bool(cv2.imwrite(str(target), small, [cv2.IMWRITE_JPEG_QUALITY, 82]))
+
+
+def _figure(src: str, alt: str, caption: str = "", data: str = "") -> str:
+    cap = f"<figcaption class='muted'>{_esc(caption)}</figcaption>" if caption else ""
+    return f"<figure {data}><img class='plot' src='{_src(src)}' alt='{_esc(alt)}'>{cap}</figure>"
+
+
+SUMMARY_LABELS = {
+    "category": "category", "source.name": "source", "source.duration_s": "duration (s)",
+    "source.size": "source size (px)", "source.rotation": "rotation (deg)", "stats.frames.decoded": "frames decoded",
+    "stats.frames.kept": "frames kept", "stats.frames.dropped_blurred": "frames dropped as blurred",
+    "stats.sfm.registered": "registered", "stats.sfm.total": "of frames", "images": "published images",
+    "stats.gate.error_before": "reprojection error before the gate (px)",
+    "stats.gate.error_after": "reprojection error after the gate (px)",
+    "stats.gate.images_removed": "images removed by the gate", "stats.pairs.pairs": "pairs",
+    "stats.package.sha256": "package sha256", "anonymisation.applied": "people masked",
+}
+
+
+def _summary(f: SceneFacts) -> str:
+    rows = "".join(f"<tr><th>{_esc(SUMMARY_LABELS.get(k, k))}</th><td class='num' data-figure='{_esc(k)}'>"
+                   f"{_esc(_fmt(v))}</td></tr>" for k, v in f.summary.items())
+    stages = "".join(
+        f"<tr><td>{_esc(s.name)}</td><td class='stage-{_esc(s.status.replace(' ', '-'))}' data-stage='{_esc(s.name)}'>"
+        f"{_esc(s.status)}</td><td class='num'>{'' if s.seconds is None else f'{s.seconds:.1f} s'}</td>"
+        f"<td>{_esc(s.reason)}</td><td class='muted'>{_esc(', '.join(f'{k}={_fmt(v)}' for k, v in s.stats.items()))}</td></tr>"
+        for s in f.stages)
+    notes = "".join(f"<p class='muted'>{_esc(n)}</p>" for n in f.notes)
+    return (f"<section id='summary'><h2>Summary</h2><div class='grid'><table>{rows}</table>"
+            f"<table><tr><th>stage</th><th>status</th><th>time</th><th>reason</th><th>figures</th></tr>{stages}</table>"
+            f"</div>{notes}</section>")
+
+
+def _cameras(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
+    parts = ["<section id='cameras'><h2>Cameras</h2>"]
+    if f.model is not None and len(f.model.names):
+        plots.trajectory(f.model, assets / "trajectory.svg")
+        parts.append(_figure("assets/trajectory.svg", "camera trajectory",
+                             f"{f.model.label}; top: seen from above (the cameras' mean up direction), "
+                             "side: along the widest spread"))
+    else:
+        parts.append("<p class='muted'>No model: the scene stopped before one was made.</p>")
+    rows = []
+    curves = []
+    for cam in f.cameras:
+        check = cam.get("check", {})
+        verdict = "plausible" if check.get("plausible", True) else "implausible"
+        if "undistorted_area_ratio" in check:
+            verdict += f", undistorted area x{check['undistorted_area_ratio']}"
+        params = ", ".join(f"{p:.5g}" for p in cam["params"])
+        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{_esc(cam['model'])}</td><td>{cam['width']}x{cam['height']}</td>"
+                    f"<td><code>{_esc(params)}</code></td><td>{_esc(verdict)}</td></tr>")
+        try:
+            radius, moved = distortion_curve(cam)
+            curves.append((f"camera {cam['camera_id']} ({cam['model']})", radius, moved, cam["width"] / 2))
+        except Exception as exc:  # noqa: BLE001  (an unknown model is shown without its curve)
+            log.debug("no distortion curve for camera %s: %s", cam.get("camera_id"), exc)
+    for cam in f.published_cameras:
+        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{_esc(cam['model'])} (published)</td>"
+                    f"<td>{cam['width']}x{cam['height']}</td>"
+                    f"<td><code>{_esc(', '.join(f'{p:.5g}' for p in cam['params']))}</code></td><td></td></tr>")
+    if rows:
+        parts.append("<table><tr><th>camera</th><th>model</th><th>size</th><th>parameters</th><th>check</th></tr>"
+                     + "".join(rows) + "</table>")
+    if curves:
+        plots.distortion(curves, assets / "distortion.svg")
+        parts.append(_figure("assets/distortion.svg", "distortion curve",
+                             "how far the lens moves a point, by its distance from the principal point"))
+    published = [r.name for r in f.frames if r.status == PUBLISHED]
+    chosen = sorted({published[k] for k in (0, len(published) // 2, len(published) - 1)}) if published else []
+    pairs = []
+    (assets / "compare").mkdir(exist_ok=True)
+    for name in chosen:
+        stem = Path(name).stem
+        original, undistorted = scene.frames_dir / name, scene.images_dir / name
+        if original.is_file() and _write_thumb(original, assets / "compare" / f"{stem}-original.jpg", COMPARE_WIDTH) \
+                and _write_thumb(undistorted, assets / "compare" / f"{stem}-undistorted.jpg", COMPARE_WIDTH):
+            pairs.append(f"<div class='pair'><div class='muted'>{_esc(name)}: original | undistorted (published)</div>"
+                         f"<img src='{_src(f'assets/compare/{stem}-original.jpg')}' alt='{_esc(name)} original'> "
+                         f"<img src='{_src(f'assets/compare/{stem}-undistorted.jpg')}' alt='{_esc(name)} undistorted'></div>")
+    if pairs:
+        parts.append("<div class='grid'>" + "".join(pairs) + "</div>")
+    parts.append("</section>")
+    return "".join(parts)
+
+
+_FRAME_CLASS = {PUBLISHED: "published", BLURRED: "dropped", REMOVED: "removed", UNREGISTERED: "unregistered"}
+
+
+def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
+    (assets / "frames").mkdir(exist_ok=True)
+    cards = []
+    for row in progress(f.frames, desc="report: frames", unit="frame"):
+        stem = Path(row.name).stem
+        source = scene.frames_dir / row.name if (scene.frames_dir / row.name).is_file() else scene.images_dir / row.name
+        thumb = f"assets/frames/{stem}.jpg"
+        img = (f"<img src='{_src(thumb)}' alt='{_esc(row.name)}'>"
+               if _write_thumb(source, assets / "frames" / f"{stem}.jpg", THUMB_WIDTH) else "")
+        facts = []
+        if row.time_s is not None:
+            facts.append(f"t={row.time_s:.1f} s")
+        if row.sharpness is not None:
+            facts.append(f"sharpness {row.sharpness:.2f}")
+        if row.image_error is not None:
+            facts.append(f"{row.image_error:.3f} px")
+        reason = f"<div>{_esc(row.reason)}</div>" if row.reason else ""
+        cards.append(f"<div class='frame {_FRAME_CLASS.get(row.status, '')}' data-frame='{_esc(row.name)}'>{img}"
+                     f"<div class='cap'><b>{_esc(row.name)}</b> <span class='status'>{_esc(row.status)}</span>"
+                     f"<div class='muted'>{_esc(', '.join(facts))}</div>{reason}</div></div>")
+    counts = {}
+    for row in f.frames:
+        counts[row.status] = counts.get(row.status, 0) + 1
+    legend = ", ".join(f"{n} {_esc(s)}" for s, n in counts.items())
+    return (f"<section id='frames'><h2>Frames</h2><p class='muted'>Every sampled frame: {legend}. "
+            "Sharpness is relative to the median of its window; the error is the image's mean "
+            "reprojection error.</p>"
+            f"<div class='strip'>{''.join(cards)}</div></section>")
+
+
+def _errors(f: SceneFacts, assets: Path) -> str:
+    if f.model is None or not len(f.model.names):
+        return "<section id='errors'><h2>Errors</h2><p class='muted'>No model.</p></section>"
+    m = f.model
+    plots.error_histogram(m.observation_errors, assets / "errors.svg")
+    plots.image_errors(m.names, [m.image_errors[n] for n in m.names], assets / "image-errors.svg")
+    plots.histogram(m.track_lengths, assets / "tracks.svg", "track length (images seeing a point)", integer=True)
+    plots.histogram(m.triangulation_deg, assets / "angles.svg", "triangulation angle (deg, widest pair of rays)")
+    mean = float(np.mean(m.observation_errors)) if len(m.observation_errors) else 0.0
+    return ("<section id='errors'><h2>Errors</h2>"
+            f"<p>{_esc(m.label)}: mean reprojection error <b data-figure='model.mean_error'>{mean:.4f}</b> px over "
+            f"{len(m.observation_errors)} observations of {len(m.points)} points.</p><div class='grid'>"
+            + _figure("assets/errors.svg", "reprojection error histogram")
+            + _figure("assets/image-errors.svg", "mean error per image", "mean error per image; red above 1 px")
+            + _figure("assets/tracks.svg", "track lengths") + _figure("assets/angles.svg", "triangulation angles")
+            + "</div></section>")
+
+
+def _anonymisation(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
+    record = f.meta.get("anonymisation", {})
+    head = "<section id='anonymisation'><h2>Anonymisation</h2>"
+    if not f.anonymisation:
+        reason = record.get("reason") or "the anonymise stage has not run"
+        return f"{head}<p>Not applied: {_esc(reason)}.</p></section>"
+    a = f.anonymisation
+    plots.masked_fractions(a["masked_fraction"], assets / "masked.svg")
+    masked = sum(1 for v in a["masked_fraction"].values() if v > 0)
+    link = ("<p><a href='anonymise.html'>The contact sheet</a> shows every image with its masks, the largest "
+            "first.</p>") if a["contact_sheet"] else ""
+    top = sorted(a["masked_fraction"].items(), key=lambda kv: (-kv[1], kv[0]))[:6]
+    thumbs = "".join(
+        f"<figure><img class='plot' style='width:280px' src='{_src(f'anonymise/{Path(n).stem}.jpg')}' alt='{_esc(n)}'>"
+        f"<figcaption class='muted'>{_esc(n)}: {v:.1%} masked</figcaption></figure>"
+        for n, v in top if v > 0 and (scene.contact_sheet_dir / f"{Path(n).stem}.jpg").is_file())
+    kept = "".join(f"<tr><td>{_esc(k['image'])}</td><td>{_esc(k['kind'])}</td><td><code>{_esc(k['box'])}</code></td>"
+                   f"<td>{_esc(k.get('kept', ''))}</td><td>{_esc(k.get('rule', ''))}</td></tr>" for k in a["kept"])
+    kept_table = (f"<h3>Regions kept unmasked ({len(a['kept'])})</h3><table><tr><th>image</th><th>kind</th><th>box</th>"
+                  f"<th>kept</th><th>rule</th></tr>{kept}</table>") if a["kept"] else \
+        "<p>No detection was kept unmasked.</p>"
+    return (f"{head}<p><span data-figure='anonymisation.images_masked'>{masked}</span> of {len(a['masked_fraction'])} "
+            f"images have masked pixels ({a['regions']} detections).</p>{link}"
+            + _figure("assets/masked.svg", "masked fraction per image")
+            + (f"<div class='grid'>{thumbs}</div>" if thumbs else "") + kept_table + "</section>")
+
+
+def _pairs(f: SceneFacts, assets: Path) -> str:
+    head = "<section id='pairs'><h2>Pairs</h2>"
+    if not f.pairs:
+        return f"{head}<p class='muted'>No pairs: the pairs stage has not run.</p></section>"
+    p = f.pairs
+    parts = [head, f"<p><b data-figure='pairs.count'>{len(p['pairs'])}</b> pairs kept"
+             + (f" of {p['valid_pairs']} with at least {p['options'].get('min_overlap', 0.1):.0%} overlap"
+                if p.get("valid_pairs") is not None else "") + ".</p><div class='grid'>"]
+    if p["overlaps"]:
+        plots.histogram(np.asarray(p["overlaps"]), assets / "overlap.svg", "overlap of the pairs kept",
+                        line=p["options"].get("min_overlap"))
+        parts.append(_figure("assets/overlap.svg", "overlap histogram"))
+    if f.model is not None and len(f.model.names) > 1:
+        plots.covisibility(f.model, p["pairs"], assets / "covisibility.svg")
+        parts.append(_figure("assets/covisibility.svg", "co-visibility matrix"))
+    parts.append("</div></section>")
+    return "".join(parts)
+
+
+def _ground_truth(f: SceneFacts, assets: Path) -> str:
+    gt = f.ground_truth
+    if gt is None:
+        return ""
+    head = "<section id='ground-truth'><h2>Ground truth</h2>"
+    if "error" in gt:
+        return f"{head}<p>Cannot compare with {_esc(f.meta.get('ground_truth'))}: {_esc(gt['error'])}</p></section>"
+    s = gt["summary"]
+    plots.ground_truth(gt["names"], gt["rotation_deg"], gt["position_rel"], assets / "ground-truth.svg")
+    return (f"{head}<p>{s['images']} images compared with <code>{_esc(gt['file'])}</code> after a similarity "
+            f"alignment: rotation error median <b data-figure='ground_truth.rotation_median_deg'>"
+            f"{s['rotation_median_deg']:.3f}</b> deg (max {s['rotation_max_deg']:.3f}), position error median "
+            f"{100 * s['position_median_rel']:.2f} % of the extent (max {100 * s['position_max_rel']:.2f} %).</p>"
+            + _figure("assets/ground-truth.svg", "ground-truth errors per frame") + "</section>")
+
+
+def _cover(f: SceneFacts, scene: SceneDir, assets: Path) -> None:
+    """The dataset page's thumbnail: the first published (masked) image, else the first frame."""
+    for folder in (scene.images_dir, scene.frames_dir):
+        if folder.is_dir():
+            first = next(iter(sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))), None)
+            if first is not None and _write_thumb(first, assets / "cover.jpg", COVER_WIDTH):
+                return
+
+
+def render_scene(scene: SceneDir, facts: SceneFacts | None = None) -> Path:
+    """Write report/index.html and report/assets/ for a scene folder; returns the page."""
+    if not scene.exists():
+        raise InputError("not a scene folder (no scene.json)", path=scene.root,
+                         hint="give a scene folder, a dataset root or a scene tarball")
+    f = facts or gather(scene)
+    with atomic_dir(scene.report_assets_dir) as assets:
+        sections = [_summary(f), _cameras(f, scene, assets), _frames(f, scene, assets), _errors(f, assets),
+                    _anonymisation(f, scene, assets), _pairs(f, assets), _ground_truth(f, assets)]
+        _cover(f, scene, assets)
+    nav = "".join(f"<a href='#{k}'>{v}</a>" for k, v in (
+        ("summary", "Summary"), ("cameras", "Cameras"), ("frames", "Frames"), ("errors", "Errors"),
+        ("anonymisation", "Anonymisation"), ("pairs", "Pairs"))) + (
+        "<a href='#ground-truth'>Ground truth</a>" if f.ground_truth else "")
+    tool = f.meta.get("tool", {})
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_esc(f.name)}: d2p-data scene report</title><style>{STYLE}</style></head><body>
+<header><h1>{_esc(f.name)} <span class="muted">({_esc(f.category)})</span></h1>
+<span class="verdict {_esc(f.verdict_class)}" data-figure="verdict">{_esc(f.verdict)}</span>
+<span data-figure="verdict_reason">{_esc(f.verdict_reason)}</span>
+<div class="muted">{_esc(tool.get('name', 'd2p-data'))} {_esc(tool.get('version', ''))}, pycolmap
+{_esc(tool.get('pycolmap', ''))}; created {_esc(f.meta.get('created', ''))}</div>
+<nav>{nav}</nav></header>
+<main>{''.join(sections)}</main></body></html>
+"""
+    atomic_write_text(scene.report_index_path, page)
+    return scene.report_index_path
+
+
+def scene_folders(root: Path) -> list[Path]:
+    """The scene folders of a dataset root (<root>/<category>/<scene>/scene.json)."""
+    return sorted(p.parent for p in Path(root).glob("*/*/scene.json"))
+
+
+def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
+    """Write <root>/index.html: a row per scene with its figures, thumbnail, verdict and a link
+    to its report (written first when scenes_too, or when it is missing)."""
+    root = Path(root)
+    folders = scene_folders(root)
+    if not folders:
+        raise InputError("holds no scene folder (<category>/<scene>/scene.json)", path=root,
+                         hint="give a dataset root built by 'd2p-data build' or 'ingest --out'")
+    rows = []
+    for folder in progress(folders, desc="report: scenes", unit="scene"):
+        scene = SceneDir(folder)
+        facts = gather(scene)
+        if scenes_too or not scene.report_index_path.is_file():
+            render_scene(scene, facts)
+        rel = folder.relative_to(root).as_posix()
+        cover = scene.report_assets_dir / "cover.jpg"
+        img = f"<img src='{_src(f'{rel}/report/assets/cover.jpg')}' alt='{_esc(facts.name)}'>" if cover.is_file() else ""
+        s = facts.summary
+        figures = [s.get("stats.frames.kept"), s.get("stats.sfm.registered"), s.get("stats.gate.error_after"),
+                   s.get("stats.pairs.pairs"), s.get("anonymisation.applied")]
+        cells = "".join(f"<td class='num'>{'' if v is None else _esc(_fmt(v))}</td>" for v in figures)
+        rows.append(f"<tr data-scene='{_esc(facts.name)}'><td>{img}</td><td><a href='{_src(f'{rel}/report/index.html')}'>"
+                    f"{_esc(facts.name)}</a><div class='muted'>{_esc(facts.category)}</div></td>{cells}"
+                    f"<td><span class='verdict {_esc(facts.verdict_class)}'>{_esc(facts.verdict)}</span>"
+                    f"<div class='muted reason'>{_esc(facts.verdict_reason)}</div></td></tr>")
+    done = sum(1 for r in rows if "class='verdict ok'" in r)
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{_esc(root.resolve().name)}: d2p-data dataset</title><style>{STYLE}
+td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-width: 520px; font-size: 12px; }}</style></head><body>
+<header><h1>{_esc(root.resolve().name)}</h1><span class="muted" data-figure="scenes">{len(rows)} scenes,
+{done} published</span></header>
+<main><section><table><tr><th></th><th>scene</th><th>frames kept</th><th>registered</th>
+<th>error after the gate (px)</th><th>pairs</th><th>people masked</th><th>verdict</th></tr>
+{''.join(rows)}</table></section></main></body></html>
+"""
+    path = root / DATASET_PAGE
+    atomic_write_text(path, page)
+    return path
+
+
+def render_tarball(tarball: Path, out: Path) -> Path:
+    """Unpack a scene tarball (safely, as validate does) and write its report to `out`."""
+    from ..io.package import safe_unpack
+
+    work = Path(tempfile.mkdtemp(prefix="d2p-report-"))
+    try:
+        unpacked = safe_unpack(Path(tarball), work)
+        if unpacked.top is None or unpacked.problems:
+            raise InputError("not a valid scene tarball: " + "; ".join(unpacked.problems[:2] or ["no scene folder"]),
+                             path=tarball, hint="d2p-data validate tells what is wrong with it")
+        scene = SceneDir(work / unpacked.top)
+        render_scene(scene)
+        out = Path(out)
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.copytree(scene.report_dir, out)
+        return out / scene.report_index_path.name
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def render_path(path: Path, out: Path | None = None) -> Path:
+    """A scene folder, a dataset root or a scene tarball -> the page written for it."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path=path)
+    if path.is_file():
+        if not path.name.endswith((".tar.gz", ".tgz", ".tar")):
+            raise InputError("not a scene tarball (.tar.gz)", path=path)
+        default = path.with_name(path.name.split(".tar")[0] + "_report")
+        return render_tarball(path, out or default)
+    if (path / "scene.json").is_file():
+        return render_scene(SceneDir(path))
+    return render_dataset(path)
