@@ -12,11 +12,12 @@ import typer
 
 from . import __version__
 from .cli_options import given_values, option_parameters, parse_set
+from .cli_common import json_text, run
 from .cli_errors import error_handler
 from .errors import InputError
 from .log import configure_cli_logging
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
                   help="Turn handheld videos into Depth2Pose benchmark scenes.")
 log = logging.getLogger("d2p_data.cli")
 
@@ -73,8 +74,9 @@ def ingest(
     force: Annotated[bool, typer.Option(help="Rerun every stage even when unchanged.")] = False,
     from_stage: Annotated[Optional[str], typer.Option("--from", help="Rerun from this stage on.")] = None,
     until: Annotated[Optional[str], typer.Option(help="Stop after this stage.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (stages, report, ground truth) instead of text; logs stay on stderr.")] = False,
 ) -> None:
-    """Run the whole pipeline on one video or image folder (the main job)."""
+    """Run the whole pipeline on one video or image folder (the main job). The scene's report is report/index.html."""
     from .manifest import SceneSpec, load_manifest
     from .pipeline import ingest as run_ingest
 
@@ -96,6 +98,16 @@ def ingest(
         raise InputError("ground-truth file not found", path=ground_truth)
     result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
                         from_stage=from_stage, until=until)
+    if json_out:
+        from .report import ground_truth_summary, outcomes_document
+
+        document = outcomes_document(result)
+        if spec.ground_truth is not None:
+            document["ground_truth"] = ground_truth_summary(result.scene, spec.ground_truth)
+        typer.echo(json_text(document))
+        if result.rejected is not None:
+            raise typer.Exit(4)
+        return
     _print_outcomes(result)
     if spec.ground_truth is not None:  # whatever the last stage did, compare the poses there are
         from .report import ground_truth_lines
@@ -109,11 +121,17 @@ def ingest(
 
 @app.command(epilog=EXIT_CODES)
 @handle_errors
-def status(scene_dir: Annotated[Path, typer.Argument(help="A scene folder.")]) -> None:
+def status(
+    scene_dir: Annotated[Path, typer.Argument(help="A scene folder.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of text.")] = False,
+) -> None:
     """Show each stage's status, timing and stats for a scene."""
-    from .report import status_lines
+    from .report import status_document, status_lines
     from .scene import SceneDir
 
+    if json_out:
+        typer.echo(json_text(status_document(SceneDir(scene_dir))))
+        return
     for line in status_lines(SceneDir(scene_dir)):
         typer.echo(line)
 
@@ -162,16 +180,23 @@ def build(
     jobs: Annotated[int, typer.Option(min=1, help="Scenes built at the same time (each gets cores/jobs threads).")] = 1,
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
     force: Annotated[bool, typer.Option(help="Rerun every stage of every scene.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (a record per scene) instead of the table.")] = False,
 ) -> None:
-    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary."""
+    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary; the dataset page is OUT/index.html."""
     from .build import build_dataset
     from .manifest import load_manifest
 
     outcomes = build_dataset(load_manifest(manifest), out, jobs=jobs, scenes=scene, force=force)
+    done = sum(o.status == "done" for o in outcomes)
+    if json_out:
+        typer.echo(json_text({"scenes": [dataclasses.asdict(o) for o in outcomes], "done": done,
+                              "total": len(outcomes), "report": Path(out) / "index.html"}))
+        if done != len(outcomes):
+            raise typer.Exit(4)
+        return
     typer.echo(f"{'scene':<24} {'category':<12} {'status':<9} {'stage':<10} {'time':>7}  detail")
     for o in outcomes:
         typer.echo(f"{o.scene:<24} {o.category:<12} {o.status:<9} {o.stage:<10} {o.seconds:6.1f}s  {o.detail}")
-    done = sum(o.status == "done" for o in outcomes)
     typer.echo(f"{done}/{len(outcomes)} scenes done")
     if done != len(outcomes):
         raise typer.Exit(4)
@@ -238,9 +263,12 @@ def models_export(names: _MODEL_NAMES) -> None:
     """Export models to ONNX offline from the weights a package ships (needs torch: pip install -e '.[export]')."""
     from .models import registry
 
+    from .log import progress
+
     for name in names:
         registry.spec(name)
-    for name in names:
+    for name in progress(names, desc="models export", unit="model"):
+        log.info("exporting %s with torch (a minute or two on a CPU)", name)
         path = registry.export(name)
         rec = registry.record(name) or {}
         # The exporter's own check against PyTorch (differences, match agreement) is in the record.
@@ -316,7 +344,8 @@ def _stage_command(stage) -> None:
         _print_outcomes(result)
         _exit_for(result)
 
-    command.__doc__ = f"Run the {stage.name} stage alone on a scene folder: {stage.summary}."
+    command.__doc__ = (f"Run the {stage.name} stage alone on a scene folder: {stage.summary}. Options not given "
+                       "keep the scene's recorded values (scene.json); the defaults shown are the built-in ones.")
     params = [
         inspect.Parameter("scene_dir", inspect.Parameter.POSITIONAL_OR_KEYWORD,
                           annotation=Annotated[Path, typer.Argument(help="A scene folder.")]),
@@ -341,4 +370,4 @@ _register_stage_commands()
 
 
 def main() -> None:
-    app()
+    run(app)

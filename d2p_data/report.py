@@ -1,4 +1,5 @@
-"""Human-readable summaries for the CLI (the library returns data; only the CLI prints)."""
+"""Summaries for the CLI, as lines of text or as JSON documents (the library returns data; only
+the CLI prints)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,33 @@ def outcome_lines(result) -> list[str]:
         if o.reason:
             lines.append(f"  {'':<10} reason: {o.reason}")
     return lines
+
+
+def outcomes_document(result) -> dict:
+    """ingest --json: the scene, every stage's outcome, the verdict and the report."""
+    rejected = result.rejected
+    return {"scene": str(result.scene.root),
+            "stages": [{"stage": o.stage, "status": o.status, "previous": o.previous, "seconds": round(o.seconds, 3),
+                        "reason": o.reason, "stats": o.stats} for o in result.outcomes],
+            "rejected": None if rejected is None else {"stage": rejected.stage, "reason": rejected.reason},
+            "not_available": list(result.not_available),
+            "report": str(result.scene.report_index_path) if result.scene.report_index_path.is_file() else None}
+
+
+def status_document(scene: SceneDir) -> dict:
+    """status --json: what status prints, as data."""
+    from .stages import PLANNED_STAGES
+
+    meta = scene.read_meta()
+    state = SceneState.load(scene)
+    stages = []
+    for name in PLANNED_STAGES:
+        entry = state.get(name) or {}
+        stages.append({"stage": name, "status": entry.get("status", "not run"), "seconds": entry.get("seconds"),
+                       "reason": entry.get("reason"), "stats": entry.get("stats", {})})
+    return {"scene": str(scene.root), "name": meta["name"], "category": meta["category"],
+            "source": meta["source"].get("path"), "stages": stages,
+            "report": str(scene.report_index_path) if scene.report_index_path.is_file() else None}
 
 
 def status_lines(scene: SceneDir) -> list[str]:
@@ -72,18 +100,30 @@ def load_ground_truth(path: Path, scene: SceneDir) -> dict[str, tuple[np.ndarray
     return out
 
 
-def ground_truth_lines(scene: SceneDir, gt_path: Path) -> list[str]:
+def ground_truth_summary(scene: SceneDir, gt_path: Path) -> dict | None:
+    """The poses of the published (else gated) model against a ground-truth file, aligned;
+    None without a model, {"error": ...} when they cannot be compared."""
     from .io import colmap
 
     model_dir = scene.sparse_dir if scene.sparse_dir.is_dir() else scene.gated_model_dir
     if not model_dir.is_dir():
-        return []
+        return None
     est = colmap.world_from_cam_poses(colmap.read_model(model_dir))
     true = load_ground_truth(gt_path, scene)
     try:
-        s = compare_poses(est, true).summary()
+        return compare_poses(est, true).summary()
     except ValueError as exc:
-        return [f"ground truth: cannot compare ({exc})"]
+        return {"error": str(exc)}
+
+
+def ground_truth_lines(scene: SceneDir, gt_path: Path) -> list[str]:
+    from .io import colmap
+
+    s = ground_truth_summary(scene, gt_path)
+    if s is None:
+        return []
+    if "error" in s:
+        return [f"ground truth: cannot compare ({s['error']})"]
     lines = [
         f"ground truth: {s['images']} images compared after a similarity alignment",
         f"  rotation error: median {s['rotation_median_deg']:.3f} deg, max {s['rotation_max_deg']:.3f} deg",

@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from .errors import D2PError, InputError
+from .errors import D2PError, InputError, MissingDependencyError
 from .io.fsutil import exclusive_lock, is_disk_full, no_space_error, remove_stale_temps
 from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
@@ -129,6 +129,7 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
             )
         inputs_hash = _chain_hash(entry)
 
+    _check_models(state, options, [s for s in STAGES[first:] if s.name in selected], force or bool(from_stage))
     outcomes: list[StageOutcome] = []
     forcing = force
     for stage in STAGES[first:]:
@@ -166,6 +167,26 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
             break
         inputs_hash = _chain_hash(entry)
     return outcomes
+
+
+def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage], rerun_all: bool) -> None:
+    """Every model the stages about to run will load is present, before the first one starts.
+    A stage already done with these options is not asked (a finished scene reruns nothing)."""
+    missing: list[MissingDependencyError] = []
+    for stage in stages:
+        entry = state.get(stage.name) or {}
+        settled = entry.get("status") in ("done", "rejected") and entry.get("options_hash") == options_hash(
+            stage, options[stage.name])
+        if stage.check_models is None or (settled and not rerun_all):
+            continue
+        try:
+            stage.check_models(options[stage.name])
+        except MissingDependencyError as exc:
+            missing.append(exc)
+    if missing:
+        from .models.registry import all_missing
+
+        raise all_missing(missing)
 
 
 def _run_one(

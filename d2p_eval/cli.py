@@ -9,13 +9,15 @@ from typing import Annotated, Optional
 
 import typer
 
+from d2p_data import __version__
+from d2p_data.cli_common import json_text, run as run_app
 from d2p_data.cli_errors import error_handler
 from d2p_data.errors import InputError
 from d2p_data.log import configure_cli_logging
 
 from .metrics import maa_steps, pose_auc
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
                   help="Score depth maps on D2P scenes by the relative poses they help estimate.")
 log = logging.getLogger("d2p_eval.cli")
 
@@ -23,10 +25,18 @@ log = logging.getLogger("d2p_eval.cli")
 handle_errors = error_handler(log, "interrupted; rerun the same command to resume from the cache")
 
 
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"d2p-eval {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def main_callback(
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output (-v: debug).")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Warnings and errors only.")] = False,
+    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
+                                                    help="Print the version and exit.")] = None,
 ) -> None:
     configure_cli_logging(-1 if quiet else verbose, package="d2p_eval")
 
@@ -54,6 +64,7 @@ def run(
     max_pairs: Annotated[int, typer.Option(help="A scene's pair list longer than N is drawn down to N as the reference draws from a fixed list (0: the whole list).")] = 0,
     first: Annotated[int, typer.Option(help="Then evaluate only the first N pairs of each list, in the order drawn (the reference's --first; 0: all).")] = 0,
     jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (mAA per scene, method and estimator; the files written) instead of the tables.")] = False,
 ) -> None:
     """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
     from d2p_data.log import progress_bar
@@ -83,6 +94,11 @@ def run(
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
     paths = write_reports(records, out)
+    if json_out:
+        from .report import scene_metrics
+
+        typer.echo(json_text({"rows": scene_metrics(records), "pairs": len(records), "files": paths}))
+        return
     typer.echo(paths["markdown"].read_text(encoding="utf-8").split("## mAA@10, IMC")[0].rstrip())
     typer.echo(f"\nwrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']}, {paths['latex']} and "
                f"{sum(1 for k in paths if k.startswith('cdf_'))} CDF plots in {out / 'plots'}")
@@ -122,4 +138,4 @@ def maa(
 
 
 def main() -> None:
-    app()
+    run_app(app)

@@ -108,6 +108,8 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
             return read_h5_matches(cached, scene.pairs)
         except InputError:
             log.info("%s: cached matches do not cover the pairs; recomputing", cached)
+    from d2p_data.log import progress_bar
+
     try:
         from d2p_data.io import colmap
     except ImportError as exc:  # pragma: no cover - pycolmap is a core dependency
@@ -121,8 +123,10 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
                                        max_image_size=max_image_size,
                                        max_num_features=max_num_features, num_threads=num_threads)
         with colmap.colmap_log(Path(tmp) / "colmap.log"):
-            colmap.extract_sift(db, scene.image_dir, names, settings)
-            colmap.match_pairs_file(db, pairs_txt, num_threads)
+            with progress_bar(desc=f"{scene.name}: sift features", total=len(names), unit="image") as bar:
+                colmap.extract_sift(db, scene.image_dir, names, settings, on_progress=bar.update)
+            with progress_bar(desc=f"{scene.name}: matching", total=len(scene.pairs), unit="pair") as bar:
+                colmap.match_pairs_file(db, pairs_txt, num_threads, on_progress=bar.update)
         matches = colmap.raw_matches(db, scene.pairs)
     write_h5_matches(cached, matches, {"matcher": "sift", "max_num_features": max_num_features,
                                        "max_image_size": max_image_size})

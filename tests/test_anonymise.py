@@ -4,6 +4,7 @@ the model registry (tiny ONNX graphs with the real I/O names), CenterFace decodi
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -260,6 +261,7 @@ def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path
     good = _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"])
     path = registry.import_file("yolov5s-seg", good)
     assert path == models_dir / "yolov5s-seg.onnx" and registry.record("yolov5s-seg")["source"] == "import"
+    assert path.stat().st_mode & 0o044 == 0o044  # readable by the group and others: a lab shares the cache
     wrong = _tiny_model(tmp_path / "w.onnx", ["pixels"], ["out"])
     with pytest.raises(InputError, match="needs inputs"):
         registry.import_file("yolov5s-seg", wrong)
@@ -411,3 +413,15 @@ def test_full_resolution_faces_need_no_second_face_pass():
     det = _fake_detectors(AnonymiseOptions(face_max_size=0))
     det.regions(np.zeros((1080, 1920, 3), np.uint8))
     assert [s for _, s in det.faces.calls] == [1.0]
+
+
+def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(models_dir, monkeypatch, cli, tmp_path):
+    """Before frames runs (minutes for a long video), naming every missing model and its command."""
+    from d2p_data.models import registry
+    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    video = Path(__file__).resolve().parents[1] / "examples" / "orbit" / "orbit.mp4"
+    result = cli("ingest", video, "--out", tmp_path / "runs", "--anonymise")
+    assert result.exit_code == 3, result.output
+    assert "centerface" in result.output and "yolov5s-seg" in result.output
+    assert "d2p-data models export yolov5s-seg" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "runs" / "statues" / "orbit").exists()  # nothing ran, nothing is left

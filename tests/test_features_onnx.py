@@ -306,7 +306,7 @@ def test_vegetation_ingest_without_models_exits_3_naming_the_commands(tmp_path, 
     assert result.exit_code == 3, result.output
     assert "Traceback" not in result.output
     assert "aliked-n16rot" in result.output and "d2p-data models export" in result.output
-    assert not (tmp_path / "runs" / "vegetation" / "photos" / "colmap" / "database.db").exists()
+    assert not (tmp_path / "runs" / "vegetation" / "photos").exists()  # failed before frames ran
 
 
 def test_models_cli_imports_verifies_and_lists_learned_models(tiny_models, graphs, cli):

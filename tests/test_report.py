@@ -282,3 +282,48 @@ def test_a_broken_image_is_caught(browser, tmp_path):
     shown = browser.load(page)
     assert shown.errors or any(i["width"] == 0 for i in shown.images)
     assert [i["width"] for i in shown.images] == [0]
+
+
+# ---------------------------------------------------------------- the command line around it
+
+
+def test_global_flags_work_after_the_subcommand():
+    from d2p_data.cli_common import hoist_global_flags
+    assert hoist_global_flags(["ingest", "v.mp4", "-v", "--out", "x"]) == ["-v", "ingest", "v.mp4", "--out", "x"]
+    assert hoist_global_flags(["status", "s", "-q"]) == ["-q", "status", "s"]
+    assert hoist_global_flags(["report", "--", "-v"]) == ["report", "--", "-v"]  # a path called -v
+
+
+def test_help_shows_every_default(cli):
+    text = " ".join(cli("ingest", "--help").output.split())
+    assert "[default: the source's file name]" in text and "[default: 1]" in text and "[default: runs]" in text
+    text = " ".join(cli("gate", "--help").output.split())
+    assert "[default: 1.0]" in text and "scene's recorded values" in text
+    assert "--install-completion" in cli("--help").output
+
+
+def test_status_ingest_and_build_speak_json(dataset, cli, tmp_path):
+    _, scene, rejected = dataset
+    doc = json.loads(cli("status", scene.root, "--json").stdout)  # logs go to stderr
+    assert doc["name"] == "orbit" and [s["status"] for s in doc["stages"]] == ["done"] * 7
+    assert doc["report"] == str(scene.report_index_path)
+    copy = tmp_path / "runs"
+    shutil.copytree(scene.root.parent.parent, copy)
+    result = cli("ingest", REPO / "examples" / "orbit" / "orbit.mp4", "--scene", "orbit", "--out", copy,
+                 "--fps", "0.5", "--no-anonymise", "--set", "sfm.num_threads=2", "--json",
+                 "--ground-truth", REPO / "examples" / "orbit" / "orbit_gt.json")
+    doc = json.loads(result.stdout)
+    assert result.exit_code == 0 and doc["rejected"] is None
+    assert [s["status"] for s in doc["stages"]] == ["skipped"] * 7 and doc["report"].endswith("index.html")
+    assert doc["ground_truth"]["rotation_median_deg"] < 0.5
+    result = cli("ingest", rejected.root / "frames", "--scene", "tripod", "--out", copy, "--json", "--no-anonymise")
+    doc = json.loads(result.stdout)
+    assert result.exit_code == 4 and doc["rejected"]["stage"] == "sfm"
+
+
+def test_eval_has_a_version(cli):
+    from typer.testing import CliRunner
+
+    from d2p_eval.cli import app
+    result = CliRunner().invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.startswith("d2p-eval ")

@@ -143,10 +143,13 @@ class AlikedLightGlueBackend:
 
     def check(self, job) -> None:
         """Resolve every model before any work, so a missing one fails in seconds, not after extraction."""
+        self.check_models(job.learned)
+        self._matcher = resolve_matcher(job.learned.adaptive)
+
+    def check_models(self, settings: LearnedSettings) -> None:
         from ..models import registry
-        s: LearnedSettings = job.learned
-        registry.resolve(s.extractor)
-        self._matcher = resolve_matcher(s.adaptive)
+        registry.resolve(settings.extractor)
+        resolve_matcher(settings.adaptive, quiet=True)
 
     def fingerprint(self, settings: LearnedSettings) -> dict:
         from ..models import registry

@@ -13,6 +13,7 @@ from typing import Protocol
 
 from ..errors import InputError
 from ..io import colmap
+from ..log import progress_bar
 from .aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
 
 
@@ -37,6 +38,9 @@ class FeatureBackend(Protocol):
     def check(self, job: FeatureJob) -> None:
         """Fail fast (a missing model) before any extraction."""
 
+    def check_models(self, settings: LearnedSettings) -> None:
+        """Every model file these settings load is present (MissingDependencyError otherwise)."""
+
     def fingerprint(self, settings: LearnedSettings) -> dict:
         """sha256 of the model files the backend would load ({} when it loads none)."""
 
@@ -55,20 +59,28 @@ class SiftBackend:
     def check(self, job: FeatureJob) -> None:
         return None
 
+    def check_models(self, settings: LearnedSettings) -> None:
+        return None
+
     def fingerprint(self, settings: LearnedSettings) -> dict:
         return {}
 
     def extract(self, job: FeatureJob) -> dict:
-        colmap.extract_sift(job.database, job.image_dir, job.names, colmap.SiftSettings(
-            camera=job.camera, max_image_size=job.max_image_size, max_num_features=job.max_num_features,
-            num_threads=job.num_threads))
+        with progress_bar(desc="sfm: sift features", total=len(job.names), unit="image") as bar:
+            colmap.extract_sift(job.database, job.image_dir, job.names, colmap.SiftSettings(
+                camera=job.camera, max_image_size=job.max_image_size, max_num_features=job.max_num_features,
+                num_threads=job.num_threads), on_progress=bar.update)
         return {}
 
     def match(self, job: FeatureJob, pairs_path: Path | None) -> dict:
-        if pairs_path is None:
-            colmap.match_exhaustive(job.database, job.num_threads)
-        else:
-            colmap.match_pairs_file(job.database, pairs_path, job.num_threads)
+        n = len(job.names)
+        total = n * (n - 1) // 2 if pairs_path is None else sum(
+            1 for line in pairs_path.read_text(encoding="utf-8").splitlines() if line.strip())
+        with progress_bar(desc="sfm: matching", total=total, unit="pair") as bar:
+            if pairs_path is None:
+                colmap.match_exhaustive(job.database, job.num_threads, on_progress=bar.update)
+            else:
+                colmap.match_pairs_file(job.database, pairs_path, job.num_threads, on_progress=bar.update)
         return {}
 
 

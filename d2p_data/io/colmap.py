@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import contextlib
 import shutil
-from collections.abc import Iterator, Sequence
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,7 +109,21 @@ def _reader(camera: CameraSettings):
     return reader, mode
 
 
-def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings) -> None:
+# Extraction and matching run in chunks so a progress bar can follow them (COLMAP's calls
+# report nothing until they end). A chunk gives the same features and matches as one call:
+# every image and every pair is computed on its own (the orbit demo's database, matched
+# exhaustively, as one pair list and in chunks of 50 pairs: identical rows).
+CHUNKS = 25
+
+
+def _chunks(items: Sequence, count: int = CHUNKS) -> list[Sequence]:
+    size = max(1, -(-len(items) // count))
+    return [items[k:k + size] for k in range(0, len(items), size)]
+
+
+def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings,
+                 on_progress: Callable[[int], None] | None = None) -> None:
+    """SIFT features of the named images; on_progress(n) after every n images."""
     pc = _pycolmap()
     # Images first, one at a time in name order: the threaded extractor would number them in
     # the order its threads finish, and image ids decide the mapper's choices downstream.
@@ -118,8 +133,11 @@ def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftS
     options.num_threads = resolve_threads(s.num_threads)
     options.sift.max_num_features = s.max_num_features
     reader, mode = _reader(s.camera)
-    pc.extract_features(database, image_dir, image_names=list(names), camera_mode=mode,
-                        reader_options=reader, extraction_options=options, device=pc.Device.cpu)
+    for chunk in _chunks(sorted(names)):
+        pc.extract_features(database, image_dir, image_names=list(chunk), camera_mode=mode,
+                            reader_options=reader, extraction_options=options, device=pc.Device.cpu)
+        if on_progress:
+            on_progress(len(chunk))
 
 
 @dataclass(frozen=True)
@@ -215,21 +233,34 @@ def _matching_options(num_threads: int):
     return matching, verification
 
 
-def match_exhaustive(database: Path, num_threads: int) -> None:
-    pc = _pycolmap()
-    matching, verification = _matching_options(num_threads)
-    pc.match_exhaustive(database, matching_options=matching, verification_options=verification,
-                        device=pc.Device.cpu)
+def match_exhaustive(database: Path, num_threads: int, on_progress: Callable[[int], None] | None = None) -> None:
+    """Every pair of the database's images (in image id order, as COLMAP's exhaustive matcher)."""
+    ids = sorted((image_id, name) for name, (image_id, _, _) in database_images(database).items())
+    pairs = [(a[1], b[1]) for k, a in enumerate(ids) for b in ids[k + 1:]]
+    _match_pairs(database, pairs, num_threads, on_progress)
 
 
-def match_pairs_file(database: Path, pairs_path: Path, num_threads: int) -> None:
+def match_pairs_file(database: Path, pairs_path: Path, num_threads: int,
+                     on_progress: Callable[[int], None] | None = None) -> None:
     """Match the image pairs listed (one 'name1 name2' per line) in pairs_path."""
+    lines = Path(pairs_path).read_text(encoding="utf-8").splitlines()
+    _match_pairs(database, [tuple(line.split()[:2]) for line in lines if line.strip()], num_threads, on_progress)
+
+
+def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: int,
+                 on_progress: Callable[[int], None] | None) -> None:
     pc = _pycolmap()
     matching, verification = _matching_options(num_threads)
-    pairing = pc.ImportedPairingOptions()
-    pairing.match_list_path = pairs_path
-    pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                         verification_options=verification, device=pc.Device.cpu)
+    with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
+        listed = Path(tmp) / "pairs.txt"
+        for chunk in _chunks(pairs):
+            listed.write_text("".join(f"{a} {b}\n" for a, b in chunk), encoding="utf-8")
+            pairing = pc.ImportedPairingOptions()
+            pairing.match_list_path = listed
+            pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                                 verification_options=verification, device=pc.Device.cpu)
+            if on_progress:
+                on_progress(len(chunk))
 
 
 # Every bundle adjustment runs on one thread. Ceres sums a multi-threaded problem's

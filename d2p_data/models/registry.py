@@ -221,6 +221,13 @@ def record(name: str) -> dict | None:
         return None
 
 
+def _file_mode() -> int:
+    """The mode a plain new file gets here (0666 less the umask: 0644 with the usual 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def _install(name: str, source_file: Path, origin: dict) -> Path:
     """Copy a file into the cache (temp + rename) with its sidecar."""
     target = cached_path(name)
@@ -229,6 +236,7 @@ def _install(name: str, source_file: Path, origin: dict) -> Path:
     os.close(fd)
     try:
         shutil.copyfile(source_file, tmp)
+        os.chmod(tmp, _file_mode())  # mkstemp makes it 0600; a lab shares one D2P_MODELS_DIR
         digest = sha256_of(Path(tmp))
         os.replace(tmp, target)
     finally:
@@ -296,6 +304,26 @@ def missing_message(name: str) -> MissingDependencyError:
     ways.append(f"`d2p-data models import {name} PATH`")
     return MissingDependencyError(f"model {name} ({s.filename}) is not available", path=cached_path(name),
                                   hint="get it with " + ", or ".join(ways))
+
+
+def require(names) -> None:
+    """Every named model resolves; otherwise one error naming all the missing ones."""
+    missing = []
+    for name in names:
+        try:
+            resolve(name)
+        except MissingDependencyError as exc:
+            missing.append(exc)
+    if missing:
+        raise all_missing(missing)
+
+
+def all_missing(errors: list[MissingDependencyError]) -> MissingDependencyError:
+    """One error for several missing models: their messages and their commands, in order."""
+    if len(errors) == 1:
+        return errors[0]
+    return MissingDependencyError("; ".join(e.message for e in errors),
+                                  hint="; ".join(f"{e.message.split(' (')[0]}: {e.hint}" for e in errors if e.hint))
 
 
 def resolve(name: str) -> Path:

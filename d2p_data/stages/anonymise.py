@@ -116,6 +116,15 @@ class AnonymiseOptions:
         return [b.strip() for b in self.backends.split(",") if b.strip()]
 
 
+def check_models(opts: AnonymiseOptions) -> None:
+    """The detectors' model files are present (checked before any stage of a run starts)."""
+    from ..models import registry
+    if not opts.enabled:
+        return
+    registry.require(model for backend, model in (("faces", "centerface"), ("persons", "yolov5s-seg"))
+                     if backend in opts.backend_list)
+
+
 def outputs(scene: SceneDir) -> list[Path]:
     if not scene.read_meta().get("anonymise", True):
         return [scene.images_dir]

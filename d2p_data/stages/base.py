@@ -30,3 +30,7 @@ class Stage:
     # What else the result depends on besides options and upstream outputs (e.g. the sha256 of
     # the model files a backend loads); mixed into the options hash so a new model reruns.
     fingerprint: Callable[[Any], dict[str, Any]] | None = None
+    # Raises MissingDependencyError when a model file these options load is absent: the runner
+    # calls it for every stage it may run before the first one starts, so a vegetation scene
+    # without its models fails in seconds, not after frames and sfm.
+    check_models: Callable[[Any], None] | None = None

@@ -154,6 +154,11 @@ def fingerprint(opts: SfmOptions) -> dict:
     return features.get(opts.feature_backend).fingerprint(opts.learned())
 
 
+def check_models(opts: SfmOptions) -> None:
+    """The feature backend's model files are present (checked before any stage of a run starts)."""
+    features.get(opts.feature_backend).check_models(opts.learned())
+
+
 def outputs(scene: SceneDir) -> list[Path]:
     return [scene.sfm_model_dir, scene.sfm_summary_path, scene.database_path]
 
