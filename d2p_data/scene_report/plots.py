@@ -27,9 +27,13 @@ def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1)
              "axes.spines.right": False, "axes.grid": True, "grid.color": "#e5e7eb", "grid.linewidth": 0.6,
              "axes.axisbelow": True}
     with rc_context(style):
-        fig = Figure(figsize=(width, height), layout="constrained")
+        fig = Figure(figsize=(width, height))
         axes = fig.subplots(1, ncols)
         yield fig, axes
+        # fixed margins, in inches: a layout engine measures every label again and again, and
+        # took most of the report's time
+        fig.subplots_adjust(left=0.62 / width, right=1 - 0.15 / width, bottom=0.55 / height,
+                            top=1 - 0.42 / height, wspace=0.28)
         fig.savefig(path, format="svg", dpi=150, metadata={"Date": None, "Creator": None})
 
 
