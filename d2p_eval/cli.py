@@ -64,6 +64,8 @@ def run(
     max_pairs: Annotated[int, typer.Option(help="A scene's pair list longer than N is drawn down to N as the reference draws from a fixed list (0: the whole list).")] = 0,
     first: Annotated[int, typer.Option(help="Then evaluate only the first N pairs of each list, in the order drawn (the reference's --first; 0: all).")] = 0,
     jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
+    executor: Annotated[str, typer.Option(help="local: this machine (--jobs processes); ray: chunks of pairs as tasks on a Ray cluster (pip install -e '.[ray]').")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one].")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (mAA per scene, method and estimator; the files written) instead of the tables.")] = False,
 ) -> None:
     """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
@@ -88,9 +90,18 @@ def run(
         raise InputError(f"two depth methods share a name ({', '.join(names)})", hint="rename one folder")
     settings = EstimatorSettings(iterations=iterations, sampson_px=sampson_px, reproj_px=reproj_px,
                                  final_loss=final_loss)
+    if executor not in ("local", "ray"):
+        raise InputError(f"unknown --executor {executor!r}", hint="local or ray")
     opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
-                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first)
-    records = run_eval(dataset, methods, out, opts, progress=progress_bar)
+                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first,
+                      executor=executor)
+    if executor == "ray":
+        from d2p_data.ray_executor import ray_session
+
+        with ray_session(address):
+            records = run_eval(dataset, methods, out, opts, progress=progress_bar)
+    else:
+        records = run_eval(dataset, methods, out, opts, progress=progress_bar)
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
     paths = write_reports(records, out)

@@ -36,6 +36,7 @@ class RunOptions:
     jobs: int = 1
     max_pairs: int = 0  # a longer list is drawn down to this as the reference does (0: the whole list)
     first: int = 0  # then only the first N pairs of the list (the reference's --first; 0: all)
+    executor: str = "local"  # local: this process (jobs > 1: a process pool); ray: chunks of pairs as Ray tasks
 
     def cache_key(self) -> str:
         text = json.dumps({"v": CACHE_VERSION, "settings": asdict(self.settings),
@@ -214,6 +215,7 @@ def _single_threaded_children():
 
 
 _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+RAY_CHUNK = 8  # pairs per Ray task: a few seconds of work against a task's overhead
 
 
 def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progress, label: str) -> None:
@@ -221,6 +223,17 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
         return
     bar = progress(total=len(tasks), desc=label, unit="pair") if progress else None
     try:
+        if opts.executor == "ray":
+            # the same chunks a process pool gets, spread over the cluster; every pair's result
+            # is computed on its own, so the report equals a local run's
+            from d2p_data.ray_executor import map_on_ray
+
+            groups = [tasks[i:i + RAY_CHUNK] for i in range(0, len(tasks), RAY_CHUNK)]
+            for group, records in zip(groups, map_on_ray(_run_chunk, groups, opts.settings)):
+                cache.add(records)
+                if bar:
+                    bar.update(len(group))
+            return
         if opts.jobs <= 1:
             for task in tasks:
                 cache.add(run_pair_task(task, opts.settings))

@@ -425,3 +425,39 @@ def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(mode
     assert "centerface" in result.output and "yolov5s-seg" in result.output
     assert "d2p-data models export yolov5s-seg" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "runs" / "statues" / "orbit").exists()  # nothing ran, nothing is left
+
+
+def test_models_setup_takes_each_model_the_best_way_there_is(models_dir, monkeypatch, tmp_path):
+    from d2p_data.models import registry, setup
+
+    monkeypatch.setattr(registry, "package_file", lambda src: None)  # no model wheel installed
+    exported, fetched = [], []
+
+    def fake_export(name):
+        exported.append(name)
+        return registry.import_file(name, _tiny_model(tmp_path / f"{name}.onnx", ["images"], ["output0", "output1"]))
+
+    def offline(name, **kwargs):
+        fetched.append(name)
+        raise MissingDependencyError(f"cannot fetch model {name}: no network")
+
+    monkeypatch.setattr(registry, "export", fake_export)
+    monkeypatch.setattr(registry, "fetch", offline)
+    monkeypatch.setattr(setup, "_can_export", lambda name: name == "yolov5s-seg")
+    lines = {line.model: line for line in setup.setup(["people"])}
+    assert lines["yolov5s-seg"].action == "exported" and exported == ["yolov5s-seg"]
+    assert lines["centerface"].action == "missing" and fetched == ["centerface"]  # no export: the URL, offline
+    assert "no network" in lines["centerface"].detail and "pip install --no-deps deface" in lines["centerface"].detail
+    again = {line.model: line for line in setup.setup(["people"])}
+    assert again["yolov5s-seg"].action == "present" and exported == ["yolov5s-seg"]  # once is enough
+
+
+def test_models_setup_cli_exits_3_naming_what_is_missing(models_dir, monkeypatch, cli):
+    from d2p_data.models import registry, setup
+
+    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    monkeypatch.setattr(setup, "_can_export", lambda name: False)
+    monkeypatch.setattr(setup, "_has_url", lambda name: False)
+    result = cli("models", "setup", "--vegetation")
+    assert result.exit_code == 3 and "aliked-n16rot" in result.output and "missing" in result.output
+    assert "centerface" not in result.output  # only the group asked for

@@ -91,10 +91,11 @@ def test_the_report_is_the_same_bytes_when_written_again(dataset, tmp_path):
 
 
 def test_dataset_page_links_every_scene(dataset, cli):
-    out, scene, rejected = dataset
+    out, _, _ = dataset
     result = cli("report", out)
     assert result.exit_code == 0, result.output
-    page = Path(result.output.strip())
+    assert "WARNING" not in result.output
+    page = Path(result.stdout.strip())
     assert page == out / "index.html"
     text = page.read_text()
     assert "statues/orbit/report/index.html" in text and "statues/tripod/report/index.html" in text
@@ -109,7 +110,7 @@ def test_report_of_a_tarball_needs_nothing_but_the_tarball(dataset, cli, tmp_pat
     shutil.copyfile(scene.package_path, tarball)
     result = cli("report", tarball)
     assert result.exit_code == 0, result.output
-    page = Path(result.output.strip())
+    page = Path(result.stdout.strip())
     assert page == tmp_path / "orbit_report" / "index.html"
     text = page.read_text()
     assert "id='cameras'" in text and "trajectory.svg" in text  # the packaged model is enough

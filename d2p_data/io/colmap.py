@@ -112,12 +112,15 @@ def _reader(camera: CameraSettings):
 # Extraction and matching run in chunks so a progress bar can follow them (COLMAP's calls
 # report nothing until they end). A chunk gives the same features and matches as one call:
 # every image and every pair is computed on its own (the orbit demo's database, matched
-# exhaustively, as one pair list and in chunks of 50 pairs: identical rows).
-CHUNKS = 25
+# exhaustively, as one pair list and in chunks of 50 pairs: identical rows). A chunk holds
+# several items per thread: a call's threads share its items, so a chunk of one image ran on
+# one core (a 6-frame 1080p scene took 24 s to extract instead of 13).
+CHUNKS = 20
+ITEMS_PER_THREAD = {"images": 4, "pairs": 32}
 
 
-def _chunks(items: Sequence, count: int = CHUNKS) -> list[Sequence]:
-    size = max(1, -(-len(items) // count))
+def _chunks(items: Sequence, threads: int, kind: str) -> list[Sequence]:
+    size = max(1, -(-len(items) // CHUNKS), ITEMS_PER_THREAD[kind] * max(1, threads))
     return [items[k:k + size] for k in range(0, len(items), size)]
 
 
@@ -133,7 +136,7 @@ def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftS
     options.num_threads = resolve_threads(s.num_threads)
     options.sift.max_num_features = s.max_num_features
     reader, mode = _reader(s.camera)
-    for chunk in _chunks(sorted(names)):
+    for chunk in _chunks(sorted(names), options.num_threads, "images"):
         pc.extract_features(database, image_dir, image_names=list(chunk), camera_mode=mode,
                             reader_options=reader, extraction_options=options, device=pc.Device.cpu)
         if on_progress:
@@ -253,7 +256,7 @@ def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: 
     matching, verification = _matching_options(num_threads)
     with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
         listed = Path(tmp) / "pairs.txt"
-        for chunk in _chunks(pairs):
+        for chunk in _chunks(pairs, resolve_threads(num_threads), "pairs"):
             listed.write_text("".join(f"{a} {b}\n" for a, b in chunk), encoding="utf-8")
             pairing = pc.ImportedPairingOptions()
             pairing.match_list_path = listed

@@ -15,8 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from ..log import get_logger
 from ..scene import SceneDir
 from ..state import SceneState
+
+log = get_logger(__name__)
 
 # A frame's status in the strip, in pipeline order.
 KEPT, BLURRED, UNREGISTERED, REMOVED, PUBLISHED = "sampled", "dropped: blurred", "not registered", \
@@ -152,10 +155,12 @@ def model_facts(scene: SceneDir) -> ModelFacts | None:
     for label, path in (("published model (sparse/, undistorted)", scene.sparse_dir),
                         ("gated model (colmap/gated)", scene.gated_model_dir),
                         ("SfM model before the gate (colmap/model)", scene.sfm_model_dir)):
-        if path.is_dir():
+        # a rejected scene keeps its model folders, empty
+        if path.is_dir() and any((path / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
             try:
                 recon = colmap.read_model(path)
-            except Exception:  # noqa: BLE001  (an unreadable model is a note, the report goes on)
+            except Exception as exc:  # noqa: BLE001  (an unreadable model: the next one is shown)
+                log.warning("report: %s cannot be read (%s)", path, exc)
                 continue
             break
     else:

@@ -102,7 +102,7 @@ def trajectory(model: ModelFacts, path: Path, max_points: int = 4000) -> None:
 
 def distortion(curves: list[tuple[str, np.ndarray, np.ndarray, float]], path: Path) -> None:
     """One curve per camera: (label, undistorted radius px, displacement px, half width px)."""
-    with _figure(path, 6.4, 3.0) as (fig, ax):
+    with _figure(path, 6.4, 3.0) as (_fig, ax):
         for label, radius, moved, half_width in curves:
             line, = ax.plot(radius, moved, label=label)
             ax.axvline(half_width, color=line.get_color(), linestyle=":", linewidth=0.8)
@@ -114,7 +114,7 @@ def distortion(curves: list[tuple[str, np.ndarray, np.ndarray, float]], path: Pa
 
 def error_histogram(errors: np.ndarray, path: Path) -> None:
     top = max(2.0 * ONE_PX, float(np.percentile(errors, 99.5))) if len(errors) else 2.0
-    with _figure(path) as (fig, ax):
+    with _figure(path) as (_fig, ax):
         ax.hist(np.clip(errors, 0, top), bins=60, range=(0, top), color=ACCENT)
         ax.axvline(ONE_PX, color=BAD, linewidth=1)
         ax.set_yscale("log")
@@ -124,7 +124,7 @@ def error_histogram(errors: np.ndarray, path: Path) -> None:
 
 
 def image_errors(names: list[str], errors: list[float], path: Path) -> None:
-    with _figure(path, 9.0, 2.8) as (fig, ax):
+    with _figure(path, 9.0, 2.8) as (_fig, ax):
         x = np.arange(len(names))
         values = np.asarray(errors, float)
         ax.bar(x, values, color=[BAD if e > ONE_PX else ACCENT for e in values], width=0.8)
@@ -138,7 +138,7 @@ def image_errors(names: list[str], errors: list[float], path: Path) -> None:
 
 
 def histogram(values: np.ndarray, path: Path, xlabel: str, *, integer: bool = False, line: float | None = None) -> None:
-    with _figure(path, 4.4, 2.8) as (fig, ax):
+    with _figure(path, 4.4, 2.8) as (_fig, ax):
         if integer and len(values):
             edges = np.arange(values.min(), values.max() + 2) - 0.5
             ax.hist(values, bins=edges if len(edges) <= 80 else 80, color=ACCENT)
@@ -154,7 +154,7 @@ def histogram(values: np.ndarray, path: Path, xlabel: str, *, integer: bool = Fa
 
 def masked_fractions(fractions: dict[str, float], path: Path) -> None:
     names = sorted(fractions)
-    with _figure(path, 9.0, 2.6) as (fig, ax):
+    with _figure(path, 9.0, 2.6) as (_fig, ax):
         x = np.arange(len(names))
         ax.bar(x, [100 * fractions[n] for n in names], color=ACCENT, width=0.8)
         labels = _frame_numbers(names)
@@ -185,7 +185,7 @@ def covisibility(model: ModelFacts, pairs: list[tuple[str, str]], path: Path) ->
 
 
 def ground_truth(names: list[str], rotation_deg: list[float], position_rel: list[float], path: Path) -> None:
-    with _figure(path, 9.0, 3.0, ncols=2) as (fig, axes):
+    with _figure(path, 9.0, 3.0, ncols=2) as (_fig, axes):
         x = np.arange(len(names))
         labels = _frame_numbers(names)
         step = max(1, int(np.ceil(len(names) / 20)))

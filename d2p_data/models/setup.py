@@ -1,0 +1,89 @@
+"""`d2p-data models setup`: every model file a kind of scene needs, the best way this machine allows.
+
+For each model, in this order:
+1. already there: the cache, or a file an installed package ships (read in place);
+2. an export with torch CPU, when torch and the package holding the checkpoint are installed;
+3. a download from the official URL with its pinned sha256, when the machine is online.
+What was done, and how long it took, is returned per model. A model that none of these provides
+is reported with the commands that would.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from dataclasses import dataclass
+
+from ..errors import D2PError, MissingDependencyError
+from . import registry
+
+# The models each kind of scene loads. Vegetation's matcher: the adaptive bundle (export only),
+# else COLMAP's fixed-depth graph (export or URL), as the sfm stage chooses at run time.
+GROUPS: dict[str, tuple[tuple[str, ...], ...]] = {
+    "people": (("centerface",), ("yolov5s-seg",)),
+    "vegetation": (("aliked-n16rot",), ("aliked-lightglue-adaptive", "aliked-lightglue")),
+}
+
+
+@dataclass(frozen=True)
+class SetupLine:
+    model: str
+    action: str  # present | exported | fetched | missing
+    detail: str
+    seconds: float
+
+    @property
+    def ok(self) -> bool:
+        return self.action != "missing"
+
+
+def _can_export(name: str) -> bool:
+    exports = [s for s in registry.spec(name).sources if isinstance(s, registry.Export)]
+    return bool(exports) and importlib.util.find_spec("torch") is not None and \
+        any(registry.package_file(e.source) is not None for e in exports)
+
+
+def _has_url(name: str) -> bool:
+    return any(isinstance(s, registry.Url) for s in registry.spec(name).sources)
+
+
+def provide(name: str) -> SetupLine:
+    start = time.perf_counter()
+    try:
+        path = registry.resolve(name)
+        where = "cache" if path.parent == registry.cache_dir() else "installed package"
+        return SetupLine(name, "present", f"{path} ({where})", time.perf_counter() - start)
+    except MissingDependencyError:
+        pass
+    failures = []
+    if _can_export(name):
+        try:
+            path = registry.export(name)
+            return SetupLine(name, "exported", str(path), time.perf_counter() - start)
+        except D2PError as exc:
+            failures.append(f"export: {exc.message}")
+    if _has_url(name):
+        try:
+            path = registry.fetch(name)
+            return SetupLine(name, "fetched", str(path), time.perf_counter() - start)
+        except D2PError as exc:
+            failures.append(f"download: {exc.message}")
+    hint = registry.missing_message(name).hint or ""
+    detail = "; ".join(failures + [hint]) if failures else hint
+    return SetupLine(name, "missing", detail, time.perf_counter() - start)
+
+
+def setup(groups: list[str]) -> list[SetupLine]:
+    """Provide every model of the named groups (people, vegetation); of alternatives (one of
+    several matchers), the first that can be provided."""
+    lines: list[SetupLine] = []
+    for group in groups:
+        for alternatives in GROUPS[group]:
+            tried = []
+            for name in alternatives:
+                line = provide(name)
+                tried.append(line)
+                if line.ok:
+                    break
+            lines.append(next((t for t in tried if t.ok), tried[0]))
+    return lines
