@@ -229,3 +229,19 @@ class SceneDir:
     @property
     def source_path(self) -> Path:
         return Path(self.read_meta()["source"]["path"])
+
+
+TARBALL_SUFFIXES = (".tar.gz", ".tgz", ".tar")
+
+
+def path_kind(path: Path) -> str:
+    """What a PATH given to validate or report is: "tarball", "scene" (a folder with scene.json)
+    or "dataset" (any other folder)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path=path)
+    if path.is_file():
+        if not path.name.endswith(TARBALL_SUFFIXES):
+            raise InputError("not a scene tarball (.tar.gz)", path=path)
+        return "tarball"
+    return "scene" if (path / "scene.json").is_file() else "dataset"

@@ -301,14 +301,13 @@ def validate_tarball(path: Path) -> SceneReport:
 
 def validate_path(path: Path) -> list[SceneReport]:
     """A tarball, a scene folder (and its package if built), or a dataset root of either."""
+    from .scene import path_kind
+
     path = Path(path)
-    if not path.exists():
-        raise InputError("no such file or folder", path=path)
-    if path.is_file():
-        if not path.name.endswith((".tar.gz", ".tgz", ".tar")):
-            raise InputError("not a scene tarball (.tar.gz)", path=path)
+    kind = path_kind(path)
+    if kind == "tarball":
         return [validate_tarball(path)]
-    if (path / "scene.json").is_file():
+    if kind == "scene":
         return _validate_scene_folder(path)
     reports: list[SceneReport] = []
     for scene_json in sorted(path.glob("*/*/scene.json")) + sorted(path.glob("*/scene.json")):

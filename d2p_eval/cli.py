@@ -95,23 +95,32 @@ def run(
     opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
                       matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first,
                       executor=executor)
-    if executor == "ray":
-        from d2p_data.ray_executor import ray_session
+    from threadpoolctl import threadpool_limits
 
-        with ray_session(address):
-            records = run_eval(dataset, methods, out, opts, progress=progress_bar)
-    else:
-        records = run_eval(dataset, methods, out, opts, progress=progress_bar)
+    stats: dict = {}
+    # one BLAS thread, here as in every worker: the estimators' GEMMs are small, and more
+    # threads only compete for the cores (H took 2-4x longer with OpenBLAS's default)
+    with threadpool_limits(limits=1, user_api="blas"):
+        if executor == "ray":
+            from d2p_data.ray_executor import ray_session
+
+            with ray_session(address):
+                records = run_eval(dataset, methods, out, opts, progress=progress_bar, stats=stats)
+        else:
+            records = run_eval(dataset, methods, out, opts, progress=progress_bar, stats=stats)
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
     paths = write_reports(records, out)
     if json_out:
         from .report import scene_metrics
 
-        typer.echo(json_text({"rows": scene_metrics(records), "pairs": len(records), "files": paths}))
+        typer.echo(json_text({"rows": scene_metrics(records), "records": len(records), "computed": stats["computed"],
+                              "reused": stats["reused"], "files": paths}))
         return
     typer.echo(paths["markdown"].read_text(encoding="utf-8").split("## mAA@10, IMC")[0].rstrip())
-    typer.echo(f"\nwrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']}, {paths['latex']} and "
+    typer.echo(f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
+               "(same settings, matches, depths and reference poses)")
+    typer.echo(f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']}, {paths['latex']} and "
                f"{sum(1 for k in paths if k.startswith('cdf_'))} CDF plots in {out / 'plots'}")
 
 

@@ -52,13 +52,10 @@ class DepthMethod:
         for folder in (self.root / scene, self.root):
             for candidate in (folder / f"{stem}.npy", folder / f"{image}.npy"):
                 if candidate.is_file():
-                    return _validated(np.load(candidate, allow_pickle=False), candidate, size)
+                    return _validated(_read_npy(candidate), candidate, size)
             candidate = folder / f"{stem}.npz"
             if candidate.is_file():
-                with np.load(candidate, allow_pickle=False) as z:
-                    if "depth" not in z:
-                        raise InputError(f"has no array 'depth' (found {', '.join(z.files)})", path=candidate)
-                    return _validated(z["depth"], candidate, size)
+                return _validated(_read_npz(candidate), candidate, size)
             candidate = folder / f"{stem}.png"
             if candidate.is_file():
                 return _validated(_read_png16(candidate) * self.png_scale, candidate, size, png=True)
@@ -70,6 +67,31 @@ class DepthMethod:
                         return _validated(np.asarray(fh[f"{key}_depth"]), h5, size)
         raise InputError(f"no depth map for image {image} of scene {scene}", path=self.root,
                          hint=f"expected {scene}/{stem}.npy|.npz|.png or {scene}_depth_<method>.h5 (see docs/eval.md)")
+
+
+# np.load's failures on a file that is not a plain array: a pickle (allow_pickle stays off), a
+# header too long to parse safely, a truncated or corrupt file, a shape too large to allocate.
+_NPY_ERRORS = (ValueError, OSError, EOFError, MemoryError, ZeroDivisionError, KeyError, TypeError)
+_NPY_HINT = "write it with numpy.save(path, depth) from a float array of shape (H, W)"
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except _NPY_ERRORS as exc:
+        raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
+                         hint=_NPY_HINT) from None
+
+
+def _read_npz(path: Path) -> np.ndarray:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "depth" not in z:
+                raise InputError(f"has no array 'depth' (found {', '.join(z.files)})", path=path)
+            return z["depth"]
+    except _NPY_ERRORS as exc:
+        raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
+                         hint="write it with numpy.savez(path, depth=depth)") from None
 
 
 def _read_png16(path: Path) -> np.ndarray:
@@ -85,14 +107,24 @@ def _read_png16(path: Path) -> np.ndarray:
     return depth
 
 
+# A map may be smaller than its image (keypoints are scaled into it), but not this many times
+# smaller on a side: a 3x4 map for a 648x482 image is a mistake, not a resolution.
+MAX_DOWNSCALE = 10
+
+
 def _validated(depth: np.ndarray, path: Path, size: tuple[int, int], png: bool = False) -> np.ndarray:
     depth = np.asarray(depth)
     if depth.ndim == 3 and 1 in (depth.shape[0], depth.shape[-1]):
         depth = depth.reshape(depth.shape[1:] if depth.shape[0] == 1 else depth.shape[:2])
-    if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-        raise InputError(f"is a {depth.dtype} array of shape {depth.shape}, not an (H, W) depth map", path=path)
+    real = np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)
+    if depth.ndim != 2 or not real or depth.dtype == np.bool_:
+        raise InputError(f"is a {depth.dtype} array of shape {depth.shape}, not an (H, W) depth map of real numbers",
+                         path=path, hint=_NPY_HINT)
     w, h = size
     hd, wd = depth.shape
+    if hd * MAX_DOWNSCALE < h or wd * MAX_DOWNSCALE < w:
+        raise InputError(f"is {wd}x{hd}, more than {MAX_DOWNSCALE}x smaller than its {w}x{h} image on a side",
+                         path=path, hint="write depth at the image resolution (or at most 10x smaller)")
     if (hd, wd) != (h, w) and abs((wd / hd) / (w / h) - 1.0) > 0.01:
         raise InputError(f"is {wd}x{hd} but its image is {w}x{h}, with another aspect ratio", path=path,
                          hint="write depth at the image resolution (or the same aspect ratio)")

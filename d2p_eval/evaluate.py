@@ -24,7 +24,7 @@ from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings, PairInput, catalo
 from .geometry import rotation_error_deg, translation_angle_deg
 
 log = logging.getLogger(__name__)
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: each record keyed by the content of its pair's inputs
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,24 @@ class RunOptions:
     executor: str = "local"  # local: this process (jobs > 1: a process pool); ray: chunks of pairs as Ray tasks
 
     def cache_key(self) -> str:
-        text = json.dumps({"v": CACHE_VERSION, "settings": asdict(self.settings),
-                           "matches": str(self.matches) if self.matches else self.matcher}, sort_keys=True)
+        """What every result depends on besides its pair's inputs: settings and code version."""
+        from d2p_data import __version__
+
+        text = json.dumps({"v": CACHE_VERSION, "version": __version__, "settings": asdict(self.settings),
+                           "matcher": "file" if self.matches else self.matcher}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def input_key(base: str, pair: PairInput) -> str:
+    """A result's cache key: the run's settings (base) and the content of everything the pair's
+    estimate is computed from: the matches, the depths at them, the intrinsics, the image
+    sizes and the reference pose. Other depth maps, edited maps, other matches or another model
+    give another key, whatever the folders are called."""
+    h = hashlib.sha256(base.encode())
+    for array in (pair.kp1, pair.kp2, pair.d1, pair.d2, pair.K1, pair.K2, pair.R_gt, pair.t_gt):
+        h.update(b"-" if array is None else np.ascontiguousarray(array, np.float64).tobytes())
+    h.update(json.dumps([list(pair.size1), list(pair.size2)]).encode())
+    return h.hexdigest()[:24]
 
 
 @dataclass
@@ -54,6 +69,8 @@ class PairTask:
     pair: PairInput
     estimators: tuple[str, ...]
     focal_gt: float
+    key: str = ""  # input_key of the pair
+    invalid_depth: float = 0.0  # share of the matches dropped for a depth that is NaN, infinite or <= 0
 
 
 def _pose_errors(R, t, R_gt, t_gt) -> tuple[float, float, float]:
@@ -71,7 +88,7 @@ def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
     for name in task.estimators:
         record = {"scene": task.scene, "category": task.category, "depth": task.method, "estimator": name,
                   "image1": task.image1, "image2": task.image2, "num_matches": len(task.pair.kp1),
-                  "focal_gt_px": round(task.focal_gt, 3)}
+                  "invalid_depth": round(task.invalid_depth, 4), "focal_gt_px": round(task.focal_gt, 3)}
         try:
             est = make_estimator(name, settings)(task.pair)
             r, te, pose = _pose_errors(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
@@ -94,30 +111,31 @@ def _run_chunk(tasks: list[PairTask], settings: EstimatorSettings) -> list[dict]
 
 
 class ResultCache:
-    """One JSON-lines file per scene and depth method; a line per (pair, estimator) record.
-    Records made under other settings are ignored, so changing an option recomputes."""
+    """One JSON-lines file per scene and depth method; a line per (pair, estimator) record,
+    with the input_key it was computed under. A record is reused only under the same key: other
+    settings, depths, matches or reference poses recompute it."""
 
-    def __init__(self, path: Path, key: str):
-        self.path, self.key = path, key
-        self.records: dict[tuple[str, str, str], dict] = {}
+    def __init__(self, path: Path):
+        self.path = path
+        self.records: dict[tuple[str, str, str, str], dict] = {}  # (image1, image2, estimator, key)
         if path.is_file():
             for line in path.read_text(encoding="utf-8").splitlines():
                 try:
                     rec = json.loads(line)
                 except json.JSONDecodeError:
                     continue  # a line cut by an interrupted run
-                if rec.get("_key") == key:
-                    self.records[(rec["image1"], rec["image2"], rec["estimator"])] = rec
+                if "_key" in rec:
+                    self.records[(rec["image1"], rec["image2"], rec["estimator"], rec["_key"])] = rec
 
-    def has(self, a: str, b: str, estimator: str) -> bool:
-        return (a, b, estimator) in self.records
+    def has(self, a: str, b: str, estimator: str, key: str) -> bool:
+        return (a, b, estimator, key) in self.records
 
-    def add(self, records: Iterable[dict]) -> None:
+    def add(self, records: Iterable[dict], key_of: dict[tuple[str, str], str]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.path, "a", encoding="utf-8") as fh:
             for rec in records:
-                rec = {**rec, "_key": self.key}
-                self.records[(rec["image1"], rec["image2"], rec["estimator"])] = rec
+                rec = {**rec, "_key": key_of[(rec["image1"], rec["image2"])]}
+                self.records[(rec["image1"], rec["image2"], rec["estimator"], rec["_key"])] = rec
                 fh.write(json.dumps(rec, allow_nan=True) + "\n")
 
 
@@ -131,7 +149,9 @@ def _scene_matches(scene: EvalScene, opts: RunOptions, out: Path) -> dict[tuple[
 
 
 def _pair_input(scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmod.DepthMethod,
-                depth_cache: dict) -> PairInput:
+                depth_cache: dict) -> tuple[PairInput, float]:
+    """The estimators' input for one pair, and the share of its matches dropped because a
+    depth at them is NaN, infinite or <= 0."""
     ia, ib = scene.images[a], scene.images[b]
     R, t = relative_gt(scene, a, b)
     kp1, kp2 = m[:, :2], m[:, 2:4]
@@ -145,10 +165,12 @@ def _pair_input(scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmo
                 depth_cache[name] = method.load(scene.name, name, img.size)
         d1 = depthmod.sample(depth_cache[a], kp1, ia.size)
         d2 = depthmod.sample(depth_cache[b], kp2, ib.size)
+    dropped = 0.0
     if d1 is not None:
         keep = depthmod.usable(d1, d2)
+        dropped = 1.0 - float(keep.mean()) if len(keep) else 0.0
         kp1, kp2, d1, d2 = kp1[keep], kp2[keep], d1[keep], d2[keep]
-    return PairInput(kp1, kp2, d1, d2, ia.K, ib.K, ia.size, ib.size, R, t)
+    return PairInput(kp1, kp2, d1, d2, ia.K, ib.K, ia.size, ib.size, R, t), dropped
 
 
 def validate_estimators(names: Iterable[str]) -> tuple[str, ...]:
@@ -160,9 +182,14 @@ def validate_estimators(names: Iterable[str]) -> tuple[str, ...]:
     return names
 
 
+# A method whose depth is unusable at more than this share of a scene's matches gets a warning.
+INVALID_DEPTH_WARNING = 0.25
+
+
 def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: RunOptions,
-        progress=None) -> list[dict]:
-    """Evaluate and return every record for the requested scenes, methods and estimators."""
+        progress=None, stats: dict | None = None) -> list[dict]:
+    """Evaluate and return every record for the requested scenes, methods and estimators;
+    `stats` (when given) receives how many records were computed and how many reused."""
     from d2p_data.stages.pairs import redraw  # the reference's draw from a fixed list: one home
 
     specs = catalogue()
@@ -170,6 +197,7 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
     scenes = [load_scene(p, dataset) for p in find_scene_dirs(dataset)]
     key = opts.cache_key()
     results: list[dict] = []
+    counts = {"computed": 0, "reused": 0}
     for scene in scenes:
         scene.pairs = redraw(scene.pairs, opts.max_pairs)
         if opts.first:
@@ -182,22 +210,44 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
             wanted = tuple(e for e in estimators if method.name != depthmod.NONE or not specs[e].needs_depth)
             if not wanted:
                 continue
-            cache = ResultCache(out / "cache" / scene.name / f"{method.name}.jsonl", key)
+            cache = ResultCache(out / "cache" / scene.name / f"{method.name}.jsonl")
             depth_cache: dict = {}
-            tasks = []
+            tasks, key_of, dropped = [], {}, []
             for a, b in scene.pairs:
-                todo = tuple(e for e in wanted if not cache.has(a, b, e))
+                pair, invalid = _pair_input(scene, a, b, matches[(a, b)], method, depth_cache)
+                key_of[(a, b)] = input_key(key, pair)
+                dropped.append((invalid, len(matches[(a, b)])))
+                todo = tuple(e for e in wanted if not cache.has(a, b, e, key_of[(a, b)]))
                 if todo:
                     focal_gt = 0.25 * float(np.trace(scene.images[a].K[:2, :2]) + np.trace(scene.images[b].K[:2, :2]))
-                    tasks.append(PairTask(scene.name, scene.category, method.name, a, b,
-                                          _pair_input(scene, a, b, matches[(a, b)], method, depth_cache), todo,
-                                          focal_gt))
-            log.info("%s / %s: %d pairs to run, %d cached", scene.name, method.name, len(tasks),
-                     len(scene.pairs) - len(tasks))
-            _execute(tasks, opts, cache, progress, f"{scene.name}/{method.name}")
+                    tasks.append(PairTask(scene.name, scene.category, method.name, a, b, pair, todo, focal_gt,
+                                          key_of[(a, b)], invalid))
+            computed = sum(len(t.estimators) for t in tasks)
+            counts["computed"] += computed
+            counts["reused"] += len(scene.pairs) * len(wanted) - computed
+            log.info("%s / %s: %d pairs to run, %d with every result reused (same inputs)", scene.name,
+                     method.name, len(tasks), len(scene.pairs) - len(tasks))
+            _warn_invalid_depth(scene.name, method.name, dropped)
+            _execute(tasks, opts, cache, key_of, progress, f"{scene.name}/{method.name}")
             for a, b in scene.pairs:
-                results.extend(cache.records[(a, b, e)] for e in wanted)
+                results.extend(cache.records[(a, b, e, key_of[(a, b)])] for e in wanted)
+    if stats is not None:
+        stats.update(counts)
     return results
+
+
+def _warn_invalid_depth(scene: str, method: str, dropped: list[tuple[float, int]]) -> None:
+    """Say when a method's depth is unusable at many of a scene's matches (an all-NaN, negative
+    or zero map scores like no depth at all, with exit code 0)."""
+    total = sum(n for _, n in dropped)
+    if method in (depthmod.NONE, depthmod.GT) or not total:
+        return
+    share = sum(s * n for s, n in dropped) / total
+    if share > INVALID_DEPTH_WARNING:
+        log.warning("%s / %s: the depth is NaN, infinite or <= 0 at %.0f%% of the matches; those are "
+                    "dropped before every estimator (column invalid_depth of pairs.csv)", scene, method, 100 * share)
+    else:
+        log.info("%s / %s: %.1f%% of the matches dropped for invalid depth", scene, method, 100 * share)
 
 
 @contextlib.contextmanager
@@ -218,7 +268,8 @@ _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 RAY_CHUNK = 8  # pairs per Ray task: a few seconds of work against a task's overhead
 
 
-def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progress, label: str) -> None:
+def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, key_of: dict, progress,
+             label: str) -> None:
     if not tasks:
         return
     bar = progress(total=len(tasks), desc=label, unit="pair") if progress else None
@@ -230,13 +281,13 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
 
             groups = [tasks[i:i + RAY_CHUNK] for i in range(0, len(tasks), RAY_CHUNK)]
             for group, records in zip(groups, map_on_ray(_run_chunk, groups, opts.settings)):
-                cache.add(records)
+                cache.add(records, key_of)
                 if bar:
                     bar.update(len(group))
             return
         if opts.jobs <= 1:
             for task in tasks:
-                cache.add(run_pair_task(task, opts.settings))
+                cache.add(run_pair_task(task, opts.settings), key_of)
                 if bar:
                     bar.update(1)
             return
@@ -248,7 +299,7 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
                 ProcessPoolExecutor(max_workers=opts.jobs, mp_context=get_context("spawn")) as pool:
             futures = [pool.submit(_run_chunk, g, opts.settings) for g in groups]
             for group, future in zip(groups, futures):
-                cache.add(future.result())
+                cache.add(future.result(), key_of)
                 if bar:
                     bar.update(len(group))
     finally:

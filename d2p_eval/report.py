@@ -19,7 +19,7 @@ from d2p_data.io.fsutil import atomic_write_text
 from .estimators import catalogue
 from .metrics import maa_steps, pose_auc
 
-PAIR_COLUMNS = ("scene", "category", "depth", "estimator", "image1", "image2", "num_matches", "num_input",
+PAIR_COLUMNS = ("scene", "category", "depth", "estimator", "image1", "image2", "num_matches", "invalid_depth", "num_input",
                 "num_inliers", "rot_err_deg", "t_err_deg", "pose_err_deg", "runtime_s", "scale", "shift1",
                 "shift2", "focal_px", "focal_gt_px", "error")
 

@@ -137,3 +137,43 @@ def test_distorted_cameras_are_refused_with_the_fix(tmp_path):
     scene, _ = _scene_with_camera(tmp_path, "SIMPLE_RADIAL", [300.0, 160.0, 120.0, 0.05])
     with pytest.raises(InputError, match="undistort"):
         load_scene(scene)
+
+
+def _huge_header(path):
+    header = "{'descr': '<f8', 'fortran_order': False, 'shape': (48, 64), 'x': '" + "a" * 20000 + "'}"
+    header += " " * (16 - (len(header) + 11) % 16) + "\n"
+    path.write_bytes(b"\x93NUMPY\x02\x00" + len(header).to_bytes(4, "little") + header.encode("latin1"))
+
+
+@pytest.mark.parametrize("case,message", [
+    ("corrupt", "cannot be read as a depth map"),
+    ("pickled", "cannot be read as a depth map"),
+    ("huge_header", "cannot be read as a depth map"),
+    ("empty", "more than 10x smaller than its 64x48 image"),
+    ("tiny", "is 4x3, more than 10x smaller"),
+    ("complex", "not an (H, W) depth map of real numbers"),
+    ("bool", "not an (H, W) depth map of real numbers"),
+])
+def test_depth_files_a_user_gets_wrong_are_one_line_naming_the_file(tmp_path, case, message):
+    """Before: "internal error: ValueError/MemoryError/ZeroDivisionError" without the file, or a
+    3x4 map and a complex map accepted."""
+    folder = tmp_path / "mde" / "scene"
+    folder.mkdir(parents=True)
+    target = folder / "img.npy"
+    if case == "corrupt":
+        target.write_bytes(b"\x93NUMPY\x01\x00garbage")
+    elif case == "pickled":
+        np.save(target, np.array([{"depth": 1}], dtype=object), allow_pickle=True)
+    elif case == "huge_header":
+        _huge_header(target)
+    elif case == "empty":
+        np.save(target, np.zeros((0, 0)))
+    elif case == "tiny":
+        np.save(target, np.ones((3, 4)))
+    elif case == "complex":
+        np.save(target, np.ones((48, 64), np.complex64))
+    elif case == "bool":
+        np.save(target, np.ones((48, 64), bool))
+    with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")) as err:
+        depthmod.method_from_path(tmp_path / "mde").load("scene", "img.jpg", SIZE)
+    assert err.value.path == target

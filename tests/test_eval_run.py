@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,9 +88,10 @@ def test_changed_settings_are_not_served_from_the_cache(synth, tmp_path):
     base = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
             "--estimators", "H", "--no-baselines"]
     assert _invoke(*base, "--iterations", "50").exit_code == 0
-    assert _invoke(*base, "--iterations", "60").exit_code == 0
+    result = _invoke(*base, "--iterations", "60")
+    assert result.exit_code == 0 and f"{len(synth['pairs'])} results computed, 0 reused" in result.output
     keys = {json.loads(line)["_key"] for line in (out / "cache" / "synth" / "gt.jsonl").read_text().splitlines()}
-    assert len(keys) == 2
+    assert len(keys) == 2 * len(synth["pairs"])  # a key per pair and setting
 
 
 @pytest.mark.parametrize("args,message", [
@@ -153,3 +155,50 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
     assert gt_h > 85 and gt_h > bad_h + 25
     assert _maa(out, "gt", "H_R") > _maa(out, "corrupt", "H_R") + 50
     assert "sacre_coeur" in (out / "summary.md").read_text()
+
+
+def _errors_of(out, method):
+    with open(out / "pairs.csv", newline="") as fh:
+        return [float(r["pose_err_deg"]) for r in csv.DictReader(fh) if r["depth"] == method]
+
+
+def test_results_are_keyed_by_the_depths_not_the_folder_name(synth, tmp_path):
+    """Before: b/mde after a/mde (or maps edited in place) printed "0 pairs to run, 3 cached"
+    and reported a/mde's numbers."""
+    import shutil
+    good, noisy = tmp_path / "a" / "mde", tmp_path / "b" / "mde"
+    shutil.copytree(synth["good"], good)
+    shutil.copytree(synth["noisy"], noisy)
+    out = tmp_path / "out"
+    base = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"], "--iterations", "100",
+            "--estimators", "H", "--no-baselines", "--no-gt"]
+    first = _invoke(*base, "--depth", good)
+    assert first.exit_code == 0 and f"{len(synth['pairs'])} results computed, 0 reused" in first.output
+    good_errors = _errors_of(out, "mde")
+    other = _invoke(*base, "--depth", noisy)  # same name, other maps
+    assert f"{len(synth['pairs'])} results computed, 0 reused" in other.output
+    assert _errors_of(out, "mde") != good_errors
+    again = _invoke(*base, "--depth", good)  # the first maps again: every result reused
+    assert f"0 results computed, {len(synth['pairs'])} reused" in again.output
+    assert _errors_of(out, "mde") == good_errors
+    first_pair = synth["pairs"][0][0]
+    edited_map = good / "synth" / f"{Path(first_pair).stem}.npy"
+    np.save(edited_map, np.load(edited_map) * 2.0 + 1.0)  # edited in place, same name
+    edited = _invoke(*base, "--depth", good)
+    assert f"0 results computed, {len(synth['pairs'])} reused" not in edited.output
+    assert "results computed" in edited.output
+
+
+def test_all_nan_depth_warns_and_records_the_share_dropped(synth, tmp_path, caplog):
+    nan = tmp_path / "nan" / "synth"
+    nan.mkdir(parents=True)
+    for name in (synth["scene"] / "images").iterdir():
+        np.save(nan / f"{name.stem}.npy", np.full((480, 640), np.nan, np.float32))
+    out = tmp_path / "out"
+    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+                     "--iterations", "50", "--estimators", "H", "--no-gt", "--no-baselines", "--depth", nan.parent)
+    assert result.exit_code == 0, result.output
+    assert "the depth is NaN, infinite or <= 0 at 100% of the matches" in result.output
+    with open(out / "pairs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and all(float(r["invalid_depth"]) == 1.0 for r in rows)

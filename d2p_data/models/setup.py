@@ -56,18 +56,14 @@ def provide(name: str) -> SetupLine:
     except MissingDependencyError:
         pass
     failures = []
-    if _can_export(name):
+    ways = (("exported", "export", _can_export, registry.export), ("fetched", "download", _has_url, registry.fetch))
+    for action, label, possible, provide_it in ways:
+        if not possible(name):
+            continue
         try:
-            path = registry.export(name)
-            return SetupLine(name, "exported", str(path), time.perf_counter() - start)
+            return SetupLine(name, action, str(provide_it(name)), time.perf_counter() - start)
         except D2PError as exc:
-            failures.append(f"export: {exc.message}")
-    if _has_url(name):
-        try:
-            path = registry.fetch(name)
-            return SetupLine(name, "fetched", str(path), time.perf_counter() - start)
-        except D2PError as exc:
-            failures.append(f"download: {exc.message}")
+            failures.append(f"{label}: {exc.message}")
     hint = registry.missing_message(name).hint or ""
     detail = "; ".join(failures + [hint]) if failures else hint
     return SetupLine(name, "missing", detail, time.perf_counter() - start)

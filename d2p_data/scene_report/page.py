@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.fsutil import atomic_dir, atomic_write_text
 from ..log import get_logger, progress
-from ..scene import SceneDir
+from ..scene import TARBALL_SUFFIXES, SceneDir, path_kind
 from . import plots
 from .facts import BLURRED, PUBLISHED, REMOVED, UNREGISTERED, SceneFacts, distortion_curve, gather
 
@@ -399,13 +399,11 @@ def render_tarball(tarball: Path, out: Path) -> Path:
 def render_path(path: Path, out: Path | None = None) -> Path:
     """A scene folder, a dataset root or a scene tarball -> the page written for it."""
     path = Path(path)
-    if not path.exists():
-        raise InputError("no such file or folder", path=path)
-    if path.is_file():
-        if not path.name.endswith((".tar.gz", ".tgz", ".tar")):
-            raise InputError("not a scene tarball (.tar.gz)", path=path)
-        default = path.with_name(path.name.split(".tar")[0] + "_report")
+    kind = path_kind(path)
+    if kind == "tarball":
+        stem = next(path.name[: -len(sfx)] for sfx in TARBALL_SUFFIXES if path.name.endswith(sfx))
+        default = path.with_name(f"{stem}_report")
         return render_tarball(path, out or default)
-    if (path / "scene.json").is_file():
+    if kind == "scene":
         return render_scene(SceneDir(path))
     return render_dataset(path)
