@@ -74,7 +74,7 @@ def run(
     from . import depth as depthmod
     from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings
     from .evaluate import RunOptions, run as run_eval
-    from .report import write_reports
+    from .report import write_reports, write_run_record
 
     if iterations < 1 or jobs < 1 or max_pairs < 0 or first < 0 or sampson_px <= 0 or reproj_px <= 0:
         raise InputError("--iterations and --jobs must be >= 1, --max-pairs and --first >= 0, thresholds > 0")
@@ -117,11 +117,23 @@ def run(
         typer.echo(json_text({"rows": scene_metrics(records), "records": len(records), "computed": stats["computed"],
                               "reused": stats["reused"], "files": paths}))
         return
-    typer.echo(paths["markdown"].read_text(encoding="utf-8").split("## mAA@10, IMC")[0].rstrip())
+    write_run_record(out, opts, [m.name for m in methods], [str(p) for p in depth or []])
+    _print_summary(records, paths)
     typer.echo(f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
                "(same settings, matches, depths and reference poses)")
-    typer.echo(f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']}, {paths['latex']} and "
-               f"{sum(1 for k in paths if k.startswith('cdf_'))} CDF plots in {out / 'plots'}")
+
+
+def _print_summary(records: list[dict], paths: dict) -> None:
+    from .report import markdown_table, method_table, scene_metrics
+
+    rows = scene_metrics(records)
+    typer.echo("mAA@10, continuous AUC (the number the D2P paper reports), mean over scenes:\n")
+    typer.echo(method_table(rows, "maa_auc"))
+    typer.echo("per scene:\n")
+    typer.echo(markdown_table(rows, "maa_auc"))
+    cdfs = sum(1 for k in paths if k.startswith("cdf_"))
+    typer.echo(f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']} (also the IMC-step mAA and "
+               f"runtimes), {paths['latex']}, {paths['overview']} and {cdfs} CDF plots beside it")
 
 
 @app.command("estimators")
@@ -137,24 +149,61 @@ def list_estimators() -> None:
 
 @app.command()
 def maa(
-    errors_csv: Annotated[Path, typer.Argument(help="CSV with a column of pose errors in degrees.")],
+    errors_csv: Annotated[Path, typer.Argument(help="CSV with a column of pose errors in degrees (pairs.csv of a run).")],
     column: Annotated[str, typer.Option(help="Name of the error column.")] = "pose_err_deg",
     threshold: Annotated[float, typer.Option(help="Threshold of the AUC in degrees.")] = 10.0,
+    depth: Annotated[Optional[list[str]], typer.Option(help="Only these depth methods (repeatable).")] = None,
+    estimator: Annotated[Optional[list[str]], typer.Option(help="Only these estimators (repeatable).")] = None,
+    scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
+    pooled: Annotated[bool, typer.Option(help="One number over every row left, instead of a row per depth x estimator.")] = False,
 ) -> None:
-    """Print both mAA definitions (continuous AUC as the paper reports, IMC step mean) for a CSV of errors."""
+    """Both mAA definitions (continuous AUC as the paper reports, IMC step mean) of a CSV of errors: a row per depth x estimator (pairs.csv), or one number."""
     try:
         with open(errors_csv, newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
-        values = [float(r[column]) if r[column] not in ("", "nan") else float("nan") for r in rows]
+        for r in rows:
+            r[column] = float(r[column]) if r[column] not in ("", "nan") else float("nan")
     except FileNotFoundError:
         typer.echo(f"error: {errors_csv}: no such file", err=True)
         raise typer.Exit(2) from None
     except (KeyError, ValueError) as exc:
         typer.echo(f"error: {errors_csv}: cannot read column {column!r} as numbers ({exc})", err=True)
         raise typer.Exit(2) from None
-    typer.echo(f"pairs: {len(values)}")
-    typer.echo(f"mAA@{threshold:g} (continuous AUC, as the D2P paper reports): {pose_auc(values, threshold):.2f}")
-    typer.echo(f"mAA@{int(threshold)} (IMC steps 1..{int(threshold)} deg): {maa_steps(values, int(threshold)):.2f}")
+    for key, wanted in (("depth", depth), ("estimator", estimator), ("scene", scene)):
+        if wanted:
+            if rows and key not in rows[0]:
+                typer.echo(f"error: {errors_csv}: has no column {key!r} to filter on", err=True)
+                raise typer.Exit(2)
+            rows = [r for r in rows if r[key] in wanted]
+    if not rows:
+        typer.echo(f"error: {errors_csv}: no row left after the filters", err=True)
+        raise typer.Exit(2)
+    grouped = not pooled and rows and {"depth", "estimator"} <= set(rows[0])
+    groups: dict[tuple[str, ...], list[float]] = {}
+    for r in rows:
+        groups.setdefault((r["depth"], r["estimator"]) if grouped else ("all",), []).append(r[column])
+    typer.echo(f"{'depth':<14} {'estimator':<10} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} "
+               f"{f'mAA@{int(threshold)} IMC steps':>18}" if grouped else
+               f"{'rows':<25} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} {f'mAA@{int(threshold)} IMC steps':>18}")
+    for key, values in groups.items():
+        label = f"{key[0]:<14} {key[1]:<10}" if grouped else f"{'all (pooled)':<25}"
+        typer.echo(f"{label} {len(values):>6} {pose_auc(values, threshold):>12.2f} "
+                   f"{maa_steps(values, int(threshold)):>18.2f}")
+    typer.echo("AUC: the continuous mAA the D2P paper reports (means over pairs here; the paper's tables "
+               "average per-scene values); IMC steps: mean accuracy at 1..N deg, not comparable with it.")
+
+
+@app.command()
+@handle_errors
+def merge(
+    runs: Annotated[list[Path], typer.Argument(help="Output folders of d2p-eval run (each with run.json and pairs.csv).")],
+    out: Annotated[Path, typer.Option(help="Folder for the merged tables and plots.")],
+) -> None:
+    """Combine runs made on separate machines or shards into one report; runs made with other settings are refused."""
+    from .report import merge_runs
+
+    records, paths = merge_runs(runs, out)
+    _print_summary(records, paths)
 
 
 def main() -> None:

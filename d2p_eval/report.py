@@ -143,6 +143,71 @@ def latex_table(rows: list[dict], metric: str, caption: str) -> str:
     return "\n".join(out) + "\n"
 
 
+def method_table(rows: list[dict], metric: str) -> str:
+    """Depth method x estimator, each cell the mean over scenes (Markdown), then the same per
+    category when there are several. The depth-free baselines appear once, in the `none` row
+    (B and B_f on all matches); under a depth method they ran on that method's usable matches
+    only, which the per-scene tables show."""
+    specs = catalogue()
+    order = {name: k for k, name in enumerate(specs)}
+    estimators = sorted({r["estimator"] for r in rows}, key=lambda e: order.get(e, 99))
+    methods = sorted({r["depth"] for r in rows}, key=lambda m: (m != "none", m != "gt", m))
+    categories = sorted({r["category"] for r in rows})
+    blocks = [("all scenes", rows)] + ([(c, [r for r in rows if r["category"] == c]) for c in categories]
+                                       if len(categories) > 1 else [])
+    out = []
+    for title, subset in blocks:
+        value: dict[tuple[str, str], list[float]] = defaultdict(list)
+        for r in subset:
+            value[(r["depth"], r["estimator"])].append(r[metric])
+        out.append(f"{title}:\n\n| depth | " + " | ".join(estimators) + " |")
+        out.append("|" + "---|" * (len(estimators) + 1))
+        for method in methods:
+            cells = []
+            for est in estimators:
+                shown = (method == "none") == (not specs[est].needs_depth) if est in specs else True
+                vals = value.get((method, est)) if shown else None
+                cells.append(f"{np.mean(vals):.2f}" if vals else "")
+            out.append(f"| {method} | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Path:
+    """One image: a panel per depth method, the error CDF of every estimator run with it."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    specs = catalogue()
+    order = {name: k for k, name in enumerate(specs)}
+    by_method: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for rec in records:
+        by_method[rec["depth"]][rec["estimator"]].append(float(rec["pose_err_deg"]))
+    methods = sorted(by_method, key=lambda m: (m != "none", m != "gt", m))
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), dpi=110, squeeze=False)
+    for ax, method in zip(axes[0], methods):
+        for estimator in sorted(by_method[method], key=lambda e: order.get(e, 99)):
+            e = np.sort(np.asarray(by_method[method][estimator]))
+            ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post",
+                    label=f"{estimator} ({pose_auc(e):.1f})")
+        ax.axvline(10.0, color="grey", lw=0.8, ls="--")
+        ax.set_xlim(0, max_deg)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("pose error max(R, t) [deg]")
+        ax.set_title(f"depth: {method}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right", title="mAA@10 AUC", title_fontsize=7)
+    axes[0][0].set_ylabel("fraction of pairs")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
 def cdf_plots(records: list[dict], folder: Path, max_deg: float = 30.0) -> list[Path]:
     """One PNG per estimator: the fraction of pairs below each pose error, a line per depth method."""
     import matplotlib
@@ -192,6 +257,8 @@ def write_reports(records: list[dict], out: Path) -> dict[str, Path]:
         writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
     atomic_write_text(paths["scenes"], buf.getvalue())
     md = ["# d2p-eval summary", "",
+          "## mAA@10, continuous AUC, depth method x estimator (mean over scenes)", "",
+          method_table(rows, "maa_auc"),
           "## mAA@10, continuous AUC (the number the D2P paper reports)", "", markdown_table(rows, "maa_auc"),
           "## mAA@10, IMC steps (mean accuracy at 1..10 deg; not comparable with the AUC)", "",
           markdown_table(rows, "maa_steps"),
@@ -201,4 +268,75 @@ def write_reports(records: list[dict], out: Path) -> dict[str, Path]:
                       + "\n" + latex_table(rows, "maa_steps", "Pose mAA@10 (IMC steps 1..10 deg) per scene."))
     for path in cdf_plots(records, out / "plots"):
         paths[path.stem] = path
+    paths["overview"] = overview_plot(records, out / "plots" / "overview.png")
     return paths
+
+
+RUN_RECORD = "run.json"
+# What two runs must share to be merged: every setting that changes a result.
+_MERGE_KEYS = ("version", "settings", "matcher", "matches")
+
+
+def write_run_record(out: Path, opts, methods: list[str], depth_folders: list[str]) -> Path:
+    """`run.json`: what a run was made with, so its results can be merged with another's."""
+    from dataclasses import asdict
+
+    from d2p_data import __version__
+    from d2p_data.io.fsutil import atomic_write_json
+
+    record = {"version": __version__, "settings": asdict(opts.settings), "matcher": opts.matcher,
+              "matches": str(opts.matches) if opts.matches else None, "estimators": list(opts.estimators),
+              "methods": methods, "depth_folders": depth_folders, "max_pairs": opts.max_pairs, "first": opts.first}
+    path = Path(out) / RUN_RECORD
+    atomic_write_json(path, record)
+    return path
+
+
+def read_pairs_csv(path: Path) -> list[dict]:
+    """pairs.csv back into records (numbers as floats)."""
+    numeric = {"num_matches", "invalid_depth", "num_input", "num_inliers", "rot_err_deg", "t_err_deg",
+               "pose_err_deg", "runtime_s", "scale", "shift1", "shift2", "focal_px", "focal_gt_px"}
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for k in numeric & set(r):
+            r[k] = float(r[k]) if r[k] not in ("", "nan") else float("nan")
+    return rows
+
+
+def merge_runs(runs: list[Path], out: Path) -> tuple[list[dict], dict[str, Path]]:
+    """The records of several runs (shards of one evaluation, or runs on separate machines) in
+    one report. Runs made with other settings, matches or versions are refused; a pair and
+    estimator in two runs must agree, and is kept once."""
+    import json
+
+    from d2p_data.errors import InputError
+
+    reference, records, seen = None, [], {}
+    for run in runs:
+        record_path, pairs_path = Path(run) / RUN_RECORD, Path(run) / "pairs.csv"
+        if not record_path.is_file() or not pairs_path.is_file():
+            raise InputError("is not the output folder of a d2p-eval run (no run.json and pairs.csv)", path=run)
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+        shared = {k: record.get(k) for k in _MERGE_KEYS}
+        if reference is None:
+            reference = (run, shared)
+        elif shared != reference[1]:
+            differ = [k for k in _MERGE_KEYS if shared[k] != reference[1][k]]
+            raise InputError(f"was made with other {', '.join(differ)} than {reference[0]}", path=run,
+                             hint="merge only runs made with the same settings, matches and version")
+        for rec in read_pairs_csv(pairs_path):
+            key = (rec["scene"], rec["depth"], rec["estimator"], rec["image1"], rec["image2"])
+            if key in seen:
+                if seen[key] != rec["pose_err_deg"] and not (np.isnan(seen[key]) and np.isnan(rec["pose_err_deg"])):
+                    raise InputError(f"{'/'.join(key)} has another result in another run", path=run,
+                                     hint="the runs evaluated the same pair with other inputs (depth maps?)")
+                continue
+            seen[key] = rec["pose_err_deg"]
+            records.append(rec)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = write_reports(records, out)
+    from d2p_data.io.fsutil import atomic_write_json
+    atomic_write_json(out / RUN_RECORD, {**reference[1], "merged_from": [str(r) for r in runs]})
+    return records, paths

@@ -202,3 +202,49 @@ def test_all_nan_depth_warns_and_records_the_share_dropped(synth, tmp_path, capl
     with open(out / "pairs.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert rows and all(float(r["invalid_depth"]) == 1.0 for r in rows)
+
+
+def test_maa_gives_a_row_per_depth_and_estimator_and_filters(synth, tmp_path):
+    out = tmp_path / "out"
+    assert _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+                   "--iterations", "50", "--estimators", "B,H", "--depth", synth["good"]).exit_code == 0
+    grouped = _invoke("maa", out / "pairs.csv")
+    lines = [ln.split() for ln in grouped.output.splitlines() if ln.split() and ln.split()[0] in ("none", "gt", "good")]
+    assert {(ln[0], ln[1]) for ln in lines} == {("none", "B"), ("gt", "B"), ("gt", "H"), ("good", "B"), ("good", "H")}
+    assert all(int(ln[2]) == len(synth["pairs"]) for ln in lines)
+    only = _invoke("maa", out / "pairs.csv", "--depth", "good", "--estimator", "H")
+    rows = [ln.split() for ln in only.output.splitlines() if ln.startswith("good")]
+    assert rows == [[r for r in ln] for ln in lines if ln[:2] == ["good", "H"]]
+    pooled = _invoke("maa", out / "pairs.csv", "--pooled")
+    assert "all (pooled)" in pooled.output and f" {5 * len(synth['pairs'])} " in pooled.output
+    assert _invoke("maa", out / "pairs.csv", "--scene", "elsewhere").exit_code == 2
+
+
+def test_the_summary_has_a_method_table_without_repeated_baselines_and_an_overview(synth, tmp_path):
+    out = tmp_path / "out"
+    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
+                     "--iterations", "50", "--estimators", "B,H", "--depth", synth["good"])
+    assert result.exit_code == 0 and (out / "plots" / "overview.png").is_file()
+    table = result.output.split("mean over scenes:")[1].split("per scene:")[0]
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in table.splitlines()
+            if ln.startswith("| ") and not ln.startswith("| depth")}
+    assert rows["none"][0] and not rows["none"][1]  # B on all matches; no H without depth
+    assert not rows["good"][0] and rows["good"][1]  # H with depth; B under good is not repeated here
+
+
+def test_merge_combines_shards_and_refuses_other_settings(synth, tmp_path):
+    base = ["--dataset", synth["dataset"], "--matches", synth["matches"], "--estimators", "H", "--no-baselines"]
+    whole, shard = tmp_path / "whole", tmp_path / "shard"
+    assert _invoke("run", *base, "--out", whole, "--iterations", "60").exit_code == 0
+    assert _invoke("run", *base, "--out", shard, "--iterations", "60", "--first", "2").exit_code == 0
+    merged = tmp_path / "merged"
+    result = _invoke("merge", shard, whole, "--out", merged)
+    assert result.exit_code == 0, result.output
+    with open(merged / "pairs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(synth["pairs"])  # the shard's pairs are kept once
+    assert (merged / "summary.md").is_file() and (merged / "run.json").is_file()
+    other = tmp_path / "other"
+    assert _invoke("run", *base, "--out", other, "--iterations", "70").exit_code == 0
+    refused = _invoke("merge", whole, other, "--out", tmp_path / "bad")
+    assert refused.exit_code == 2 and "was made with other settings" in refused.output
