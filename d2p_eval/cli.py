@@ -99,7 +99,8 @@ def run(
 
     stats: dict = {}
     # one BLAS thread, here as in every worker: the estimators' GEMMs are small, and more
-    # threads only compete for the cores (H took 2-4x longer with OpenBLAS's default)
+    # threads only compete for the cores (H: 0.42 s instead of 0.28 s per 2048-match pair
+    # with OpenBLAS's 2 threads on 2 cores)
     with threadpool_limits(limits=1, user_api="blas"):
         if executor == "ray":
             from d2p_data.ray_executor import ray_session
