@@ -112,13 +112,13 @@ def run(
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
     paths = write_reports(records, out)
+    write_run_record(out, opts, [m.name for m in methods], [str(p) for p in depth or []])
     if json_out:
         from .report import scene_metrics
 
         typer.echo(json_text({"rows": scene_metrics(records), "records": len(records), "computed": stats["computed"],
                               "reused": stats["reused"], "files": paths}))
         return
-    write_run_record(out, opts, [m.name for m in methods], [str(p) for p in depth or []])
     _print_summary(records, paths)
     typer.echo(f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
                "(same settings, matches, depths and reference poses)")

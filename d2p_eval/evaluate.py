@@ -88,7 +88,8 @@ def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
     for name in task.estimators:
         record = {"scene": task.scene, "category": task.category, "depth": task.method, "estimator": name,
                   "image1": task.image1, "image2": task.image2, "num_matches": len(task.pair.kp1),
-                  "invalid_depth": round(task.invalid_depth, 4), "focal_gt_px": round(task.focal_gt, 3)}
+                  "invalid_depth": round(task.invalid_depth, 4), "focal_gt_px": round(task.focal_gt, 3),
+                  "_key": task.key}
         try:
             est = make_estimator(name, settings)(task.pair)
             r, te, pose = _pose_errors(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
@@ -130,11 +131,11 @@ class ResultCache:
     def has(self, a: str, b: str, estimator: str, key: str) -> bool:
         return (a, b, estimator, key) in self.records
 
-    def add(self, records: Iterable[dict], key_of: dict[tuple[str, str], str]) -> None:
+    def add(self, records: Iterable[dict]) -> None:
+        """Records as run_pair_task makes them, each with the input_key of its task."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.path, "a", encoding="utf-8") as fh:
             for rec in records:
-                rec = {**rec, "_key": key_of[(rec["image1"], rec["image2"])]}
                 self.records[(rec["image1"], rec["image2"], rec["estimator"], rec["_key"])] = rec
                 fh.write(json.dumps(rec, allow_nan=True) + "\n")
 
@@ -228,7 +229,7 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
             log.info("%s / %s: %d pairs to run, %d with every result reused (same inputs)", scene.name,
                      method.name, len(tasks), len(scene.pairs) - len(tasks))
             _warn_invalid_depth(scene.name, method.name, dropped)
-            _execute(tasks, opts, cache, key_of, progress, f"{scene.name}/{method.name}")
+            _execute(tasks, opts, cache, progress, f"{scene.name}/{method.name}")
             for a, b in scene.pairs:
                 results.extend(cache.records[(a, b, e, key_of[(a, b)])] for e in wanted)
     if stats is not None:
@@ -268,8 +269,7 @@ _THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 RAY_CHUNK = 8  # pairs per Ray task: a few seconds of work against a task's overhead
 
 
-def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, key_of: dict, progress,
-             label: str) -> None:
+def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progress, label: str) -> None:
     if not tasks:
         return
     bar = progress(total=len(tasks), desc=label, unit="pair") if progress else None
@@ -281,13 +281,13 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, key_of
 
             groups = [tasks[i:i + RAY_CHUNK] for i in range(0, len(tasks), RAY_CHUNK)]
             for group, records in zip(groups, map_on_ray(_run_chunk, groups, opts.settings)):
-                cache.add(records, key_of)
+                cache.add(records)
                 if bar:
                     bar.update(len(group))
             return
         if opts.jobs <= 1:
             for task in tasks:
-                cache.add(run_pair_task(task, opts.settings), key_of)
+                cache.add(run_pair_task(task, opts.settings))
                 if bar:
                     bar.update(1)
             return
@@ -299,7 +299,7 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, key_of
                 ProcessPoolExecutor(max_workers=opts.jobs, mp_context=get_context("spawn")) as pool:
             futures = [pool.submit(_run_chunk, g, opts.settings) for g in groups]
             for group, future in zip(groups, futures):
-                cache.add(future.result(), key_of)
+                cache.add(future.result())
                 if bar:
                     bar.update(len(group))
     finally:

@@ -236,7 +236,8 @@ def test_merge_combines_shards_and_refuses_other_settings(synth, tmp_path):
     base = ["--dataset", synth["dataset"], "--matches", synth["matches"], "--estimators", "H", "--no-baselines"]
     whole, shard = tmp_path / "whole", tmp_path / "shard"
     assert _invoke("run", *base, "--out", whole, "--iterations", "60").exit_code == 0
-    assert _invoke("run", *base, "--out", shard, "--iterations", "60", "--first", "2").exit_code == 0
+    # a --json run records what it was made with too, so it can be merged
+    assert _invoke("run", *base, "--out", shard, "--iterations", "60", "--first", "2", "--json").exit_code == 0
     merged = tmp_path / "merged"
     result = _invoke("merge", shard, whole, "--out", merged)
     assert result.exit_code == 0, result.output
