@@ -49,13 +49,23 @@ def scene_metrics(records: list[dict], threshold: float = 10.0) -> list[dict]:
     return rows
 
 
+def _method_order(method: str) -> tuple:
+    """Depth methods as the tables list them: no depth, GT depth, then the rest by name."""
+    return method != "none", method != "gt", method
+
+
+def _estimator_order():
+    """Estimators in the catalogue's (the paper's) order; unknown ones last."""
+    order = {name: k for k, name in enumerate(catalogue())}
+    return lambda name: order.get(name, 99)
+
+
 def _table(rows: list[dict], metric: str):
     """(row keys, column keys, values): rows = (depth, estimator); columns = scenes by category,
     category means, then the mean over scenes."""
-    specs = catalogue()
-    order = {name: k for k, name in enumerate(specs)}
+    estimator_order = _estimator_order()
     row_keys = sorted({(r["depth"], r["estimator"]) for r in rows},
-                      key=lambda k: (k[0] != "none", k[0] != "gt", k[0], order.get(k[1], 99)))
+                      key=lambda k: (*_method_order(k[0]), estimator_order(k[1])))
     categories: dict[str, list[str]] = defaultdict(list)
     for r in rows:
         if r["scene"] not in categories[r["category"]]:
@@ -149,9 +159,8 @@ def method_table(rows: list[dict], metric: str) -> str:
     (B and B_f on all matches); under a depth method they ran on that method's usable matches
     only, which the per-scene tables show."""
     specs = catalogue()
-    order = {name: k for k, name in enumerate(specs)}
-    estimators = sorted({r["estimator"] for r in rows}, key=lambda e: order.get(e, 99))
-    methods = sorted({r["depth"] for r in rows}, key=lambda m: (m != "none", m != "gt", m))
+    estimators = sorted({r["estimator"] for r in rows}, key=_estimator_order())
+    methods = sorted({r["depth"] for r in rows}, key=_method_order)
     categories = sorted({r["category"] for r in rows})
     blocks = [("all scenes", rows)] + ([(c, [r for r in rows if r["category"] == c]) for c in categories]
                                        if len(categories) > 1 else [])
@@ -173,32 +182,26 @@ def method_table(rows: list[dict], metric: str) -> str:
     return "\n".join(out)
 
 
-def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Path:
-    """One image: a panel per depth method, the error CDF of every estimator run with it."""
-    import matplotlib
-    matplotlib.use("Agg")
+def _cdf(ax, errors: list[float], label: str) -> None:
+    """The fraction of pairs below each pose error, labelled with its mAA@10 AUC."""
+    e = np.sort(np.asarray(errors, float))
+    ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post",
+            label=f"{label} ({pose_auc(e):.1f})")
+
+
+def _cdf_axes(ax, title: str, max_deg: float) -> None:
+    ax.axvline(10.0, color="grey", lw=0.8, ls="--")
+    ax.set_xlim(0, max_deg)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("pose error max(R, t) [deg]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right", title="mAA@10 AUC", title_fontsize=7)
+
+
+def _save_png(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    specs = catalogue()
-    order = {name: k for k, name in enumerate(specs)}
-    by_method: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for rec in records:
-        by_method[rec["depth"]][rec["estimator"]].append(float(rec["pose_err_deg"]))
-    methods = sorted(by_method, key=lambda m: (m != "none", m != "gt", m))
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), dpi=110, squeeze=False)
-    for ax, method in zip(axes[0], methods):
-        for estimator in sorted(by_method[method], key=lambda e: order.get(e, 99)):
-            e = np.sort(np.asarray(by_method[method][estimator]))
-            ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post",
-                    label=f"{estimator} ({pose_auc(e):.1f})")
-        ax.axvline(10.0, color="grey", lw=0.8, ls="--")
-        ax.set_xlim(0, max_deg)
-        ax.set_ylim(0, 1)
-        ax.set_xlabel("pose error max(R, t) [deg]")
-        ax.set_title(f"depth: {method}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right", title="mAA@10 AUC", title_fontsize=7)
-    axes[0][0].set_ylabel("fraction of pairs")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
@@ -208,38 +211,44 @@ def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Pat
     return path
 
 
+def _errors_by(records: list[dict], outer: str, inner: str) -> dict[str, dict[str, list[float]]]:
+    grouped: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for rec in records:
+        grouped[rec[outer]][rec[inner]].append(float(rec["pose_err_deg"]))
+    return grouped
+
+
+def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Path:
+    """One image: a panel per depth method, the error CDF of every estimator run with it."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_method = _errors_by(records, "depth", "estimator")
+    methods = sorted(by_method, key=_method_order)
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), dpi=110, squeeze=False)
+    for ax, method in zip(axes[0], methods):
+        for estimator in sorted(by_method[method], key=_estimator_order()):
+            _cdf(ax, by_method[method][estimator], estimator)
+        _cdf_axes(ax, f"depth: {method}", max_deg)
+    axes[0][0].set_ylabel("fraction of pairs")
+    return _save_png(fig, path)
+
+
 def cdf_plots(records: list[dict], folder: Path, max_deg: float = 30.0) -> list[Path]:
     """One PNG per estimator: the fraction of pairs below each pose error, a line per depth method."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder.mkdir(parents=True, exist_ok=True)
-    by_estimator: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for rec in records:
-        by_estimator[rec["estimator"]][rec["depth"]].append(float(rec["pose_err_deg"]))
     written = []
-    for estimator, methods in sorted(by_estimator.items()):
+    for estimator, methods in sorted(_errors_by(records, "estimator", "depth").items()):
         fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
         for method, errors in sorted(methods.items()):
-            e = np.sort(np.asarray(errors))
-            ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post",
-                    label=f"{method} (mAA@10 {pose_auc(e):.1f})")
-        ax.axvline(10.0, color="grey", lw=0.8, ls="--")
-        ax.set_xlim(0, max_deg)
-        ax.set_ylim(0, 1)
-        ax.set_xlabel("pose error max(R, t) [deg]")
+            _cdf(ax, errors, method)
+        _cdf_axes(ax, f"estimator {estimator}", max_deg)
         ax.set_ylabel("fraction of pairs")
-        ax.set_title(f"estimator {estimator}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
-        fig.tight_layout()
-        path = folder / f"cdf_{estimator}.png"
-        tmp = path.with_name(f".{path.name}.tmp.png")
-        fig.savefig(tmp)
-        plt.close(fig)
-        tmp.replace(path)
-        written.append(path)
+        written.append(_save_png(fig, folder / f"cdf_{estimator}.png"))
     return written
 
 
