@@ -11,6 +11,7 @@ upstream reruns everything after it.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass
@@ -129,16 +130,18 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
             )
         inputs_hash = _chain_hash(entry)
 
-    _check_models(state, options, [s for s in STAGES[first:] if s.name in selected], force or bool(from_stage))
+    # the selected stages from the first one on, up to the first that is not selected
+    stages = list(itertools.takewhile(lambda s: s.name in selected, STAGES[first:]))
+    # once per stage: a fingerprint may hash model files
+    hashes = {stage.name: options_hash(stage, options[stage.name]) for stage in stages}
+    _check_models(state, options, stages, hashes, force or bool(from_stage))
     outcomes: list[StageOutcome] = []
     forcing = force
-    for stage in STAGES[first:]:
-        if stage.name not in selected:
-            break
+    for stage in stages:
         if stage.name == from_stage:
             forcing = True
         opts = options[stage.name]
-        ohash = options_hash(stage, opts)
+        ohash = hashes[stage.name]
         entry = state.get(stage.name)
         unchanged = (
             entry is not None
@@ -169,14 +172,14 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
     return outcomes
 
 
-def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage], rerun_all: bool) -> None:
+def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage], hashes: dict[str, str],
+                  rerun_all: bool) -> None:
     """Every model the stages about to run will load is present, before the first one starts.
     A stage already done with these options is not asked (a finished scene reruns nothing)."""
     missing: list[MissingDependencyError] = []
     for stage in stages:
         entry = state.get(stage.name) or {}
-        settled = entry.get("status") in ("done", "rejected") and entry.get("options_hash") == options_hash(
-            stage, options[stage.name])
+        settled = entry.get("status") in ("done", "rejected") and entry.get("options_hash") == hashes[stage.name]
         if stage.check_models is None or (settled and not rerun_all):
             continue
         try:

@@ -17,12 +17,16 @@ from dataclasses import dataclass
 from ..errors import D2PError, MissingDependencyError
 from . import registry
 
-# The models each kind of scene loads. Vegetation's matcher: the adaptive bundle (export only),
-# else COLMAP's fixed-depth graph (export or URL), as the sfm stage chooses at run time.
-GROUPS: dict[str, tuple[tuple[str, ...], ...]] = {
-    "people": (("centerface",), ("yolov5s-seg",)),
-    "vegetation": (("aliked-n16rot",), ("aliked-lightglue-adaptive", "aliked-lightglue")),
-}
+def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
+    """The models each kind of scene loads, from the code that loads them: the anonymise
+    detectors; the default ALIKED and the matchers in the order the sfm stage tries them (the
+    adaptive bundle, export only; else COLMAP's fixed-depth graph, export or URL)."""
+    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED
+    from ..stages.anonymise import DETECTOR_MODELS
+    from ..stages.sfm import SfmOptions
+
+    return {"people": tuple((name,) for name in DETECTOR_MODELS.values()),
+            "vegetation": ((SfmOptions().aliked_model,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
 
 
 @dataclass(frozen=True)
@@ -69,12 +73,13 @@ def provide(name: str) -> SetupLine:
     return SetupLine(name, "missing", detail, time.perf_counter() - start)
 
 
-def setup(groups: list[str]) -> list[SetupLine]:
+def setup(names: list[str]) -> list[SetupLine]:
     """Provide every model of the named groups (people, vegetation); of alternatives (one of
     several matchers), the first that can be provided."""
     lines: list[SetupLine] = []
-    for group in groups:
-        for alternatives in GROUPS[group]:
+    catalogue = groups()
+    for group in names:
+        for alternatives in catalogue[group]:
             tried = []
             for name in alternatives:
                 line = provide(name)

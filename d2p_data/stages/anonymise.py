@@ -50,6 +50,8 @@ from .base import StageResult
 log = get_logger(__name__)
 VERSION = 3
 BACKENDS = ("faces", "persons", "external")
+# The model file each detector backend loads (the registry's names).
+DETECTOR_MODELS = {"faces": "centerface", "persons": "yolov5s-seg"}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -121,8 +123,7 @@ def check_models(opts: AnonymiseOptions) -> None:
     from ..models import registry
     if not opts.enabled:
         return
-    registry.require(model for backend, model in (("faces", "centerface"), ("persons", "yolov5s-seg"))
-                     if backend in opts.backend_list)
+    registry.require(model for backend, model in DETECTOR_MODELS.items() if backend in opts.backend_list)
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -432,14 +433,14 @@ class Detectors:
         self.models: list[dict] = []
         if "faces" in opts.backend_list:
             from ..backends.faces import CenterFace
-            path = registry.resolve("centerface")
+            path = registry.resolve(DETECTOR_MODELS["faces"])
             self.faces = CenterFace(path, providers=opts.providers)
-            self.models.append(self._model_record("centerface", path))
+            self.models.append(self._model_record(DETECTOR_MODELS["faces"], path))
         if "persons" in opts.backend_list:
             from ..backends.persons import YoloSeg
-            path = registry.resolve("yolov5s-seg")
+            path = registry.resolve(DETECTOR_MODELS["persons"])
             self.persons = YoloSeg(path, providers=opts.providers)
-            self.models.append(self._model_record("yolov5s-seg", path))
+            self.models.append(self._model_record(DETECTOR_MODELS["persons"], path))
 
     @staticmethod
     def _model_record(name: str, path: Path) -> dict:
