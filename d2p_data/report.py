@@ -42,15 +42,11 @@ def outcomes_document(result) -> dict:
 
 def status_document(scene: SceneDir) -> dict:
     """status --json: what status prints, as data."""
-    from .stages import PLANNED_STAGES
+    from .scene_report.facts import stage_rows
 
     meta = scene.read_meta()
-    state = SceneState.load(scene)
-    stages = []
-    for name in PLANNED_STAGES:
-        entry = state.get(name) or {}
-        stages.append({"stage": name, "status": entry.get("status", "not run"), "seconds": entry.get("seconds"),
-                       "reason": entry.get("reason"), "stats": entry.get("stats", {})})
+    stages = [{"stage": r.name, "status": r.status, "seconds": r.seconds, "reason": r.reason or None,
+               "stats": r.stats} for r in stage_rows(scene)]
     return {"scene": str(scene.root), "name": meta["name"], "category": meta["category"],
             "source": meta["source"].get("path"), "stages": stages,
             "report": str(scene.report_index_path) if scene.report_index_path.is_file() else None}

@@ -93,14 +93,11 @@ def _json(path: Path) -> Any:
 def stage_rows(scene: SceneDir) -> list[StageRow]:
     from ..stages import PLANNED_STAGES
 
-    try:
-        state = SceneState.load(scene)
-    except Exception:  # a packaged scene has no state.json: the stats in scene.json tell
-        state = None
+    state = SceneState.load(scene)  # empty for a packaged scene: the stats in scene.json tell
     stats = scene.read_meta().get("stats", {})
     rows = []
     for name in PLANNED_STAGES:
-        entry = (state.get(name) if state else None) or {}
+        entry = state.get(name) or {}
         recorded = stats.get(name, {})
         status = entry.get("status") or recorded.get("status") or "not run"
         shown = entry.get("stats") or {k: v for k, v in recorded.items() if k not in ("status", "reason")}
