@@ -19,7 +19,7 @@ ONE_PX = 1.0  # the gate's threshold: the line every error plot draws
 
 
 @contextmanager
-def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1):
+def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1, top: float = 0.42):
     from matplotlib import rc_context
     from matplotlib.figure import Figure
 
@@ -32,8 +32,9 @@ def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1)
         yield fig, axes
         # fixed margins, in inches: a layout engine measures every label again and again, and
         # took most of the report's time
-        fig.subplots_adjust(left=0.62 / width, right=1 - 0.15 / width, bottom=0.55 / height,
-                            top=1 - 0.42 / height, wspace=0.28)
+        # (top: inches above the axes, for their titles and a figure title)
+        fig.subplots_adjust(left=0.85 / width, right=1 - 0.15 / width, bottom=0.55 / height,
+                            top=1 - top / height, wspace=0.28)
         fig.savefig(path, format="svg", dpi=150, metadata={"Date": None, "Creator": None})
 
 
@@ -79,7 +80,7 @@ def trajectory(model: ModelFacts, path: Path, max_points: int = 4000) -> None:
     step = max(1, int(np.ceil(len(labels) / 16)))
     # the points that fall far outside the cameras' region would squash the view: show the
     # central 98 % of them
-    with _figure(path, 9.0, 4.2, ncols=2) as (fig, axes):
+    with _figure(path, 9.0, 4.2, ncols=2, top=0.75) as (fig, axes):
         for ax, (u, v), title in zip(axes, ((a, b), (a, up)), ("top view", "side view")):
             pu, pv = points @ u, points @ v
             if len(pu):
