@@ -1,16 +1,21 @@
 """Frames stage vs `ffmpeg -vf fps=1` on the same 1080p video, in the same run.
 
-    python benchmarks/frames.py [--seconds 60] [--video PATH]
+    pip install -e '.[bench]'      # imageio-ffmpeg: an ffmpeg binary, when none is on PATH
+    python benchmarks/frames.py [--seconds 60] [--video PATH] [--repeat 3]
 
-Prints wall time and peak memory of each, their ratio, and the frames stage's peak memory on
-a video half as long (memory must not grow with the video's length). The test video is
-generated once (1920x1080, 30 fps, a moving textured scene with motion-blurred frames) and
-cached in benchmarks/.cache/.
+Inputs: a test video generated once from a fixed seed (1920x1080, 30 fps, H.264 CRF 23, a
+textured scene panning with motion-blurred frames in between) and cached in benchmarks/.cache/,
+or --video. Both commands run --repeat times, interleaved, each in a process of its own; the
+best wall time of each counts. Peak memory is the child's maximum resident set (getrusage),
+measured in a separate wrapper process per command. Prints the frames stage's peak memory on
+a video half as long too (memory must not grow with the video's length). Goal (issue 18): the
+ratio on the last line <= 1.0 with the same frames chosen.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import subprocess
@@ -54,14 +59,32 @@ def make_video(path: Path, seconds: int) -> Path:
 
 
 def timed(cmd: list[str]) -> tuple[float, float]:
-    """Wall seconds and peak RSS (MB) of a command, measured by GNU time in its own process."""
-    with tempfile.NamedTemporaryFile("r") as report:
-        start = time.perf_counter()
-        subprocess.run(["/usr/bin/time", "-f", "%M", "-o", report.name, *cmd], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        wall = time.perf_counter() - start
-        peak_kb = float(report.read().strip().splitlines()[-1])
-    return wall, peak_kb / 1024
+    """Wall seconds and peak RSS (MB) of a command, run under a wrapper process of its own (a
+    process's RUSAGE_CHILDREN maximum covers every child it ever waited for)."""
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, __file__, "--measure", *cmd], check=True, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    return wall, float(done.stdout.strip().splitlines()[-1]) / 1024
+
+
+def _measure(cmd: list[str]) -> None:
+    """Run cmd quietly and print its peak RSS in kB (Linux reports ru_maxrss in kB)."""
+    import resource
+
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+
+
+def ffmpeg_binary() -> str:
+    """ffmpeg on PATH, else the binary of the imageio-ffmpeg wheel (the `bench` extra)."""
+    found = shutil.which("ffmpeg")
+    if found:
+        return found
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        sys.exit("needs an ffmpeg: put one on PATH, or pip install -e '.[bench]' (imageio-ffmpeg ships one)")
+    return imageio_ffmpeg.get_ffmpeg_exe()
 
 
 def ours(video: Path, out: Path) -> tuple[float, float]:
@@ -72,17 +95,18 @@ def ours(video: Path, out: Path) -> tuple[float, float]:
 def ffmpeg(video: Path, out: Path) -> tuple[float, float]:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    return timed(["ffmpeg", "-v", "error", "-i", str(video), "-vf", "fps=1", "-q:v", "2", str(out / "%05d.jpg")])
+    return timed([ffmpeg_binary(), "-v", "error", "-i", str(video), "-vf", "fps=1", "-q:v", "2", str(out / "%05d.jpg")])
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    if sys.argv[1:2] == ["--measure"]:
+        return _measure(sys.argv[2:])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=int, default=60)
     parser.add_argument("--video", type=Path)
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
-    if shutil.which("ffmpeg") is None or not Path("/usr/bin/time").exists():
-        sys.exit("needs ffmpeg and GNU time (apt-get install ffmpeg time)")
+    print(f"ffmpeg: {ffmpeg_binary()}")
     CACHE.mkdir(exist_ok=True)
     video = args.video or make_video(CACHE / f"bench_{args.seconds}s_1080p.mp4", args.seconds)
     half = make_video(CACHE / f"bench_{args.seconds // 2}s_1080p.mp4", args.seconds // 2) if not args.video else None
@@ -92,18 +116,20 @@ def main() -> None:
         for _ in range(args.repeat):  # interleaved, so both see the same machine state
             results["ffmpeg"].append(ffmpeg(video, work / "ffmpeg"))
             results["ours"].append(ours(video, work / "ours"))
-        kept = len(json.loads((work / "ours" / "frames.json").read_text())["kept"])
+        index = json.loads((work / "ours" / "frames.json").read_text())
+        chosen = [k["source_frame"] for k in index["kept"]]
+        digest = hashlib.sha256(json.dumps(chosen).encode()).hexdigest()[:12]
         best = {k: min(v) for k, v in results.items()}
-        print(f"video: {video.name}, {kept} frames kept by d2p-data, "
+        print(f"video: {video.name}, {len(chosen)} frames kept by d2p-data (source frames sha256 {digest}), "
               f"{len(list((work / 'ffmpeg').iterdir()))} written by ffmpeg")
         print(f"ffmpeg -vf fps=1 : {best['ffmpeg'][0]:6.2f} s  peak {best['ffmpeg'][1]:6.0f} MB")
         print(f"d2p-data frames  : {best['ours'][0]:6.2f} s  peak {best['ours'][1]:6.0f} MB "
               "(includes Python start-up, sharpness of every frame)")
-        print(f"wall-time ratio d2p-data / ffmpeg: {best['ours'][0] / best['ffmpeg'][0]:.2f}")
         if half is not None:
             _, half_peak = ours(half, work / "half")
             print(f"peak memory at {args.seconds // 2} s: {half_peak:.0f} MB, at {args.seconds} s: "
                   f"{best['ours'][1]:.0f} MB (ratio {best['ours'][1] / half_peak:.2f})")
+        print(f"wall-time ratio d2p-data / ffmpeg: {best['ours'][0] / best['ffmpeg'][0]:.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

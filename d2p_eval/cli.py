@@ -55,7 +55,7 @@ def run(
     baselines: Annotated[bool, typer.Option(help="Also run the depth-free baselines B and B_f on all matches.")] = True,
     estimators: Annotated[Optional[list[str]], typer.Option(help="Estimators, comma separated or repeated (see `d2p-eval estimators`). Default: all of the paper's.")] = None,
     matches: Annotated[Optional[Path], typer.Option(help="Matches in the reference HDF5 layout: a file, or a folder with <scene>*.h5.")] = None,
-    matcher: Annotated[str, typer.Option(help="Matcher when --matches is not given: sift (COLMAP SIFT, cached under OUT/matches).")] = "sift",
+    matcher: Annotated[str, typer.Option(help="Matcher when --matches is not given, cached under OUT/matches: sift (COLMAP SIFT) or aliked_lightglue (the sfm backend's ALIKED + LightGlue; `d2p-data models setup --vegetation`).")] = "sift",
     iterations: Annotated[int, typer.Option(help="RANSAC iterations (exactly this many, as the paper).")] = 1000,
     sampson_px: Annotated[float, typer.Option(help="Sampson threshold in pixels.")] = 2.0,
     reproj_px: Annotated[float, typer.Option(help="Reprojection threshold in pixels.")] = 16.0,

@@ -141,12 +141,10 @@ class ResultCache:
 
 
 def _scene_matches(scene: EvalScene, opts: RunOptions, out: Path) -> dict[tuple[str, str], np.ndarray]:
-    from .matches import find_matches_file, read_h5_matches, sift_matches
+    from .matches import compute_matches, find_matches_file, read_h5_matches
     if opts.matches is not None:
         return read_h5_matches(find_matches_file(opts.matches, scene.name), scene.pairs)
-    if opts.matcher != "sift":
-        raise InputError(f"unknown matcher {opts.matcher!r}", hint="use 'sift', or --matches with a reference HDF5 file")
-    return sift_matches(scene, out / "matches")
+    return compute_matches(scene, opts.matcher, out / "matches")
 
 
 def _pair_input(scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmod.DepthMethod,
@@ -193,8 +191,12 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
     `stats` (when given) receives how many records were computed and how many reused."""
     from d2p_data.stages.pairs import redraw  # the reference's draw from a fixed list: one home
 
+    from .matches import check_matcher
+
     specs = catalogue()
     estimators = validate_estimators(opts.estimators)
+    if opts.matches is None:
+        check_matcher(opts.matcher)
     scenes = [load_scene(p, dataset) for p in find_scene_dirs(dataset)]
     key = opts.cache_key()
     results: list[dict] = []

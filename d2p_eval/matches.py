@@ -2,9 +2,13 @@
 
 Reference layout (formats.md): one HDF5 file per scene, dataset `"<key1>-<key2>"` with rows
 `[x1, y1, x2, y2]` (optionally a 5th score column), keys like `images\\frame_00012.jpg`.
-Computed matches (`sift`: COLMAP SIFT + its nearest-neighbour matcher with ratio and cross
-check, no geometric verification) are written in that same layout to
-`<out>/matches/<scene>_sift.h5`, so a rerun reuses them and the reference can read them.
+Computed matches are written in that same layout to `<out>/matches/<scene>_<matcher>.h5`, so
+a rerun reuses them and the reference can read them:
+* `sift`: COLMAP SIFT and its nearest-neighbour matcher with ratio and cross check;
+* `aliked_lightglue`: the sfm stage's ALIKED keypoints and LightGlue matcher through
+  onnxruntime (d2p_data.backends.aliked_lightglue), the same models and settings.
+Neither applies geometric verification: the estimators' RANSAC sees every match. A cached file
+is reused only when its metadata (the matcher's settings and model sha256) equal the run's.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from d2p_data.errors import InputError, MissingDependencyError
 from .dataset import EvalScene
 
 log = logging.getLogger(__name__)
+MATCHERS = ("sift", "aliked_lightglue")
 
 
 def _keys(name: str) -> list[str]:
@@ -98,16 +103,50 @@ def find_matches_file(matches: Path, scene: str) -> Path:
     return found[0]
 
 
+def _reuse(cached: Path, pairs: list[tuple[str, str]], meta: dict) -> dict[tuple[str, str], np.ndarray] | None:
+    """A cached matches file's matches when it covers the pairs and was made with `meta`."""
+    if not cached.is_file():
+        return None
+    import h5py
+    with h5py.File(cached, "r") as fh:
+        stored = dict(fh["metadata"].attrs) if "metadata" in fh else {}
+    if {k: str(v) for k, v in stored.items()} != {k: str(v) for k, v in meta.items()}:
+        log.info("%s: made with other settings or models; recomputing", cached)
+        return None
+    try:
+        return read_h5_matches(cached, pairs)
+    except InputError:
+        log.info("%s: cached matches do not cover the pairs; recomputing", cached)
+        return None
+
+
+def compute_matches(scene: EvalScene, matcher: str, cache_dir: Path) -> dict[tuple[str, str], np.ndarray]:
+    """Matches of every pair of the scene with a named matcher (MATCHERS), cached."""
+    if matcher == "sift":
+        return sift_matches(scene, cache_dir)
+    if matcher == "aliked_lightglue":
+        return aliked_lightglue_matches(scene, cache_dir)
+    raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
+
+
+def check_matcher(matcher: str) -> None:
+    """Fail before any work when a matcher is unknown or its models are missing."""
+    if matcher not in MATCHERS:
+        raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
+    if matcher == "aliked_lightglue":
+        from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
+        AlikedLightGlueBackend().check_models(LearnedSettings())
+
+
 def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,
                  max_image_size: int = 1600, num_threads: int = 2) -> dict[tuple[str, str], np.ndarray]:
     """SIFT matches of every pair, computed once with COLMAP and cached in the reference layout."""
     cache_dir.mkdir(parents=True, exist_ok=True)
     cached = cache_dir / f"{scene.name}_sift.h5"
-    if cached.is_file():
-        try:
-            return read_h5_matches(cached, scene.pairs)
-        except InputError:
-            log.info("%s: cached matches do not cover the pairs; recomputing", cached)
+    meta = {"matcher": "sift", "max_num_features": max_num_features, "max_image_size": max_image_size}
+    reused = _reuse(cached, scene.pairs, meta)
+    if reused is not None:
+        return reused
     from d2p_data.log import progress_bar
 
     try:
@@ -128,6 +167,50 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
             with progress_bar(desc=f"{scene.name}: matching", total=len(scene.pairs), unit="pair") as bar:
                 colmap.match_pairs_file(db, pairs_txt, num_threads, on_progress=bar.update)
         matches = colmap.raw_matches(db, scene.pairs)
-    write_h5_matches(cached, matches, {"matcher": "sift", "max_num_features": max_num_features,
-                                       "max_image_size": max_image_size})
-    return matches
+    write_h5_matches(cached, matches, meta)
+    return read_h5_matches(cached, scene.pairs)  # as a rerun reads them (float32 on disk)
+
+
+def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None) -> dict[tuple[str, str], np.ndarray]:
+    """ALIKED + LightGlue matches of every pair with the sfm backend's models and settings
+    (LearnedSettings()), cached in the reference layout; keypoints in COLMAP coordinates as
+    SIFT's (the first pixel spans [0, 1))."""
+    from d2p_data.backends import aliked_lightglue as al
+    from d2p_data.backends.lightglue_runner import LightGlueRunner
+    from d2p_data.log import progress_bar
+    from d2p_data.models import registry
+
+    s = settings or al.LearnedSettings()
+    extractor_path = registry.resolve(s.extractor)
+    matcher_name, matcher_path = al.resolve_matcher(s.adaptive)
+    meta = {"matcher": "aliked_lightglue", "extractor": s.extractor,
+            "extractor_sha256": registry.sha256_of(extractor_path), "lightglue": matcher_name,
+            "lightglue_sha256": registry.sha256_of(matcher_path), "max_image_size": s.max_image_size,
+            "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score}
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    cached = cache_dir / f"{scene.name}_aliked_lightglue.h5"
+    reused = _reuse(cached, scene.pairs, meta)
+    if reused is not None:
+        return reused
+    extractor = al.AlikedExtractor(extractor_path, threads=s.threads, providers=s.providers)
+    features: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
+    names = sorted({n for pair in scene.pairs for n in pair})
+    with progress_bar(desc=f"{scene.name}: ALIKED", total=len(names), unit="image") as bar:
+        for name in names:
+            rgb = al.read_rgb(scene.image_dir / name)
+            points, descriptors, _ = extractor.extract(rgb, max_side=s.max_image_size,
+                                                       max_keypoints=s.max_keypoints, min_score=s.min_score)
+            features[name] = (points.astype(np.float64), descriptors, (rgb.shape[1], rgb.shape[0]))
+            bar.update(1)
+    runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=s.threads, providers=s.providers)
+    matches = {}
+    with progress_bar(desc=f"{scene.name}: LightGlue", total=len(scene.pairs), unit="pair") as bar:
+        for a, b in scene.pairs:
+            (k0, d0, size0), (k1, d1, size1) = features[a], features[b]
+            # LightGlue takes pixel centres at integers; the matches keep COLMAP's coordinates
+            result = runner.match(k0 - 0.5, k1 - 0.5, d0, d1, size0, size1, min_score=s.matcher_min_score)
+            index = result.matches
+            matches[(a, b)] = np.hstack([k0[index[:, 0]], k1[index[:, 1]]]) if len(index) else np.zeros((0, 4))
+            bar.update(1)
+    write_h5_matches(cached, matches, meta)
+    return read_h5_matches(cached, scene.pairs)  # as a rerun reads them (float32 on disk)

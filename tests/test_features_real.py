@@ -204,3 +204,47 @@ def test_lund_forward_motion_registers_with_learned_features(shared_data, learne
           sfm["features"], gate)
     assert sfm["registered"] >= 26
     assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_after"] >= 24
+
+
+def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data, learned_models, tmp_path):
+    """d2p-eval's --matcher aliked_lightglue on sacre_coeur pairs (with its reference calibration,
+    from pixel-perfect-sfm): B on those matches recovers the reference relative rotation, a
+    second call reuses the cached file, and other settings recompute it."""
+    import h5py
+
+    from d2p_eval.dataset import EvalImage, EvalScene
+    from d2p_eval.estimators import PairInput, make_estimator, EstimatorSettings
+    from d2p_eval.geometry import relative_pose, rotation_error_deg
+    from d2p_eval.matches import aliked_lightglue_matches
+
+    folder = shared_data / "sfm" / "sacre_coeur"
+    images = {}
+    for path in sorted((folder / "reference").glob("calibration_*.h5"))[:4]:
+        name = path.stem.removeprefix("calibration_") + ".jpg"
+        with h5py.File(path, "r") as fh:
+            rgb = al.read_rgb(folder / "images" / name)
+            images[name] = EvalImage(name, np.asarray(fh["K"]), (rgb.shape[1], rgb.shape[0]), np.asarray(fh["R"]),
+                                     np.asarray(fh["T"]).reshape(3))
+    names = sorted(images)
+    pairs = [(names[0], names[1]), (names[0], names[2]), (names[1], names[3])]
+    scene = EvalScene("sacre_coeur", "statues", folder, images, pairs, "test")
+    cache = tmp_path / "matches"
+    matches = aliked_lightglue_matches(scene, cache)
+    errors = []
+    for a, b in pairs:
+        m = matches[(a, b)]
+        ia, ib = images[a], images[b]
+        R, t = relative_pose(ia.R, ia.t, ib.R, ib.t)
+        pair = PairInput(m[:, :2], m[:, 2:], None, None, ia.K, ib.K, ia.size, ib.size, R, t)
+        est = make_estimator("B", EstimatorSettings())(pair)
+        errors.append(rotation_error_deg(est.R, R))
+        print(f"{a} {b}: {len(m)} matches, {est.num_inliers} B inliers, rotation error {errors[-1]:.2f} deg")
+        assert len(m) > 200 and est.num_inliers > 0.5 * len(m)
+    assert max(errors) < 2.0
+    cached = cache / "sacre_coeur_aliked_lightglue.h5"
+    stamp = cached.stat().st_mtime_ns
+    again = aliked_lightglue_matches(scene, cache)
+    assert cached.stat().st_mtime_ns == stamp and all(np.array_equal(again[p], matches[p])
+                                                      for p in pairs)
+    fewer = aliked_lightglue_matches(scene, cache, al.LearnedSettings(max_keypoints=512))
+    assert cached.stat().st_mtime_ns != stamp and len(fewer[pairs[0]]) < len(matches[pairs[0]])

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models import Models, PairData, reprojection, rodrigues, sampson, sampson_sq
+from .models import Models, PairData, reprojection, rodrigues, sampson_sq, skew
 
 # LM stops when a step lowers the cost by less than this fraction: later steps move the pose by
 # far less than the noise (benchmarks/eval.py prints the errors to check a change of it).
@@ -70,72 +70,49 @@ def score_models(models: Models, data: PairData, thr: Thresholds, reprojection_s
     """MSAC score and inlier count of each model: Sampson (hybrid) or symmetric reprojection (R)."""
     scores = np.empty(len(models))
     counts = np.empty(len(models), np.int64)
+    if reprojection_scoring:
+        from . import kernels
+
+        kernels.reprojection_scores(models.R, models.t, models.s, models.u, models.v, models.q,
+                                    data.x1, data.x2, data.d1, data.d2, thr.reproj**2, scores, counts)
+        return scores, counts
+    t2 = np.float32(thr.sampson**2)
     for start in range(0, len(models), SCORE_CHUNK):
         chunk = models[start:start + SCORE_CHUNK]
-        sq = _scoring_sq(chunk, data, thr, reprojection_scoring)
-        if reprojection_scoring:
-            r1, r2 = sq
-            t2 = thr.reproj**2
-            scores[start:start + len(chunk)] = np.minimum(r1, t2).sum(1) + np.minimum(r2, t2).sum(1)
-            counts[start:start + len(chunk)] = ((r1 < t2) & (r2 < t2)).sum(1)
-        else:
-            t2 = np.float32(thr.sampson**2)
-            scores[start:start + len(chunk)] = np.minimum(sq, t2).sum(1, dtype=np.float64)
-            counts[start:start + len(chunk)] = (sq < t2).sum(1)
+        sq = sampson_sq(chunk, data, single=True)
+        scores[start:start + len(chunk)] = np.minimum(sq, t2).sum(1, dtype=np.float64)
+        counts[start:start + len(chunk)] = (sq < t2).sum(1)
     return scores, counts
 
 
-def _scoring_sq(models: Models, data: PairData, thr: Thresholds, reprojection_scoring: bool, single: bool = True):
-    if not reprojection_scoring:
-        return sampson_sq(models, data, single)
-    fwd, bwd, ok1, ok2 = reprojection(models, data)
-    r1 = fwd[:, 0] ** 2
-    r1 += fwd[:, 1] ** 2
-    r1[~ok1] = np.inf
-    r2 = bwd[:, 0] ** 2
-    r2 += bwd[:, 1] ** 2
-    r2[~ok2] = np.inf
-    return r1, r2
-
-
 def inlier_mask(model: Models, data: PairData, thr: Thresholds, reprojection_scoring: bool) -> np.ndarray:
-    sq = _scoring_sq(model, data, thr, reprojection_scoring, single=False)
-    if reprojection_scoring:
-        return (sq[0][0] < thr.reproj**2) & (sq[1][0] < thr.reproj**2)
-    return sq[0] < thr.sampson**2
+    if not reprojection_scoring:
+        return sampson_sq(model, data)[0] < thr.sampson**2
+    fwd, bwd, ok1, ok2 = reprojection(model, data)
+    t2 = thr.reproj**2
+    return ok1[0] & ok2[0] & (fwd[0, 0] ** 2 + fwd[0, 1] ** 2 < t2) & (bwd[0, 0] ** 2 + bwd[0, 1] ** 2 < t2)
 
 
 # ---------------------------------------------------------------- robust least squares
 
 
-def _residuals(models: Models, data: PairData, thr: Thresholds, w_sampson: float):
-    """(B, N, 5) residual vectors [sqrt(w) e_S, sqrt(lam) r_fwd, sqrt(lam) r_bwd] and (B, N, 3)
-    validity of the three blocks (a reprojection behind the camera is invalid)."""
-    fwd, bwd, ok1, ok2 = reprojection(models, data)
-    sl = np.sqrt(thr.lam)
-    B, N = ok1.shape
-    r = np.empty((B, N, 5))
-    r[..., 0] = np.sqrt(w_sampson) * sampson(models, data) if w_sampson > 0 else 0.0
-    r[..., 1:3] = sl * np.swapaxes(fwd, 1, 2)
-    r[..., 3:5] = sl * np.swapaxes(bwd, 1, 2)
-    valid = np.stack([np.full((B, N), w_sampson > 0), ok1, ok2], -1)
-    return r, valid
-
-
 class RobustLoss:
     """rho(x) of a squared block norm x, and its derivative (the IRLS weight)."""
 
+    KINDS = ("truncated", "cauchy", "truncated_cauchy")  # the order of kernels.TRUNCATED, ...
+
     def __init__(self, kind: str, c: float):
+        if kind not in self.KINDS:
+            raise ValueError(f"unknown loss {kind!r}")
         self.kind, self.c2 = kind, c * c
+        self.code = self.KINDS.index(kind)
 
     def rho(self, x: np.ndarray) -> np.ndarray:
         if self.kind == "truncated":
             return np.minimum(x, self.c2)
         if self.kind == "cauchy":
             return self.c2 * np.log1p(x / self.c2)
-        if self.kind == "truncated_cauchy":
-            return np.where(x <= self.c2, self.c2 * np.log1p(np.minimum(x, self.c2) / self.c2), self.c2 * np.log(2.0))
-        raise ValueError(f"unknown loss {self.kind!r}")
+        return np.where(x <= self.c2, self.c2 * np.log1p(np.minimum(x, self.c2) / self.c2), self.c2 * np.log(2.0))
 
     def weight(self, x: np.ndarray) -> np.ndarray:
         if self.kind == "truncated":
@@ -167,31 +144,65 @@ def apply_step(model: Models, delta: np.ndarray, free: FreeParams) -> Models:
     return Models(R, t, s, u, v, q)
 
 
-def _step_sizes(model: Models, data: PairData, free: FreeParams) -> np.ndarray:
-    d1 = float(np.mean(np.abs(data.d1))) or 1.0
-    d2 = float(np.mean(np.abs(data.d2))) or 1.0
-    h = [1e-7] * 3 + [1e-7 * max(float(np.linalg.norm(model.t[0])), 1e-2 * d1)] * 3 + [1e-7 * max(abs(float(model.s[0])), 1e-9)]
-    if free.shift:
-        h += [1e-7 * d1, 1e-7 * d2]
+class _Objective:
+    """The robust hybrid cost of one pair's points and its normal equations, for models near
+    one another (a refinement): the compiled loops of solvers.kernels with the arrays they need."""
+
+    def __init__(self, data: PairData, thr: Thresholds, free: FreeParams, w_sampson: float, loss: RobustLoss):
+        from . import kernels
+
+        self.kernels = kernels
+        self.x1, self.x2 = np.ascontiguousarray(data.x1, float), np.ascontiguousarray(data.x2, float)
+        self.d1, self.d2 = np.ascontiguousarray(data.d1, float), np.ascontiguousarray(data.d2, float)
+        self.lam, self.w_s, self.loss, self.free = thr.lam, w_sampson, loss, free
+        self.invalid_cost = loss.invalid_cost
+        k = 7
+        self.col_u = self.col_v = self.col_q = -1
+        if free.shift:
+            self.col_u, self.col_v, k = 7, 8, 9
+        if free.focal:
+            self.col_q = k
+
+    def cost(self, model: Models):
+        """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
+        n = len(self.x1)
+        sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
+        cost = self.kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), _epipolar(model), self.x1,
+                                        self.x2, self.d1, self.d2, self.lam, self.w_s, self.loss.code,
+                                        self.loss.c2, self.invalid_cost, sq, valid)
+        return cost, sq, valid
+
+    def normal_equations(self, model: Models, weights: np.ndarray):
+        """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
+        F, dF = _epipolar(model, self.free)
+        return self.kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, self.x1, self.x2,
+                                             self.d1, self.d2, self.lam, max(self.w_s, 0.0), weights,
+                                             self.col_u, self.col_v, self.col_q)
+
+
+def _scalars(model: Models) -> tuple[float, float, float, float]:
+    return float(model.s[0]), float(model.u[0]), float(model.v[0]), float(model.q[0])
+
+
+_GEN = skew(np.eye(3))  # _GEN[k] = [e_k]x
+
+
+def _epipolar(model: Models, free: FreeParams | None = None):
+    """F = D [t]x R D of one model; with `free`, also dF (P, 3, 3), its derivative by each step
+    parameter (R' = exp([w]x) R: dE/dw_k = [t]x [e_k]x R, dE/dt_k = [e_k]x R; s, u, v: none)."""
+    R, t, q = model.R[0], model.t[0], float(model.q[0])
+    D = np.array([1.0 / q, 1.0 / q, 1.0])
+    E = skew(t) @ R
+    F = D[:, None] * E * D[None, :]
+    if free is None:
+        return F
+    dF = np.zeros((free.count, 3, 3))
+    dF[:3] = D[:, None] * (skew(t) @ _GEN @ R) * D[None, :]
+    dF[3:6] = D[:, None] * (_GEN @ R) * D[None, :]
     if free.focal:
-        h.append(1e-7 * float(model.q[0]))
-    return np.array(h)
-
-
-def _cost_and_blocks(model: Models, data: PairData, thr: Thresholds, w_s: float, loss: RobustLoss):
-    """Robust cost of one model over all points, with its squared block norms (N, 3) and their
-    validity, computed without residual vectors; the blocks also pick the next LM step's points."""
-    fwd, bwd, ok1, ok2 = reprojection(model, data)
-    lam = thr.lam
-    sq = np.empty((len(data), 3))
-    sq[:, 0] = w_s * sampson_sq(model, data)[0] if w_s > 0 else 0.0
-    sq[:, 1] = lam * (fwd[0, 0] ** 2 + fwd[0, 1] ** 2)
-    sq[:, 2] = lam * (bwd[0, 0] ** 2 + bwd[0, 1] ** 2)
-    valid = np.stack([np.full(len(data), w_s > 0), ok1[0], ok2[0]], -1)
-    cost = np.where(valid, loss.rho(sq), loss.invalid_cost)
-    if w_s <= 0:
-        cost[:, 0] = 0.0
-    return float(cost.sum()), sq, valid
+        dD = np.array([-1.0 / q**2, -1.0 / q**2, 0.0])
+        dF[free.count - 1] = dD[:, None] * E * D[None, :] + D[:, None] * E * dD[None, :]
+    return F, dF
 
 
 def refine(model: Models, data: PairData, thr: Thresholds, free: FreeParams, *, w_sampson: float,
@@ -199,30 +210,20 @@ def refine(model: Models, data: PairData, thr: Thresholds, free: FreeParams, *, 
            cost_tol: float | None = None) -> Models:
     """Levenberg–Marquardt on the robust hybrid cost (IRLS weights per residual block).
 
-    Jacobians are forward differences, evaluated as one batch of perturbed models on the points
-    whose blocks currently carry weight (one vectorised pass instead of one per parameter); the
-    cost of an accepted step supplies the next step's weights, so each iteration evaluates all
-    points once."""
+    The Jacobian is analytic, and the cost and the normal equations are each one compiled pass
+    over the points (solvers.kernels); the cost of an accepted step supplies the next step's
+    weights."""
     if len(data) == 0:
         return model
     cost_tol = COST_TOL if cost_tol is None else cost_tol
-    P = free.count
-    h = _step_sizes(model, data, free)
-    steps = np.vstack([np.zeros(P), np.diag(h)])
-    cost, sq, valid = _cost_and_blocks(model, data, thr, w_sampson, loss)
+    objective = _Objective(data, thr, free, w_sampson, loss)
+    cost, sq, valid = objective.cost(model)
     lam = 1e-3
     for _ in range(max_iterations):
-        w_block = np.where(valid, loss.weight(sq), 0.0)  # (N, 3)
-        active = np.any(w_block > 0, axis=1)
-        if not active.any():
+        weights = np.where(valid, loss.weight(sq), 0.0)  # (N, 3)
+        if not weights.any():
             break
-        sub = data.subset(active)
-        r, _ = _residuals(apply_step(model, steps, free), sub, thr, w_sampson)
-        J = (r[1:] - r[0][None]) / h[:, None, None]  # (P, Na, 5)
-        w = np.repeat(w_block[active], [1, 2, 2], axis=1)  # (Na, 5)
-        Jw = J * w[None]
-        H = np.einsum("pnk,qnk->pq", Jw, J)
-        g = np.einsum("pnk,nk->p", Jw, r[0])
+        H, g = objective.normal_equations(model, weights)
         if np.max(np.abs(g)) < gradient_tol:
             break
         improved = converged = False
@@ -234,7 +235,7 @@ def refine(model: Models, data: PairData, thr: Thresholds, free: FreeParams, *, 
                 lam *= 10
                 continue
             trial = apply_step(model, delta, free)
-            new_cost, new_sq, new_valid = _cost_and_blocks(trial, data, thr, w_sampson, loss)
+            new_cost, new_sq, new_valid = objective.cost(trial)
             if new_cost < cost:
                 converged = cost - new_cost < cost_tol * cost
                 model, cost, sq, valid, improved = trial, new_cost, new_sq, new_valid, True

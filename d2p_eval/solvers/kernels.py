@@ -1,0 +1,257 @@
+"""Compiled per-point loops of the refinement: the robust hybrid cost, the normal equations of
+its analytic Jacobian, and symmetric-reprojection scoring of many models.
+
+Levenberg–Marquardt evaluates one model on every point about ten times per local optimisation
+and some ten local optimisations run per pair; in numpy each evaluation is some hundred passes
+over the points (one per array operation), so the refinement took most of an estimator's time.
+One numba loop per evaluation visits each point once. No fastmath and no parallel loops: the
+sums run in point order, so a result does not depend on the machine's threads.
+
+The model is (R, t, s, u, v, q) as in solvers.models: a point of image 1 is D (d1 + u) X1 with
+D = diag(1/q, 1/q, 1) and X = [x, 1]; forward Z1 = R P1 + t is projected into image 2, backward
+Z2 = R^T (s D (d2 + v) X2 - t) into image 1, and the Sampson error is that of F = D [t]x R D.
+Parameters of a step (ransac.apply_step): [w (3), t (3), s, (u, v), (q)], R' = exp([w]x) R.
+Residual blocks: 0 Sampson (weight w_s), 1 forward, 2 backward (weight lam each).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+TRUNCATED, CAUCHY, TRUNCATED_CAUCHY = 0, 1, 2
+_Z_MIN = 1e-12  # a point at or behind this depth is behind the camera (models.reprojection's rule)
+_TINY = np.finfo(np.float64).tiny
+
+
+@njit(cache=True, inline="always")
+def _rho(x, kind, c2):
+    if kind == TRUNCATED:
+        return min(x, c2)
+    if kind == CAUCHY:
+        return c2 * np.log1p(x / c2)
+    if x <= c2:
+        return c2 * np.log1p(x / c2)
+    return c2 * np.log(2.0)
+
+
+@njit(cache=True)
+def _points(R, t, s, u, v, q, x1, y1, x2, y2, d1, d2, out):
+    """Z1 (out[0:3]) and Z2 (out[3:6]) of one correspondence."""
+    a = (d1 + u) / q
+    p0, p1, p2 = a * x1, a * y1, d1 + u
+    for i in range(3):
+        out[i] = R[i, 0] * p0 + R[i, 1] * p1 + R[i, 2] * p2 + t[i]
+    b = s * (d2 + v)
+    w0, w1, w2 = b * x2 / q - t[0], b * y2 / q - t[1], b - t[2]
+    for i in range(3):
+        out[3 + i] = R[0, i] * w0 + R[1, i] * w1 + R[2, i] * w2
+
+
+@njit(cache=True)
+def _sampson_parts(F, x1, y1, x2, y2, ab):
+    """a = F X1 (ab[0:3]), b = F^T X2 (ab[3:6]); returns x2' F x1 and the Sampson denominator."""
+    for i in range(3):
+        ab[i] = F[i, 0] * x1 + F[i, 1] * y1 + F[i, 2]
+        ab[3 + i] = F[0, i] * x2 + F[1, i] * y2 + F[2, i]
+    num = x2 * ab[0] + y2 * ab[1] + ab[2]
+    den = max(ab[0] * ab[0] + ab[1] * ab[1] + ab[3] * ab[3] + ab[4] * ab[4], _TINY)
+    return num, den
+
+
+@njit(cache=True)
+def hybrid_cost(R, t, s, u, v, q, F, x1, x2, d1, d2, lam, w_s, kind, c2, invalid_cost, sq, valid):
+    """Robust cost of one model over all points; fills the squared block norms sq (N, 3) and the
+    blocks' validity (N, 3). A block behind the camera costs invalid_cost; with w_s <= 0 the
+    Sampson block is absent (cost 0, invalid)."""
+    Z = np.empty(6)
+    ab = np.empty(6)
+    cost = 0.0
+    for n in range(x1.shape[0]):
+        _points(R, t, s, u, v, q, x1[n, 0], x1[n, 1], x2[n, 0], x2[n, 1], d1[n], d2[n], Z)
+        if w_s > 0:
+            num, den = _sampson_parts(F, x1[n, 0], x1[n, 1], x2[n, 0], x2[n, 1], ab)
+            sq[n, 0] = w_s * num * num / den
+            valid[n, 0] = True
+            cost += _rho(sq[n, 0], kind, c2)
+        else:
+            sq[n, 0] = 0.0
+            valid[n, 0] = False
+        for blk in range(2):
+            z = Z[3 * blk + 2]
+            target0 = x2[n, 0] if blk == 0 else x1[n, 0]
+            target1 = x2[n, 1] if blk == 0 else x1[n, 1]
+            ok = z > _Z_MIN
+            k = q / (z if ok else 1.0)
+            e0 = Z[3 * blk] * k - target0
+            e1 = Z[3 * blk + 1] * k - target1
+            sq[n, 1 + blk] = lam * (e0 * e0 + e1 * e1)
+            valid[n, 1 + blk] = ok
+            cost += _rho(sq[n, 1 + blk], kind, c2) if ok else invalid_cost
+    return cost
+
+
+@njit(cache=True)
+def _accumulate(H, g, J, r, rows0, rows1, w):
+    """H += w J_rows^T J_rows and g += w J_rows^T r_rows, upper triangle of H only."""
+    P = H.shape[0]
+    for k in range(rows0, rows1):
+        for i in range(P):
+            wi = w * J[k, i]
+            g[i] += wi * r[k]
+            for j in range(i, P):
+                H[i, j] += wi * J[k, j]
+
+
+@njit(cache=True)
+def normal_equations(R, t, s, u, v, q, F, dF, x1, x2, d1, d2, lam, w_s, weights, col_u, col_v, col_q):
+    """J^T W J and J^T W r of the hybrid residuals over the points whose blocks carry weight
+    (weights (N, 3)). dF (P, 3, 3) holds the derivatives of F by each parameter. Columns of
+    u, v, q are col_u, col_v, col_q (-1 where the parameter is fixed).
+
+    Rows of a reprojection block are pi . dZ with pi = (q / Z_z)(e_x - p_x e_z) (or e_y), so
+    pi . (e_k x Y) = e_k . (Y x pi) gives the rotation columns; backward, R'^T = R^T (I - [w]x)
+    makes dZ2/dw_k = Z2 x R[k], so the rotation columns are R (pi x Z2)."""
+    P = dF.shape[0]
+    H = np.zeros((P, P))
+    g = np.zeros(P)
+    J = np.zeros((5, P))
+    r = np.zeros(5)
+    Z = np.empty(6)
+    ab = np.empty(6)
+    sl = np.sqrt(lam)
+    sw = np.sqrt(max(w_s, 0.0))
+    iq = 1.0 / q
+    for n in range(x1.shape[0]):
+        w0, w1, w2 = weights[n, 0], weights[n, 1], weights[n, 2]
+        if w0 <= 0 and w1 <= 0 and w2 <= 0:
+            continue
+        X1x, X1y, X2x, X2y = x1[n, 0], x1[n, 1], x2[n, 0], x2[n, 1]
+        _points(R, t, s, u, v, q, X1x, X1y, X2x, X2y, d1[n], d2[n], Z)
+        if w1 > 0:  # forward, rows 1 and 2
+            J[1, :] = 0.0
+            J[2, :] = 0.0
+            iz = 1.0 / Z[2]
+            px, py = Z[0] * iz, Z[1] * iz
+            c = q * sl * iz
+            r[1] = sl * (q * px - X2x)
+            r[2] = sl * (q * py - X2y)
+            Y0, Y1, Y2 = Z[0] - t[0], Z[1] - t[1], Z[2] - t[2]
+            J[1, 0], J[1, 1], J[1, 2] = -c * px * Y1, c * Y2 + c * px * Y0, -c * Y1
+            J[2, 0], J[2, 1], J[2, 2] = -c * py * Y1 - c * Y2, c * py * Y0, c * Y0
+            J[1, 3], J[1, 5] = c, -c * px
+            J[2, 4], J[2, 5] = c, -c * py
+            if col_u >= 0:  # dZ1/du = R D X1
+                g0 = R[0, 0] * X1x * iq + R[0, 1] * X1y * iq + R[0, 2]
+                g1 = R[1, 0] * X1x * iq + R[1, 1] * X1y * iq + R[1, 2]
+                g2 = R[2, 0] * X1x * iq + R[2, 1] * X1y * iq + R[2, 2]
+                J[1, col_u] = c * (g0 - px * g2)
+                J[2, col_u] = c * (g1 - py * g2)
+            if col_q >= 0:  # dZ1/dq = R (dD/dq) (d1 + u) X1, plus the projection's own q
+                a = -(d1[n] + u) * iq * iq
+                h0, h1, h2 = R[0, 0] * a * X1x + R[0, 1] * a * X1y, R[1, 0] * a * X1x + R[1, 1] * a * X1y, \
+                    R[2, 0] * a * X1x + R[2, 1] * a * X1y
+                J[1, col_q] = c * (h0 - px * h2) + sl * px
+                J[2, col_q] = c * (h1 - py * h2) + sl * py
+            _accumulate(H, g, J, r, 1, 3, w1)
+        if w2 > 0:  # backward, rows 3 and 4
+            J[3, :] = 0.0
+            J[4, :] = 0.0
+            Z0, Z1, Z2 = Z[3], Z[4], Z[5]
+            iz = 1.0 / Z2
+            px, py = Z0 * iz, Z1 * iz
+            c = q * sl * iz
+            r[3] = sl * (q * px - X1x)
+            r[4] = sl * (q * py - X1y)
+            cx0, cx1, cx2 = c * px * Z1, -c * px * Z0 - c * Z2, c * Z1  # pi_x x Z2
+            cy0, cy1, cy2 = c * Z2 + c * py * Z1, -c * py * Z0, -c * Z0  # pi_y x Z2
+            e = d2[n] + v
+            Wx, Wy, Wz = e * X2x * iq, e * X2y * iq, e  # W2 = D (d2 + v) X2
+            sx, sy = 0.0, 0.0  # R pi . W2 (the s column)
+            vx, vy = 0.0, 0.0  # R pi . D X2 (the v column, times s)
+            qx, qy = 0.0, 0.0  # R pi . (dD/dq) D^-1 W2 (the q column, times s)
+            DX = (X2x * iq, X2y * iq, 1.0)
+            dW = (-Wx * iq, -Wy * iq, 0.0)
+            for k in range(3):
+                J[3, k] = R[k, 0] * cx0 + R[k, 1] * cx1 + R[k, 2] * cx2
+                J[4, k] = R[k, 0] * cy0 + R[k, 1] * cy1 + R[k, 2] * cy2
+                rpx = c * (R[k, 0] - px * R[k, 2])
+                rpy = c * (R[k, 1] - py * R[k, 2])
+                J[3, 3 + k], J[4, 3 + k] = -rpx, -rpy
+                Wk = Wx if k == 0 else (Wy if k == 1 else Wz)
+                sx += rpx * Wk
+                sy += rpy * Wk
+                vx += rpx * DX[k]
+                vy += rpy * DX[k]
+                qx += rpx * dW[k]
+                qy += rpy * dW[k]
+            J[3, 6], J[4, 6] = sx, sy
+            if col_v >= 0:
+                J[3, col_v], J[4, col_v] = s * vx, s * vy
+            if col_q >= 0:
+                J[3, col_q], J[4, col_q] = s * qx + sl * px, s * qy + sl * py
+            _accumulate(H, g, J, r, 3, 5, w2)
+        if w0 > 0 and w_s > 0:  # Sampson, row 0: de/dF_ij = (X2_i X1_j - k (a'_i X1_j + X2_i b'_j)) / sd
+            num, den = _sampson_parts(F, X1x, X1y, X2x, X2y, ab)
+            sd = np.sqrt(den)
+            r[0] = sw * num / sd
+            k = num / den
+            X1v = (X1x, X1y, 1.0)
+            X2v = (X2x, X2y, 1.0)
+            for p in range(P):
+                acc = 0.0
+                for i in range(3):
+                    ai = ab[i] if i < 2 else 0.0
+                    for j in range(3):
+                        bj = ab[3 + j] if j < 2 else 0.0
+                        acc += dF[p, i, j] * (X2v[i] * X1v[j] - k * (ai * X1v[j] + X2v[i] * bj))
+                J[0, p] = sw * acc / sd
+            _accumulate(H, g, J, r, 0, 1, w0)
+    for i in range(P):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    return H, g
+
+
+@njit(cache=True)
+def reprojection_scores(R, t, s, u, v, q, x1, x2, d1, d2, t2, scores, counts):
+    """MSAC score (truncated at t2 per direction, a point behind a camera costs t2) and the count
+    of points inside t2 both ways, for each of B models (arrays of length B).
+
+    Written branch-free over the points, with the model folded into two 3x3 matrices, so the
+    compiler vectorises the inner loop: this is the whole cost of an R variant's first scoring."""
+    for b in range(R.shape[0]):
+        iq = 1.0 / q[b]
+        A = R[b].copy()  # forward: Z1 = (d1 + u) A [x1, y1, 1] + t, A = R D
+        Bm = R[b].T.copy()  # backward: Z2 = s (d2 + v) B [x2, y2, 1] - R^T t, B = R^T D
+        for i in range(3):
+            A[i, 0] *= iq
+            A[i, 1] *= iq
+            Bm[i, 0] *= iq
+            Bm[i, 1] *= iq
+        tf = t[b]
+        tb = np.empty(3)  # R^T t
+        for i in range(3):
+            tb[i] = R[b, 0, i] * tf[0] + R[b, 1, i] * tf[1] + R[b, 2, i] * tf[2]
+        qb, ub, vb, sb = q[b], u[b], v[b], s[b]
+        score = 0.0
+        count = 0
+        for n in range(x1.shape[0]):
+            a = d1[n] + ub
+            z0 = a * (A[0, 0] * x1[n, 0] + A[0, 1] * x1[n, 1] + A[0, 2]) + tf[0]
+            z1 = a * (A[1, 0] * x1[n, 0] + A[1, 1] * x1[n, 1] + A[1, 2]) + tf[1]
+            z2 = a * (A[2, 0] * x1[n, 0] + A[2, 1] * x1[n, 1] + A[2, 2]) + tf[2]
+            k = qb / z2
+            e0, e1 = z0 * k - x2[n, 0], z1 * k - x2[n, 1]
+            ef = e0 * e0 + e1 * e1 if z2 > _Z_MIN else np.inf
+            c = sb * (d2[n] + vb)
+            w0 = c * (Bm[0, 0] * x2[n, 0] + Bm[0, 1] * x2[n, 1] + Bm[0, 2]) - tb[0]
+            w1 = c * (Bm[1, 0] * x2[n, 0] + Bm[1, 1] * x2[n, 1] + Bm[1, 2]) - tb[1]
+            w2 = c * (Bm[2, 0] * x2[n, 0] + Bm[2, 1] * x2[n, 1] + Bm[2, 2]) - tb[2]
+            k = qb / w2
+            e0, e1 = w0 * k - x1[n, 0], w1 * k - x1[n, 1]
+            eb = e0 * e0 + e1 * e1 if w2 > _Z_MIN else np.inf
+            score += min(ef, t2) + min(eb, t2)
+            count += (ef < t2) & (eb < t2)
+        scores[b] = score
+        counts[b] = count

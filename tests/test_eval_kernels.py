@@ -1,0 +1,119 @@
+"""The compiled refinement loops (d2p_eval.solvers.kernels) against the numpy residuals of
+solvers.models: the same cost, the same scores, and normal equations whose analytic Jacobian
+matches central differences of those residuals, for every free-parameter set."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from d2p_eval.solvers.models import Models, PairData, reprojection, rodrigues, sampson
+from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _Objective, apply_step, score_models
+
+THR = Thresholds(0.004, 0.03)
+
+
+def _pair(rng, n=60):
+    """Random correspondences (most of them not consistent with any model: the residuals are
+    large and varied, which exercises every term) and one model with non-trivial s, u, v, q."""
+    data = PairData(rng.normal(size=(n, 2)) * 0.4, rng.normal(size=(n, 2)) * 0.4,
+                    rng.uniform(3, 6, n), rng.uniform(3, 6, n))
+    model = Models.one(rodrigues(rng.normal(size=(1, 3)) * 0.2)[0], rng.normal(size=3), 1.3, 0.2, -0.1, 1.4)
+    return data, model
+
+
+def _residual_vector(model: Models, data: PairData, w_s: float) -> np.ndarray:
+    """(N, 5) [sqrt(w_s) e_S, sqrt(lam) r_fwd, sqrt(lam) r_bwd] from the numpy residuals."""
+    fwd, bwd, _, _ = reprojection(model, data)
+    sl = np.sqrt(THR.lam)
+    e = np.sqrt(w_s) * sampson(model, data)[0] if w_s > 0 else np.zeros(len(data))
+    return np.column_stack([e, sl * fwd[0].T, sl * bwd[0].T])
+
+
+def _fixed(model: Models, free: FreeParams) -> Models:
+    """The model with the parameters that `free` does not refine at their neutral values."""
+    return Models(model.R, model.t, model.s, model.u if free.shift else np.zeros(1),
+                  model.v if free.shift else np.zeros(1), model.q if free.focal else np.ones(1))
+
+
+@pytest.mark.parametrize("shift", [False, True])
+@pytest.mark.parametrize("focal", [False, True])
+@pytest.mark.parametrize("w_s", [1.0, 0.0])
+def test_normal_equations_match_central_differences(shift, focal, w_s):
+    rng = np.random.default_rng(3)
+    data, model = _pair(rng)
+    free = FreeParams(shift, focal)
+    model = _fixed(model, free)
+    loss = RobustLoss("cauchy", THR.sampson)
+    objective = _Objective(data, THR, free, w_s, loss)
+    _, _, valid = objective.cost(model)
+    assert valid[:, 1:].all(), "the test pair should have every point in front of both cameras"
+    weights = np.where(valid, rng.uniform(0.2, 1.0, valid.shape), 0.0)
+    weights[::7] = 0.0  # points without weight are skipped
+    H, g = objective.normal_equations(model, weights)
+
+    P, h = free.count, 1e-6
+    J = np.empty((len(data), 5, P))
+    for p in range(P):
+        step = np.zeros(P)
+        step[p] = h
+        plus = _residual_vector(apply_step(model, step, free), data, w_s)
+        minus = _residual_vector(apply_step(model, -step, free), data, w_s)
+        J[..., p] = (plus - minus) / (2 * h)
+    r = _residual_vector(model, data, w_s)
+    w = weights[:, [0, 1, 1, 2, 2]]
+    H_ref = np.einsum("nkp,nk,nkq->pq", J, w, J)
+    g_ref = np.einsum("nkp,nk,nk->p", J, w, r)
+    scale = np.abs(H_ref).max()
+    np.testing.assert_allclose(H, H_ref, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-6 * np.abs(g_ref).max())
+    np.testing.assert_array_equal(H, H.T)
+
+
+@pytest.mark.parametrize("kind", RobustLoss.KINDS)
+def test_hybrid_cost_is_the_robust_sum_of_the_numpy_residuals(kind):
+    rng = np.random.default_rng(5)
+    data, model = _pair(rng)
+    model.t[0, 2] = 4.0  # moves some points behind camera 2: their blocks cost the flat invalid cost
+    loss = RobustLoss(kind, THR.sampson)
+    cost, sq, valid = _Objective(data, THR, FreeParams(True, True), 1.0, loss).cost(model)
+    fwd, bwd, ok1, ok2 = reprojection(model, data)
+    assert 0 < (~ok1[0]).sum() + (~ok2[0]).sum() < len(data)
+    sq_ref = np.column_stack([sampson(model, data)[0] ** 2, THR.lam * (fwd[0] ** 2).sum(0),
+                              THR.lam * (bwd[0] ** 2).sum(0)])
+    valid_ref = np.column_stack([np.ones(len(data), bool), ok1[0], ok2[0]])
+    np.testing.assert_array_equal(valid, valid_ref)
+    np.testing.assert_allclose(sq[valid], sq_ref[valid], rtol=1e-10)
+    cost_ref = np.where(valid_ref, loss.rho(sq_ref), loss.invalid_cost).sum()
+    assert cost == pytest.approx(cost_ref, rel=1e-12)
+
+    # the R variants have no Sampson block
+    cost_r, _, valid_r = _Objective(data, THR, FreeParams(), -1.0, loss).cost(model)
+    assert not valid_r[:, 0].any()
+    assert cost_r == pytest.approx(np.where(valid_ref[:, 1:], loss.rho(sq_ref[:, 1:]), loss.invalid_cost).sum(),
+                                   rel=1e-12)
+
+
+def test_reprojection_scores_equal_the_numpy_msac_scores():
+    rng = np.random.default_rng(9)
+    data, _ = _pair(rng, n=200)
+    B = 40
+    models = Models(rodrigues(rng.normal(size=(B, 3)) * 0.2), rng.normal(size=(B, 3)), rng.uniform(0.5, 2, B),
+                    rng.normal(size=B) * 0.1, rng.normal(size=B) * 0.1, rng.uniform(0.8, 1.5, B))
+    models.t[:10, 2] = 4.0  # some points behind camera 1 in the backward direction
+    # the first model explains the first half of the points exactly (q = 1, u = v = 0)
+    models.q[0], models.u[0], models.v[0] = 1.0, 0.0, 0.0
+    X1 = np.c_[data.x1, np.ones(len(data))] * data.d1[:, None]
+    X2 = X1 @ models.R[0].T + models.t[0]
+    half = slice(0, len(data) // 2)
+    data.x2[half] = X2[half, :2] / X2[half, 2:]
+    data.d2[half] = X2[half, 2] / models.s[0]
+    data = PairData(data.x1, data.x2, data.d1, data.d2)
+    scores, counts = score_models(models, data, THR, reprojection_scoring=True)
+    fwd, bwd, ok1, ok2 = reprojection(models, data)
+    t2 = THR.reproj**2
+    e1 = np.where(ok1, (fwd**2).sum(1), np.inf)
+    e2 = np.where(ok2, (bwd**2).sum(1), np.inf)
+    np.testing.assert_allclose(scores, np.minimum(e1, t2).sum(1) + np.minimum(e2, t2).sum(1), rtol=1e-12)
+    np.testing.assert_array_equal(counts, ((e1 < t2) & (e2 < t2)).sum(1))
+    assert counts[0] >= len(data) // 2 and (~ok2).any()
