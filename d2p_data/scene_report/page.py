@@ -82,10 +82,26 @@ def _fmt(value) -> str:
     return str(value)
 
 
+# JPEG decoding scaled by 1/2, 1/4 or 1/8 in the DCT (libjpeg): a 1080p frame's 200-px thumbnail
+# decodes in a fraction of a full decode; the area resize then only goes the rest of the way.
+_REDUCED = ((8, "IMREAD_REDUCED_COLOR_8"), (4, "IMREAD_REDUCED_COLOR_4"), (2, "IMREAD_REDUCED_COLOR_2"))
+
+
 def _write_thumb(source: Path, target: Path, width: int) -> bool:
     import cv2
 
-    bgr = cv2.imread(str(source), cv2.IMREAD_COLOR) if source.is_file() else None
+    if not source.is_file():
+        return False
+    flag = cv2.IMREAD_COLOR
+    from PIL import Image
+    try:
+        with Image.open(source) as image:  # reads the header only
+            full_width, is_jpeg = image.size[0], image.format == "JPEG"
+    except OSError:
+        return False
+    if is_jpeg:
+        flag = next((getattr(cv2, name) for factor, name in _REDUCED if full_width // factor >= width), flag)
+    bgr = cv2.imread(str(source), flag)
     if bgr is None:
         return False
     scale = width / bgr.shape[1]
@@ -181,14 +197,25 @@ _FRAME_CLASS = {PUBLISHED: "published", BLURRED: "dropped", REMOVED: "removed", 
 
 
 def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..parallel import available_cores
+
     (assets / "frames").mkdir(exist_ok=True)
-    cards = []
-    for row in progress(f.frames, desc="report: frames", unit="frame"):
+
+    def thumb_of(row) -> bool:
         stem = Path(row.name).stem
         source = scene.frames_dir / row.name if (scene.frames_dir / row.name).is_file() else scene.images_dir / row.name
-        thumb = f"assets/frames/{stem}.jpg"
-        img = (f"<img src='{_src(thumb)}' alt='{_esc(row.name)}'>"
-               if _write_thumb(source, assets / "frames" / f"{stem}.jpg", THUMB_WIDTH) else "")
+        return _write_thumb(source, assets / "frames" / f"{stem}.jpg", THUMB_WIDTH)
+
+    # each thumbnail is its own file (the same bytes whatever the order); OpenCV releases the GIL
+    with ThreadPoolExecutor(max_workers=available_cores()) as pool:
+        written = list(progress(pool.map(thumb_of, f.frames), total=len(f.frames), desc="report: frames",
+                                unit="frame"))
+    cards = []
+    for row, ok in zip(f.frames, written):
+        thumb = f"assets/frames/{Path(row.name).stem}.jpg"
+        img = f"<img src='{_src(thumb)}' alt='{_esc(row.name)}'>" if ok else ""
         facts = []
         if row.time_s is not None:
             facts.append(f"t={row.time_s:.1f} s")
