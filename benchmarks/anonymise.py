@@ -67,6 +67,7 @@ def main() -> None:
     }
     cases.update({name: (lambda bgr, d=detectors[name], o=o: anonymise_image(bgr, d, o))
                   for name, o in configs.items()})
+    judged: dict[str, float] = {}
     for label, images in sets.items():
         results = {}
         for name, fn in cases.items():
@@ -84,6 +85,7 @@ def main() -> None:
         print(f"{'case':38s} {'s/MP':>7s} {'vs YOLO@640':>12s}")
         for name, value in results.items():
             print(f"{name:38s} {value:7.2f} {value / base:12.2f}")
+        judged[label] = results["default"] / base
         print("recall of the default against the reference, per image:")
         print(f"{'image':24s} {'masked':>7s} {'ref':>7s} {'pixels':>7s} {'persons':>8s} {'faces':>7s}")
         for k, bgr in enumerate(images):
@@ -98,6 +100,8 @@ def main() -> None:
     for name, o in configs.items():
         mask, _ = anonymise_image(bgr, detectors[name], o)
         print(f"quidditch IoU with easy-anon, {name}: {(mask & reference).sum() / (mask | reference).sum():.3f}")
+    print("default / one YOLOv5s-seg pass at 640 (goal <= 2): "
+          + ", ".join(f"{label} {ratio:.2f}x" for label, ratio in judged.items()))
 
 
 def recall(mask: np.ndarray, reference: np.ndarray, regions) -> list[str]:

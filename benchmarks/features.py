@@ -168,6 +168,9 @@ def main() -> None:
                       f"{len(ref['matches_' + variant])}, Jaccard {same:.3f}, stop layer "
                       f"{ort['stop_' + variant]} vs {ref['stop_' + variant]}")
             print(f"{kp:>9} {'ORT adaptive / fixed':<22} {ort['lightglue_adaptive_s'] / ort['lightglue_fixed_s']:7.2f}")
+            judged = (keypoints, ort["lightglue_adaptive_s"], ort["lightglue_adaptive_s"] / ref["lightglue_adaptive_s"])
+    print(f"LightGlue adaptive at {judged[0]} keypoints: {judged[1]:.2f} s a pair, ORT / PyTorch {judged[2]:.2f} "
+          "(goal: <= 1.3 s and <= 1.0 at 2048)")
 
 
 if __name__ == "__main__":

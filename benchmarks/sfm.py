@@ -94,8 +94,9 @@ def main() -> None:
         for _ in range(args.repeat):
             bare.append(bare_pycolmap(scene.frames_dir, names, work / "bare", args.threads))
             stage.append(stage_time(scene, args.threads, matching="exhaustive")[0])
+        overhead = min(stage) / min(bare)
         print(f"1. {args.images.name} ({len(names)} images): bare pycolmap {min(bare):.2f} s, "
-              f"sfm stage {min(stage):.2f} s, overhead ratio {min(stage) / min(bare):.3f}")
+              f"sfm stage {min(stage):.2f} s, overhead ratio {overhead:.3f}")
 
         orbit = prepare_scene(REPO / "examples" / "orbit" / "orbit.mp4", work / "orbit", frames={"fps": 2.4})
         frames = len(json.loads(orbit.frames_index_path.read_text())["kept"])
@@ -106,6 +107,7 @@ def main() -> None:
             seconds, stats = stage_time(orbit, args.threads, **sfm)
             print(f"   {label:<10}: {seconds:6.1f} s, registered {stats['registered']}/{stats['total']}, "
                   f"mean reprojection error {stats['mean_reprojection_error']} px")
+        print(f"sfm stage / bare pycolmap: {overhead:.3f} (goal <= 1.10)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -25,6 +25,7 @@ sys.path.insert(0, str(REPO))
 
 SETTINGS = {
     # name: sfm options on top of the vegetation preset
+    "retrieval-2048": {},  # the vegetation preset: 3 neighbours + 3 look-alike frames each
     "exhaustive-2048": {"matching": "exhaustive"},
     "sequential10-2048": {"matching": "sequential", "sequential_overlap": 10},
     "sequential10-1024": {"matching": "sequential", "sequential_overlap": 10, "aliked_max_keypoints": 1024},
@@ -62,11 +63,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--source", type=Path, default=REPO / "examples" / "orbit" / "orbit.mp4")
     parser.add_argument("--frames", type=int, default=80)
-    parser.add_argument("--settings", nargs="+", default=["sequential10-1024", "sequential10-2048"],
+    parser.add_argument("--settings", nargs="+", default=["retrieval-2048", "sequential10-2048"],
                         choices=sorted(SETTINGS))
     args = parser.parse_args()
     print(f"{'setting':<24} {'total s':>8} {'sfm s':>7} {'pairs':>6} {'LG s/pair':>9} {'stop':>5} "
           f"{'reg':>7} {'err sfm':>7} {'err gate':>8} {'kept':>5}")
+    totals: dict[str, float] = {}
     for name in args.settings:
         with tempfile.TemporaryDirectory() as tmp:
             r = run(args.source, args.frames, name, Path(tmp))
@@ -77,6 +79,9 @@ def main() -> None:
               f"{r['registered']}/{r['frames']:<4} {r['error_sfm'] or 0:7.3f} {r['error_gate'] or 0:8.3f} "
               f"{r['gate_images'] or 0:5d}", flush=True)
         print("   ", json.dumps({k: v for k, v in r.items() if k != "features"}), flush=True)
+        totals[name] = r["seconds"]
+    first = args.settings[0]
+    print(f"{first}: frames + sfm + gate in {totals[first]:.0f} s, {totals[first] / 360:.2f} of the 6-minute goal")
 
 
 if __name__ == "__main__":

@@ -478,6 +478,10 @@ def session(path: Path | None, providers: tuple[str, ...] = ("CPUExecutionProvid
     options.intra_op_num_threads = resolve_threads(threads)
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    # Flush subnormal floats to zero: LightGlue's attention underflows into them (its third
+    # layer took 2.5x the time of the others on a sacre_coeur pair), and x86 arithmetic on
+    # subnormals is ~100x slower. Values below 1.2e-38 change no match (tested) and no mask.
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(model_bytes if model_bytes is not None else str(path), options, providers=chosen)
 
 

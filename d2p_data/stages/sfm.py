@@ -68,14 +68,21 @@ class SfmOptions:
     """aliked_lightglue: LightGlue's early stopping and point pruning (2-3x faster on a CPU); false runs all layers."""
     onnx_device: Literal["cpu", "cuda"] = "cpu"
     """aliked_lightglue: onnxruntime device; cuda uses the CUDA provider when onnxruntime has it, else the CPU."""
-    matching: Literal["auto", "exhaustive", "sequential"] = "auto"
-    """exhaustive: every pair; sequential: neighbours in time; auto: exhaustive up to exhaustive_max_images."""
+    matching: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
+    """exhaustive: every pair; sequential: neighbours in time; retrieval: neighbours plus the most alike
+    frames (loop closure); auto: exhaustive up to exhaustive_max_images, sequential above."""
     exhaustive_max_images: int = 150
     """With matching auto, scenes with more frames than this use sequential matching."""
     sequential_overlap: int = 10
     """Sequential matching: each frame is matched with this many following frames."""
     loop_closure_stride: int = 0
     """Sequential matching: also match every frame with every k-th frame of the scene (0: off)."""
+    retrieval_neighbours: int = 3
+    """Retrieval matching: each frame is matched with this many following frames."""
+    retrieval_candidates: int = 3
+    """Retrieval matching: and with this many other frames that share the most mutual nearest neighbours."""
+    retrieval_keypoints: int = 256
+    """Retrieval matching: descriptors per frame the mutual nearest neighbours are counted on."""
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP incremental mapper, or the global mapper (GLOMAP)."""
     global_fallback: bool = True
@@ -98,6 +105,8 @@ class SfmOptions:
             raise ValueError("min_registered_fraction must be in (0, 1]")
         if self.sequential_overlap < 1 or self.loop_closure_stride < 0 or self.max_image_size < 64:
             raise ValueError("sequential_overlap >= 1, loop_closure_stride >= 0, max_image_size >= 64")
+        if self.retrieval_neighbours < 1 or self.retrieval_candidates < 0 or self.retrieval_keypoints < 16:
+            raise ValueError("retrieval_neighbours >= 1, retrieval_candidates >= 0, retrieval_keypoints >= 16")
         if self.aliked_max_image_size < 64 or self.aliked_max_keypoints < 2:
             raise ValueError("aliked_max_image_size >= 64 and aliked_max_keypoints >= 2")
         if not 0 <= self.aliked_min_score < 1 or not 0 <= self.lightglue_min_score < 1:
@@ -251,14 +260,20 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         log.info("sfm: %s features on %d frames", backend.name, len(names))
         feature_stats = backend.extract(job)
         _check_all_imported(database, names, scene.frames_dir)
-        pairs_path = None
-        if mode == "sequential":
-            pairs = sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
+        pairs_path, selection = None, {"mode": mode, "pairs": len(names) * (len(names) - 1) // 2}
+        if mode in ("sequential", "retrieval"):
+            if mode == "sequential":
+                pairs = sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
+            else:
+                selected = _retrieval_pairs(database, names, opts)
+                pairs = [(p.first, p.second) for p in selected]
+                selection.update(neighbours=opts.retrieval_neighbours, candidates=opts.retrieval_candidates,
+                                 keypoints=opts.retrieval_keypoints,
+                                 matched=[p.as_row() for p in selected])  # [first, second, reason, mutual NN]
+            selection["pairs"] = len(pairs)
             pairs_path = work / scene.match_pairs_path.name
             pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
-            log.info("sfm: sequential matching of %d pairs", len(pairs))
-        else:
-            log.info("sfm: exhaustive matching of %d pairs", len(names) * (len(names) - 1) // 2)
+        log.info("sfm: %s matching of %d pairs", mode, selection["pairs"])
         feature_stats.update(backend.match(job, pairs_path))
         models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)
         summary = _summarise(database, models, names, mode, opts.mapper, opts)
@@ -270,6 +285,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
                 models = fallback
                 summary = _summarise(database, models, names, mode, "global (fallback)", opts)
         summary["features"] = feature_stats
+        summary["pair_selection"] = selection
         summary["frame_motion"] = motion.as_dict() if motion else None
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         if summary["model_index"] is not None:
@@ -279,6 +295,17 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     return _result(summary)
 
 
+def _retrieval_pairs(database: Path, names: list[str], opts: SfmOptions) -> list:
+    """Neighbours and look-alike frames (d2p_data.retrieval) from the descriptors just extracted."""
+    from .. import retrieval
+
+    images = colmap.database_images(database)
+    samples = [retrieval.descriptor_sample(colmap.read_features(database, images[n][0])[1], opts.retrieval_keypoints)
+               for n in names]
+    counts = retrieval.mutual_neighbour_counts(samples)
+    return retrieval.select_pairs(names, counts, opts.retrieval_neighbours, opts.retrieval_candidates)
+
+
 def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
     """About what the database will hold: keypoints (24 B) and descriptors (SIFT 128 B, ALIKED
     512 B) of every image, and matches plus verified inliers (16 B a match, ~2000 a pair) of
@@ -286,9 +313,13 @@ def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
     checked first."""
     sift = opts.feature_backend == "sift"
     keypoints = opts.max_num_features if sift else opts.aliked_max_keypoints
-    pairs = (num_images * (num_images - 1) // 2 if mode == "exhaustive"
-             else num_images * (opts.sequential_overlap + (num_images // opts.loop_closure_stride
-                                                           if opts.loop_closure_stride else 0)))
+    if mode == "exhaustive":
+        pairs = num_images * (num_images - 1) // 2
+    elif mode == "retrieval":
+        pairs = num_images * (opts.retrieval_neighbours + opts.retrieval_candidates)
+    else:
+        pairs = num_images * (opts.sequential_overlap + (num_images // opts.loop_closure_stride
+                                                         if opts.loop_closure_stride else 0))
     return num_images * keypoints * (24 + (128 if sift else 512)) + pairs * 2000 * 16
 
 
