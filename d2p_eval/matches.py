@@ -122,18 +122,16 @@ def _reuse(cached: Path, pairs: list[tuple[str, str]], meta: dict) -> dict[tuple
 
 def compute_matches(scene: EvalScene, matcher: str, cache_dir: Path) -> dict[tuple[str, str], np.ndarray]:
     """Matches of every pair of the scene with a named matcher (MATCHERS), cached."""
-    if matcher == "sift":
-        return sift_matches(scene, cache_dir)
-    if matcher == "aliked_lightglue":
-        return aliked_lightglue_matches(scene, cache_dir)
-    raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
+    check_matcher(matcher, models=False)
+    compute = sift_matches if matcher == "sift" else aliked_lightglue_matches
+    return compute(scene, cache_dir)
 
 
-def check_matcher(matcher: str) -> None:
-    """Fail before any work when a matcher is unknown or its models are missing."""
+def check_matcher(matcher: str, *, models: bool = True) -> None:
+    """Fail before any work when a matcher is unknown or (models) its model files are missing."""
     if matcher not in MATCHERS:
         raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
-    if matcher == "aliked_lightglue":
+    if models and matcher == "aliked_lightglue":
         from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
         AlikedLightGlueBackend().check_models(LearnedSettings())
 

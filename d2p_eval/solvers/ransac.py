@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models import Models, PairData, reprojection, rodrigues, sampson_sq, skew
+from .models import Models, PairData, fundamental, reprojection, rodrigues, sampson_sq, skew
 
 # LM stops when a step lowers the cost by less than this fraction: later steps move the pose by
 # far less than the noise (benchmarks/eval.py prints the errors to check a change of it).
@@ -61,6 +61,12 @@ class FreeParams:
     @property
     def count(self) -> int:
         return 7 + 2 * self.shift + self.focal
+
+    @property
+    def columns(self) -> tuple[int, int, int]:
+        """Step columns of u, v and q ([w (3), t (3), s, (u, v), (q)]), -1 where fixed."""
+        u, v = (7, 8) if self.shift else (-1, -1)
+        return u, v, self.count - 1 if self.focal else -1
 
 
 # ---------------------------------------------------------------- scoring
@@ -134,13 +140,10 @@ def apply_step(model: Models, delta: np.ndarray, free: FreeParams) -> Models:
     R = rodrigues(delta[:, :3]) @ model.R[0]
     t = model.t[0] + delta[:, 3:6]
     s = model.s[0] + delta[:, 6]
-    k = 7
-    u = np.full(B, model.u[0])
-    v = np.full(B, model.v[0])
-    if free.shift:
-        u, v = u + delta[:, k], v + delta[:, k + 1]
-        k += 2
-    q = np.full(B, model.q[0]) + (delta[:, k] if free.focal else 0.0)
+    cu, cv, cq = free.columns
+    u = model.u[0] + (delta[:, cu] if cu >= 0 else np.zeros(B))
+    v = model.v[0] + (delta[:, cv] if cv >= 0 else np.zeros(B))
+    q = model.q[0] + (delta[:, cq] if cq >= 0 else np.zeros(B))
     return Models(R, t, s, u, v, q)
 
 
@@ -156,12 +159,6 @@ class _Objective:
         self.d1, self.d2 = np.ascontiguousarray(data.d1, float), np.ascontiguousarray(data.d2, float)
         self.lam, self.w_s, self.loss, self.free = thr.lam, w_sampson, loss, free
         self.invalid_cost = loss.invalid_cost
-        k = 7
-        self.col_u = self.col_v = self.col_q = -1
-        if free.shift:
-            self.col_u, self.col_v, k = 7, 8, 9
-        if free.focal:
-            self.col_q = k
 
     def cost(self, model: Models):
         """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
@@ -177,7 +174,7 @@ class _Objective:
         F, dF = _epipolar(model, self.free)
         return self.kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, self.x1, self.x2,
                                              self.d1, self.d2, self.lam, max(self.w_s, 0.0), weights,
-                                             self.col_u, self.col_v, self.col_q)
+                                             *self.free.columns)
 
 
 def _scalars(model: Models) -> tuple[float, float, float, float]:
@@ -190,18 +187,18 @@ _GEN = skew(np.eye(3))  # _GEN[k] = [e_k]x
 def _epipolar(model: Models, free: FreeParams | None = None):
     """F = D [t]x R D of one model; with `free`, also dF (P, 3, 3), its derivative by each step
     parameter (R' = exp([w]x) R: dE/dw_k = [t]x [e_k]x R, dE/dt_k = [e_k]x R; s, u, v: none)."""
+    F = fundamental(model)[0]
+    if free is None:
+        return F
     R, t, q = model.R[0], model.t[0], float(model.q[0])
     D = np.array([1.0 / q, 1.0 / q, 1.0])
     E = skew(t) @ R
-    F = D[:, None] * E * D[None, :]
-    if free is None:
-        return F
     dF = np.zeros((free.count, 3, 3))
     dF[:3] = D[:, None] * (skew(t) @ _GEN @ R) * D[None, :]
     dF[3:6] = D[:, None] * (_GEN @ R) * D[None, :]
     if free.focal:
         dD = np.array([-1.0 / q**2, -1.0 / q**2, 0.0])
-        dF[free.count - 1] = dD[:, None] * E * D[None, :] + D[:, None] * E * dD[None, :]
+        dF[free.columns[2]] = dD[:, None] * E * D[None, :] + D[:, None] * E * dD[None, :]
     return F, dF
 
 
