@@ -17,7 +17,8 @@ import time
 import numpy as np
 
 import d2p_data  # noqa: F401  (loads zlib before pycolmap)
-from d2p_data.stages.pairs import covisibility, observations
+from d2p_data.io.colmap import observations
+from d2p_data.protocol import covisibility
 
 
 def per_pair_loop(recon, min_covisible=20, min_overlap=0.1) -> set[tuple[int, int]]:
@@ -63,7 +64,7 @@ def main() -> None:
     print(f"model: {recon.num_reg_images()} images, {recon.num_points3D()} points, "
           f"{recon.compute_num_observations()} observations")
     start = time.perf_counter()
-    i, j, count, overlap = covisibility(observations(recon), 20, 0.1)
+    i, j, count, overlap = covisibility(observations(recon))
     ours = time.perf_counter() - start
     mine = {(int(a), int(b)) for a, b, c, o in zip(i, j, count, overlap) if c >= 20 and o >= 0.1}
     start = time.perf_counter()

@@ -217,7 +217,7 @@ def export(
         help="max_pairs written into the benchmark JSON (default 0: each scene's own pair setting).")] = 0,
 ) -> None:
     """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
-    from .export import export_reference
+    from .reference_export import export_reference
 
     if max_pairs < 0:
         raise InputError("--max-pairs must be >= 0")

@@ -26,6 +26,7 @@ from typing import Any
 
 from .errors import InputError
 from .io.fsutil import atomic_write_json
+from .protocol import SCENE_FILE, PublishedLayout
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -54,8 +55,13 @@ class SceneDir:
         return self.root.name
 
     @property
+    def published(self) -> PublishedLayout:
+        """The files a published scene consists of (d2p_data/protocol.py names them)."""
+        return PublishedLayout(self.root)
+
+    @property
     def scene_json_path(self) -> Path:
-        return self.root / "scene.json"
+        return self.published.scene_json_path
 
     @property
     def state_path(self) -> Path:
@@ -127,16 +133,16 @@ class SceneDir:
 
     @property
     def images_dir(self) -> Path:
-        return self.root / "images"
+        return self.published.images_dir
 
     @property
     def sparse_dir(self) -> Path:
-        return self.root / "sparse"
+        return self.published.sparse_dir
 
     @property
     def masks_dir(self) -> Path:
         """One PNG per published image, 0 = masked (a person), 255 = kept (easy-anon's polarity)."""
-        return self.root / "masks"
+        return self.published.masks_dir
 
     @property
     def unmasked_images_dir(self) -> Path:
@@ -145,12 +151,12 @@ class SceneDir:
 
     @property
     def pairs_path(self) -> Path:
-        return self.root / "pairs.txt"
+        return self.published.pairs_path
 
     @property
     def pairs_json_path(self) -> Path:
         """Every kept pair with its co-visible count and overlap."""
-        return self.root / "pairs.json"
+        return self.published.pairs_json_path
 
     @property
     def dist_dir(self) -> Path:
@@ -234,6 +240,16 @@ class SceneDir:
 TARBALL_SUFFIXES = (".tar.gz", ".tgz", ".tar")
 
 
+def find_scene_dirs(root: Path) -> list[SceneDir]:
+    """The scene folders of a dataset root (<category>/<scene>/ or <scene>/), or the root itself
+    when it is one; a folder is a scene when it holds scene.json."""
+    root = Path(root)
+    if (root / SCENE_FILE).is_file():
+        return [SceneDir(root)]
+    found = sorted(root.glob(f"*/*/{SCENE_FILE}")) + sorted(root.glob(f"*/{SCENE_FILE}"))
+    return [SceneDir(p.parent) for p in found]
+
+
 def path_kind(path: Path) -> str:
     """What a PATH given to validate or report is: "tarball", "scene" (a folder with scene.json)
     or "dataset" (any other folder)."""
@@ -244,4 +260,4 @@ def path_kind(path: Path) -> str:
         if not path.name.endswith(TARBALL_SUFFIXES):
             raise InputError("not a scene tarball (.tar.gz)", path=path)
         return "tarball"
-    return "scene" if (path / "scene.json").is_file() else "dataset"
+    return "scene" if (path / SCENE_FILE).is_file() else "dataset"

@@ -14,16 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from . import protocol
 from .errors import D2PError, InputError
-from .io import colmap
-from .io.images import decoded_size, list_images, metadata_segments
-from .io.package import MANIFEST_NAME, REQUIRED_MEMBERS, allowed_member, parse_manifest, safe_unpack
+from .io import colmap, pair_lists
 from .io.hashing import sha256_file
+from .io.images import decoded_size, list_images, metadata_segments
+from .io.package import parse_manifest, safe_unpack
 from .names import is_safe
-
-MAX_MEAN_ERROR_PX = 1.0
-SCENE_JSON_FIELDS = {"schema": int, "name": str, "category": str, "tool": dict, "source": dict,
-                     "device": str, "licence": str, "anonymisation": dict, "options": dict}
+from .protocol import MANIFEST_FILE, PublishedLayout, anonymisation_record
 
 
 @dataclass
@@ -51,25 +49,11 @@ class SceneReport:
                 "checks": [asdict(c) for c in self.checks]}
 
 
-def anonymisation_record(meta: dict) -> dict:
-    """The published record. A working scene.json holds the `anonymise` switch and, once the
-    anonymise stage ran, its record; a record made under the other setting of the switch does
-    not count (the switch was flipped since: the stage has to run again)."""
-    requested = meta.get("anonymise", True)
-    if "anonymisation" in meta:
-        record = meta["anonymisation"]
-        if "anonymise" not in meta or bool(record.get("requested", True)) == bool(requested):
-            return record
-    if requested:
-        return {"applied": False, "requested": True}
-    return {"applied": False, "requested": False, "reason": "anonymise: false recorded for this scene (no people in it)"}
-
-
-def _check_anonymisation(report: SceneReport, root: Path, meta: dict, image_names: set[str]) -> None:
+def _check_anonymisation(report: SceneReport, root: PublishedLayout, meta: dict, image_names: set[str]) -> None:
     record = anonymisation_record(meta)
     if record.get("applied"):
-        masks = {p.stem for p in list_images(root / "masks")} if (root / "masks").is_dir() else set()
-        missing = sorted(n for n in image_names if Path(n).stem not in masks)
+        masks = {p.name for p in list_images(root.masks_dir)} if root.masks_dir.is_dir() else set()
+        missing = sorted(n for n in image_names if protocol.mask_name(n) not in masks)
         report.add("anonymisation", not missing,
                    f"masks for all {len(image_names)} images" if not missing else f"no mask for {missing[:3]}")
         if not missing:
@@ -86,15 +70,15 @@ _MASK_ERODE_PX = 3
 _MAX_FILL_DEVIATION = 20.0
 
 
-def _check_masks_applied(report: SceneReport, root: Path, record: dict, image_names: set[str]) -> None:
+def _check_masks_applied(report: SceneReport, root: PublishedLayout, record: dict, image_names: set[str]) -> None:
     """Masks match their images in size and, for a solid fill, the masked pixels hold the fill colour."""
     import cv2
     colour = record.get("fill_color")
     bad_size, unfilled = [], []
     kernel = np.ones((2 * _MASK_ERODE_PX + 1,) * 2, np.uint8)
     for name in sorted(image_names):
-        mask = cv2.imread(str(root / "masks" / f"{Path(name).stem}.png"), cv2.IMREAD_GRAYSCALE)
-        image = cv2.imread(str(root / "images" / name), cv2.IMREAD_COLOR)
+        mask = cv2.imread(str(root.mask_path(name)), cv2.IMREAD_GRAYSCALE)
+        image = cv2.imread(str(root.images_dir / name), cv2.IMREAD_COLOR)
         if mask is None or image is None or mask.shape != image.shape[:2]:
             bad_size.append(name)
             continue
@@ -113,26 +97,25 @@ def _check_masks_applied(report: SceneReport, root: Path, record: dict, image_na
         report.add("masks_applied", True, f"masks match their images; {what}")
 
 
-def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> None:
+def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) -> None:
     """Every rule on a folder holding scene.json, images/, sparse/, pairs.txt (and a manifest if packaged)."""
-    from .stages.pairs import covisibility, observations, read_pairs
-
+    root = PublishedLayout(Path(folder))
     if packaged:
         _check_manifest(root, report)
         _check_members(root, report)
-    meta_path = root / "scene.json"
+    meta_path = root.scene_json_path
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
         report.add("scene_json", False, f"unreadable scene.json ({exc})")
         return
     if packaged:
-        wrong = [k for k, t in SCENE_JSON_FIELDS.items() if not isinstance(meta.get(k), t)]
+        wrong = [k for k, t in protocol.SCENE_JSON_FIELDS.items() if not isinstance(meta.get(k), t)]
         report.add("scene_json", not wrong, "all fields present" if not wrong else f"missing or wrong: {wrong}")
     else:
         report.add("scene_json", isinstance(meta.get("name"), str) and "options" in meta, "working scene.json")
     try:
-        recon = colmap.read_model(root / "sparse")
+        recon = colmap.read_model(root.sparse_dir)
     except (D2PError, ValueError) as exc:
         report.add("model", False, f"no readable model in sparse/ ({exc})")
         return
@@ -143,8 +126,8 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
     _check_cameras_plausible(report, recon, meta)
     in_model = {recon.image(i).name for i in recon.reg_image_ids()}
     all_images = {img.name for img in recon.images.values()}
-    on_disk = {p.relative_to(root / "images").as_posix() for p in list_images(root / "images")} \
-        if (root / "images").is_dir() else set()
+    on_disk = {p.relative_to(root.images_dir).as_posix() for p in list_images(root.images_dir)} \
+        if root.images_dir.is_dir() else set()
     unregistered = sorted(all_images - in_model)
     missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
     _check_images_decode(report, root, recon)
@@ -154,15 +137,12 @@ def validate_scene_root(root: Path, report: SceneReport, *, packaged: bool) -> N
     report.add("images_registered", not (missing or extra or unregistered),
                f"{len(in_model)} images, all registered and present" if not (missing or extra or unregistered)
                else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")
-    errors = colmap.reprojection_errors(recon)
-    every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
-    mean = float(every.mean()) if every.size else float("inf")
-    report.add("reprojection_error", mean < MAX_MEAN_ERROR_PX,
-               f"mean {mean:.3f} px over {every.size} observations (must be < {MAX_MEAN_ERROR_PX:g} px)")
-    _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs)
+    error = protocol.reprojection_check(colmap.reprojection_errors(recon, undistorted=True))
+    report.add("reprojection_error", error.passed, error.describe())
+    _check_pairs(root, recon, report, meta)
     _check_anonymisation(report, root, meta, in_model)
-    problems = {p.name: metadata_segments(p.read_bytes()) for p in list_images(root / "images")} \
-        if (root / "images").is_dir() else {}
+    problems = {p.name: metadata_segments(p.read_bytes()) for p in list_images(root.images_dir)} \
+        if root.images_dir.is_dir() else {}
     dirty = {k: v for k, v in problems.items() if v}
     report.add("image_metadata", not dirty, f"{len(problems)} images without metadata" if not dirty
                else f"{len(dirty)} images carry metadata, e.g. {next(iter(dirty.items()))}")
@@ -198,55 +178,57 @@ def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
                if not problems else "; ".join(problems[:3]))
 
 
-def _check_pairs(root, recon, report, meta, observations, covisibility, read_pairs) -> None:
-    pairs_path = root / "pairs.txt"
-    if not pairs_path.is_file():
-        report.add("pairs_overlap", False, "no pairs.txt")
+def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict) -> None:
+    """Every listed pair, recomputed from the model, meets the pair rule the scene was built
+    with (never looser than the protocol's)."""
+    if not root.pairs_path.is_file():
+        report.add("pairs_overlap", False, f"no {protocol.PAIRS_FILE}")
         return
-    opts = meta.get("options", {}).get("pairs", {})
-    min_overlap, min_cov = opts.get("min_overlap", 0.1), opts.get("min_covisible", 20)
-    pairs = read_pairs(pairs_path)
-    obs = observations(recon)
+    min_overlap, min_cov = protocol.recorded_pair_rule(meta)
+    try:
+        pairs = pair_lists.read_pairs(root.pairs_path)
+    except InputError as exc:
+        report.add("pairs_overlap", False, exc.message)
+        return
+    obs = colmap.observations(recon)
     index = {n: k for k, n in enumerate(obs.names)}
     unknown = [p for p in pairs if p[0] not in index or p[1] not in index]
     if unknown or not pairs:
         report.add("pairs_overlap", False, f"pairs naming images not in the model: {unknown[:3]}" if unknown
-                   else "pairs.txt lists no pair")
+                   else f"{protocol.PAIRS_FILE} lists no pair")
         return
-    i, j, count, overlap = covisibility(obs, min_cov, min_overlap)
-    table = {(int(a), int(b)): (int(c), float(o)) for a, b, c, o in zip(i, j, count, overlap)}
+    table = protocol.covisibility(obs).lookup()
     failing = []
     worst = 1.0
     for a, b in pairs:
-        ia, ib = sorted((index[a], index[b]))
-        c, o = table.get((ia, ib), (0, 0.0))
+        c, o = table.get(tuple(sorted((index[a], index[b]))), (0, 0.0))
         worst = min(worst, o)
-        if c < min_cov or o < min_overlap:
+        if not protocol.pair_passes(c, o, min_overlap, min_cov):
             failing.append(f"{a} {b} ({c} points, {o:.3f})")
     report.add("pairs_overlap", not failing,
                f"{len(pairs)} pairs, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
                if not failing else f"{len(failing)} pairs below the rule: {failing[:3]}")
 
 
-def _check_members(root: Path, report: SceneReport) -> None:
-    """The files of a package against the published format (io/package.py)."""
-    present = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
-    missing = [m for m in REQUIRED_MEMBERS if m not in present]
-    if not any(m.startswith("images/") for m in present):
-        missing.append("images/*")
-    foreign = [m for m in present if not allowed_member(m)]
+def _check_members(root: PublishedLayout, report: SceneReport) -> None:
+    """The files of a package against the published format (d2p_data/protocol.py)."""
+    present = sorted(p.relative_to(root.root).as_posix() for p in root.root.rglob("*") if p.is_file())
+    missing = [m for m in protocol.REQUIRED_MEMBERS if m not in present]
+    if not any(m.startswith(f"{protocol.IMAGES_DIR}/") for m in present):
+        missing.append(f"{protocol.IMAGES_DIR}/*")
+    foreign = [m for m in present if not protocol.allowed_member(m)]
     report.add("members", not (missing or foreign),
                f"{len(present)} files, all of the published format" if not (missing or foreign)
                else f"missing {missing[:3]}, not part of the format {foreign[:3]}")
 
 
-def _check_images_decode(report: SceneReport, root: Path, recon) -> None:
+def _check_images_decode(report: SceneReport, root: PublishedLayout, recon) -> None:
     """Every image decodes to its last byte and has its camera's size."""
     sizes = {recon.image(i).name: (recon.image(i).camera.width, recon.image(i).camera.height)
              for i in recon.reg_image_ids()}
     bad = []
-    for path in list_images(root / "images") if (root / "images").is_dir() else []:
-        name = path.relative_to(root / "images").as_posix()
+    for path in list_images(root.images_dir) if root.images_dir.is_dir() else []:
+        name = path.relative_to(root.images_dir).as_posix()
         try:
             size = decoded_size(path)
         except InputError as exc:
@@ -258,20 +240,20 @@ def _check_images_decode(report: SceneReport, root: Path, recon) -> None:
                else "; ".join(bad[:3]))
 
 
-def _check_manifest(root: Path, report: SceneReport) -> None:
-    path = root / MANIFEST_NAME
+def _check_manifest(root: PublishedLayout, report: SceneReport) -> None:
+    path = root.manifest_path
     if not path.is_file():
-        report.add("manifest", False, f"no {MANIFEST_NAME}")
+        report.add("manifest", False, f"no {MANIFEST_FILE}")
         return
     try:
         listed = parse_manifest(path.read_text(encoding="utf-8"))
     except InputError as exc:
         report.add("manifest", False, exc.message)
         return
-    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()} - {MANIFEST_NAME}
+    present = {p.relative_to(root.root).as_posix() for p in root.root.rglob("*") if p.is_file()} - {MANIFEST_FILE}
     missing = sorted(set(listed) - present)
     extra = sorted(present - set(listed))
-    changed = sorted(n for n in set(listed) & present if sha256_file(root / n) != listed[n])
+    changed = sorted(n for n in set(listed) & present if sha256_file(root.root / n) != listed[n])
     ok = not (missing or extra or changed)
     report.add("manifest", ok, f"{len(listed)} files match their sha256" if ok else
                f"changed {changed[:3]}, missing {missing[:3]}, not listed {extra[:3]}")
@@ -301,7 +283,7 @@ def validate_tarball(path: Path) -> SceneReport:
 
 def validate_path(path: Path) -> list[SceneReport]:
     """A tarball, a scene folder (and its package if built), or a dataset root of either."""
-    from .scene import path_kind
+    from .scene import find_scene_dirs, path_kind
 
     path = Path(path)
     kind = path_kind(path)
@@ -310,8 +292,8 @@ def validate_path(path: Path) -> list[SceneReport]:
     if kind == "scene":
         return _validate_scene_folder(path)
     reports: list[SceneReport] = []
-    for scene_json in sorted(path.glob("*/*/scene.json")) + sorted(path.glob("*/scene.json")):
-        reports.extend(_validate_scene_folder(scene_json.parent))
+    for scene in find_scene_dirs(path):
+        reports.extend(_validate_scene_folder(scene.root))
     known = {Path(r.path).resolve() for r in reports}
     for tarball in sorted(path.rglob("*.tar.gz")):
         if tarball.resolve() not in known:

@@ -1,24 +1,24 @@
 """Scenes in the D2P layout, whoever built them: `images/`, a PINHOLE `sparse/` model, pairs.
 
-A scene folder holds `images/` and `sparse/` (COLMAP binary or text). Pairs come from, in this
-order: `pairs.txt` (d2p-data, `name1 name2`), `<scene>_image_pairs.txt` (the reference's fixed
-list, `images\\a.jpg,images\\b.jpg`), or — when neither exists — the reference sampling rule
-(≥ 20 co-visible points, ≥ 10 % overlap, 250 pairs, seed 100) run on the model.
+A scene folder holds `images/` and `sparse/` (COLMAP binary or text; names from
+d2p_data/protocol.py). Pairs come from, in this order: `pairs.txt` (d2p-data), the reference's
+fixed list `<scene>_image_pairs.txt` (both read by d2p_data/io/pair_lists.py), or — when
+neither exists — the protocol's pair rule with its defaults (the reference's) run on the model.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path, PureWindowsPath
+from pathlib import Path
 
 import numpy as np
 
+from d2p_data import protocol
 from d2p_data.errors import InputError
-from d2p_data.io import colmap
+from d2p_data.io import colmap, pair_lists, reference_layout
 
-# Camera models the reference evaluator accepts as undistorted (SIMPLE_RADIAL only with k = 0).
-_PINHOLE_LIKE = {"PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"}
+from .geometry import relative_pose
 
 
 @dataclass(frozen=True)
@@ -41,31 +41,21 @@ class EvalScene:
 
     @property
     def image_dir(self) -> Path:
-        return self.root / "images"
+        return protocol.PublishedLayout(self.root).images_dir
 
 
 def _intrinsics(img: colmap.PosedImage, path: Path) -> np.ndarray:
-    p = img.params
-    model = img.camera_model
-    if model == "PINHOLE":
-        fx, fy, cx, cy = p
-    elif model == "SIMPLE_PINHOLE":
-        fx = fy = p[0]
-        cx, cy = p[1:3]
-    elif model in _PINHOLE_LIKE and not np.any(np.abs(p[3 if model.startswith(("SIMPLE", "RADIAL")) else 4:]) > 0):
-        if model in ("SIMPLE_RADIAL", "RADIAL"):
-            fx = fy = p[0]
-            cx, cy = p[1:3]
-        else:
-            fx, fy, cx, cy = p[:4]
-    else:
-        raise InputError(f"image {img.name} has a {model} camera with distortion; the evaluator needs "
+    """K of an undistorted camera (the reference accepts distortion models with zero coefficients)."""
+    K = img.pinhole_K()
+    if K is None:
+        raise InputError(f"image {img.name} has a {img.camera_model} camera with distortion; the evaluator needs "
                          "undistorted (PINHOLE) scenes", path=path, hint="run 'd2p-data undistort' on the scene")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return K
 
 
 def is_scene(path: Path) -> bool:
-    return (path / "sparse").is_dir() and (path / "images").is_dir()
+    layout = protocol.PublishedLayout(path)
+    return layout.sparse_dir.is_dir() and layout.images_dir.is_dir()
 
 
 def find_scene_dirs(dataset: Path) -> list[Path]:
@@ -83,7 +73,7 @@ def find_scene_dirs(dataset: Path) -> list[Path]:
 
 
 def _category(root: Path, dataset: Path) -> str:
-    meta = root / "scene.json"
+    meta = protocol.PublishedLayout(root).scene_json_path
     if meta.is_file():
         try:
             category = json.loads(meta.read_text(encoding="utf-8")).get("category")
@@ -97,53 +87,40 @@ def _category(root: Path, dataset: Path) -> str:
 
 
 def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[list[tuple[str, str]], str]:
-    ours = root / "pairs.txt"
-    reference = root / f"{name}_image_pairs.txt"
+    ours = protocol.PublishedLayout(root).pairs_path
+    reference = root / reference_layout.image_pairs_name(name)
     if ours.is_file():
-        pairs = [tuple(line.split()) for line in ours.read_text(encoding="utf-8").splitlines() if line.strip()]
-        source = "pairs.txt"
+        pairs, source = pair_lists.read_pairs(ours), ours.name
     elif reference.is_file():
-        pairs = []
-        for line in reference.read_text(encoding="utf-8").splitlines():
-            if line.strip():
-                a, b = line.strip().split(",")
-                pairs.append((PureWindowsPath(a).name, PureWindowsPath(b).name))
-        source = reference.name
+        pairs, source = pair_lists.read_reference_pairs(reference), reference.name
     else:
         return [], "sampled"
     for pair in pairs:
-        if len(pair) != 2 or pair[0] not in images or pair[1] not in images:
+        if pair[0] not in images or pair[1] not in images:
             raise InputError(f"pair {' '.join(pair)} names an image the model does not hold", path=root / source)
-    return [tuple(p) for p in pairs], source
-
-
-def _sample_pairs(recon) -> list[tuple[str, str]]:
-    """The pairs stage's rule with its defaults, which are the reference's."""
-    from d2p_data.stages.pairs import PairsOptions, observations, select_pairs
-    obs = observations(recon)
-    sel = select_pairs(obs, PairsOptions())
-    return [(obs.names[a], obs.names[b]) for a, b in zip(sel.image1, sel.image2)]
+    return pairs, source
 
 
 def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
     root = Path(root)
+    sparse = protocol.PublishedLayout(root).sparse_dir
     try:
-        recon = colmap.read_model(root / "sparse")
+        recon = colmap.read_model(sparse)
     except Exception as exc:  # pycolmap raises plain RuntimeError/ValueError on unreadable models
-        raise InputError(f"cannot read the COLMAP model ({exc})", path=root / "sparse") from None
+        raise InputError(f"cannot read the COLMAP model ({exc})", path=sparse) from None
     images = {}
     for name, img in colmap.posed_images(recon).items():
-        images[name] = EvalImage(name, _intrinsics(img, root / "sparse"), (img.width, img.height), img.R, img.t)
+        images[name] = EvalImage(name, _intrinsics(img, sparse), (img.width, img.height), img.R, img.t)
     if not images:
-        raise InputError("the model has no registered image", path=root / "sparse")
+        raise InputError("the model has no registered image", path=sparse)
     pairs, source = _read_pairs(root, root.name, images)
-    if source == "sampled":
-        pairs = _sample_pairs(recon)
+    if source == "sampled":  # the protocol's rule with its defaults, which are the reference's
+        obs = colmap.observations(recon)
+        pairs = protocol.select_pairs(obs).names(obs)
     return EvalScene(root.name, _category(root, Path(dataset) if dataset else root.parent), root, images, pairs, source)
 
 
 def relative_gt(scene: EvalScene, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
-    """cam_b from cam_a: R = R_b R_a^T, t = t_b - R t_a."""
+    """cam_b from cam_a (geometry.relative_pose of the two reference poses)."""
     ia, ib = scene.images[a], scene.images[b]
-    R = ib.R @ ia.R.T
-    return R, ib.t - R @ ia.t
+    return relative_pose(ia.R, ia.t, ib.R, ib.t)

@@ -17,11 +17,12 @@ the keypoint's match as unusable; it is dropped before every estimator.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path, PureWindowsPath
+from pathlib import Path
 
 import numpy as np
 
 from d2p_data.errors import InputError
+from d2p_data.io import reference_layout
 
 GT = "gt"
 NONE = "none"
@@ -42,7 +43,8 @@ class DepthMethod:
 
     def _h5_files(self, scene: str) -> list[Path]:
         if scene not in self._h5:
-            found = sorted(self.root.glob(f"{scene}_depth_*.h5")) + sorted((self.root / scene).glob("*.h5"))
+            found = (sorted(self.root.glob(reference_layout.depth_h5_pattern(scene)))
+                     + sorted((self.root / scene).glob("*.h5")))
             self._h5[scene] = found
         return self._h5[scene]
 
@@ -62,9 +64,9 @@ class DepthMethod:
         for h5 in self._h5_files(scene):
             import h5py
             with h5py.File(h5, "r") as fh:
-                for key in (str(PureWindowsPath("images", image)), image, stem):
-                    if f"{key}_depth" in fh:
-                        return _validated(np.asarray(fh[f"{key}_depth"]), h5, size)
+                dataset = reference_layout.depth_dataset(fh, image)
+                if dataset is not None:
+                    return _validated(np.asarray(dataset), h5, size)
         raise InputError(f"no depth map for image {image} of scene {scene}", path=self.root,
                          hint=f"expected {scene}/{stem}.npy|.npz|.png or {scene}_depth_<method>.h5 (see docs/eval.md)")
 

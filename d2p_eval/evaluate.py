@@ -6,7 +6,6 @@ import contextlib
 import hashlib
 import json
 import logging
-import math
 import os
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -21,7 +20,7 @@ from d2p_data.errors import InputError
 from . import depth as depthmod
 from .dataset import EvalScene, find_scene_dirs, load_scene, relative_gt
 from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings, PairInput, catalogue, make_estimator, normalised
-from .geometry import rotation_error_deg, translation_angle_deg
+from .geometry import pose_errors_deg
 
 log = logging.getLogger(__name__)
 CACHE_VERSION = 2  # 2: each record keyed by the content of its pair's inputs
@@ -73,15 +72,6 @@ class PairTask:
     invalid_depth: float = 0.0  # share of the matches dropped for a depth that is NaN, infinite or <= 0
 
 
-def _pose_errors(R, t, R_gt, t_gt) -> tuple[float, float, float]:
-    if R is None or t is None or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
-        return 180.0, 180.0, 180.0
-    r = rotation_error_deg(R, R_gt)
-    te = translation_angle_deg(t, t_gt)
-    pose = max(r, te)
-    return r, te, pose if math.isfinite(pose) else 180.0
-
-
 def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
     """Every estimator on one pair -> one record each (an estimator that raises scores 180 deg)."""
     records = []
@@ -92,7 +82,7 @@ def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
                   "_key": task.key}
         try:
             est = make_estimator(name, settings)(task.pair)
-            r, te, pose = _pose_errors(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
+            r, te, pose = pose_errors_deg(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
             record.update(num_input=est.num_input, num_inliers=est.num_inliers, rot_err_deg=r, t_err_deg=te,
                           pose_err_deg=pose, runtime_s=est.runtime_s, scale=est.scale, shift1=est.shift1,
                           shift2=est.shift2, focal_px=est.focal, error="")
@@ -189,7 +179,7 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
         progress=None, stats: dict | None = None) -> list[dict]:
     """Evaluate and return every record for the requested scenes, methods and estimators;
     `stats` (when given) receives how many records were computed and how many reused."""
-    from d2p_data.stages.pairs import redraw  # the reference's draw from a fixed list: one home
+    from d2p_data.protocol import redraw  # the reference's draw from a fixed list
 
     from .matches import check_matcher
 

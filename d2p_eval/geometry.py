@@ -28,10 +28,17 @@ def translation_angle_deg(t_est: np.ndarray, t_gt: np.ndarray, *, fold_sign: boo
     return min(angle, 180.0 - angle) if fold_sign else angle
 
 
+def pose_errors_deg(R_est, t_est, R_gt, t_gt, *, fold_sign: bool = False) -> tuple[float, float, float]:
+    """(rotation error, translation angle, pose error = their max); a failed estimate (None
+    or not finite) counts as 180 in all three, as in the reference."""
+    if R_est is None or t_est is None or not np.all(np.isfinite(R_est)) or not np.all(np.isfinite(t_est)):
+        return 180.0, 180.0, 180.0
+    r = rotation_error_deg(np.asarray(R_est), np.asarray(R_gt))
+    te = translation_angle_deg(np.asarray(t_est), np.asarray(t_gt), fold_sign=fold_sign)
+    pose = max(r, te)
+    return r, te, pose if np.isfinite(pose) else 180.0
+
+
 def pose_error_deg(R_est, t_est, R_gt, t_gt, *, fold_sign: bool = False) -> float:
-    """max(rotation error, translation angle error); NaN (a failed estimate) counts as 180."""
-    if R_est is None or t_est is None:
-        return 180.0
-    err = max(rotation_error_deg(np.asarray(R_est), np.asarray(R_gt)),
-              translation_angle_deg(np.asarray(t_est), np.asarray(t_gt), fold_sign=fold_sign))
-    return 180.0 if not np.isfinite(err) else err
+    """max(rotation error, translation angle error); a failed estimate counts as 180."""
+    return pose_errors_deg(R_est, t_est, R_gt, t_gt, fold_sign=fold_sign)[2]

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import logging
 import tempfile
-from pathlib import Path, PureWindowsPath
+from pathlib import Path
 
 import numpy as np
 
 from d2p_data.errors import InputError, MissingDependencyError
+from d2p_data.io import pair_lists, reference_layout
 
 from .dataset import EvalScene
 
@@ -27,26 +28,12 @@ log = logging.getLogger(__name__)
 MATCHERS = ("sift", "aliked_lightglue")
 
 
-def _keys(name: str) -> list[str]:
-    return [str(PureWindowsPath("images", name)), f"images/{name}", name]
-
-
-def _pair_dataset(fh, a: str, b: str):
-    """The dataset holding pair (a, b) under any key spelling, and whether it is stored as b-a."""
-    for ka in _keys(a):
-        for kb in _keys(b):
-            for name, swapped in ((f"{ka}-{kb}", False), (f"{kb}-{ka}", True)):
-                if name in fh:
-                    return fh[name], swapped
-    return None, False
-
-
 def read_h5_matches(path: Path, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
     import h5py
     out = {}
     with h5py.File(path, "r") as fh:
         for a, b in pairs:
-            dataset, swapped = _pair_dataset(fh, a, b)
+            dataset, swapped = reference_layout.pair_dataset(fh, a, b)
             if dataset is None:
                 raise InputError(f"holds no matches for pair {a} {b}", path=path,
                                  hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
@@ -58,16 +45,7 @@ def read_h5_matches(path: Path, pairs: list[tuple[str, str]]) -> dict[tuple[str,
 
 
 def write_h5_matches(path: Path, matches: dict[tuple[str, str], np.ndarray], meta: dict) -> None:
-    import h5py
-    tmp = path.with_suffix(".h5.tmp")
-    with h5py.File(tmp, "w") as fh:
-        for (a, b), m in matches.items():
-            fh.create_dataset(f"{_keys(a)[0]}-{_keys(b)[0]}", data=m.astype(np.float32))
-        group = fh.create_group("metadata")
-        for k, v in meta.items():
-            group.attrs[k] = v
-        fh.create_group("completed")
-    tmp.replace(path)
+    reference_layout.write_matches_h5(path, matches, meta)
 
 
 def holds_matches(path: Path) -> bool:
@@ -80,7 +58,7 @@ def holds_matches(path: Path) -> bool:
             for name in fh:
                 item = fh[name]
                 if isinstance(item, h5py.Dataset) and item.ndim == 2 and item.shape[1] in (4, 5) and "-" in name \
-                        and not name.endswith(("_R", "_T", "_K", "_size", "_depth")):
+                        and not reference_layout.is_per_image_dataset(name):
                     return True
     except OSError:
         return False
@@ -155,7 +133,7 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
     with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".sift-") as tmp:
         db = Path(tmp) / "database.db"
         pairs_txt = Path(tmp) / "pairs.txt"
-        pairs_txt.write_text("".join(f"{a} {b}\n" for a, b in scene.pairs), encoding="utf-8")
+        pair_lists.write_pairs(pairs_txt, scene.pairs)
         settings = colmap.SiftSettings(camera=colmap.CameraSettings("PINHOLE", single_camera=False),
                                        max_image_size=max_image_size,
                                        max_num_features=max_num_features, num_threads=num_threads)

@@ -19,7 +19,8 @@ from d2p_data.manifest import SceneSpec
 from d2p_data.pipeline import ingest, options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
-from d2p_data.stages.pairs import covisibility, observations, sample_pairs
+from d2p_data.io.colmap import observations
+from d2p_data.protocol import covisibility, sample_pairs
 from d2p_data.validate import validate_path, validate_tarball
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,7 +64,7 @@ def synthetic_model(num_frames=40, num_points=600, seed=3):
 
 def test_covisibility_matches_brute_force():
     recon = synthetic_model()
-    i, j, count, overlap = covisibility(observations(recon), 20, 0.1)
+    i, j, count, overlap = covisibility(observations(recon))
     expected = brute_force_pairs(recon)
     got = {(int(a), int(b)): (int(c), float(o)) for a, b, c, o in zip(i, j, count, overlap)}
     for pair, (c, o) in expected.items():
@@ -406,7 +407,7 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
 
 
 def test_a_longer_fixed_list_is_drawn_as_the_reference_draws(orbit_scene):
-    from d2p_data.stages.pairs import redraw
+    from d2p_data.protocol import redraw
 
     pairs = [tuple(line.split()) for line in orbit_scene.pairs_path.read_text().splitlines()]
     assert redraw(pairs, 0) == pairs and redraw(pairs, len(pairs)) == pairs

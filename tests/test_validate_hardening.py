@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from d2p_data.io.package import MANIFEST_NAME, manifest_text, write_tarball
+from d2p_data.io.package import manifest_text, write_tarball
+from d2p_data.protocol import MANIFEST_FILE
 from d2p_data.scene import SceneDir
 from d2p_data.validate import validate_path, validate_tarball
 
@@ -27,7 +28,7 @@ def _members(tarball: Path) -> dict[str, bytes]:
     out = {}
     with tarfile.open(tarball) as tar:
         for m in tar.getmembers():
-            if m.isfile() and not m.name.endswith(MANIFEST_NAME):
+            if m.isfile() and not m.name.endswith(MANIFEST_FILE):
                 out[m.name.split("/", 1)[1]] = tar.extractfile(m).read()
     return out
 
@@ -37,7 +38,7 @@ def _repack(tarball: Path, out: Path, edit) -> Path:
     manifest then proves nothing, and the format checks must."""
     files = _members(tarball)
     edit(files)
-    files[MANIFEST_NAME] = manifest_text(files).encode()
+    files[MANIFEST_FILE] = manifest_text(files).encode()
     write_tarball(out, "orbit", files)
     return out
 
@@ -144,7 +145,7 @@ def test_a_decompression_bomb_writes_nothing_big(tmp_path):
     bomb = tmp_path / "bomb.tar.gz"
     listing = ("0" * 64 + "  images/zeros.jpg\n").encode()
     with tarfile.open(bomb, "w:gz", compresslevel=1) as tar:
-        manifest = tarfile.TarInfo(f"orbit/{MANIFEST_NAME}")
+        manifest = tarfile.TarInfo(f"orbit/{MANIFEST_FILE}")
         manifest.size = len(listing)
         tar.addfile(manifest, io.BytesIO(listing))
         zeros = tarfile.TarInfo("orbit/images/zeros.jpg")
@@ -178,7 +179,7 @@ def test_a_name_clash_and_a_non_tarball_fail_with_one_line(orbit_scene, tmp_path
         for info in src.getmembers():
             data = src.extractfile(info).read() if info.isfile() else None
             dst.addfile(info, io.BytesIO(data) if data is not None else None)
-            if info.name.endswith(MANIFEST_NAME):
+            if info.name.endswith(MANIFEST_FILE):
                 folder = tarfile.TarInfo("orbit/pairs.txt")  # a folder where a file must be
                 folder.type = tarfile.DIRTYPE
                 dst.addfile(folder)

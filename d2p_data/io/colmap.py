@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import MissingDependencyError, StageError
 from ..parallel import resolve_threads
+from ..protocol import Observations
 
 
 def _pycolmap():
@@ -552,7 +553,9 @@ def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.nda
     pixels. It is the error `validate` measures on a package."""
     errors: dict[str, np.ndarray] = {}
     points = recon.points3D
-    pinhole = {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items()} if undistorted else {}
+    # A camera without distortion is its own undistorted camera: measured as it is.
+    pinhole = {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items()
+               if not camera_is_undistorted(cam)} if undistorted else {}
     for image_id in recon.reg_image_ids():
         image = recon.image(image_id)
         obs = [(p.xy, points[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
@@ -562,7 +565,7 @@ def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.nda
         xy = np.array([o[0] for o in obs], dtype=np.float64)
         xyz = np.array([o[1] for o in obs], dtype=np.float64)
         cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
-        if undistorted:
+        if image.camera_id in pinhole:
             target = pinhole[image.camera_id]
             xy = target.img_from_cam(np.c_[image.camera.cam_from_img(xy), np.ones(len(xy))],
                                      check_cheirality=False)
@@ -651,6 +654,24 @@ class PosedImage:
     R: np.ndarray  # cam_from_world rotation
     t: np.ndarray  # cam_from_world translation
 
+    def pinhole_K(self) -> np.ndarray | None:
+        """The 3x3 intrinsics when the camera has no distortion (a PINHOLE or SIMPLE_PINHOLE
+        camera, or a distortion model with all its coefficients 0); None otherwise."""
+        p = self.params
+        if self.camera_model == "PINHOLE":
+            fx, fy, cx, cy = p
+        elif self.camera_model == "SIMPLE_PINHOLE":
+            fx = fy = p[0]
+            cx, cy = p[1:3]
+        elif self.camera_model in ("SIMPLE_RADIAL", "RADIAL") and not any(p[3:]):
+            fx = fy = p[0]
+            cx, cy = p[1:3]
+        elif self.camera_model == "OPENCV" and not any(p[4:]):
+            fx, fy, cx, cy = p[:4]
+        else:
+            return None
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
 
 def posed_images(recon) -> dict[str, PosedImage]:
     out = {}
@@ -728,3 +749,23 @@ def image_points(recon) -> dict[str, ImagePoints]:
                                       np.array(angle, np.float64), np.array(ids, np.int64),
                                       np.array(error, np.float64))
     return out
+
+
+def observations(recon) -> Observations:
+    """Every observation of the registered images as flat arrays (the pair rule's input),
+    images in id order, one observation per 3D point and image."""
+    image_ids = sorted(recon.reg_image_ids())
+    point_index = {pid: k for k, pid in enumerate(sorted(recon.point3D_ids()))}
+    names, sizes, img, pts, xy = [], [], [], [], []
+    for n, image_id in enumerate(image_ids):
+        image = recon.image(image_id)
+        names.append(image.name)
+        sizes.append((image.camera.width, image.camera.height))
+        seen = {}
+        for p in image.get_observation_points2D():  # only keypoints with a 3D point
+            seen[point_index[p.point3D_id]] = p.xy  # one observation per point, as a dict does
+        img.extend([n] * len(seen))
+        pts.extend(seen.keys())
+        xy.extend(seen.values())
+    return Observations(names, np.array(sizes, np.float64).reshape(-1, 2), np.array(img, np.int64),
+                        np.array(pts, np.int64), np.array(xy, np.float64).reshape(-1, 2), len(point_index))

@@ -20,24 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from ..errors import InputError
+from ..protocol import MANIFEST_FILE
 
-MANIFEST_NAME = "MANIFEST.sha256"
-# The published format: these files, images (jpg/png) in images/, their masks in masks/, the
-# model's binary files in sparse/, and nothing else (docs/package-format.md).
-REQUIRED_MEMBERS = (MANIFEST_NAME, "scene.json", "pairs.txt", "pairs.json", "sparse/cameras.bin",
-                    "sparse/images.bin", "sparse/points3D.bin")
-_OPTIONAL_MODEL_FILES = ("sparse/rigs.bin", "sparse/frames.bin")
-
-
-def allowed_member(name: str) -> bool:
-    """Whether a file (path relative to the scene folder) belongs to the published format."""
-    if name in REQUIRED_MEMBERS or name in _OPTIONAL_MODEL_FILES:
-        return True
-    folder, _, file = name.partition("/")
-    if "/" in file or not file:
-        return False
-    suffix = PurePosixPath(file).suffix.lower()
-    return (folder == "images" and suffix in (".jpg", ".jpeg", ".png")) or (folder == "masks" and suffix == ".png")
+# The published format's names and members are the protocol's (d2p_data/protocol.py).
 MAX_MEMBER_BYTES = 2 << 30
 MAX_TOTAL_BYTES = 32 << 30
 
@@ -59,7 +44,7 @@ def parse_manifest(text: str) -> dict[str, str]:
             continue
         digest, sep, name = line.partition("  ")
         if not sep or len(digest) != 64:
-            raise InputError(f"{MANIFEST_NAME} line {number} is not '<sha256>  <path>'")
+            raise InputError(f"{MANIFEST_FILE} line {number} is not '<sha256>  <path>'")
         out[name] = digest
     return out
 
@@ -165,15 +150,15 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
                     continue
                 seen.add(m.name)
                 if listed is None:
-                    if inner != MANIFEST_NAME or len(parts) != 2:
-                        problems.append(f"the first file is {m.name}, not {MANIFEST_NAME}: the package is "
+                    if inner != MANIFEST_FILE or len(parts) != 2:
+                        problems.append(f"the first file is {m.name}, not {MANIFEST_FILE}: the package is "
                                         "not in the published format; nothing was unpacked")
                         break
                     if m.size > MAX_MANIFEST_BYTES:
-                        problems.append(f"{MANIFEST_NAME} of {m.size} bytes refused")
+                        problems.append(f"{MANIFEST_FILE} of {m.size} bytes refused")
                         break
                 elif inner not in listed:
-                    problems.append(f"member not listed in {MANIFEST_NAME} refused: {m.name}")
+                    problems.append(f"member not listed in {MANIFEST_FILE} refused: {m.name}")
                     continue
                 if m.size > max_member or written + m.size > budget:
                     problems.append(f"member refused: {m.name} ({m.size} bytes) would take the package past "
@@ -205,7 +190,7 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
                     try:
                         listed = parse_manifest(target.read_text(encoding="utf-8"))
                     except (InputError, UnicodeDecodeError) as exc:
-                        problems.append(f"unreadable {MANIFEST_NAME}: {exc}")
+                        problems.append(f"unreadable {MANIFEST_FILE}: {exc}")
                         break
         except (tarfile.TarError, EOFError, OSError, zlib.error) as exc:
             if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):

@@ -2,9 +2,10 @@
 
 Reads: sfm_model_dir, sfm_summary_path, frames_index_path. Writes: gated_model_dir, gate_report_path.
 
-The error is the published model's: measured in the undistorted PINHOLE cameras the
-undistort stage will make of this model (colmap.reprojection_errors(undistorted=True)), so
-a scene that passes the gate passes validate's error check after undistortion.
+The error is the published model's, measured as the protocol says (d2p_data/protocol.py,
+ReprojectionCheck: in the undistorted PINHOLE cameras the undistort stage will make of this
+model), and the limit is at most the protocol's, so a scene that passes the gate passes
+validate's error check after undistortion.
 
 A camera that fails d2p_data/cameras.py's rule (a distortion that folds over inside the
 image, or an undistorted image far from the original's size) is refit first with the next
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import cameras
+from .. import cameras, protocol
 from ..io import colmap
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
@@ -42,8 +43,8 @@ VERSION = 3
 
 @dataclass(frozen=True, kw_only=True)
 class GateOptions:
-    max_mean_error: float = 1.0
-    """The model passes when its mean reprojection error (px, over all observations) is below this."""
+    max_mean_error: float = protocol.MAX_MEAN_REPROJECTION_ERROR_PX
+    """The model passes when its mean reprojection error (px, over all observations) is below this (at most the protocol's 1 px)."""
     max_image_error: float = 2.0
     """An image whose own mean error (px) exceeds this is removed, worst first."""
     soft_sharpness: float = 0.7
@@ -63,7 +64,8 @@ class GateOptions:
     """Refine the distortion parameters in the gate's bundle adjustment (never when sfm held the intrinsics fixed)."""
 
     def __post_init__(self) -> None:
-        if self.max_mean_error <= 0 or self.max_image_error <= 0 or self.max_observation_error <= 0:
+        protocol.check_error_limit(self.max_mean_error, "max_mean_error")
+        if self.max_image_error <= 0 or self.max_observation_error <= 0:
             raise ValueError("error thresholds must be > 0")
         if not 0 <= self.max_removed_fraction < 1:
             raise ValueError("max_removed_fraction must be in [0, 1)")
@@ -84,10 +86,10 @@ class ErrorStats:
 def error_stats(recon) -> ErrorStats:
     """The published (undistorted) model's errors; see the module docstring."""
     errors = colmap.reprojection_errors(recon, undistorted=True)
-    every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
+    check = protocol.reprojection_check(errors)
     per_image = {name: float(e.mean()) if e.size else 0.0 for name, e in errors.items()}
-    mean = float(every.mean()) if every.size else float("inf")
-    return ErrorStats(mean, len(errors), int(every.size), per_image, {n: int(e.size) for n, e in errors.items()})
+    return ErrorStats(check.mean, len(errors), check.observations, per_image,
+                      {n: int(e.size) for n, e in errors.items()})
 
 
 def outputs(scene: SceneDir) -> list[Path]:

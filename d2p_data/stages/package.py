@@ -16,13 +16,15 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import protocol
 from ..io.fsutil import require_free_space, temp_sibling
-from ..io.hashing import canonical_json
+from ..io.hashing import canonical_json, sha256_file
 from ..io.images import list_images
-from ..io.package import MANIFEST_NAME, manifest_text, write_tarball
+from ..io.package import manifest_text, write_tarball
 from ..log import get_logger
+from ..protocol import anonymisation_record
 from ..scene import SceneDir
-from ..validate import anonymisation_record, validate_tarball
+from ..validate import validate_tarball
 from .base import StageResult
 
 log = get_logger(__name__)
@@ -58,24 +60,24 @@ def published_meta(meta: dict) -> dict:
 def package_files(scene: SceneDir, opts: PackageOptions, meta: dict) -> dict[str, bytes | Path]:
     files: dict[str, bytes | Path] = {}
     for path in list_images(scene.images_dir):
-        files[f"images/{path.name}"] = path
+        files[f"{protocol.IMAGES_DIR}/{path.name}"] = path
     for path in sorted(scene.sparse_dir.iterdir()):
         if path.is_file():
-            files[f"sparse/{path.name}"] = path
-    files["pairs.txt"] = scene.pairs_path
-    files["pairs.json"] = scene.pairs_json_path
+            files[f"{protocol.SPARSE_DIR}/{path.name}"] = path
+    files[protocol.PAIRS_FILE] = scene.pairs_path
+    files[protocol.PAIRS_RECORD_FILE] = scene.pairs_json_path
     if opts.include_masks and scene.masks_dir.is_dir():
         for path in list_images(scene.masks_dir):
-            files[f"masks/{path.name}"] = path
-    files["scene.json"] = (json.dumps(json.loads(canonical_json(meta)), indent=2, sort_keys=True) + "\n").encode()
-    files[MANIFEST_NAME] = manifest_text(files).encode()
+            files[f"{protocol.MASKS_DIR}/{path.name}"] = path
+    files[protocol.SCENE_FILE] = (json.dumps(json.loads(canonical_json(meta)), indent=2, sort_keys=True)
+                                  + "\n").encode()
+    files[protocol.MANIFEST_FILE] = manifest_text(files).encode()
     return files
 
 
 def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
     meta = published_meta(scene.read_meta())
-    record = meta["anonymisation"]
-    if not record.get("applied") and record.get("requested", True):
+    if not protocol.may_publish(meta["anonymisation"]):
         return StageResult("rejected", {"packaged": False},
                            "scene is not anonymised: people must be masked before a scene is published "
                            "(run the anonymise stage; for a scene without people set 'anonymise: false' "
@@ -96,8 +98,6 @@ def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
         tmp.replace(scene.package_path)
     finally:
         tmp.unlink(missing_ok=True)
-    from ..io.hashing import sha256_file
-
     digest = sha256_file(scene.package_path)
     log.info("package: %s (%d members, sha256 %s)", scene.package_path, len(files), digest[:12])
     return StageResult("done", {"packaged": True, "members": len(files), "sha256": digest,

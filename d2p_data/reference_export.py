@@ -1,15 +1,7 @@
-"""Export scenes in the layout and files the D2P reference evaluator reads, unchanged.
+"""Export built scenes in the layout and files the D2P reference evaluator reads, unchanged.
 
-Layout written under OUT (../shared/docs/formats.md has the reference's conventions):
-
-    OUT/d2p_benchmark.json      {"<group>": {"single_scene_subsets": true, "path": "data/<group>",
-                                             "work_path": "work/<group>", "subsets": {"<scene>": {...}}}}
-    OUT/data/<group>/<scene>/images/<frame>     undistorted images
-    OUT/data/<group>/<scene>/sparse/*.bin       PINHOLE model (cameras, images, points3D, ...)
-    OUT/data/<group>/<scene>/<scene>_image_list.txt, <scene>_image_pairs.txt   the fixed pair list
-    OUT/work/<group>/<scene>/<scene>.h5         per image key: _R, _T, _K, _size, _K_orig, _size_orig
-    OUT/work/<group>/<scene>/<scene>_image_list.txt    one image key per line
-    OUT/work/<group>/<scene>/<scene>_image_pairs.txt   'key1,key2' per line, in the order drawn
+The layout and its names are io/reference_layout.py's (../shared/docs/formats.md has the
+reference's conventions); this module fills it from built scenes.
 
 The reference joins `path` and `work_path` with each scene's name, so every scene has a work
 folder of its own (its matchers and depth inference write there too). A group is a scene's
@@ -18,48 +10,32 @@ merges into the JSON instead of replacing it. Paths in the JSON are relative to 
 export can be moved or shared (run the reference from OUT, or make them absolute there).
 `max_pairs` is the scene's own pair setting (or --max-pairs), never less than its list when
 not asked for: the reference draws again from a fixed list longer than `max_pairs`.
-
-Image keys use Windows separators (`images\\frame_00012.jpg`), as the reference builds them
-with ntpath; its readers convert them back with PureWindowsPath.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path, PureWindowsPath
-
-import numpy as np
+from pathlib import Path
 
 from . import __version__
 from .errors import InputError
-from .io import colmap
+from .io import colmap, pair_lists
+from .io import reference_layout as layout
 from .io.fsutil import atomic_write_text
-from .scene import SceneDir
-from .stages.pairs import read_pairs
-
-
-def image_key(name: str) -> str:
-    return str(PureWindowsPath("images", name))
+from .protocol import PublishedLayout
+from .scene import SceneDir, find_scene_dirs
 
 
 def _scene_dirs(dataset: Path) -> list[SceneDir]:
-    if (dataset / "scene.json").is_file():
-        return [SceneDir(dataset)]
-    found = [SceneDir(p.parent) for p in sorted(dataset.glob("*/*/scene.json"))]
+    found = find_scene_dirs(dataset)
     if not found:
         raise InputError("holds no scene folders", path=dataset, hint="build scenes with 'd2p-data build' first")
     return found
 
 
-def reference_paths(out: Path, group: str, scene: str) -> tuple[Path, Path]:
-    """(data folder, work folder) of one scene in the reference layout under `out`."""
-    return out / "data" / group / scene, out / "work" / group / scene
-
-
 def export_scene(scene: SceneDir, data_dir: Path, work_dir: Path) -> dict:
     """Write one scene's data folder and work folder (both named after the scene)."""
-    import h5py
     for needed in (scene.images_dir, scene.sparse_dir, scene.pairs_path):
         if not needed.exists():
             raise InputError(f"scene is not complete: {needed.name} is missing", path=scene.root,
@@ -67,42 +43,22 @@ def export_scene(scene: SceneDir, data_dir: Path, work_dir: Path) -> dict:
     name = scene.name
     if data_dir.exists():
         shutil.rmtree(data_dir)
-    shutil.copytree(scene.images_dir, data_dir / "images")
-    shutil.copytree(scene.sparse_dir, data_dir / "sparse")
+    shutil.copytree(scene.images_dir, PublishedLayout(data_dir).images_dir)
+    shutil.copytree(scene.sparse_dir, PublishedLayout(data_dir).sparse_dir)
     recon = colmap.read_model(scene.sparse_dir)
-    keys = []
+    posed = dict(sorted(colmap.posed_images(recon).items()))
     work_dir.mkdir(parents=True, exist_ok=True)
-    h5_path = work_dir / f"{name}.h5"
-    tmp = h5_path.with_suffix(".h5.tmp")
-    with h5py.File(tmp, "w") as fh:
-        for image_id in sorted(recon.reg_image_ids(), key=lambda i: recon.image(i).name):
-            image = recon.image(image_id)
-            camera = image.camera
-            fx, fy, cx, cy = camera.params
-            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
-            size = np.array([camera.width, camera.height], np.int64)
-            pose = image.cam_from_world()
-            key = image_key(image.name)
-            keys.append(key)
-            fh.create_dataset(f"{key}_R", data=pose.rotation.matrix())
-            fh.create_dataset(f"{key}_T", data=np.asarray(pose.translation))
-            fh.create_dataset(f"{key}_K", data=K)
-            fh.create_dataset(f"{key}_size", data=size)
-            fh.create_dataset(f"{key}_K_orig", data=K)
-            fh.create_dataset(f"{key}_size_orig", data=size)
-        meta = fh.create_group("metadata")
-        meta.attrs["tool"] = f"d2p-data {__version__}"
-        meta.attrs["scene"] = name
-        fh.create_group("completed")
-    tmp.replace(h5_path)
-    image_list = "".join(f"{k}\n" for k in keys)
-    pairs = read_pairs(scene.pairs_path)  # in the order drawn
-    pair_list = "".join(f"{image_key(a)},{image_key(b)}\n" for a, b in pairs)
+    layout.write_poses_h5(work_dir / layout.poses_h5_name(name),
+                          {n: (img.pinhole_K(), (img.width, img.height), img.R, img.t) for n, img in posed.items()},
+                          {"tool": f"d2p-data {__version__}", "scene": name})
+    image_list = "".join(f"{layout.image_key(n)}\n" for n in posed)
+    pairs = pair_lists.read_pairs(scene.pairs_path)  # in the order drawn
+    pair_list = pair_lists.reference_pairs_text(pairs)
     for folder in (work_dir, data_dir):
-        atomic_write_text(folder / f"{name}_image_list.txt", image_list)
-        atomic_write_text(folder / f"{name}_image_pairs.txt", pair_list)
+        atomic_write_text(folder / layout.image_list_name(name), image_list)
+        atomic_write_text(folder / layout.image_pairs_name(name), pair_list)
     cameras = "shared" if len(recon.cameras) == 1 else "varying"
-    return {"name": name, "images": len(keys), "pairs": len(pairs), "cameras": cameras}
+    return {"name": name, "images": len(posed), "pairs": len(pairs), "cameras": cameras}
 
 
 def _scene_max_pairs(scene: SceneDir, listed: int) -> int:
@@ -121,12 +77,12 @@ def export_reference(dataset: Path, out: Path, *, group: str | None = None,
     existing OUT/d2p_benchmark.json."""
     scenes = _scene_dirs(Path(dataset))
     out = Path(out)
-    config_path = out / "d2p_benchmark.json"
+    config_path = out / layout.CONFIG_FILE
     config = _read_config(config_path)
     lines = []
     for scene in scenes:
         name_of_group = group or scene.read_meta().get("category") or "d2p"
-        data_dir, work_dir = reference_paths(out, name_of_group, scene.name)
+        data_dir, work_dir = layout.scene_paths(out, name_of_group, scene.name)
         info = export_scene(scene, data_dir, work_dir)
         entry = config.setdefault(name_of_group, {})
         entry.update({"single_scene_subsets": True, "path": f"data/{name_of_group}",

@@ -1,0 +1,128 @@
+"""The D2P reference evaluator's layout: its names and HDF5 conventions, in one place.
+
+(../shared/docs/formats.md.) `reference_export` writes it, d2p_eval reads it:
+
+    OUT/d2p_benchmark.json                      groups -> data/work folders and subsets
+    OUT/data/<group>/<scene>/images, sparse/    the scene (D2P published layout)
+    OUT/data|work/<group>/<scene>/<scene>_image_list.txt    one image key per line
+    OUT/data|work/<group>/<scene>/<scene>_image_pairs.txt   'key1,key2' per line (pair_lists)
+    OUT/work/<group>/<scene>/<scene>.h5         per image key: _R, _T, _K, _size, _K_orig, _size_orig
+    <matches>.h5                                per pair: '<key1>-<key2>' rows [x1, y1, x2, y2(, score)]
+    <scene>_depth_<method>.h5                   per image: '<key>_depth'
+
+Image keys use Windows separators (`images\\frame_00012.jpg`), as the reference builds them
+with ntpath; its readers convert them back with PureWindowsPath. Files written by other tools
+spell keys `images/<name>` or `<name>`: readers try every spelling (`key_spellings`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path, PureWindowsPath
+
+from ..protocol import IMAGES_DIR
+
+CONFIG_FILE = "d2p_benchmark.json"
+POSE_SUFFIXES = ("_R", "_T", "_K", "_size", "_K_orig", "_size_orig")
+DEPTH_SUFFIX = "_depth"
+
+
+def image_key(name: str) -> str:
+    return str(PureWindowsPath(IMAGES_DIR, name))
+
+
+def key_name(key: str) -> str:
+    """The image name a key (any of its spellings) stands for."""
+    return PureWindowsPath(key).name
+
+
+def key_spellings(name: str) -> list[str]:
+    """The keys an image may go by in files the reference or other tools wrote, ours first."""
+    return [image_key(name), f"{IMAGES_DIR}/{name}", name]
+
+
+def scene_paths(out: Path, group: str, scene: str) -> tuple[Path, Path]:
+    """(data folder, work folder) of one scene in the layout under `out`."""
+    return Path(out) / "data" / group / scene, Path(out) / "work" / group / scene
+
+
+def image_list_name(scene: str) -> str:
+    return f"{scene}_image_list.txt"
+
+
+def image_pairs_name(scene: str) -> str:
+    return f"{scene}_image_pairs.txt"
+
+
+def poses_h5_name(scene: str) -> str:
+    return f"{scene}.h5"
+
+
+def depth_h5_pattern(scene: str) -> str:
+    """Glob of a scene's depth files in a method folder."""
+    return f"{scene}_depth_*.h5"
+
+
+def pair_dataset_name(a: str, b: str) -> str:
+    return f"{image_key(a)}-{image_key(b)}"
+
+
+def pair_dataset(fh, a: str, b: str):
+    """The dataset holding pair (a, b) in an open matches file under any key spelling, and
+    whether it is stored as b-a; (None, False) when it holds none."""
+    for ka in key_spellings(a):
+        for kb in key_spellings(b):
+            for name, swapped in ((f"{ka}-{kb}", False), (f"{kb}-{ka}", True)):
+                if name in fh:
+                    return fh[name], swapped
+    return None, False
+
+
+def depth_dataset(fh, name: str):
+    """An image's depth dataset in an open depth file under any key spelling (also the bare
+    stem), or None."""
+    for key in (*key_spellings(name)[::2], PureWindowsPath(name).stem):
+        if f"{key}{DEPTH_SUFFIX}" in fh:
+            return fh[f"{key}{DEPTH_SUFFIX}"]
+    return None
+
+
+def is_per_image_dataset(name: str) -> bool:
+    """A scene file's ('<key>_R', ...) or a depth file's dataset: never a pair's matches."""
+    return name.endswith((*POSE_SUFFIXES, DEPTH_SUFFIX))
+
+
+def write_poses_h5(path: Path, cameras: dict[str, tuple], attrs: dict[str, str]) -> None:
+    """The scene file: for each image name (K, size, R, t) under its key, the original
+    intrinsics equal to the undistorted ones (a D2P scene is published undistorted)."""
+    import h5py
+    import numpy as np
+
+    tmp = path.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as fh:
+        for name, (K, size, R, t) in cameras.items():
+            key = image_key(name)
+            K = np.asarray(K, np.float64)
+            size = np.asarray(size, np.int64)
+            for suffix, data in zip(POSE_SUFFIXES, (np.asarray(R), np.asarray(t), K, size, K, size)):
+                fh.create_dataset(f"{key}{suffix}", data=data)
+        meta = fh.create_group("metadata")
+        for k, v in attrs.items():
+            meta.attrs[k] = v
+        fh.create_group("completed")
+    tmp.replace(path)
+
+
+def write_matches_h5(path: Path, matches: dict[tuple[str, str], "np.ndarray"], attrs: dict) -> None:
+    """A matches file: float32 rows [x1, y1, x2, y2] per pair, `attrs` in its metadata group."""
+    import h5py
+    import numpy as np
+
+    tmp = path.with_suffix(".h5.tmp")
+    with h5py.File(tmp, "w") as fh:
+        for (a, b), m in matches.items():
+            fh.create_dataset(pair_dataset_name(a, b), data=np.asarray(m).astype(np.float32))
+        group = fh.create_group("metadata")
+        for k, v in attrs.items():
+            group.attrs[k] = v
+        fh.create_group("completed")
+    tmp.replace(path)
