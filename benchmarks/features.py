@@ -51,8 +51,8 @@ def worker_ort(keypoints: int, repeats: int) -> dict:
 
     from d2p_data.backends.aliked_lightglue import AlikedExtractor
     from d2p_data.backends.lightglue_runner import LightGlueRunner
-    from d2p_data.models import registry
-    extractor = AlikedExtractor(registry.resolve("aliked-n16rot"), threads=THREADS)
+    from d2p_data.weights import cache
+    extractor = AlikedExtractor(cache.resolve("aliked-n16rot"), threads=THREADS)
     images = _images()
     aliked_s, _ = _timed(lambda: extractor.extract(images[0], max_keypoints=keypoints), repeats)
     feats = [extractor.extract(im, max_keypoints=keypoints) for im in images]
@@ -60,7 +60,7 @@ def worker_ort(keypoints: int, repeats: int) -> dict:
     sizes = [(im.shape[1], im.shape[0]) for im in images]
     out = {"aliked_s": aliked_s, "keypoints": [len(k0), len(k1)]}
     for variant, name in (("adaptive", "aliked-lightglue-adaptive"), ("fixed", "aliked-lightglue")):
-        runner = LightGlueRunner(registry.resolve(name), adaptive=variant == "adaptive", threads=THREADS)
+        runner = LightGlueRunner(cache.resolve(name), adaptive=variant == "adaptive", threads=THREADS)
         seconds, result = _timed(lambda: runner.match(k0 - 0.5, k1 - 0.5, d0, d1, *sizes), repeats)
         out[f"lightglue_{variant}_s"] = seconds
         out[f"matches_{variant}"] = sorted(map(list, result.matches.tolist()))
@@ -82,9 +82,9 @@ def worker_torch(keypoints: int, repeats: int) -> dict:
     import torch
 
     from d2p_data.backends.aliked_lightglue import prepare
-    from d2p_data.models import aliked_net, lightglue_net, registry
+    from d2p_data.weights import aliked_net, cache, catalogue, lightglue_net
     torch.set_num_threads(THREADS)
-    weights = {n: registry.package_file(registry.MODELS[n].sources[0].source)
+    weights = {n: cache.package_file(catalogue.MODELS[n].sources[0].source)
                for n in ("aliked-n16rot", "aliked-lightglue")}
     image = torch.from_numpy(prepare(_images()[0], 1024).tensor)
     scm = _scm_reference()

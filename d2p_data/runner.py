@@ -187,7 +187,7 @@ def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage
         except MissingDependencyError as exc:
             missing.append(exc)
     if missing:
-        from .models.registry import all_missing
+        from .weights.cache import all_missing
 
         raise all_missing(missing)
 

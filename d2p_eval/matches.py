@@ -21,6 +21,7 @@ import numpy as np
 
 from d2p_data.errors import InputError, MissingDependencyError
 from d2p_data.io import pair_lists, reference_layout
+from d2p_data.io.hashing import sha256_file
 
 from .dataset import EvalScene
 
@@ -154,14 +155,14 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None) -
     from d2p_data.backends import aliked_lightglue as al
     from d2p_data.backends.lightglue_runner import LightGlueRunner
     from d2p_data.log import progress_bar
-    from d2p_data.models import registry
+    from d2p_data.weights import cache
 
     s = settings or al.LearnedSettings()
-    extractor_path = registry.resolve(s.extractor)
+    extractor_path = cache.resolve(s.extractor)
     matcher_name, matcher_path = al.resolve_matcher(s.adaptive)
     meta = {"matcher": "aliked_lightglue", "extractor": s.extractor,
-            "extractor_sha256": registry.sha256_of(extractor_path), "lightglue": matcher_name,
-            "lightglue_sha256": registry.sha256_of(matcher_path), "max_image_size": s.max_image_size,
+            "extractor_sha256": sha256_file(extractor_path), "lightglue": matcher_name,
+            "lightglue_sha256": sha256_file(matcher_path), "max_image_size": s.max_image_size,
             "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score}
     cache_dir.mkdir(parents=True, exist_ok=True)
     cached = cache_dir / f"{scene.name}_aliked_lightglue.h5"

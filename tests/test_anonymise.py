@@ -257,53 +257,53 @@ def models_dir(tmp_path, monkeypatch):
 
 
 def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path):
-    from d2p_data.models import registry
+    from d2p_data.weights import cache, verify
     good = _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"])
-    path = registry.import_file("yolov5s-seg", good)
-    assert path == models_dir / "yolov5s-seg.onnx" and registry.record("yolov5s-seg")["source"] == "import"
+    path = verify.import_file("yolov5s-seg", good)
+    assert path == models_dir / "yolov5s-seg.onnx" and cache.record("yolov5s-seg")["source"] == "import"
     assert path.stat().st_mode & 0o044 == 0o044  # readable by the group and others: a lab shares the cache
     wrong = _tiny_model(tmp_path / "w.onnx", ["pixels"], ["out"])
     with pytest.raises(InputError, match="needs inputs"):
-        registry.import_file("yolov5s-seg", wrong)
+        verify.import_file("yolov5s-seg", wrong)
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
     with pytest.raises(InputError, match="not an ONNX model"):
-        registry.import_file("yolov5s-seg", tmp_path / "junk.onnx")
+        verify.import_file("yolov5s-seg", tmp_path / "junk.onnx")
     with pytest.raises(InputError, match="unknown model"):
-        registry.resolve("yolov9")
+        cache.resolve("yolov9")
 
 
 def test_verify_catches_a_changed_file(models_dir, tmp_path):
-    from d2p_data.models import registry
-    registry.import_file("yolov5s-seg", _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"]))
+    from d2p_data.weights import verify
+    verify.import_file("yolov5s-seg", _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"]))
     cached = models_dir / "yolov5s-seg.onnx"
     cached.write_bytes(cached.read_bytes() + b"\0")
     with pytest.raises(InputError, match="differs from the recorded"):
-        registry.verify("yolov5s-seg")
+        verify.verify("yolov5s-seg")
 
 
 def test_missing_model_fails_closed_naming_the_commands(models_dir, monkeypatch):
-    from d2p_data.models import registry
-    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    from d2p_data.weights import cache
+    monkeypatch.setattr(cache, "package_file", lambda src: None)
     with pytest.raises(MissingDependencyError) as err:
-        registry.resolve("yolov5s-seg")
+        cache.resolve("yolov5s-seg")
     assert "d2p-data models export yolov5s-seg" in err.value.one_line()
     assert "d2p-data models import yolov5s-seg PATH" in err.value.one_line()
     with pytest.raises(MissingDependencyError, match="centerface"):
-        registry.resolve("centerface")
+        cache.resolve("centerface")
 
 
 def test_a_package_file_with_the_wrong_sha256_is_refused(models_dir, tmp_path, monkeypatch):
-    from d2p_data.models import registry
+    from d2p_data.weights import cache
     fake = tmp_path / "centerface.onnx"
     fake.write_bytes(b"tampered")
-    monkeypatch.setattr(registry, "package_file", lambda src: fake)
+    monkeypatch.setattr(cache, "package_file", lambda src: fake)
     with pytest.raises(InputError, match="expected"):
-        registry.resolve("centerface")
+        cache.resolve("centerface")
 
 
 def test_models_cli_lists_and_reports_missing_models(models_dir, cli, monkeypatch):
-    from d2p_data.models import registry
-    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    from d2p_data.weights import cache
+    monkeypatch.setattr(cache, "package_file", lambda src: None)
     result = cli("models", "list")
     assert result.exit_code == 0 and "yolov5s-seg" in result.output and "GPL-3.0" in result.output
     result = cli("models", "verify", "yolov5s-seg")
@@ -417,8 +417,8 @@ def test_full_resolution_faces_need_no_second_face_pass():
 
 def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(models_dir, monkeypatch, cli, tmp_path):
     """Before frames runs (minutes for a long video), naming every missing model and its command."""
-    from d2p_data.models import registry
-    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    from d2p_data.weights import cache
+    monkeypatch.setattr(cache, "package_file", lambda src: None)
     video = Path(__file__).resolve().parents[1] / "examples" / "orbit" / "orbit.mp4"
     result = cli("ingest", video, "--out", tmp_path / "runs", "--anonymise")
     assert result.exit_code == 3, result.output
@@ -428,21 +428,21 @@ def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(mode
 
 
 def test_models_setup_takes_each_model_the_best_way_there_is(models_dir, monkeypatch, tmp_path):
-    from d2p_data.models import registry, setup
+    from d2p_data.weights import cache, setup, verify
 
-    monkeypatch.setattr(registry, "package_file", lambda src: None)  # no model wheel installed
+    monkeypatch.setattr(cache, "package_file", lambda src: None)  # no model wheel installed
     exported, fetched = [], []
 
     def fake_export(name):
         exported.append(name)
-        return registry.import_file(name, _tiny_model(tmp_path / f"{name}.onnx", ["images"], ["output0", "output1"]))
+        return verify.import_file(name, _tiny_model(tmp_path / f"{name}.onnx", ["images"], ["output0", "output1"]))
 
     def offline(name, **kwargs):
         fetched.append(name)
         raise MissingDependencyError(f"cannot fetch model {name}: no network")
 
-    monkeypatch.setattr(registry, "export", fake_export)
-    monkeypatch.setattr(registry, "fetch", offline)
+    monkeypatch.setattr(cache, "export", fake_export)
+    monkeypatch.setattr(cache, "fetch", offline)
     monkeypatch.setattr(setup, "_can_export", lambda name: name == "yolov5s-seg")
     lines = {line.model: line for line in setup.setup(["people"])}
     assert lines["yolov5s-seg"].action == "exported" and exported == ["yolov5s-seg"]
@@ -453,9 +453,9 @@ def test_models_setup_takes_each_model_the_best_way_there_is(models_dir, monkeyp
 
 
 def test_models_setup_cli_exits_3_naming_what_is_missing(models_dir, monkeypatch, cli):
-    from d2p_data.models import registry, setup
+    from d2p_data.weights import cache, setup
 
-    monkeypatch.setattr(registry, "package_file", lambda src: None)
+    monkeypatch.setattr(cache, "package_file", lambda src: None)
     monkeypatch.setattr(setup, "_can_export", lambda name: False)
     monkeypatch.setattr(setup, "_has_url", lambda name: False)
     result = cli("models", "setup", "--vegetation")

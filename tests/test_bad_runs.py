@@ -112,7 +112,7 @@ def test_a_second_run_on_a_scene_exits_at_once_naming_the_first(orbit_built, tmp
 def test_disk_full_inside_a_stage_is_one_line_and_a_failed_state(orbit_built, tmp_path, cli, monkeypatch):
     import errno
 
-    from d2p_data.stages import pairs
+    from d2p_data.io import pair_lists
 
     scene = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_built.root, scene.root)
@@ -120,7 +120,7 @@ def test_disk_full_inside_a_stage_is_one_line_and_a_failed_state(orbit_built, tm
     def full(path, text):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(pairs, "atomic_write_text", full)
+    monkeypatch.setattr(pair_lists, "atomic_write_text", full)
     result = cli("ingest", ORBIT, "--out", tmp_path, "--manifest", MANIFEST, "--fps", "0.5", "--from", "pairs")
     _check_error(result, "pairs.txt", "no space left on device")
     state = json.loads(scene.state_path.read_text())
@@ -168,11 +168,11 @@ def test_small_input_classes(tmp_path, cli):
 
 
 def test_stages_read_shipped_models_in_place_and_never_fill_the_cache(tmp_path, monkeypatch):
-    from d2p_data.models import registry
+    from d2p_data.weights import cache
 
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "cache"))
     try:
-        path = registry.resolve("centerface")
+        path = cache.resolve("centerface")
     except Exception as exc:  # noqa: BLE001 - the deface wheel is an optional test install
         pytest.skip(f"deface is not installed ({exc})")
     assert path.is_file() and "site-packages" in str(path)

@@ -151,13 +151,13 @@ def test_a_zip_without_a_manifest_is_not_a_lightglue_bundle(tmp_path):
 @pytest.fixture()
 def tiny_models(graphs, tmp_path, monkeypatch):
     """The tiny graphs imported into an empty model cache (through the signature check)."""
-    from d2p_data.models import registry
+    from d2p_data.weights import verify
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
-    registry.import_file("aliked-n16rot", graphs["aliked"])
-    registry.import_file("aliked-lightglue-adaptive", graphs["bundle"])
+    verify.import_file("aliked-n16rot", graphs["aliked"])
+    verify.import_file("aliked-lightglue-adaptive", graphs["bundle"])
     fixed = tmp_path / "fixed.onnx"  # matches by keypoint position; checks the 256x192 image size
     fixed.write_bytes(onnx_fixtures.lightglue_graph((256, 192), (256, 192)))
-    registry.import_file("aliked-lightglue", fixed)
+    verify.import_file("aliked-lightglue", fixed)
     return tmp_path / "models"
 
 
@@ -253,9 +253,9 @@ def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path,
 
 
 def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, graphs):
-    from d2p_data.models import registry
+    from d2p_data.weights import verify
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
-    registry.import_file("aliked-n16rot", graphs["aliked"])
+    verify.import_file("aliked-n16rot", graphs["aliked"])
     with pytest.raises(MissingDependencyError) as info:
         al.resolve_matcher(adaptive=True)
     assert "models export aliked-lightglue-adaptive" in info.value.hint
@@ -263,23 +263,23 @@ def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, grap
 
 
 def test_fixed_matcher_is_used_when_the_adaptive_bundle_is_missing(tmp_path, monkeypatch, graphs, caplog):
-    from d2p_data.models import registry
+    from d2p_data.weights import verify
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
-    registry.import_file("aliked-lightglue", graphs["lightglue"])
+    verify.import_file("aliked-lightglue", graphs["lightglue"])
     name, path = al.resolve_matcher(adaptive=True)
     assert name == "aliked-lightglue" and path.name == "aliked-lightglue.onnx"
     assert "fixed-depth" in caplog.text
 
 
 def test_import_checks_the_signature_of_learned_models(graphs, tmp_path, monkeypatch):
-    from d2p_data.models import registry
+    from d2p_data.weights import cache, verify
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     with pytest.raises(InputError, match="needs inputs"):
-        registry.import_file("aliked-n16rot", graphs["lightglue"])
+        verify.import_file("aliked-n16rot", graphs["lightglue"])
     with pytest.raises(InputError, match="bundle"):
-        registry.import_file("aliked-lightglue-adaptive", graphs["lightglue"])
-    registry.import_file("aliked-lightglue", graphs["lightglue"])
-    assert registry.record("aliked-lightglue")["source"] == "import"
+        verify.import_file("aliked-lightglue-adaptive", graphs["lightglue"])
+    verify.import_file("aliked-lightglue", graphs["lightglue"])
+    assert cache.record("aliked-lightglue")["source"] == "import"
 
 
 def test_official_colmap_urls_and_sha256_are_the_ones_compiled_into_pycolmap():
@@ -288,13 +288,13 @@ def test_official_colmap_urls_and_sha256_are_the_ones_compiled_into_pycolmap():
 
     import pycolmap
 
-    from d2p_data.models import registry
+    from d2p_data.weights import catalogue
     core = open(pycolmap._core.__file__, "rb").read()
     compiled = {m.group(2).decode(): (m.group(1).decode(), m.group(3).decode()) for m in re.finditer(
         rb"(https://[\x21-\x7e]+?/([\w-]+\.onnx));\2;([0-9a-f]{64})", core)}
     for name in ("aliked-n16rot", "aliked-n32", "aliked-lightglue"):
-        spec = registry.MODELS[name]
-        (url,) = [s for s in spec.sources if isinstance(s, registry.Url)]
+        spec = catalogue.MODELS[name]
+        (url,) = [s for s in spec.sources if isinstance(s, catalogue.Url)]
         assert compiled[spec.filename] == (url.url, url.sha256)
 
 

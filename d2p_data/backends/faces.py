@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+MODEL = "centerface"  # the weights/catalogue.py entry this detector loads
 STRIDE = 4
 
 
@@ -81,7 +82,7 @@ class CenterFace:
     name = "centerface"
 
     def __init__(self, path: Path, *, providers=("CPUExecutionProvider",)):
-        from ..models.registry import session
+        from .onnx_session import session
         self.path = Path(path)
         self.session = session(self.path, providers, model_bytes=_dynamic_model_bytes(self.path))
         self.input = self.session.get_inputs()[0].name

@@ -30,7 +30,7 @@ class MatchResult:
 
 
 def _session(model: bytes | Path, threads: int, providers: tuple[str, ...]):
-    from ..models.registry import session
+    from .onnx_session import session
     if isinstance(model, bytes):
         return session(None, providers=providers, model_bytes=model, threads=threads)
     return session(model, providers=providers, threads=threads)

@@ -1,6 +1,6 @@
 """Whole persons: YOLOv5s-seg instance segmentation (COCO class 0) run with onnxruntime.
 
-The exported graph (d2p_data/models/yolo_export.py) takes any input size that is a multiple of
+The exported graph (d2p_data/weights/yolo_export.py) takes any input size that is a multiple of
 32. An image is letterboxed to a long side of `size` (grey 114 padding to the next multiple of
 32), RGB / 255, NCHW. `output0` rows are [cx, cy, w, h, objectness, 80 class scores, 32 mask
 coefficients] in letterboxed pixels; `output1` holds 32 prototype masks at 1/4 resolution. A
@@ -18,6 +18,7 @@ import numpy as np
 
 from .faces import nms
 
+MODEL = "yolov5s-seg"  # the weights/catalogue.py entry this detector loads
 PAD_VALUE = 114
 STRIDE = 32
 
@@ -54,7 +55,7 @@ class YoloSeg:
     name = "yolov5s-seg"
 
     def __init__(self, path: Path, providers=("CPUExecutionProvider",)):
-        from ..models.registry import session
+        from .onnx_session import session
         self.path = Path(path)
         self.session = session(self.path, providers)
 

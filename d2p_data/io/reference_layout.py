@@ -112,7 +112,7 @@ def write_poses_h5(path: Path, cameras: dict[str, tuple], attrs: dict[str, str])
     tmp.replace(path)
 
 
-def write_matches_h5(path: Path, matches: dict[tuple[str, str], "np.ndarray"], attrs: dict) -> None:
+def write_matches_h5(path: Path, matches: dict, attrs: dict) -> None:
     """A matches file: float32 rows [x1, y1, x2, y2] per pair, `attrs` in its metadata group."""
     import h5py
     import numpy as np

@@ -38,9 +38,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..backends import faces as face_backend, persons as person_backend
 from ..errors import InputError, StageError
 from ..io.colmap import ImagePoints
 from ..io.fsutil import atomic_dir, atomic_write_json
+from ..io.hashing import sha256_file
 from ..io.images import list_images
 from ..log import get_logger, progress
 from ..options import options_to_dict
@@ -51,7 +53,7 @@ log = get_logger(__name__)
 VERSION = 3
 BACKENDS = ("faces", "persons", "external")
 # The model file each detector backend loads (the registry's names).
-DETECTOR_MODELS = {"faces": "centerface", "persons": "yolov5s-seg"}
+DETECTOR_MODELS = {"faces": face_backend.MODEL, "persons": person_backend.MODEL}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -120,10 +122,10 @@ class AnonymiseOptions:
 
 def check_models(opts: AnonymiseOptions) -> None:
     """The detectors' model files are present (checked before any stage of a run starts)."""
-    from ..models import registry
+    from ..weights import cache
     if not opts.enabled:
         return
-    registry.require(model for backend, model in DETECTOR_MODELS.items() if backend in opts.backend_list)
+    cache.require(model for backend, model in DETECTOR_MODELS.items() if backend in opts.backend_list)
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -424,30 +426,30 @@ def apply_fill(bgr: np.ndarray, mask: np.ndarray, opts: AnonymiseOptions) -> np.
 
 
 class Detectors:
-    """The configured backends, loaded once per run (models resolved through the registry)."""
+    """The configured backends, loaded once per run (their weights resolved through weights/cache.py)."""
 
     def __init__(self, opts: AnonymiseOptions):
-        from ..models import registry
+        from ..weights import cache
         self.opts = opts
         self.faces = self.persons = None
         self.models: list[dict] = []
         if "faces" in opts.backend_list:
             from ..backends.faces import CenterFace
-            path = registry.resolve(DETECTOR_MODELS["faces"])
+            path = cache.resolve(DETECTOR_MODELS["faces"])
             self.faces = CenterFace(path, providers=opts.providers)
             self.models.append(self._model_record(DETECTOR_MODELS["faces"], path))
         if "persons" in opts.backend_list:
             from ..backends.persons import YoloSeg
-            path = registry.resolve(DETECTOR_MODELS["persons"])
+            path = cache.resolve(DETECTOR_MODELS["persons"])
             self.persons = YoloSeg(path, providers=opts.providers)
             self.models.append(self._model_record(DETECTOR_MODELS["persons"], path))
 
     @staticmethod
     def _model_record(name: str, path: Path) -> dict:
-        from ..models import registry
-        rec = registry.record(name) or {}
-        return {"name": name, "file": path.name, "sha256": registry.sha256_of(path), "source": rec.get("source"),
-                "licence": registry.spec(name).licence}
+        from ..weights import cache, catalogue
+        rec = cache.record(name) or {}
+        return {"name": name, "file": path.name, "sha256": sha256_file(path), "source": rec.get("source"),
+                "licence": catalogue.spec(name).licence}
 
     def regions(self, rgb: np.ndarray) -> list[Region]:
         """Two passes. The first sees the whole image at the smallest of person_sizes, and

@@ -81,7 +81,7 @@ def export_yolov5_seg(checkpoint: Path, out: Path) -> dict:
                           output_names=["output0", "output1"],
                           dynamic_axes={"images": {2: "height", 3: "width"}, "output0": {1: "candidates"},
                                         "output1": {2: "proto_h", 3: "proto_w"}})
-    from .registry import session
+    from ..backends.onnx_session import session
     ort_session = session(out)
     worst = 0.0
     rng = np.random.default_rng(0)
@@ -102,10 +102,10 @@ def export_yolov5_seg(checkpoint: Path, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m d2p_data.models.yolo_export CHECKPOINT OUT`: the export in a process of its own
+    """`python -m d2p_data.weights.yolo_export CHECKPOINT OUT`: the export in a process of its own
     (the checkpoint's package patches cv2 and torch state at import; none of it may leak into
     the caller). Prints one JSON line: the export record, or the error."""
-    from .registry import exporter_main
+    from .cache import exporter_main
     return exporter_main(lambda args: export_yolov5_seg(Path(args[0]), Path(args[1])),
                          sys.argv[1:] if argv is None else argv)
 

@@ -15,18 +15,17 @@ import time
 from dataclasses import dataclass
 
 from ..errors import D2PError, MissingDependencyError
-from . import registry
+from . import cache, catalogue
 
 def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
     """The models each kind of scene loads, from the code that loads them: the anonymise
     detectors; the default ALIKED and the matchers in the order the sfm stage tries them (the
     adaptive bundle, export only; else COLMAP's fixed-depth graph, export or URL)."""
-    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED
-    from ..stages.anonymise import DETECTOR_MODELS
-    from ..stages.sfm import SfmOptions
+    from ..backends import faces, persons
+    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, LearnedSettings
 
-    return {"people": tuple((name,) for name in DETECTOR_MODELS.values()),
-            "vegetation": ((SfmOptions().aliked_model,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
+    return {"people": ((faces.MODEL,), (persons.MODEL,)),
+            "vegetation": ((LearnedSettings().extractor,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
 
 
 @dataclass(frozen=True)
@@ -42,25 +41,25 @@ class SetupLine:
 
 
 def _can_export(name: str) -> bool:
-    exports = [s for s in registry.spec(name).sources if isinstance(s, registry.Export)]
+    exports = [s for s in catalogue.spec(name).sources if isinstance(s, catalogue.Export)]
     return bool(exports) and importlib.util.find_spec("torch") is not None and \
-        any(registry.package_file(e.source) is not None for e in exports)
+        any(cache.package_file(e.source) is not None for e in exports)
 
 
 def _has_url(name: str) -> bool:
-    return any(isinstance(s, registry.Url) for s in registry.spec(name).sources)
+    return any(isinstance(s, catalogue.Url) for s in catalogue.spec(name).sources)
 
 
 def provide(name: str) -> SetupLine:
     start = time.perf_counter()
     try:
-        path = registry.resolve(name)
-        where = "cache" if path.parent == registry.cache_dir() else "installed package"
+        path = cache.resolve(name)
+        where = "cache" if path.parent == cache.cache_dir() else "installed package"
         return SetupLine(name, "present", f"{path} ({where})", time.perf_counter() - start)
     except MissingDependencyError:
         pass
     failures = []
-    ways = (("exported", "export", _can_export, registry.export), ("fetched", "download", _has_url, registry.fetch))
+    ways = (("exported", "export", _can_export, cache.export), ("fetched", "download", _has_url, cache.fetch))
     for action, label, possible, provide_it in ways:
         if not possible(name):
             continue
@@ -68,7 +67,7 @@ def provide(name: str) -> SetupLine:
             return SetupLine(name, action, str(provide_it(name)), time.perf_counter() - start)
         except D2PError as exc:
             failures.append(f"{label}: {exc.message}")
-    hint = registry.missing_message(name).hint or ""
+    hint = cache.missing_message(name).hint or ""
     detail = "; ".join(failures + [hint]) if failures else hint
     return SetupLine(name, "missing", detail, time.perf_counter() - start)
 

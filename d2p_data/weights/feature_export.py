@@ -12,7 +12,7 @@ The adaptive LightGlue (early stopping and point pruning) cannot live in one sta
 is exported as a zip of per-stage graphs that `d2p_data.backends.lightglue_runner` replays.
 Every export is checked against the eager PyTorch model before it is accepted.
 
-Run as `python -m d2p_data.models.feature_export MODEL CHECKPOINT OUT` (a process of its own:
+Run as `python -m d2p_data.weights.feature_export MODEL CHECKPOINT OUT` (a process of its own:
 torch's and onnxruntime's thread pools must not share one), printing one JSON line.
 """
 
@@ -87,7 +87,7 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
         aliked_net._EXPORT_DEFORM_CONV["enabled"] = False
     out.write_bytes(data)
     # Check on two sizes other than the example's, on a textured image (peaks everywhere).
-    from .registry import session
+    from ..backends.onnx_session import session
     sess = session(out)
     rng = np.random.default_rng(0)
     worst_kp = worst_desc = 0.0
@@ -224,12 +224,12 @@ EXPORTERS = {
 
 def _export_from_args(args: list[str]) -> dict:
     if len(args) != 3 or args[0] not in EXPORTERS:
-        raise StageError(f"usage: python -m d2p_data.models.feature_export {{{','.join(EXPORTERS)}}} CHECKPOINT OUT")
+        raise StageError(f"usage: python -m d2p_data.weights.feature_export {{{','.join(EXPORTERS)}}} CHECKPOINT OUT")
     return EXPORTERS[args[0]](Path(args[1]), Path(args[2]))
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .registry import exporter_main
+    from .cache import exporter_main
     return exporter_main(_export_from_args, sys.argv[1:] if argv is None else argv)
 
 

@@ -1,0 +1,34 @@
+"""onnxruntime sessions as every backend opens them: quiet, CPU fallback, fixed thread settings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..parallel import resolve_threads
+
+
+def quiet_options():
+    import onnxruntime as ort
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # the shipped CenterFace lists initializers as inputs: one warning per tensor
+    return options
+
+
+def session(path: Path | None, providers: tuple[str, ...] = ("CPUExecutionProvider",),
+            model_bytes: bytes | None = None, threads: int = -1):
+    """An onnxruntime session; CUDA first when asked for and available, always CPU as fallback.
+    threads -1: all cores (COLMAP's settings: sequential execution, one inter-op thread)."""
+    import onnxruntime as ort
+    available = set(ort.get_available_providers())
+    chosen = [p for p in providers if p in available] or ["CPUExecutionProvider"]
+    if "CPUExecutionProvider" not in chosen:
+        chosen.append("CPUExecutionProvider")
+    options = quiet_options()
+    options.intra_op_num_threads = resolve_threads(threads)
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    # Flush subnormal floats to zero: LightGlue's attention underflows into them (its third
+    # layer took 2.5x the time of the others on a sacre_coeur pair), and x86 arithmetic on
+    # subnormals is ~100x slower. Values below 1.2e-38 change no match (tested) and no mask.
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    return ort.InferenceSession(model_bytes if model_bytes is not None else str(path), options, providers=chosen)
