@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Literal, Protocol, get_args
 
 from ..errors import InputError
 from ..io import colmap
@@ -84,8 +84,12 @@ class SiftBackend:
         return {}
 
 
+# The backend names as a type: the sfm option is checked against it when options are read
+# (a manifest typo fails at load, the CLI lists the choices), before any stage runs.
+BackendName = Literal["sift", "aliked_lightglue"]
 _REGISTRY: dict[str, Callable[[], FeatureBackend]] = {"sift": SiftBackend,
                                                       "aliked_lightglue": AlikedLightGlueBackend}
+assert set(_REGISTRY) == set(get_args(BackendName)), "every backend name has a backend"
 
 
 def names() -> list[str]:

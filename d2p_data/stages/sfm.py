@@ -40,8 +40,8 @@ CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RAD
 
 @dataclass(frozen=True, kw_only=True)
 class SfmOptions:
-    feature_backend: str = "sift"
-    """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue."""
+    feature_backend: features.BackendName = "sift"
+    """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue (ALIKED + LightGlue through onnxruntime)."""
     camera_model: CameraModel = "auto"
     """COLMAP camera model; auto: RADIAL for one shared camera, SIMPLE_RADIAL (one distortion parameter) per image."""
     camera_mode: Literal["single", "per_image"] = "single"
@@ -150,6 +150,11 @@ class SfmOptions:
         return colmap.CameraSettings(self.resolved_camera_model, self.camera_mode == "single",
                                      ",".join(repr(v) for v in params) if params else "")
 
+    @property
+    def backend(self) -> features.FeatureBackend:
+        """The feature backend these options name (the one lookup of it)."""
+        return features.get(self.feature_backend)
+
     def learned(self) -> features.LearnedSettings:
         return features.LearnedSettings(
             extractor=self.aliked_model, max_image_size=self.aliked_max_image_size,
@@ -160,12 +165,12 @@ class SfmOptions:
 
 def fingerprint(opts: SfmOptions) -> dict:
     """The model files the backend would load (their sha256): a new model reruns the stage."""
-    return features.get(opts.feature_backend).fingerprint(opts.learned())
+    return opts.backend.fingerprint(opts.learned())
 
 
 def check_models(opts: SfmOptions) -> None:
     """The feature backend's model files are present (checked before any stage of a run starts)."""
-    features.get(opts.feature_backend).check_models(opts.learned())
+    opts.backend.check_models(opts.learned())
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -235,7 +240,7 @@ def matching_mode(num_images: int, opts: SfmOptions) -> str:
 
 
 def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
-    backend = features.get(opts.feature_backend)
+    backend = opts.backend
     names = frame_names(scene)
     check_camera_sizes(frame_sizes(scene), opts, scene.frames_dir)
     mode = matching_mode(len(names), opts)
