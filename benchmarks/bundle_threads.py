@@ -45,7 +45,7 @@ def adjust(model_dir: Path, out: Path, threads: int) -> tuple[float, str]:
 def main() -> None:
     from d2p_data.manifest import SceneSpec
     from d2p_data.parallel import available_cores
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--fps", type=float, default=2.4)

@@ -60,14 +60,14 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int) -
 
 def prepare_scene(source: Path, root: Path, **overrides):
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
 
     spec = SceneSpec(name="bench", category="statues", source=source)
     return ingest(spec, root, until="frames", overrides=overrides).scene
 
 
 def stage_time(scene, threads: int, **sfm) -> tuple[float, dict]:
-    from d2p_data.pipeline import options_from_meta
+    from d2p_data.ingest import options_from_meta
     from d2p_data.runner import run_stages
 
     options = options_from_meta(scene, {"sfm": {"num_threads": threads, **sfm}})

@@ -36,7 +36,7 @@ SETTINGS = {
 
 def run(source: Path, frames: int, name: str, out: Path) -> dict:
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
     frame_opts = {}
     if source.is_file():
         import av

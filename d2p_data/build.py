@@ -60,7 +60,7 @@ def time_limit(seconds: float | None) -> Iterator[None]:
 def build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force: bool,
               timeout: float | None = None) -> SceneOutcome:
     """One scene of a build, as every executor runs it: never raises for the scene's own faults."""
-    from .pipeline import ingest
+    from .ingest import ingest
 
     host = socket.gethostname()
     start = time.perf_counter()

@@ -86,18 +86,16 @@ class _Reader:
 
     def stage_options(self, node, where: str) -> dict[str, dict[str, Any]]:
         from .options import options_from_dict
-        from .stages import PLANNED_STAGES, stage_options_type
+        from .stages import STAGE_NAMES, stage_by_name
 
         out: dict[str, dict[str, Any]] = {}
-        for stage, opt_node in self.mapping(node, where, set(PLANNED_STAGES)).items():
+        for stage, opt_node in self.mapping(node, where, set(STAGE_NAMES)).items():
             values = {k: self.plain(v) for k, v in self.mapping(opt_node, f"{where}.{stage}").items()}
-            opts_type = stage_options_type(stage)
-            if opts_type is not None:
-                try:
-                    # Check names and types now (defaults fill the rest), so errors carry a line.
-                    options_from_dict(opts_type, values, where=f"{where}.{stage}")
-                except InputError as exc:
-                    raise self.fail(opt_node, exc.message) from None
+            try:
+                # Check names and types now (defaults fill the rest), so errors carry a line.
+                options_from_dict(stage_by_name(stage).options_type, values, where=f"{where}.{stage}")
+            except InputError as exc:
+                raise self.fail(opt_node, exc.message) from None
             out[stage] = values
         return out
 

@@ -63,7 +63,7 @@ def ray_session(address: str | None) -> Iterator[Any]:
 def scene_resources(spec, categories: dict) -> dict[str, float]:
     """What a scene's task asks Ray for: its sfm thread count in CPUs, a GPU when its options
     run ONNX models on CUDA."""
-    from .pipeline import resolve_options
+    from .ingest import resolve_options
 
     options = resolve_options(spec.category, manifest_categories=categories, scene_options=spec.options)
     threads = options["sfm"].num_threads

@@ -23,7 +23,7 @@ from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
 from .options import options_to_dict, result_options
 from .scene import SceneDir
-from .stages import PLANNED_STAGES, STAGES, Stage, stage_by_name
+from .stages import STAGES, Stage, stage_by_name
 from .stages.base import StageResult
 from .state import SceneState, now_iso
 
@@ -75,11 +75,6 @@ def outputs_fingerprint(scene: SceneDir, paths: list) -> dict[str, Any]:
         else:
             out[key] = None
     return out
-
-
-def unavailable_stages() -> list[str]:
-    have = {s.name for s in STAGES}
-    return [name for name in PLANNED_STAGES if name not in have]
 
 
 def run_stages(

@@ -9,36 +9,15 @@ from typing import Annotated, Optional
 
 import typer
 
-from d2p_data import __version__
-from d2p_data.cli_common import json_text, run as run_app
-from d2p_data.cli_errors import error_handler
+from d2p_data.cli.common import error_handler, json_text, make_app
+from d2p_data.cli.common import run as run_app
 from d2p_data.errors import InputError
-from d2p_data.log import configure_cli_logging
 
 from .metrics import maa_steps, pose_auc
 
-app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
-                  help="Score depth maps on D2P scenes by the relative poses they help estimate.")
+app = make_app("d2p-eval", "Score depth maps on D2P scenes by the relative poses they help estimate.", "d2p_eval")
 log = logging.getLogger("d2p_eval.cli")
-
-
 handle_errors = error_handler(log, "interrupted; rerun the same command to resume from the cache")
-
-
-def _version(value: bool) -> None:
-    if value:
-        typer.echo(f"d2p-eval {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def main_callback(
-    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output (-v: debug).")] = 0,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Warnings and errors only.")] = False,
-    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
-                                                    help="Print the version and exit.")] = None,
-) -> None:
-    configure_cli_logging(-1 if quiet else verbose, package="d2p_eval")
 
 
 def _split(values: list[str]) -> list[str]:

@@ -108,7 +108,7 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     import pycolmap
 
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
     from people_fixture import make_people_orbit
 
     fixture = make_people_orbit(tmp_path, shared_data / "people")

@@ -192,7 +192,7 @@ def test_require_free_space_names_the_folder(tmp_path, monkeypatch):
 def test_a_rerun_of_an_anonymised_scene_skips_every_stage(tmp_path):
     """anonymise rewrites the images undistort wrote: that is no tampering, nothing reruns."""
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
 
     script = tmp_path / "fake_anon.py"
     script.write_text("import sys, pathlib, cv2, numpy as np\n"

@@ -131,7 +131,7 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
     from PIL import Image
 
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
 
     spec = SceneSpec(name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images",
                      anonymise=False)

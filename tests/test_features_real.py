@@ -165,7 +165,7 @@ def test_vegetation_scene_end_to_end_on_real_frames(shared_data, learned_models,
 
     from d2p_data.io import colmap
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
     spec = SceneSpec(name="kermit", category="vegetation", source=shared_data / "sfm" / "kermit", anonymise=False)
     result = ingest(spec, tmp_path, overrides={"sfm": {"num_threads": 2}}, until="pairs")
     assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
@@ -193,7 +193,7 @@ def test_lund_forward_motion_registers_with_learned_features(shared_data, learne
     """sfm/lund: 29 real street images, forward motion, where plain COLMAP SIFT registers 3/29.
     Each image is matched with its next 6 (1024 keypoints) to keep the run near two minutes."""
     from d2p_data.manifest import SceneSpec
-    from d2p_data.pipeline import ingest
+    from d2p_data.ingest import ingest
     spec = SceneSpec(name="lund", category="vegetation", source=shared_data / "sfm" / "lund", anonymise=False)
     result = ingest(spec, tmp_path, overrides={"sfm": {"num_threads": 2, "matching": "sequential",
                                                        "sequential_overlap": 6, "aliked_max_keypoints": 1024}},

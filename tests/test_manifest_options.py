@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from d2p_data.cli_options import on_command_line
+from d2p_data.cli.options import on_command_line
 from d2p_data.errors import InputError, ManifestError
 from d2p_data.manifest import load_manifest
 from d2p_data.options import field_docs, options_from_dict
-from d2p_data.pipeline import resolve_options
+from d2p_data.ingest import resolve_options
 from d2p_data.stages import STAGES
 from d2p_data.stages.sfm import SfmOptions
 

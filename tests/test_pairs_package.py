@@ -16,7 +16,7 @@ import pytest
 from d2p_data.io import colmap
 from d2p_data.io.hashing import sha256_file
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest, options_from_meta
+from d2p_data.ingest import ingest, options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.io.colmap import observations

@@ -13,7 +13,7 @@ from d2p_data import parallax, synthetic
 from d2p_data.compare import compare_poses
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest
+from d2p_data.ingest import ingest
 
 NUM_FRAMES = 12
 

@@ -14,7 +14,7 @@ import pytest
 from d2p_data import synthetic
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest
+from d2p_data.ingest import ingest
 from d2p_data.scene import SceneDir
 from d2p_data.scene_report import facts as F
 from d2p_data.scene_report import plots, render_dataset, render_scene
@@ -289,7 +289,7 @@ def test_a_broken_image_is_caught(browser, tmp_path):
 
 
 def test_global_flags_work_after_the_subcommand():
-    from d2p_data.cli_common import hoist_global_flags
+    from d2p_data.cli.common import hoist_global_flags
     assert hoist_global_flags(["ingest", "v.mp4", "-v", "--out", "x"]) == ["-v", "ingest", "v.mp4", "--out", "x"]
     assert hoist_global_flags(["status", "s", "-q"]) == ["-q", "status", "s"]
     assert hoist_global_flags(["report", "--", "-v"]) == ["report", "--", "-v"]  # a path called -v

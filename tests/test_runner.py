@@ -13,7 +13,7 @@ import pytest
 
 from d2p_data.io.hashing import sha256_file
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest
+from d2p_data.ingest import ingest
 from d2p_data.scene import SceneDir
 from d2p_data.state import SceneState
 import numpy as np
@@ -75,7 +75,7 @@ def test_upstream_change_invalidates_downstream(video, tmp_path, monkeypatch):
     _frames_only(video, tmp_path, overrides={"frames": {"fps": 2.0}})
     assert SceneState.load(scene).get("sfm") is None
     with pytest.raises(Exception, match="has not completed"):
-        from d2p_data.pipeline import options_from_meta
+        from d2p_data.ingest import options_from_meta
 
         run_stages(scene, options_from_meta(scene), select=["gate"])
 

@@ -10,7 +10,7 @@ import pytest
 from d2p_data.compare import rotation_angle_deg
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest
+from d2p_data.ingest import ingest
 
 pytestmark = pytest.mark.realdata
 

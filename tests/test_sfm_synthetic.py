@@ -12,7 +12,7 @@ import pytest
 from d2p_data.compare import compare_poses
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.pipeline import ingest, options_from_meta
+from d2p_data.ingest import ingest, options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.stages.sfm import matching_mode, sequential_pairs, SfmOptions

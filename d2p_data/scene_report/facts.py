@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
+from ..io.frames_index import read_frames_index
 from ..log import get_logger
 from ..scene import SceneDir
 from ..state import SceneState
@@ -91,12 +93,12 @@ def _json(path: Path) -> Any:
 
 
 def stage_rows(scene: SceneDir) -> list[StageRow]:
-    from ..stages import PLANNED_STAGES
+    from ..stages import STAGE_NAMES
 
     state = SceneState.load(scene)  # empty for a packaged scene: the stats in scene.json tell
     stats = scene.read_meta().get("stats", {})
     rows = []
-    for name in PLANNED_STAGES:
+    for name in STAGE_NAMES:
         entry = state.get(name) or {}
         recorded = stats.get(name, {})
         status = entry.get("status") or recorded.get("status") or "not run"
@@ -118,7 +120,12 @@ def verdict(rows: list[StageRow]) -> tuple[str, str, str]:
 
 def frame_rows(scene: SceneDir) -> list[FrameRow]:
     """Every sampled frame with what became of it."""
-    index = _json(scene.frames_index_path) or {}
+    index = {}
+    if scene.frames_index_path.is_file():
+        try:
+            index = read_frames_index(scene.frames_index_path)
+        except InputError as exc:  # a report shows a broken scene too
+            log.warning("report: %s", exc.one_line())
     sfm = _json(scene.sfm_summary_path) or {}
     gate = _json(scene.gate_report_path) or {}
     removed = {r["name"]: r for r in gate.get("removed", [])}
@@ -244,7 +251,7 @@ def pairs_facts(scene: SceneDir) -> dict[str, Any] | None:
 
 def ground_truth_facts(scene: SceneDir, model: ModelFacts | None, meta: dict) -> dict[str, Any] | None:
     from ..compare import compare_poses
-    from ..report import load_ground_truth
+    from ..ground_truth import load_ground_truth
 
     path = meta.get("ground_truth")
     if not path or model is None or not Path(path).is_file() or not scene.frames_index_path.is_file():

@@ -6,9 +6,6 @@ from ..errors import InputError
 from . import anonymise, frames, gate, package, pairs, sfm, undistort
 from .base import Stage, StageResult
 
-# The whole pipeline of the D2P protocol (every stage is in STAGES).
-PLANNED_STAGES = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
-
 STAGES: tuple[Stage, ...] = (
     Stage("frames", frames.VERSION, frames.FramesOptions, frames.run, frames.outputs,
           "sample sharp frames at a fixed rate"),
@@ -32,17 +29,9 @@ def stage_by_name(name: str) -> Stage:
     for stage in STAGES:
         if stage.name == name:
             return stage
-    if name in PLANNED_STAGES:
-        raise InputError(f"stage {name!r} is not available in this version")
-    raise InputError(f"unknown stage {name!r}", hint="stages: " + ", ".join(PLANNED_STAGES))
+    raise InputError(f"unknown stage {name!r}", hint="stages: " + ", ".join(STAGE_NAMES))
 
 
-def stage_options_type(name: str) -> type | None:
-    """Options dataclass of an implemented stage, None for a planned one."""
-    for stage in STAGES:
-        if stage.name == name:
-            return stage.options_type
-    return None
+STAGE_NAMES = tuple(stage.name for stage in STAGES)
 
-
-__all__ = ["PLANNED_STAGES", "STAGES", "Stage", "StageResult", "stage_by_name", "stage_options_type"]
+__all__ = ["STAGES", "STAGE_NAMES", "Stage", "StageResult", "stage_by_name"]

@@ -22,7 +22,8 @@ from typing import Literal
 import numpy as np
 
 from ..errors import InputError
-from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
+from ..io.frames_index import write_frames_index
+from ..io.fsutil import atomic_dir, require_free_space
 from ..io.images import decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
 from ..io.video import iter_frames, probe_video
 from ..log import get_logger, progress_bar
@@ -216,7 +217,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
             "source_size": [info.width, info.height], "frame_size": list(_rotated(out_w, out_h, rotation)),
             "kept": kept, "dropped_blurred": dropped,
         }
-    atomic_write_json(scene.frames_index_path, index)
+    write_frames_index(scene.frames_index_path, index)
     return _result(index)
 
 
@@ -255,7 +256,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
         _check_enough(source, kept, dropped, opts)
         index = {"source": str(source), "kind": "images", "decoded": len(paths),
                  "kept": kept, "dropped_blurred": dropped}
-    atomic_write_json(scene.frames_index_path, index)
+    write_frames_index(scene.frames_index_path, index)
     return _result(index)
 
 

@@ -23,7 +23,6 @@ The scene is rejected rather than lose more than max_removed_fraction of its ima
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 
 from .. import cameras, protocol
 from ..io import colmap
+from ..io.frames_index import relative_sharpness
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
 from ..scene import SceneDir
@@ -98,10 +98,7 @@ def outputs(scene: SceneDir) -> list[Path]:
 
 def frame_sharpness(scene: SceneDir) -> dict[str, float]:
     """Sharpness of every kept frame relative to the scene median, as the frames stage measured it."""
-    if not scene.frames_index_path.is_file():
-        return {}
-    index = json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
-    return {r["name"]: r.get("sharpness_rel", 1.0) for r in index["kept"]}
+    return relative_sharpness(scene.frames_index_path)
 
 
 def weak_images(stats: ErrorStats, opts: GateOptions) -> list[str]:

@@ -26,6 +26,7 @@ from .. import parallax
 from ..backends import features
 from ..errors import InputError, StageError
 from ..io import colmap
+from ..io.frames_index import read_frames_index
 from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ..log import get_logger, progress_bar
 from ..options import runtime_option
@@ -178,9 +179,7 @@ def outputs(scene: SceneDir) -> list[Path]:
 
 
 def _frames_index(scene: SceneDir) -> dict:
-    if not scene.frames_index_path.is_file():
-        raise InputError("no frames index", path=scene.frames_index_path, hint="run the frames stage first")
-    return json.loads(scene.frames_index_path.read_text(encoding="utf-8"))
+    return read_frames_index(scene.frames_index_path)
 
 
 def frame_names(scene: SceneDir) -> list[str]:

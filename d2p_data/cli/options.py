@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal, Optional, get_origin
 
 import typer
 
-from .options import field_help
+from ..options import field_help
 
 
 def flag_name(field: str) -> str:

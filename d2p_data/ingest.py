@@ -1,13 +1,15 @@
-"""Scene creation and option resolution for ingest and the per-stage commands.
+"""Ingest: one source (a video or an image folder) into one scene folder, every stage run.
 
-Option precedence: stage defaults < category preset (code, then manifest) < the scene's
-manifest options < command-line values.
+What the scene is (`scene_spec`: the source, a manifest entry, the command line), the scene
+folder and its scene.json (`open_or_create_scene`), the options each stage gets
+(`resolve_options`), then runner.run_stages and the scene's report. Option precedence: stage
+defaults < category preset (code, then manifest) < the scene's manifest options < command-line
+values.
 """
 
 from __future__ import annotations
 
 import dataclasses
-
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +24,7 @@ from .io.images import list_images
 from .log import get_logger
 from .manifest import SceneSpec
 from .options import options_from_dict, result_options
-from .runner import StageOutcome, run_stages, unavailable_stages
+from .runner import StageOutcome, run_stages
 from .scene import SceneDir
 from .stages import STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
@@ -104,7 +106,6 @@ def new_meta(spec: SceneSpec, source_record: dict, options: dict[str, Any]) -> d
 class IngestResult:
     scene: SceneDir
     outcomes: list[StageOutcome] = field(default_factory=list)
-    not_available: list[str] = field(default_factory=list)
 
     @property
     def rejected(self) -> StageOutcome | None:
@@ -112,6 +113,30 @@ class IngestResult:
         if last and (last.status == "rejected" or last.previous == "rejected"):
             return last
         return None
+
+
+def scene_spec(source: Path, *, name: str | None = None, category: str = "statues",
+               manifest: Path | None = None, ground_truth: Path | None = None,
+               anonymise: bool | None = None) -> tuple[SceneSpec, dict]:
+    """The scene to ingest and the manifest's category presets: the manifest's entry of that
+    name when there is one (its options, licence, anonymise switch), else a bare spec; the
+    source, the ground truth and the anonymise switch given here win."""
+    from .manifest import load_manifest
+
+    name = name or Path(source).stem
+    categories: dict = {}
+    spec = SceneSpec(name=name, category=category, source=Path(source), ground_truth=ground_truth)
+    if manifest is not None:
+        loaded = load_manifest(manifest)
+        categories = loaded.categories
+        if any(s.name == name for s in loaded.scenes):
+            found = loaded.scene(name)
+            spec = dataclasses.replace(found, source=Path(source), ground_truth=ground_truth or found.ground_truth)
+    if anonymise is not None:
+        spec = dataclasses.replace(spec, anonymise=anonymise)
+    if ground_truth is not None and not Path(ground_truth).is_file():
+        raise InputError("ground-truth file not found", path=ground_truth)
+    return spec, categories
 
 
 def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any],
@@ -149,7 +174,7 @@ def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], sce
     scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
     names = [s.name for s in STAGES]
     if until:
-        stage_by_name(until)  # an unknown or planned stage is an input error
+        stage_by_name(until)  # an unknown stage is an input error
     select = names[: names.index(until) + 1] if until else names
     try:
         outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
@@ -161,7 +186,7 @@ def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], sce
             write_report(scene)  # where it stopped, and why, is what its report is most needed for
         raise
     write_report(scene)
-    return IngestResult(scene, outcomes, unavailable_stages())
+    return IngestResult(scene, outcomes)
 
 
 def write_report(scene: SceneDir) -> Path | None:

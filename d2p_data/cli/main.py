@@ -1,0 +1,198 @@
+"""d2p-data command line. Thin: parse flags, build options, call the library, map errors.
+
+main.py: the pipeline commands; models.py: `d2p-data models`; stages.py: one command per stage;
+output.py: what the commands print; options.py: stage options as flags; common.py: what
+d2p-eval shares."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ..errors import InputError
+from .common import error_handler, json_text, make_app, run
+from .options import parse_set
+from .output import exit_for, print_outcomes
+
+app = make_app("d2p-data", "Turn handheld videos into Depth2Pose benchmark scenes.", "d2p_data")
+log = logging.getLogger("d2p_data.cli")
+
+EXIT_CODES = """Exit codes: 0 done; 1 a stage failed; 2 bad input or usage; 3 missing optional
+dependency or model; 4 scene rejected by a rule (too few registered frames, the 1 px gate);
+130 interrupted."""
+
+
+handle_errors = error_handler(log, "interrupted; rerun the same command to resume")
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def ingest(
+    source: Annotated[Path, typer.Argument(help="A video file, or a folder of images taken as sampled frames.")],
+    category: Annotated[str, typer.Option(help="Scene category: picks the default options (statues, vegetation, ...).")] = "statues",
+    scene: Annotated[Optional[str], typer.Option(help="Scene name [default: the source's file name].")] = None,
+    out: Annotated[Path, typer.Option(help="Dataset root; the scene goes to OUT/CATEGORY/SCENE.")] = Path("runs"),
+    fps: Annotated[Optional[float], typer.Option(help="Frames per second to keep [default: 1].")] = None,
+    manifest: Annotated[Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")] = None,
+    ground_truth: Annotated[Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")] = None,
+    anonymise: Annotated[Optional[bool], typer.Option("--anonymise/--no-anonymise", help="--no-anonymise: the scene shows no people and may be packaged unmasked (recorded in scene.json) [default: anonymise, or the manifest's value].")] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage even when unchanged.")] = False,
+    from_stage: Annotated[Optional[str], typer.Option("--from", help="Rerun from this stage on.")] = None,
+    until: Annotated[Optional[str], typer.Option(help="Stop after this stage.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (stages, report, ground truth) instead of text; logs stay on stderr.")] = False,
+) -> None:
+    """Run the whole pipeline on one video or image folder (the main job). The scene's report is report/index.html."""
+    from ..ingest import ingest as run_ingest
+    from ..ingest import scene_spec
+
+    overrides = parse_set(set_ or [])
+    if fps is not None:
+        overrides.setdefault("frames", {})["fps"] = fps
+    spec, categories = scene_spec(Path(source), name=scene, category=category, manifest=manifest,
+                                  ground_truth=ground_truth, anonymise=anonymise)
+    result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
+                        from_stage=from_stage, until=until)
+    if json_out:
+        from ..ground_truth import ground_truth_summary
+        from .output import outcomes_document
+
+        document = outcomes_document(result)
+        if spec.ground_truth is not None:
+            document["ground_truth"] = ground_truth_summary(result.scene, spec.ground_truth)
+        typer.echo(json_text(document))
+        if result.rejected is not None:
+            raise typer.Exit(4)
+        return
+    print_outcomes(result)
+    if spec.ground_truth is not None:  # whatever the last stage did, compare the poses there are
+        from .output import ground_truth_lines
+
+        for line in ground_truth_lines(result.scene, spec.ground_truth):
+            typer.echo(line)
+    exit_for(result)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def status(
+    scene_dir: Annotated[Path, typer.Argument(help="A scene folder.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of text.")] = False,
+) -> None:
+    """Show each stage's status, timing and stats for a scene."""
+    from .output import status_document, status_lines
+    from ..scene import SceneDir
+
+    if json_out:
+        typer.echo(json_text(status_document(SceneDir(scene_dir))))
+        return
+    for line in status_lines(SceneDir(scene_dir)):
+        typer.echo(line)
+
+
+@app.command(epilog="Exit codes: 0 every scene is valid; 4 a check failed; 2 bad input.")
+@handle_errors
+def validate(
+    path: Annotated[Path, typer.Argument(help="A scene folder, a scene tarball (.tar.gz) or a dataset root.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print a JSON report instead of a table.")] = False,
+) -> None:
+    """Prove a scene, a tarball or a dataset is intact and meets every rule, from the data itself."""
+    import json
+
+    from ..validate import validate_path
+
+    reports = validate_path(path)
+    if json_out:
+        typer.echo(json.dumps({"passed": all(r.passed for r in reports),
+                               "scenes": [r.as_dict() for r in reports]}, indent=2))
+    else:
+        for report in reports:
+            typer.echo(f"{'PASS' if report.passed else 'FAIL'}  {report.kind}: {report.path}")
+            for check in report.checks:
+                typer.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.name:<20} {check.detail}")
+    if not all(r.passed for r in reports):
+        raise typer.Exit(4)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def report(
+    path: Annotated[Path, typer.Argument(help="A scene folder, a dataset root or a scene tarball (.tar.gz).")],
+    out: Annotated[Optional[Path], typer.Option(help="For a tarball: the folder to write the report to [default: <tarball>_report next to it].")] = None,
+) -> None:
+    """Write the HTML report of a scene (report/index.html), of a dataset (index.html, with every scene's) or of a tarball, and print its path."""
+    from ..scene_report import render_path
+
+    typer.echo(str(render_path(path, out)))
+
+
+@app.command(epilog="Exit codes: 0 every scene done; 4 some scene was rejected or failed; 2 bad manifest.")
+@handle_errors
+def build(
+    manifest: Annotated[Path, typer.Argument(help="scene_manifest.yaml listing the scenes.")],
+    out: Annotated[Path, typer.Option(help="Dataset root: scenes go to OUT/CATEGORY/SCENE.")] = Path("runs"),
+    jobs: Annotated[int, typer.Option(min=1, help="Scenes built at the same time (each gets cores/jobs threads).")] = 1,
+    scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
+    force: Annotated[bool, typer.Option(help="Rerun every stage of every scene.")] = False,
+    executor: Annotated[str, typer.Option(help="local: this machine's processes (--jobs at a time); ray: a task per scene on a Ray cluster (pip install -e '.[ray]'; OUT on storage every node sees).")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one].")] = None,
+    scene_timeout: Annotated[Optional[float], typer.Option(min=1, help="Stop a scene after this many seconds (it fails, and the next build resumes it) [default: no limit].")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (a record per scene) instead of the table.")] = False,
+) -> None:
+    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary; the dataset page is OUT/index.html."""
+    from ..build import build_dataset
+    from ..manifest import load_manifest
+
+    outcomes = build_dataset(load_manifest(manifest), out, jobs=jobs, scenes=scene, force=force, executor=executor,
+                             address=address, scene_timeout=scene_timeout)
+    done = sum(o.status == "done" for o in outcomes)
+    if json_out:
+        typer.echo(json_text({"scenes": [dataclasses.asdict(o) for o in outcomes], "done": done,
+                              "total": len(outcomes), "report": Path(out) / "index.html"}))
+        if done != len(outcomes):
+            raise typer.Exit(4)
+        return
+    typer.echo(f"{'scene':<24} {'category':<12} {'status':<9} {'stage':<10} {'time':>7}  {'host':<16} detail")
+    for o in outcomes:
+        typer.echo(f"{o.scene:<24} {o.category:<12} {o.status:<9} {o.stage:<10} {o.seconds:6.1f}s  {o.host:<16} {o.detail}")
+    typer.echo(f"{done}/{len(outcomes)} scenes done")
+    if done != len(outcomes):
+        raise typer.Exit(4)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def export(
+    dataset: Annotated[Path, typer.Argument(help="Dataset root built by 'd2p-data build' (or one scene folder).")],
+    out: Annotated[Path, typer.Option(help="Folder for the reference evaluator's layout.")] = Path("reference"),
+    group: Annotated[Optional[str], typer.Option(
+        help="Benchmark group for every scene (default: each scene's category, as the reference groups).")] = None,
+    max_pairs: Annotated[int, typer.Option(
+        help="max_pairs written into the benchmark JSON (default 0: each scene's own pair setting).")] = 0,
+) -> None:
+    """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
+    from ..reference_export import export_reference
+
+    if max_pairs < 0:
+        raise InputError("--max-pairs must be >= 0")
+    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None)
+    for line in summary:
+        typer.echo(line)
+
+
+def _register_subcommands() -> None:
+    from . import models, stages
+
+    app.add_typer(models.models_app, name="models")
+    stages.register(app, EXIT_CODES, handle_errors)
+
+
+_register_subcommands()
+
+
+def main() -> None:
+    run(app)

@@ -1,0 +1,79 @@
+"""One command per stage: `d2p-data frames VIDEO --out SCENE`, `d2p-data sfm SCENE`, ... with the
+stage's options as flags (help from the options dataclass's field docstrings)."""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .options import given_values, option_parameters
+from .output import exit_for, print_outcomes
+
+
+def _frames_command(app: typer.Typer, epilog: str, handle_errors) -> None:
+    from ..stages.frames import FramesOptions
+
+    def frames(video: Path, out: Path, category: str, force: bool, **kwargs) -> None:
+        """Sample sharp frames from a video (or an image folder) into the scene folder OUT."""
+        from ..ingest import ingest as run_ingest
+        from ..manifest import SceneSpec
+
+        overrides = {"frames": given_values(FramesOptions, kwargs)}
+        out = Path(out)
+        spec = SceneSpec(name=out.name, category=category, source=Path(video))
+        result = run_ingest(spec, out.parent, overrides=overrides, force=force, until="frames",
+                            scene_root=out)
+        print_outcomes(result)
+
+    params = [
+        inspect.Parameter("video", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="Video file (or image folder).")]),
+        inspect.Parameter("out", inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[
+            Path, typer.Option("--out", help="Scene folder to write (frames/ and frames.json go inside).")]),
+        inspect.Parameter("category", inspect.Parameter.KEYWORD_ONLY, default="statues", annotation=Annotated[
+            str, typer.Option(help="Scene category recorded in scene.json.")]),
+        inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+            bool, typer.Option(help="Rerun even when unchanged.")]),
+        *option_parameters(FramesOptions),
+    ]
+    frames.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    app.command("frames", epilog=epilog)(handle_errors(frames))
+
+
+def _stage_command(app: typer.Typer, stage, epilog: str, handle_errors) -> None:
+    def command(scene_dir: Path, force: bool, **kwargs) -> None:
+        from ..ingest import IngestResult, options_from_meta
+        from ..runner import run_stages
+        from ..scene import SceneDir
+
+        scene = SceneDir(Path(scene_dir))
+        options = options_from_meta(scene, {stage.name: given_values(stage.options_type, kwargs)})
+        outcomes = run_stages(scene, options, select=[stage.name], force=force)
+        result = IngestResult(scene, outcomes)
+        print_outcomes(result)
+        exit_for(result)
+
+    command.__doc__ = (f"Run the {stage.name} stage alone on a scene folder: {stage.summary}. Options not given "
+                       "keep the scene's recorded values (scene.json); the defaults shown are the built-in ones.")
+    params = [
+        inspect.Parameter("scene_dir", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="A scene folder.")]),
+        inspect.Parameter("force", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Annotated[
+            bool, typer.Option(help="Rerun even when unchanged.")]),
+        *option_parameters(stage.options_type),
+    ]
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    app.command(stage.name, epilog=epilog)(handle_errors(command))
+
+
+def register(app: typer.Typer, epilog: str, handle_errors) -> None:
+    """The frames command (it creates a scene folder) and one command per later stage."""
+    from ..stages import STAGES
+
+    _frames_command(app, epilog, handle_errors)
+    for stage in STAGES:
+        if stage.name != "frames":
+            _stage_command(app, stage, epilog, handle_errors)
