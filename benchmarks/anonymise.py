@@ -32,7 +32,8 @@ import numpy as np  # noqa: E402
 
 import d2p_data  # noqa: E402,F401  (loads zlib before pycolmap)
 from d2p_data.io.video import sample_frames  # noqa: E402
-from d2p_data.stages.anonymise import AnonymiseOptions, Detectors, anonymise_image  # noqa: E402
+from d2p_data.stages.anonymise import AnonymiseOptions
+from d2p_data.stages.anonymise.detection import Detectors, anonymise_image  # noqa: E402
 
 
 def main() -> None:

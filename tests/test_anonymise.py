@@ -13,7 +13,8 @@ import pytest
 from d2p_data.backends.faces import decode, nms
 from d2p_data.errors import InputError, MissingDependencyError
 from d2p_data.io.colmap import ImagePoints
-from d2p_data.stages.anonymise import AnonymiseOptions, Region, SceneImage, apply_fill, decide_scene, final_mask
+from d2p_data.stages.anonymise import AnonymiseOptions
+from d2p_data.stages.anonymise.regions import Region, SceneImage, apply_fill, decide_scene, final_mask
 
 OPTS = AnonymiseOptions(dilate=0.0)
 SHAPE = (100, 200)
@@ -311,7 +312,7 @@ def test_models_cli_lists_and_reports_missing_models(models_dir, cli, monkeypatc
 
 
 def test_external_backend_reads_easy_anon_polarity(tmp_path):
-    from d2p_data.stages.anonymise import run_external
+    from d2p_data.stages.anonymise.detection import run_external
     import cv2
     images = tmp_path / "imgs"
     images.mkdir()
@@ -330,7 +331,7 @@ def test_external_backend_reads_easy_anon_polarity(tmp_path):
 
 
 def test_zoom_tiles_look_only_where_the_first_pass_may_have_missed_someone():
-    from d2p_data.stages.anonymise import zoom_tiles
+    from d2p_data.stages.anonymise.detection import zoom_tiles
     shape = (1080, 1920)  # the first pass at 640 sees a third of each side
     big = _person((100, 100, 400, 900))  # 267 px tall at 640: nobody small near it
     assert zoom_tiles([big], [], shape, 640, 2.0) == []
@@ -347,7 +348,7 @@ def test_zoom_tiles_look_only_where_the_first_pass_may_have_missed_someone():
 
 
 def test_zoom_tiles_that_would_cost_more_than_the_whole_image_give_the_whole_image():
-    from d2p_data.stages.anonymise import zoom_tiles
+    from d2p_data.stages.anonymise.detection import zoom_tiles
     h, w = shape = (1080, 1920)
     corners = [_person((x, y, x + 20, y + 60)) for x in (100, 1700) for y in (100, 900)]
     assert zoom_tiles(corners, [], shape, 640, 2.0) == [(0, 0, w, h)]
@@ -385,7 +386,7 @@ class _FakePersons:
 
 
 def _fake_detectors(opts):
-    from d2p_data.stages.anonymise import Detectors
+    from d2p_data.stages.anonymise.detection import Detectors
     det = Detectors.__new__(Detectors)
     det.opts, det.faces, det.persons, det.models = opts, _FakeFaces(), _FakePersons(), []
     return det

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from d2p_data.backends.faces import nms
-from d2p_data.stages.anonymise import AnonymiseOptions, Detectors, anonymise_image
+from d2p_data.stages.anonymise import AnonymiseOptions
+from d2p_data.stages.anonymise.detection import Detectors, anonymise_image
 
 pytestmark = pytest.mark.realdata
 
@@ -166,7 +167,8 @@ def test_passers_by_in_vtest_frames_are_masked(shared_data, models):
     """vtest.avi's pedestrians, through the stage's own functions (the static video never
     reaches the stage: sfm rejects it): without SfM evidence every detection is masked."""
     from d2p_data.io.colmap import ImagePoints
-    from d2p_data.stages.anonymise import SceneImage, decide_scene, detect_image, final_mask
+    from d2p_data.stages.anonymise.detection import detect_image
+    from d2p_data.stages.anonymise.regions import SceneImage, decide_scene, final_mask
 
     from d2p_data.io.video import sample_frames
 

@@ -8,8 +8,6 @@ packaged: its frame strip shows the sampled frames before masking.
 from __future__ import annotations
 
 import html
-import shutil
-import tempfile
 from pathlib import Path
 from urllib.parse import quote
 
@@ -18,7 +16,7 @@ import numpy as np
 from ..errors import InputError
 from ..io.fsutil import atomic_dir, atomic_write_text
 from ..log import get_logger, progress
-from ..scene import TARBALL_SUFFIXES, SceneDir, path_kind
+from ..scene import SceneDir
 from . import plots
 from .facts import BLURRED, PUBLISHED, REMOVED, UNREGISTERED, SceneFacts, distortion_curve, gather
 
@@ -26,7 +24,6 @@ log = get_logger(__name__)
 THUMB_WIDTH = 200
 COMPARE_WIDTH = 320
 COVER_WIDTH = 240
-DATASET_PAGE = "index.html"
 
 STYLE = """
 :root { --ink: #1f2328; --muted: #656d76; --line: #d0d7de; --ok: #1a7f37; --bad: #d1242f; --warn: #9a6700;
@@ -66,15 +63,15 @@ code { font-size: 12px; background: var(--tint); padding: 1px 4px; border-radius
 """
 
 
-def _esc(value) -> str:
+def esc(value) -> str:
     return html.escape(str(value), quote=True)
 
 
-def _src(relative: str) -> str:
-    return _esc(quote(relative))
+def asset_url(relative: str) -> str:
+    return esc(quote(relative))
 
 
-def _fmt(value) -> str:
+def fmt(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     if isinstance(value, bool):
@@ -110,8 +107,8 @@ def _write_thumb(source: Path, target: Path, width: int) -> bool:
 
 
 def _figure(src: str, alt: str, caption: str = "", data: str = "") -> str:
-    cap = f"<figcaption class='muted'>{_esc(caption)}</figcaption>" if caption else ""
-    return f"<figure {data}><img class='plot' src='{_src(src)}' alt='{_esc(alt)}'>{cap}</figure>"
+    cap = f"<figcaption class='muted'>{esc(caption)}</figcaption>" if caption else ""
+    return f"<figure {data}><img class='plot' src='{asset_url(src)}' alt='{esc(alt)}'>{cap}</figure>"
 
 
 SUMMARY_LABELS = {
@@ -127,14 +124,14 @@ SUMMARY_LABELS = {
 
 
 def _summary(f: SceneFacts) -> str:
-    rows = "".join(f"<tr><th>{_esc(SUMMARY_LABELS.get(k, k))}</th><td class='num' data-figure='{_esc(k)}'>"
-                   f"{_esc(_fmt(v))}</td></tr>" for k, v in f.summary.items())
+    rows = "".join(f"<tr><th>{esc(SUMMARY_LABELS.get(k, k))}</th><td class='num' data-figure='{esc(k)}'>"
+                   f"{esc(fmt(v))}</td></tr>" for k, v in f.summary.items())
     stages = "".join(
-        f"<tr><td>{_esc(s.name)}</td><td class='stage-{_esc(s.status.replace(' ', '-'))}' data-stage='{_esc(s.name)}'>"
-        f"{_esc(s.status)}</td><td class='num'>{'' if s.seconds is None else f'{s.seconds:.1f} s'}</td>"
-        f"<td>{_esc(s.reason)}</td><td class='muted'>{_esc(', '.join(f'{k}={_fmt(v)}' for k, v in s.stats.items()))}</td></tr>"
+        f"<tr><td>{esc(s.name)}</td><td class='stage-{esc(s.status.replace(' ', '-'))}' data-stage='{esc(s.name)}'>"
+        f"{esc(s.status)}</td><td class='num'>{'' if s.seconds is None else f'{s.seconds:.1f} s'}</td>"
+        f"<td>{esc(s.reason)}</td><td class='muted'>{esc(', '.join(f'{k}={fmt(v)}' for k, v in s.stats.items()))}</td></tr>"
         for s in f.stages)
-    notes = "".join(f"<p class='muted'>{_esc(n)}</p>" for n in f.notes)
+    notes = "".join(f"<p class='muted'>{esc(n)}</p>" for n in f.notes)
     return (f"<section id='summary'><h2>Summary</h2><div class='grid'><table>{rows}</table>"
             f"<table><tr><th>stage</th><th>status</th><th>time</th><th>reason</th><th>figures</th></tr>{stages}</table>"
             f"</div>{notes}</section>")
@@ -157,17 +154,17 @@ def _cameras(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
         if "undistorted_area_ratio" in check:
             verdict += f", undistorted area x{check['undistorted_area_ratio']}"
         params = ", ".join(f"{p:.5g}" for p in cam["params"])
-        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{_esc(cam['model'])}</td><td>{cam['width']}x{cam['height']}</td>"
-                    f"<td><code>{_esc(params)}</code></td><td>{_esc(verdict)}</td></tr>")
+        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{esc(cam['model'])}</td><td>{cam['width']}x{cam['height']}</td>"
+                    f"<td><code>{esc(params)}</code></td><td>{esc(verdict)}</td></tr>")
         try:
             radius, moved = distortion_curve(cam)
             curves.append((f"camera {cam['camera_id']} ({cam['model']})", radius, moved, cam["width"] / 2))
         except Exception as exc:  # noqa: BLE001  (an unknown model is shown without its curve)
             log.debug("no distortion curve for camera %s: %s", cam.get("camera_id"), exc)
     for cam in f.published_cameras:
-        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{_esc(cam['model'])} (published)</td>"
+        rows.append(f"<tr><td>{cam['camera_id']}</td><td>{esc(cam['model'])} (published)</td>"
                     f"<td>{cam['width']}x{cam['height']}</td>"
-                    f"<td><code>{_esc(', '.join(f'{p:.5g}' for p in cam['params']))}</code></td><td></td></tr>")
+                    f"<td><code>{esc(', '.join(f'{p:.5g}' for p in cam['params']))}</code></td><td></td></tr>")
     if rows:
         parts.append("<table><tr><th>camera</th><th>model</th><th>size</th><th>parameters</th><th>check</th></tr>"
                      + "".join(rows) + "</table>")
@@ -184,9 +181,9 @@ def _cameras(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
         original, undistorted = scene.frames_dir / name, scene.images_dir / name
         if original.is_file() and _write_thumb(original, assets / "compare" / f"{stem}-original.jpg", COMPARE_WIDTH) \
                 and _write_thumb(undistorted, assets / "compare" / f"{stem}-undistorted.jpg", COMPARE_WIDTH):
-            pairs.append(f"<div class='pair'><div class='muted'>{_esc(name)}: original | undistorted (published)</div>"
-                         f"<img src='{_src(f'assets/compare/{stem}-original.jpg')}' alt='{_esc(name)} original'> "
-                         f"<img src='{_src(f'assets/compare/{stem}-undistorted.jpg')}' alt='{_esc(name)} undistorted'></div>")
+            pairs.append(f"<div class='pair'><div class='muted'>{esc(name)}: original | undistorted (published)</div>"
+                         f"<img src='{asset_url(f'assets/compare/{stem}-original.jpg')}' alt='{esc(name)} original'> "
+                         f"<img src='{asset_url(f'assets/compare/{stem}-undistorted.jpg')}' alt='{esc(name)} undistorted'></div>")
     if pairs:
         parts.append("<div class='grid'>" + "".join(pairs) + "</div>")
     parts.append("</section>")
@@ -215,7 +212,7 @@ def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
     cards = []
     for row, ok in zip(f.frames, written):
         thumb = f"assets/frames/{Path(row.name).stem}.jpg"
-        img = f"<img src='{_src(thumb)}' alt='{_esc(row.name)}'>" if ok else ""
+        img = f"<img src='{asset_url(thumb)}' alt='{esc(row.name)}'>" if ok else ""
         facts = []
         if row.time_s is not None:
             facts.append(f"t={row.time_s:.1f} s")
@@ -223,14 +220,14 @@ def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
             facts.append(f"sharpness {row.sharpness:.2f}")
         if row.image_error is not None:
             facts.append(f"{row.image_error:.3f} px")
-        reason = f"<div>{_esc(row.reason)}</div>" if row.reason else ""
-        cards.append(f"<div class='frame {_FRAME_CLASS.get(row.status, '')}' data-frame='{_esc(row.name)}'>{img}"
-                     f"<div class='cap'><b>{_esc(row.name)}</b> <span class='status'>{_esc(row.status)}</span>"
-                     f"<div class='muted'>{_esc(', '.join(facts))}</div>{reason}</div></div>")
+        reason = f"<div>{esc(row.reason)}</div>" if row.reason else ""
+        cards.append(f"<div class='frame {_FRAME_CLASS.get(row.status, '')}' data-frame='{esc(row.name)}'>{img}"
+                     f"<div class='cap'><b>{esc(row.name)}</b> <span class='status'>{esc(row.status)}</span>"
+                     f"<div class='muted'>{esc(', '.join(facts))}</div>{reason}</div></div>")
     counts = {}
     for row in f.frames:
         counts[row.status] = counts.get(row.status, 0) + 1
-    legend = ", ".join(f"{n} {_esc(s)}" for s, n in counts.items())
+    legend = ", ".join(f"{n} {esc(s)}" for s, n in counts.items())
     return (f"<section id='frames'><h2>Frames</h2><p class='muted'>Every sampled frame: {legend}. "
             "Sharpness is relative to the median of its window; the error is the image's mean "
             "reprojection error.</p>"
@@ -247,7 +244,7 @@ def _errors(f: SceneFacts, assets: Path) -> str:
     plots.histogram(m.triangulation_deg, assets / "angles.svg", "triangulation angle (deg, widest pair of rays)")
     mean = float(np.mean(m.observation_errors)) if len(m.observation_errors) else 0.0
     return ("<section id='errors'><h2>Errors</h2>"
-            f"<p>{_esc(m.label)}: mean reprojection error <b data-figure='model.mean_error'>{mean:.4f}</b> px over "
+            f"<p>{esc(m.label)}: mean reprojection error <b data-figure='model.mean_error'>{mean:.4f}</b> px over "
             f"{len(m.observation_errors)} observations of {len(m.points)} points.</p><div class='grid'>"
             + _figure("assets/errors.svg", "reprojection error histogram")
             + _figure("assets/image-errors.svg", "mean error per image", "mean error per image; red above 1 px")
@@ -260,7 +257,7 @@ def _anonymisation(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
     head = "<section id='anonymisation'><h2>Anonymisation</h2>"
     if not f.anonymisation:
         reason = record.get("reason") or "the anonymise stage has not run"
-        return f"{head}<p>Not applied: {_esc(reason)}.</p></section>"
+        return f"{head}<p>Not applied: {esc(reason)}.</p></section>"
     a = f.anonymisation
     plots.masked_fractions(a["masked_fraction"], assets / "masked.svg")
     masked = sum(1 for v in a["masked_fraction"].values() if v > 0)
@@ -268,11 +265,11 @@ def _anonymisation(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
             "first.</p>") if a["contact_sheet"] else ""
     top = sorted(a["masked_fraction"].items(), key=lambda kv: (-kv[1], kv[0]))[:6]
     thumbs = "".join(
-        f"<figure><img class='plot' style='width:280px' src='{_src(f'anonymise/{Path(n).stem}.jpg')}' alt='{_esc(n)}'>"
-        f"<figcaption class='muted'>{_esc(n)}: {v:.1%} masked</figcaption></figure>"
+        f"<figure><img class='plot' style='width:280px' src='{asset_url(f'anonymise/{Path(n).stem}.jpg')}' alt='{esc(n)}'>"
+        f"<figcaption class='muted'>{esc(n)}: {v:.1%} masked</figcaption></figure>"
         for n, v in top if v > 0 and (scene.contact_sheet_dir / f"{Path(n).stem}.jpg").is_file())
-    kept = "".join(f"<tr><td>{_esc(k['image'])}</td><td>{_esc(k['kind'])}</td><td><code>{_esc(k['box'])}</code></td>"
-                   f"<td>{_esc(k.get('kept', ''))}</td><td>{_esc(k.get('rule', ''))}</td></tr>" for k in a["kept"])
+    kept = "".join(f"<tr><td>{esc(k['image'])}</td><td>{esc(k['kind'])}</td><td><code>{esc(k['box'])}</code></td>"
+                   f"<td>{esc(k.get('kept', ''))}</td><td>{esc(k.get('rule', ''))}</td></tr>" for k in a["kept"])
     kept_table = (f"<h3>Regions kept unmasked ({len(a['kept'])})</h3><table><tr><th>image</th><th>kind</th><th>box</th>"
                   f"<th>kept</th><th>rule</th></tr>{kept}</table>") if a["kept"] else \
         "<p>No detection was kept unmasked.</p>"
@@ -307,10 +304,10 @@ def _ground_truth(f: SceneFacts, assets: Path) -> str:
         return ""
     head = "<section id='ground-truth'><h2>Ground truth</h2>"
     if "error" in gt:
-        return f"{head}<p>Cannot compare with {_esc(f.meta.get('ground_truth'))}: {_esc(gt['error'])}</p></section>"
+        return f"{head}<p>Cannot compare with {esc(f.meta.get('ground_truth'))}: {esc(gt['error'])}</p></section>"
     s = gt["summary"]
     plots.ground_truth(gt["names"], gt["rotation_deg"], gt["position_rel"], assets / "ground-truth.svg")
-    return (f"{head}<p>{s['images']} images compared with <code>{_esc(gt['file'])}</code> after a similarity "
+    return (f"{head}<p>{s['images']} images compared with <code>{esc(gt['file'])}</code> after a similarity "
             f"alignment: rotation error median <b data-figure='ground_truth.rotation_median_deg'>"
             f"{s['rotation_median_deg']:.3f}</b> deg (max {s['rotation_max_deg']:.3f}), position error median "
             f"{100 * s['position_median_rel']:.2f} % of the extent (max {100 * s['position_max_rel']:.2f} %).</p>"
@@ -343,94 +340,14 @@ def render_scene(scene: SceneDir, facts: SceneFacts | None = None) -> Path:
     tool = f.meta.get("tool", {})
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{_esc(f.name)}: d2p-data scene report</title><style>{STYLE}</style></head><body>
-<header><h1>{_esc(f.name)} <span class="muted">({_esc(f.category)})</span></h1>
-<span class="verdict {_esc(f.verdict_class)}" data-figure="verdict">{_esc(f.verdict)}</span>
-<span data-figure="verdict_reason">{_esc(f.verdict_reason)}</span>
-<div class="muted">{_esc(tool.get('name', 'd2p-data'))} {_esc(tool.get('version', ''))}, pycolmap
-{_esc(tool.get('pycolmap', ''))}; created {_esc(f.meta.get('created', ''))}</div>
+<title>{esc(f.name)}: d2p-data scene report</title><style>{STYLE}</style></head><body>
+<header><h1>{esc(f.name)} <span class="muted">({esc(f.category)})</span></h1>
+<span class="verdict {esc(f.verdict_class)}" data-figure="verdict">{esc(f.verdict)}</span>
+<span data-figure="verdict_reason">{esc(f.verdict_reason)}</span>
+<div class="muted">{esc(tool.get('name', 'd2p-data'))} {esc(tool.get('version', ''))}, pycolmap
+{esc(tool.get('pycolmap', ''))}; created {esc(f.meta.get('created', ''))}</div>
 <nav>{nav}</nav></header>
 <main>{''.join(sections)}</main></body></html>
 """
     atomic_write_text(scene.report_index_path, page)
     return scene.report_index_path
-
-
-def scene_folders(root: Path) -> list[Path]:
-    """The scene folders of a dataset root (<root>/<category>/<scene>/scene.json)."""
-    return sorted(p.parent for p in Path(root).glob("*/*/scene.json"))
-
-
-def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
-    """Write <root>/index.html: a row per scene with its figures, thumbnail, verdict and a link
-    to its report (written first when scenes_too, or when it is missing)."""
-    root = Path(root)
-    folders = scene_folders(root)
-    if not folders:
-        raise InputError("holds no scene folder (<category>/<scene>/scene.json)", path=root,
-                         hint="give a dataset root built by 'd2p-data build' or 'ingest --out'")
-    rows = []
-    for folder in progress(folders, desc="report: scenes", unit="scene"):
-        scene = SceneDir(folder)
-        facts = gather(scene)
-        if scenes_too or not scene.report_index_path.is_file():
-            render_scene(scene, facts)
-        rel = folder.relative_to(root).as_posix()
-        cover = scene.report_assets_dir / "cover.jpg"
-        img = f"<img src='{_src(f'{rel}/report/assets/cover.jpg')}' alt='{_esc(facts.name)}'>" if cover.is_file() else ""
-        s = facts.summary
-        figures = [s.get("stats.frames.kept"), s.get("stats.sfm.registered"), s.get("stats.gate.error_after"),
-                   s.get("stats.pairs.pairs"), s.get("anonymisation.applied")]
-        cells = "".join(f"<td class='num'>{'' if v is None else _esc(_fmt(v))}</td>" for v in figures)
-        rows.append(f"<tr data-scene='{_esc(facts.name)}'><td>{img}</td><td><a href='{_src(f'{rel}/report/index.html')}'>"
-                    f"{_esc(facts.name)}</a><div class='muted'>{_esc(facts.category)}</div></td>{cells}"
-                    f"<td><span class='verdict {_esc(facts.verdict_class)}'>{_esc(facts.verdict)}</span>"
-                    f"<div class='muted reason'>{_esc(facts.verdict_reason)}</div></td></tr>")
-    done = sum(1 for r in rows if "class='verdict ok'" in r)
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{_esc(root.resolve().name)}: d2p-data dataset</title><style>{STYLE}
-td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-width: 520px; font-size: 12px; }}</style></head><body>
-<header><h1>{_esc(root.resolve().name)}</h1><span class="muted" data-figure="scenes">{len(rows)} scenes,
-{done} published</span></header>
-<main><section><table><tr><th></th><th>scene</th><th>frames kept</th><th>registered</th>
-<th>error after the gate (px)</th><th>pairs</th><th>people masked</th><th>verdict</th></tr>
-{''.join(rows)}</table></section></main></body></html>
-"""
-    path = root / DATASET_PAGE
-    atomic_write_text(path, page)
-    return path
-
-
-def render_tarball(tarball: Path, out: Path) -> Path:
-    """Unpack a scene tarball (safely, as validate does) and write its report to `out`."""
-    from ..io.package import safe_unpack
-
-    work = Path(tempfile.mkdtemp(prefix="d2p-report-"))
-    try:
-        unpacked = safe_unpack(Path(tarball), work)
-        if unpacked.top is None or unpacked.problems:
-            raise InputError("not a valid scene tarball: " + "; ".join(unpacked.problems[:2] or ["no scene folder"]),
-                             path=tarball, hint="d2p-data validate tells what is wrong with it")
-        scene = SceneDir(work / unpacked.top)
-        render_scene(scene)
-        out = Path(out)
-        if out.exists():
-            shutil.rmtree(out)
-        shutil.copytree(scene.report_dir, out)
-        return out / scene.report_index_path.name
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-
-
-def render_path(path: Path, out: Path | None = None) -> Path:
-    """A scene folder, a dataset root or a scene tarball -> the page written for it."""
-    path = Path(path)
-    kind = path_kind(path)
-    if kind == "tarball":
-        stem = next(path.name[: -len(sfx)] for sfx in TARBALL_SUFFIXES if path.name.endswith(sfx))
-        default = path.with_name(f"{stem}_report")
-        return render_tarball(path, out or default)
-    if kind == "scene":
-        return render_scene(SceneDir(path))
-    return render_dataset(path)

@@ -1,0 +1,30 @@
+"""The only package that calls pycolmap: feature extraction, matching, mapping, bundle
+adjustment, undistortion, model I/O and COLMAP's own log. pycolmap's API moves between
+releases; keeping every call here keeps the churn in one place. Callers use this package's
+names (`from d2p_data.io import colmap; colmap.read_model(...)`), never its modules.
+
+_runtime.py: the import, the version, COLMAP's log; database.py: a database from images to
+matches and mapping; model.py: a reconstruction's files, cameras, errors and editing;
+views.py: read-only arrays of a reconstruction for the evaluator, the pair rule and anonymise.
+"""
+
+from ._runtime import (  # noqa: F401
+    version, colmap_log,
+)
+from .database import (  # noqa: F401
+    CameraSettings, SiftSettings, extract_sift, create_database, import_images, database_images,
+    write_features, read_features, write_matches_and_verify, match_exhaustive, match_pairs_file,
+    map_incremental, map_global, DatabaseImageStats, database_image_stats, two_view_configurations,
+    raw_matches, CHUNKS, ITEMS_PER_THREAD,
+)
+from .model import (  # noqa: F401
+    CameraModelInfo, camera_model_info, read_model, write_model, SharedObservations,
+    shared_observations, baseline_to_depth, point_cloud, triangulation_angles, cameras_in_use,
+    camera_model_name, camera_is_undistorted, project_normalised, undistorted_camera,
+    undistorted_size, camera_from_record, radial_displacement, simplify_camera, reprojection_errors,
+    deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
+    undistort,
+)
+from .views import (  # noqa: F401
+    PosedImage, posed_images, ImagePoints, image_points, observations,
+)

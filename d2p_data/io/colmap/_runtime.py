@@ -1,0 +1,83 @@
+"""pycolmap itself: the import, its version, COLMAP's log and the bundle-adjustment thread rule."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from pathlib import Path
+
+
+from ...errors import MissingDependencyError
+
+
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError as exc:  # pragma: no cover - a dependency of the package
+        raise MissingDependencyError("pycolmap is not installed", hint="pip install 'pycolmap>=4.2'") from exc
+    return pycolmap
+
+
+def version() -> str:
+    from importlib.metadata import version as installed_version
+
+    return installed_version("pycolmap")  # without importing it: `frames` alone stays quick
+
+
+_current_log: list[Path] = []
+
+
+@contextlib.contextmanager
+def _native_stderr_to_log() -> Iterator[None]:
+    """Some pycolmap calls (bundle_adjustment) log straight to stderr whatever glog's flags
+    say; point file descriptor 2 at the current COLMAP log while they run."""
+    if not _current_log:
+        yield
+        return
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(_current_log[-1], "a", encoding="utf-8") as target:
+        os.dup2(target.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path) -> Iterator[None]:
+    """Send COLMAP's glog output to `path` (appended) instead of the console."""
+    pc = _pycolmap()
+    logging = pc.logging
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = path.parent / f".{path.stem}-colmap."
+    saved = (logging.logtostderr, logging.alsologtostderr, logging.stderrthreshold)
+    logging.logtostderr = False
+    logging.alsologtostderr = False
+    logging.stderrthreshold = 3  # FATAL only: errors come back to us as values or exceptions
+    for level in (logging.WARNING, logging.ERROR, logging.FATAL):
+        logging.set_log_destination(level, "")
+    logging.set_log_destination(logging.INFO, str(prefix))
+    _current_log.append(Path(f"{prefix}native"))
+    try:
+        yield
+    finally:
+        logging.set_log_destination(logging.INFO, "")  # closes the file
+        _current_log.pop()
+        logging.logtostderr, logging.alsologtostderr, logging.stderrthreshold = saved
+        with open(path, "a", encoding="utf-8") as out:
+            for part in sorted(path.parent.glob(prefix.name + "*")):
+                out.write(part.read_text(encoding="utf-8", errors="replace"))
+                part.unlink()
+
+
+# Every bundle adjustment runs on one thread. Ceres sums a multi-threaded problem's
+# Jacobian blocks in the order its threads finish, so above COLMAP's 50,000 residuals (where
+# it starts using threads) the same model came out different run after run (the orbit demo's
+# model, adjusted 4 times with 2 threads: 4 different files; with 1 thread: identical).
+# Mapping and the gate cost the same as before on scenes of D2P's size (docs/stages.md).
+_BA_THREADS = 1

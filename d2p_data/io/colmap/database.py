@@ -1,0 +1,269 @@
+"""A COLMAP database: images, features (SIFT or given keypoints), matches, verification, mapping."""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ...parallel import resolve_threads
+from ._runtime import _BA_THREADS, _pycolmap
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """How the image reader creates the scene's camera(s)."""
+
+    model: str
+    single_camera: bool
+    params: str = ""  # COLMAP's ImageReader.camera_params: "" estimates them from the image size
+
+
+@dataclass(frozen=True)
+class SiftSettings:
+    camera: CameraSettings
+    max_image_size: int
+    max_num_features: int
+    num_threads: int
+
+
+def _reader(camera: CameraSettings):
+    pc = _pycolmap()
+    reader = pc.ImageReaderOptions()
+    reader.camera_model = camera.model
+    reader.camera_params = camera.params
+    mode = pc.CameraMode.SINGLE if camera.single_camera else pc.CameraMode.PER_IMAGE
+    return reader, mode
+
+
+# Extraction and matching run in chunks so a progress bar can follow them (COLMAP's calls
+# report nothing until they end). A chunk gives the same features and matches as one call:
+# every image and every pair is computed on its own (the orbit demo's database, matched
+# exhaustively, as one pair list and in chunks of 50 pairs: identical rows). A chunk holds
+# several items per thread: a call's threads share its items, so a chunk of one image ran on
+# one core (a 6-frame 1080p scene took 24 s to extract instead of 13).
+CHUNKS = 20
+ITEMS_PER_THREAD = {"images": 4, "pairs": 32}
+
+
+def _chunks(items: Sequence, threads: int, kind: str) -> list[Sequence]:
+    size = max(1, -(-len(items) // CHUNKS), ITEMS_PER_THREAD[kind] * max(1, threads))
+    return [items[k:k + size] for k in range(0, len(items), size)]
+
+
+def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings,
+                 on_progress: Callable[[int], None] | None = None) -> None:
+    """SIFT features of the named images; on_progress(n) after every n images."""
+    pc = _pycolmap()
+    # Images first, one at a time in name order: the threaded extractor would number them in
+    # the order its threads finish, and image ids decide the mapper's choices downstream.
+    import_images(database, image_dir, names, s.camera)
+    options = pc.FeatureExtractionOptions()
+    options.max_image_size = s.max_image_size
+    options.num_threads = resolve_threads(s.num_threads)
+    options.sift.max_num_features = s.max_num_features
+    reader, mode = _reader(s.camera)
+    for chunk in _chunks(sorted(names), options.num_threads, "images"):
+        pc.extract_features(database, image_dir, image_names=list(chunk), camera_mode=mode,
+                            reader_options=reader, extraction_options=options, device=pc.Device.cpu)
+        if on_progress:
+            on_progress(len(chunk))
+
+
+def create_database(database: Path) -> None:
+    """An empty COLMAP database with its tables."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)):
+        pass
+
+
+def import_images(database: Path, image_dir: Path, names: Sequence[str],
+                  camera: CameraSettings) -> dict[str, tuple[int, int, int]]:
+    """Create the camera(s), frames and images (no features), in name order (so image ids
+    follow the names); returns name -> (image_id, width, height) of the images' cameras."""
+    pc = _pycolmap()
+    reader, mode = _reader(camera)
+    create_database(database)  # import_images needs the file and its tables
+    pc.import_images(database, image_dir, camera_mode=mode, image_names=sorted(names), options=reader)
+    return database_images(database)
+
+
+def database_images(database: Path) -> dict[str, tuple[int, int, int]]:
+    """name -> (image_id, width, height of its camera)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        return {img.name: (img.image_id, cameras[img.camera_id].width, cameras[img.camera_id].height)
+                for img in db.read_all_images()}
+
+
+_DESCRIPTOR_TYPES = {"aliked-n16rot": "ALIKED_N16ROT", "aliked-n32": "ALIKED_N32"}
+
+
+def write_features(database: Path, features: dict[int, tuple[np.ndarray, np.ndarray]], extractor: str) -> None:
+    """Keypoints ([N, 2] in COLMAP image coordinates: the top-left corner of the first pixel is 0)
+    and float descriptors per image id, with the descriptor type COLMAP knows them by."""
+    pc = _pycolmap()
+    kind = getattr(pc.FeatureExtractorType, _DESCRIPTOR_TYPES.get(extractor, "UNDEFINED"))
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for image_id, (keypoints, descriptors) in features.items():
+            db.write_keypoints(image_id, np.ascontiguousarray(keypoints, dtype=np.float32))
+            floats = pc.FeatureDescriptorsFloat(kind, np.ascontiguousarray(descriptors, dtype=np.float32))
+            db.write_descriptors(image_id, pc.FeatureDescriptors.from_float(floats))
+
+
+def read_features(database: Path, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints [N, 2] (COLMAP coordinates) and float descriptors written by write_features."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        keypoints = np.asarray(db.read_keypoints(image_id))[:, :2]
+        descriptors = np.asarray(db.read_descriptors(image_id).to_float().data)
+    return keypoints, descriptors
+
+
+def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.ndarray],
+                             names: dict[int, str], pairs_path: Path) -> None:
+    """Store raw matches per image pair, then COLMAP's geometric verification of those pairs
+    (the same verification the SIFT path runs after matching)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for (id0, id1), pair_matches in matches.items():
+            db.write_matches(id0, id1, np.ascontiguousarray(pair_matches, dtype=np.uint32))
+    pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in matches), encoding="utf-8")
+    _, verification = _matching_options(-1)  # verification runs on COLMAP's own thread pool
+    pc.verify_matches(database, pairs_path, options=verification)
+
+
+def _matching_options(num_threads: int):
+    pc = _pycolmap()
+    matching = pc.FeatureMatchingOptions()
+    matching.num_threads = resolve_threads(num_threads)
+    verification = pc.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
+    return matching, verification
+
+
+def match_exhaustive(database: Path, num_threads: int, on_progress: Callable[[int], None] | None = None) -> None:
+    """Every pair of the database's images (in image id order, as COLMAP's exhaustive matcher)."""
+    ids = sorted((image_id, name) for name, (image_id, _, _) in database_images(database).items())
+    pairs = [(a[1], b[1]) for k, a in enumerate(ids) for b in ids[k + 1:]]
+    _match_pairs(database, pairs, num_threads, on_progress)
+
+
+def match_pairs_file(database: Path, pairs_path: Path, num_threads: int,
+                     on_progress: Callable[[int], None] | None = None) -> None:
+    """Match the image pairs listed (one 'name1 name2' per line) in pairs_path."""
+    lines = Path(pairs_path).read_text(encoding="utf-8").splitlines()
+    _match_pairs(database, [tuple(line.split()[:2]) for line in lines if line.strip()], num_threads, on_progress)
+
+
+def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: int,
+                 on_progress: Callable[[int], None] | None) -> None:
+    pc = _pycolmap()
+    matching, verification = _matching_options(num_threads)
+    with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
+        listed = Path(tmp) / "pairs.txt"
+        for chunk in _chunks(pairs, resolve_threads(num_threads), "pairs"):
+            listed.write_text("".join(f"{a} {b}\n" for a, b in chunk), encoding="utf-8")
+            pairing = pc.ImportedPairingOptions()
+            pairing.match_list_path = listed
+            pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                                 verification_options=verification, device=pc.Device.cpu)
+            if on_progress:
+                on_progress(len(chunk))
+
+
+def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
+                    refine_intrinsics: bool = True, on_image=None) -> dict[int, Any]:
+    pc = _pycolmap()
+    pc.set_random_seed(seed)
+    options = pc.IncrementalPipelineOptions()
+    options.num_threads = _BA_THREADS
+    options.random_seed = seed
+    options.ba_refine_focal_length = refine_intrinsics
+    options.ba_refine_extra_params = refine_intrinsics
+    options.ba_refine_principal_point = False
+    return pc.incremental_mapping(database, image_dir, output_dir, options=options,
+                                  next_image_callback=on_image)
+
+
+def map_global(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
+               refine_intrinsics: bool = True) -> dict[int, Any]:
+    pc = _pycolmap()
+    pc.set_random_seed(seed)
+    options = pc.GlobalPipelineOptions()
+    options.num_threads = _BA_THREADS
+    options.random_seed = seed
+    ba = options.mapper.bundle_adjustment
+    ba.refine_focal_length = refine_intrinsics
+    ba.refine_extra_params = refine_intrinsics
+    ba.refine_principal_point = False
+    return pc.global_mapping(database, image_dir, output_dir, options=options)
+
+
+@dataclass(frozen=True)
+class DatabaseImageStats:
+    name: str
+    num_keypoints: int
+    num_verified_pairs: int
+    max_inliers: int
+
+
+def database_image_stats(database: Path) -> list[DatabaseImageStats]:
+    """Per image: keypoints, verified pairs and the best pair's inlier count (to say why an image failed)."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        images = {img.image_id: img.name for img in db.read_all_images()}
+        verified = {i: 0 for i in images}
+        best = {i: 0 for i in images}
+        pair_ids, geometries = db.read_two_view_geometries()
+        for pair_id, tvg in zip(pair_ids, geometries):
+            n = len(tvg.inlier_matches)
+            if n == 0:
+                continue
+            for image_id in pc.pair_id_to_image_pair(pair_id):
+                verified[image_id] += 1
+                best[image_id] = max(best[image_id], n)
+        return [DatabaseImageStats(name, db.num_keypoints_for_image(i), verified[i], best[i])
+                for i, name in sorted(images.items(), key=lambda kv: kv[1])]
+
+
+def two_view_configurations(database: Path) -> dict[str, int]:
+    """How many verified pairs COLMAP labelled with each two-view configuration (CALIBRATED,
+    PLANAR_OR_PANORAMIC, ...). Evidence only: a plane seen with parallax and a rotating camera
+    both come out PLANAR_OR_PANORAMIC."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        _, geometries = db.read_two_view_geometries()
+    counts: dict[str, int] = {}
+    for g in geometries:
+        if len(g.inlier_matches) > 0:
+            name = pc.TwoViewGeometryConfiguration(g.config).name
+            counts[name] = counts.get(name, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
+    """(name1, name2) -> (M, 4) [x1, y1, x2, y2] of the matcher's matches before geometric
+    verification (the estimators under test do their own robust fitting)."""
+    pc = _pycolmap()
+    out = {}
+    with contextlib.closing(pc.Database.open(database)) as db:
+        ids = {img.name: img.image_id for img in db.read_all_images()}
+        keypoints: dict[int, np.ndarray] = {}
+
+        def kp(image_id: int) -> np.ndarray:
+            if image_id not in keypoints:
+                keypoints[image_id] = np.asarray(db.read_keypoints(image_id))[:, :2]
+            return keypoints[image_id]
+
+        for a, b in pairs:
+            ia, ib = ids[a], ids[b]
+            m = np.asarray(db.read_matches(ia, ib)).reshape(-1, 2) if db.exists_matches(ia, ib) else np.zeros((0, 2), int)
+            out[(a, b)] = np.hstack([kp(ia)[m[:, 0]], kp(ib)[m[:, 1]]]).astype(np.float64)
+    return out
