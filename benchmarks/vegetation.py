@@ -28,9 +28,10 @@ SETTINGS = {
     "retrieval-2048": {},  # the vegetation preset: 3 neighbours + 3 look-alike frames each
     "exhaustive-2048": {"matching": "exhaustive"},
     "sequential10-2048": {"matching": "sequential", "sequential_overlap": 10},
-    "sequential10-1024": {"matching": "sequential", "sequential_overlap": 10, "aliked_max_keypoints": 1024},
-    "sequential10-1024-fixed": {"matching": "sequential", "sequential_overlap": 10, "aliked_max_keypoints": 1024,
-                                "lightglue_adaptive": False},
+    "sequential10-1024": {"matching": "sequential", "sequential_overlap": 10,
+                          "aliked_lightglue": {"max_keypoints": 1024}},
+    "sequential10-1024-fixed": {"matching": "sequential", "sequential_overlap": 10,
+                                "aliked_lightglue": {"max_keypoints": 1024, "adaptive": False}},
 }
 
 

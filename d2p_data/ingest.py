@@ -23,7 +23,7 @@ from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
 from .log import get_logger
 from .manifest import SceneSpec
-from .options import options_from_dict, result_options
+from .options import merge_layers, options_from_dict, result_options
 from .runner import StageOutcome, run_stages
 from .scene import SceneDir
 from .stages import STAGES, stage_by_name
@@ -67,9 +67,7 @@ def resolve_options(category: str, *, manifest_categories: dict | None = None,
               scene_options or {}, overrides or {}]
     resolved = {}
     for stage in STAGES:
-        values: dict[str, Any] = {}
-        for layer in layers:
-            values.update(layer.get(stage.name, {}))
+        values = merge_layers(stage.options_type, [layer.get(stage.name, {}) for layer in layers])
         resolved[stage.name] = options_from_dict(stage.options_type, values, where=f"options.{stage.name}")
     return resolved
 

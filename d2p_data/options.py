@@ -21,7 +21,12 @@ O = TypeVar("O")
 
 
 def options_to_dict(opts: Any) -> dict[str, Any]:
-    return {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
+    """Every field, a nested options dataclass (a backend's settings) as a mapping of its own."""
+    return {f.name: _nested(getattr(opts, f.name), options_to_dict) for f in dataclasses.fields(opts)}
+
+
+def _nested(value: Any, convert) -> Any:
+    return convert(value) if dataclasses.is_dataclass(value) else value
 
 
 def runtime_option(default: Any) -> Any:
@@ -32,7 +37,8 @@ def runtime_option(default: Any) -> Any:
 
 def result_options(opts: Any) -> dict[str, Any]:
     """The options a stage's result depends on: every field but the runtime ones."""
-    return {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts) if not f.metadata.get("runtime")}
+    return {f.name: _nested(getattr(opts, f.name), result_options) for f in dataclasses.fields(opts)
+            if not f.metadata.get("runtime")}
 
 
 @functools.cache
@@ -122,18 +128,42 @@ def coerce_value(tp: Any, value: Any, where: str) -> Any:
 def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "options", base: O | None = None) -> O:
     """Build options from a mapping, rejecting unknown keys and wrong types.
 
-    `base` supplies the values of keys that `data` does not set (category defaults)."""
+    `base` supplies the values of keys that `data` does not set (category defaults). A field
+    typed as an options dataclass (a backend's settings) takes a mapping, read the same way
+    over that field's default."""
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - names)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
     if unknown:
+        renamed = getattr(cls, "RENAMED", {}).get(unknown[0])
         raise InputError(
-            f"{where}: unknown option {unknown[0]!r}", hint="known options: " + ", ".join(sorted(names))
+            f"{where}: unknown option {unknown[0]!r}" + (f" (it is {renamed!r} now)" if renamed else ""),
+            hint="known options: " + ", ".join(sorted(fields))
         )
-    values = options_to_dict(base) if base is not None else {}
+    values = {name: getattr(base, name) for name in fields} if base is not None else {}
     for key, value in data.items():
-        values[key] = coerce_value(hints[key], value, f"{where}.{key}")
+        if dataclasses.is_dataclass(hints[key]):
+            if not isinstance(value, dict):
+                raise InputError(f"{where}.{key}: expected a mapping of {key} settings, got {value!r}")
+            inner = values.get(key, fields[key].default)
+            values[key] = options_from_dict(hints[key], value, where=f"{where}.{key}", base=inner)
+        else:
+            values[key] = coerce_value(hints[key], value, f"{where}.{key}")
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:
         raise InputError(f"{where}: {exc}") from None
+
+
+def merge_layers(cls: type, layers: list[dict[str, Any]]) -> dict[str, Any]:
+    """Option mappings of several layers (category preset, manifest, command line), later
+    layers winning key by key, also inside a nested options dataclass's mapping."""
+    nested = {f.name for f in dataclasses.fields(cls) if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name])}
+    merged: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in layer.items():
+            if key in nested and isinstance(value, dict) and isinstance(merged.get(key), dict):
+                merged[key] = {**merged[key], **value}
+            else:
+                merged[key] = value
+    return merged

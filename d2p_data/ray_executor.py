@@ -68,7 +68,7 @@ def scene_resources(spec, categories: dict) -> dict[str, float]:
     options = resolve_options(spec.category, manifest_categories=categories, scene_options=spec.options)
     threads = options["sfm"].num_threads
     cpus = float(threads if threads and threads > 0 else DEFAULT_SCENE_CPUS)
-    gpu = options["sfm"].onnx_device == "cuda" or (
+    gpu = options["sfm"].aliked_lightglue.device == "cuda" or (
         spec.anonymise and "CUDAExecutionProvider" in options["anonymise"].providers)
     return {"num_cpus": cpus, "num_gpus": 1.0 if gpu else 0.0}
 

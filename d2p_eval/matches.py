@@ -111,8 +111,8 @@ def check_matcher(matcher: str, *, models: bool = True) -> None:
     if matcher not in MATCHERS:
         raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
     if models and matcher == "aliked_lightglue":
-        from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
-        AlikedLightGlueBackend().check_models(LearnedSettings())
+        from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, AlikedLightGlueOptions
+        AlikedLightGlueBackend().check_models(AlikedLightGlueOptions())
 
 
 def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,
@@ -148,16 +148,17 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
     return read_h5_matches(cached, scene.pairs)  # as a rerun reads them (float32 on disk)
 
 
-def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None) -> dict[tuple[str, str], np.ndarray]:
+def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
+                             threads: int = -1) -> dict[tuple[str, str], np.ndarray]:
     """ALIKED + LightGlue matches of every pair with the sfm backend's models and settings
-    (LearnedSettings()), cached in the reference layout; keypoints in COLMAP coordinates as
+    (AlikedLightGlueOptions()), cached in the reference layout; keypoints in COLMAP coordinates as
     SIFT's (the first pixel spans [0, 1))."""
     from d2p_data.backends import aliked_lightglue as al
     from d2p_data.backends.lightglue_runner import LightGlueRunner
     from d2p_data.log import progress_bar
     from d2p_data.weights import cache
 
-    s = settings or al.LearnedSettings()
+    s = settings or al.AlikedLightGlueOptions()
     extractor_path = cache.resolve(s.extractor)
     matcher_name, matcher_path = al.resolve_matcher(s.adaptive)
     meta = {"matcher": "aliked_lightglue", "extractor": s.extractor,
@@ -169,7 +170,7 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None) -
     reused = _reuse(cached, scene.pairs, meta)
     if reused is not None:
         return reused
-    extractor = al.AlikedExtractor(extractor_path, threads=s.threads, providers=s.providers)
+    extractor = al.AlikedExtractor(extractor_path, threads=threads, providers=s.providers)
     features: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
     names = sorted({n for pair in scene.pairs for n in pair})
     with progress_bar(desc=f"{scene.name}: ALIKED", total=len(names), unit="image") as bar:
@@ -179,7 +180,7 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None) -
                                                        max_keypoints=s.max_keypoints, min_score=s.min_score)
             features[name] = (points.astype(np.float64), descriptors, (rgb.shape[1], rgb.shape[0]))
             bar.update(1)
-    runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=s.threads, providers=s.providers)
+    runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=threads, providers=s.providers)
     matches = {}
     with progress_bar(desc=f"{scene.name}: LightGlue", total=len(scene.pairs), unit="pair") as bar:
         for a, b in scene.pairs:

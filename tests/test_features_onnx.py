@@ -191,7 +191,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
         database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
         camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
         matched_pairs_path=tmp_path / "colmap" / "matched.txt", features_h5=tmp_path / "colmap" / "features.h5",
-        matches_h5=tmp_path / "colmap" / "matches.h5", learned=al.LearnedSettings(matcher_min_score=0.0, adaptive=False))
+        matches_h5=tmp_path / "colmap" / "matches.h5", learned=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False))
     backend = features.get("aliked_lightglue")
     backend.check(job)
     stats = backend.extract(job)
@@ -233,7 +233,7 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
     job = features.FeatureJob(
         database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
         camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt", learned=al.LearnedSettings(matcher_min_score=0.0))
+        matched_pairs_path=tmp_path / "colmap" / "matched.txt", learned=al.AlikedLightGlueOptions(matcher_min_score=0.0))
     backend = features.get("aliked_lightglue")
     backend.extract(job)
     stats = backend.match(job, pairs)

@@ -196,7 +196,7 @@ def test_lund_forward_motion_registers_with_learned_features(shared_data, learne
     from d2p_data.ingest import ingest
     spec = SceneSpec(name="lund", category="vegetation", source=shared_data / "sfm" / "lund", anonymise=False)
     result = ingest(spec, tmp_path, overrides={"sfm": {"num_threads": 2, "matching": "sequential",
-                                                       "sequential_overlap": 6, "aliked_max_keypoints": 1024}},
+                                                       "sequential_overlap": 6, "aliked_lightglue": {"max_keypoints": 1024}}},
                     until="gate")
     sfm = json.loads(result.scene.sfm_summary_path.read_text())
     gate = result.outcomes[2].stats
@@ -246,5 +246,5 @@ def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data,
     again = aliked_lightglue_matches(scene, cache)
     assert cached.stat().st_mtime_ns == stamp and all(np.array_equal(again[p], matches[p])
                                                       for p in pairs)
-    fewer = aliked_lightglue_matches(scene, cache, al.LearnedSettings(max_keypoints=512))
+    fewer = aliked_lightglue_matches(scene, cache, al.AlikedLightGlueOptions(max_keypoints=512))
     assert cached.stat().st_mtime_ns != stamp and len(fewer[pairs[0]]) < len(matches[pairs[0]])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -28,16 +29,31 @@ log = get_logger(__name__)
 PAD_MULTIPLE = 32
 
 
-@dataclass(frozen=True)
-class LearnedSettings:
-    extractor: str = "aliked-n16rot"
+@dataclass(frozen=True, kw_only=True)
+class AlikedLightGlueOptions:
+    """The aliked_lightglue backend's settings: `sfm.aliked_lightglue` in a manifest or `--set`,
+    `--aliked-lightglue-*` flags; d2p-eval's aliked_lightglue matcher uses the defaults."""
+
+    extractor: Literal["aliked-n16rot", "aliked-n32"] = "aliked-n16rot"
+    """The ALIKED model (n16rot: rotation-robust, the one LightGlue was trained for; n32 is weaker with LightGlue)."""
     max_image_size: int = 1024
+    """Longest image side given to ALIKED (the image is resized, keypoints scaled back)."""
     max_keypoints: int = 2048
+    """Most keypoints per image (LightGlue's cost grows with its square)."""
     min_score: float = 0.2
+    """Keypoint detection score threshold."""
     matcher_min_score: float = 0.1
+    """A LightGlue match is kept when its score is above this."""
     adaptive: bool = True
-    device: str = "cpu"
-    threads: int = -1
+    """LightGlue's early stopping and point pruning (2-3x faster on a CPU); false runs all layers."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """onnxruntime device; cuda uses the CUDA provider when onnxruntime has it, else the CPU."""
+
+    def __post_init__(self) -> None:
+        if self.max_image_size < 64 or self.max_keypoints < 2:
+            raise ValueError("max_image_size >= 64 and max_keypoints >= 2")
+        if not 0 <= self.min_score < 1 or not 0 <= self.matcher_min_score < 1:
+            raise ValueError("min_score and matcher_min_score must be in [0, 1)")
 
     @property
     def providers(self) -> tuple[str, ...]:
@@ -147,12 +163,12 @@ class AlikedLightGlueBackend:
         self.check_models(job.learned)
         self._matcher = resolve_matcher(job.learned.adaptive)
 
-    def check_models(self, settings: LearnedSettings) -> None:
+    def check_models(self, settings: AlikedLightGlueOptions) -> None:
         from ..weights import cache
         cache.resolve(settings.extractor)
         resolve_matcher(settings.adaptive, quiet=True)
 
-    def fingerprint(self, settings: LearnedSettings) -> dict:
+    def fingerprint(self, settings: AlikedLightGlueOptions) -> dict:
         from ..weights import cache
         try:
             return {"extractor": sha256_file(cache.resolve(settings.extractor)),
@@ -162,9 +178,9 @@ class AlikedLightGlueBackend:
 
     def extract(self, job) -> dict:
         from ..weights import cache
-        s: LearnedSettings = job.learned
+        s: AlikedLightGlueOptions = job.learned
         extractor_path = cache.resolve(s.extractor)
-        extractor = AlikedExtractor(extractor_path, threads=s.threads, providers=s.providers)
+        extractor = AlikedExtractor(extractor_path, threads=job.num_threads, providers=s.providers)
         images = colmap.import_images(job.database, job.image_dir, job.names, job.camera)
         features, keypoint_scores = {}, {}
         counts = []
@@ -194,9 +210,9 @@ class AlikedLightGlueBackend:
 
     def match(self, job, pairs_path: Path | None) -> dict:
         from .lightglue_runner import LightGlueRunner
-        s: LearnedSettings = job.learned
+        s: AlikedLightGlueOptions = job.learned
         matcher_name, matcher_path = self._matcher or resolve_matcher(s.adaptive)
-        runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=s.threads, providers=s.providers)
+        runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=job.num_threads, providers=s.providers)
         images = colmap.database_images(job.database)  # name -> (image_id, width, height)
         pairs = _pairs(job.names, pairs_path)
         cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}

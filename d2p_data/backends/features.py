@@ -14,7 +14,7 @@ from typing import Literal, Protocol, get_args
 from ..errors import InputError
 from ..io import colmap
 from ..log import progress_bar
-from .aliked_lightglue import AlikedLightGlueBackend, LearnedSettings
+from .aliked_lightglue import AlikedLightGlueBackend, AlikedLightGlueOptions
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class FeatureJob:
     matched_pairs_path: Path | None = None  # where a learned backend lists its matched pairs for verification
     features_h5: Path | None = None  # where a learned backend keeps keypoint scores
     matches_h5: Path | None = None  # ... and match scores
-    learned: LearnedSettings = LearnedSettings()  # the learned-feature backend's settings
+    learned: AlikedLightGlueOptions = AlikedLightGlueOptions()  # the learned-feature backend's settings
 
 
 class FeatureBackend(Protocol):
@@ -38,10 +38,10 @@ class FeatureBackend(Protocol):
     def check(self, job: FeatureJob) -> None:
         """Fail fast (a missing model) before any extraction."""
 
-    def check_models(self, settings: LearnedSettings) -> None:
+    def check_models(self, settings: AlikedLightGlueOptions) -> None:
         """Every model file these settings load is present (MissingDependencyError otherwise)."""
 
-    def fingerprint(self, settings: LearnedSettings) -> dict:
+    def fingerprint(self, settings: AlikedLightGlueOptions) -> dict:
         """sha256 of the model files the backend would load ({} when it loads none)."""
 
     def extract(self, job: FeatureJob) -> dict:
@@ -59,10 +59,10 @@ class SiftBackend:
     def check(self, job: FeatureJob) -> None:
         return None
 
-    def check_models(self, settings: LearnedSettings) -> None:
+    def check_models(self, settings: AlikedLightGlueOptions) -> None:
         return None
 
-    def fingerprint(self, settings: LearnedSettings) -> dict:
+    def fingerprint(self, settings: AlikedLightGlueOptions) -> dict:
         return {}
 
     def extract(self, job: FeatureJob) -> dict:

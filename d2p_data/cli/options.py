@@ -16,32 +16,43 @@ def flag_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
 
-def option_parameters(options_type: type) -> list[inspect.Parameter]:
+# A nested options dataclass's field (sfm.aliked_lightglue.max_keypoints) becomes one flag,
+# --aliked-lightglue-max-keypoints, whose parameter name joins the two with this.
+NESTED = "__"
+
+
+def option_parameters(options_type: type, prefix: str = "") -> list[inspect.Parameter]:
     """One keyword parameter per field, default None (= not given on the command line)."""
     hints = typing.get_type_hints(options_type)
     params = []
     for f in dataclasses.fields(options_type):
         tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            params += option_parameters(tp, prefix=f"{prefix}{f.name}{NESTED}")
+            continue
+        doc = field_help(options_type, f.name)
+        if prefix:  # a nested setting says whose it is: "aliked_lightglue: most keypoints per image"
+            doc = f"{prefix.removesuffix(NESTED)}: {doc[:1].lower()}{doc[1:]}"
         if not on_command_line(f, tp):
             continue
         default = f.default
-        help_text = f"{field_help(options_type, f.name)} [default: {default}]"
+        name = f"{prefix}{f.name}"
+        flag = flag_name(name.replace(NESTED, "_"))
+        help_text = f"{doc} [default: {default}]"
         if get_origin(tp) is tuple:  # a repeatable flag: --person-sizes 640 --person-sizes 1280
             item = typing.get_args(tp)[0]
-            info = typer.Option(flag_name(f.name), help=help_text + " (repeat the flag for each value)",
-                                show_default=False)
+            info = typer.Option(flag, help=help_text + " (repeat the flag for each value)", show_default=False)
             annotation = Annotated[Optional[list[item]], info]
         elif get_origin(tp) is Literal:
-            info = typer.Option(flag_name(f.name), help=help_text, show_default=False)
+            info = typer.Option(flag, help=help_text, show_default=False)
             annotation: Any = Annotated[Optional[tp], info]
         elif tp is bool:
-            info = typer.Option(f"{flag_name(f.name)}/--no-{f.name.replace('_', '-')}", help=help_text,
-                                show_default=False)
+            info = typer.Option(f"{flag}/--no-{flag[2:]}", help=help_text, show_default=False)
             annotation = Annotated[Optional[bool], info]
         else:
-            info = typer.Option(flag_name(f.name), help=help_text, show_default=False)
+            info = typer.Option(flag, help=help_text, show_default=False)
             annotation = Annotated[Optional[tp], info]
-        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=None,
+        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
                                         annotation=annotation))
     return params
 
@@ -52,9 +63,21 @@ def on_command_line(f: dataclasses.Field, tp: Any) -> bool:
 
 
 def given_values(options_type: type, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The options given on the command line, a nested dataclass's as a mapping of its own."""
     names = {f.name for f in dataclasses.fields(options_type)}
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in kwargs.items()
-            if k in names and v is not None and v != []}
+    out: dict[str, Any] = {}
+    for key, value in kwargs.items():
+        if value is None or value == []:
+            continue
+        value = tuple(value) if isinstance(value, list) else value
+        outer, nested, inner = key.partition(NESTED)
+        if outer not in names:
+            continue
+        if nested:
+            out.setdefault(outer, {})[inner] = value
+        else:
+            out[key] = value
+    return out
 
 
 def parse_set(values: list[str]) -> dict[str, dict[str, Any]]:
@@ -68,5 +91,10 @@ def parse_set(values: list[str]) -> dict[str, dict[str, Any]]:
         if not sep or not dot or not stage or not option:
             raise typer.BadParameter(f"{item!r}: expected STAGE.OPTION=VALUE, e.g. sfm.matching=sequential",
                                      param_hint="--set")
-        out.setdefault(stage, {})[option] = yaml.safe_load(raw) if raw else ""
+        value = yaml.safe_load(raw) if raw else ""
+        outer, nested, inner = option.partition(".")  # sfm.aliked_lightglue.max_keypoints=1024
+        if nested:
+            out.setdefault(stage, {}).setdefault(outer, {})[inner] = value
+        else:
+            out.setdefault(stage, {})[option] = value
     return out

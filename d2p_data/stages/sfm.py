@@ -19,7 +19,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 
 from .. import parallax
@@ -41,6 +41,13 @@ CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RAD
 
 @dataclass(frozen=True, kw_only=True)
 class SfmOptions:
+    # Options of earlier versions, and where their values go now (named in the error).
+    RENAMED: ClassVar[dict[str, str]] = {
+        "aliked_model": "aliked_lightglue.extractor", "aliked_max_image_size": "aliked_lightglue.max_image_size",
+        "aliked_max_keypoints": "aliked_lightglue.max_keypoints", "aliked_min_score": "aliked_lightglue.min_score",
+        "lightglue_min_score": "aliked_lightglue.matcher_min_score", "lightglue_adaptive": "aliked_lightglue.adaptive",
+        "onnx_device": "aliked_lightglue.device"}
+
     feature_backend: features.BackendName = "sift"
     """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue (ALIKED + LightGlue through onnxruntime)."""
     camera_model: CameraModel = "auto"
@@ -55,20 +62,8 @@ class SfmOptions:
     """Longest image side used for feature extraction."""
     max_num_features: int = 8192
     """Most SIFT keypoints per image."""
-    aliked_model: Literal["aliked-n16rot", "aliked-n32"] = "aliked-n16rot"
-    """aliked_lightglue: the ALIKED model (n16rot: rotation-robust, the one LightGlue was trained for; n32 is weaker with LightGlue)."""
-    aliked_max_image_size: int = 1024
-    """aliked_lightglue: longest image side given to ALIKED (the image is resized, keypoints scaled back)."""
-    aliked_max_keypoints: int = 2048
-    """aliked_lightglue: most keypoints per image (LightGlue's cost grows with its square)."""
-    aliked_min_score: float = 0.2
-    """aliked_lightglue: keypoint detection score threshold."""
-    lightglue_min_score: float = 0.1
-    """aliked_lightglue: a LightGlue match is kept when its score is above this."""
-    lightglue_adaptive: bool = True
-    """aliked_lightglue: LightGlue's early stopping and point pruning (2-3x faster on a CPU); false runs all layers."""
-    onnx_device: Literal["cpu", "cuda"] = "cpu"
-    """aliked_lightglue: onnxruntime device; cuda uses the CUDA provider when onnxruntime has it, else the CPU."""
+    aliked_lightglue: features.AlikedLightGlueOptions = features.AlikedLightGlueOptions()
+    """aliked_lightglue: the ALIKED + LightGlue backend's settings, a mapping of extractor, max_image_size, max_keypoints, min_score, matcher_min_score, adaptive, device."""
     matching: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
     """exhaustive: every pair; sequential: neighbours in time; retrieval: neighbours plus the most alike
     frames (loop closure); auto: exhaustive up to exhaustive_max_images, sequential above."""
@@ -108,10 +103,6 @@ class SfmOptions:
             raise ValueError("sequential_overlap >= 1, loop_closure_stride >= 0, max_image_size >= 64")
         if self.retrieval_neighbours < 1 or self.retrieval_candidates < 0 or self.retrieval_keypoints < 16:
             raise ValueError("retrieval_neighbours >= 1, retrieval_candidates >= 0, retrieval_keypoints >= 16")
-        if self.aliked_max_image_size < 64 or self.aliked_max_keypoints < 2:
-            raise ValueError("aliked_max_image_size >= 64 and aliked_max_keypoints >= 2")
-        if not 0 <= self.aliked_min_score < 1 or not 0 <= self.lightglue_min_score < 1:
-            raise ValueError("aliked_min_score and lightglue_min_score must be in [0, 1)")
         if self.camera_params.strip():
             self.given_params()  # raises on a wrong count or value
         elif not self.refine_intrinsics:
@@ -156,22 +147,15 @@ class SfmOptions:
         """The feature backend these options name (the one lookup of it)."""
         return features.get(self.feature_backend)
 
-    def learned(self) -> features.LearnedSettings:
-        return features.LearnedSettings(
-            extractor=self.aliked_model, max_image_size=self.aliked_max_image_size,
-            max_keypoints=self.aliked_max_keypoints, min_score=self.aliked_min_score,
-            matcher_min_score=self.lightglue_min_score, adaptive=self.lightglue_adaptive,
-            device=self.onnx_device, threads=self.num_threads)
-
 
 def fingerprint(opts: SfmOptions) -> dict:
     """The model files the backend would load (their sha256): a new model reruns the stage."""
-    return opts.backend.fingerprint(opts.learned())
+    return opts.backend.fingerprint(opts.aliked_lightglue)
 
 
 def check_models(opts: SfmOptions) -> None:
     """The feature backend's model files are present (checked before any stage of a run starts)."""
-    opts.backend.check_models(opts.learned())
+    opts.backend.check_models(opts.aliked_lightglue)
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -257,7 +241,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         job = features.FeatureJob(
             database=database, image_dir=scene.frames_dir, names=names, camera=camera,
             max_image_size=opts.max_image_size,
-            max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.learned(),
+            max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.aliked_lightglue,
             matched_pairs_path=work / scene.matched_pairs_path.name,
             features_h5=work / scene.features_h5_path.name, matches_h5=work / scene.matches_h5_path.name)
         backend.check(job)
@@ -316,7 +300,7 @@ def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
     every matched pair. COLMAP aborts the process when SQLite meets a full disk, so this is
     checked first."""
     sift = opts.feature_backend == "sift"
-    keypoints = opts.max_num_features if sift else opts.aliked_max_keypoints
+    keypoints = opts.max_num_features if sift else opts.aliked_lightglue.max_keypoints
     if mode == "exhaustive":
         pairs = num_images * (num_images - 1) // 2
     elif mode == "retrieval":

@@ -22,10 +22,10 @@ def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
     detectors; the default ALIKED and the matchers in the order the sfm stage tries them (the
     adaptive bundle, export only; else COLMAP's fixed-depth graph, export or URL)."""
     from ..backends import faces, persons
-    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, LearnedSettings
+    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, AlikedLightGlueOptions
 
     return {"people": ((faces.MODEL,), (persons.MODEL,)),
-            "vegetation": ((LearnedSettings().extractor,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
+            "vegetation": ((AlikedLightGlueOptions().extractor,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
 
 
 @dataclass(frozen=True)

@@ -8,16 +8,16 @@ matches and mapping; model.py: a reconstruction's files, cameras, errors and edi
 views.py: read-only arrays of a reconstruction for the evaluator, the pair rule and anonymise.
 """
 
-from ._runtime import (  # noqa: F401
+from ._runtime import (
     version, colmap_log,
 )
-from .database import (  # noqa: F401
+from .database import (
     CameraSettings, SiftSettings, extract_sift, create_database, import_images, database_images,
     write_features, read_features, write_matches_and_verify, match_exhaustive, match_pairs_file,
     map_incremental, map_global, DatabaseImageStats, database_image_stats, two_view_configurations,
     raw_matches, CHUNKS, ITEMS_PER_THREAD,
 )
-from .model import (  # noqa: F401
+from .model import (
     CameraModelInfo, camera_model_info, read_model, write_model, SharedObservations,
     shared_observations, baseline_to_depth, point_cloud, triangulation_angles, cameras_in_use,
     camera_model_name, camera_is_undistorted, project_normalised, undistorted_camera,
@@ -25,6 +25,20 @@ from .model import (  # noqa: F401
     deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
     undistort,
 )
-from .views import (  # noqa: F401
+from .views import (
     PosedImage, posed_images, ImagePoints, image_points, observations,
 )
+
+__all__ = [
+    "CHUNKS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
+    "ImagePoints", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
+    "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
+    "camera_model_name", "camera_summaries", "cameras_in_use", "colmap_log", "create_database",
+    "database_image_stats", "database_images", "deregister_images", "extract_sift",
+    "filter_observations", "image_points", "import_images", "map_global", "map_incremental",
+    "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images",
+    "project_normalised", "radial_displacement", "raw_matches", "read_features", "read_model",
+    "reprojection_errors", "shared_observations", "simplify_camera", "triangulation_angles",
+    "two_view_configurations", "undistort", "undistorted_camera", "undistorted_size", "version",
+    "world_from_cam_poses", "write_features", "write_matches_and_verify", "write_model",
+]
