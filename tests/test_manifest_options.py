@@ -133,3 +133,23 @@ def test_docs_cover_every_option_and_command():
     for command in app.registered_commands:
         name = command.name or command.callback.__name__
         assert f"d2p-data {name}" in cli_doc or f"|{name}|" in cli_doc.replace(" ", ""), name
+
+
+def test_backend_settings_are_one_nested_mapping(tmp_path):
+    """sfm.aliked_lightglue: the manifest's mapping, a category preset and the command line
+    layer key by key; the backend receives the one typed object."""
+    from d2p_data.backends.aliked_lightglue import AlikedLightGlueOptions
+
+    opts = resolve_options("vegetation", manifest_categories={"vegetation": {"sfm": {
+        "aliked_lightglue": {"max_keypoints": 1024, "adaptive": False}}}},
+        overrides={"sfm": {"aliked_lightglue": {"max_keypoints": 512}}})["sfm"]
+    assert opts.aliked_lightglue == AlikedLightGlueOptions(max_keypoints=512, adaptive=False)
+    with pytest.raises(InputError, match="expected a mapping"):
+        options_from_dict(SfmOptions, {"aliked_lightglue": 1024})
+    with pytest.raises(InputError, match=r"aliked_lightglue: max_image_size >= 64"):
+        options_from_dict(SfmOptions, {"aliked_lightglue": {"max_image_size": 8}})
+    path = _write(tmp_path, "scenes:\n  - name: a\n    category: vegetation\n    source: clip.mp4\n    options:\n"
+                            "      sfm: {feature_backend: aliked_light}\n")
+    with pytest.raises(ManifestError, match="expected one of 'sift', 'aliked_lightglue'") as info:
+        load_manifest(path)
+    assert f"{path}:6" in info.value.one_line()

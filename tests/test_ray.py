@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from d2p_data.build import build_dataset, build_one
+from d2p_data.build import build_dataset
+from d2p_data.build_scene import build_one
 from d2p_data.manifest import SceneSpec, load_manifest
 from d2p_data.scene import SceneDir
 
@@ -41,7 +42,7 @@ def _packages(out: Path) -> dict[str, str]:
 
 
 def test_a_node_that_cannot_see_the_output_folder_fails_its_scene_at_once(tmp_path):
-    from d2p_data.ray_executor import _scene_task
+    from d2p_data.ray_build import _scene_task
 
     spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4")
     outcome = _scene_task(spec, tmp_path, {}, 2, False, None, ".d2p-build-missing")

@@ -15,7 +15,8 @@ from d2p_data.manifest import SceneSpec
 from d2p_data.ingest import ingest, options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
-from d2p_data.stages.sfm import matching_mode, sequential_pairs, SfmOptions
+from d2p_data.match_pairs import sequential_pairs
+from d2p_data.stages.sfm import matching_mode, SfmOptions
 
 
 def synthesize(folder: Path, seed: int = 1, num_frames: int = 10):

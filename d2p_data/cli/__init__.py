@@ -1,5 +1,21 @@
-"""The d2p-data command line (entry point `d2p-data = d2p_data.cli:main`); docs/cli.md."""
+"""The d2p-data command line (entry point `d2p-data = d2p_data.cli:main`); docs/cli.md.
 
-from .main import app, main
+commands.py: the app and the pipeline commands; models.py: `d2p-data models`; stages.py: one
+command per stage; output.py: what the commands print; options.py: stage options as flags;
+common.py: what d2p-eval's command line shares. The app is built on first use, so importing
+`d2p_data.cli.common` (as d2p-eval does) loads no stage.
+"""
 
-__all__ = ["app", "main"]
+
+def main() -> None:
+    from .commands import main as run_commands
+
+    run_commands()
+
+
+def __getattr__(name: str):
+    if name == "app":
+        from .commands import app
+
+        return app
+    raise AttributeError(name)

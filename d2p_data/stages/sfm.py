@@ -21,12 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
 
-
-from .. import parallax
+from .. import match_pairs, parallax
 from ..backends import features
 from ..errors import InputError, StageError
-from ..io import colmap
-from ..io.frames_index import read_frames_index
+from ..io import colmap, frames_index
 from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ..log import get_logger, progress_bar
 from ..options import runtime_option
@@ -162,21 +160,6 @@ def outputs(scene: SceneDir) -> list[Path]:
     return [scene.sfm_model_dir, scene.sfm_summary_path, scene.database_path]
 
 
-def _frames_index(scene: SceneDir) -> dict:
-    return read_frames_index(scene.frames_index_path)
-
-
-def frame_names(scene: SceneDir) -> list[str]:
-    return [record["name"] for record in _frames_index(scene)["kept"]]
-
-
-def frame_sizes(scene: SceneDir) -> dict[str, tuple[int, int]]:
-    """name -> (width, height) of every kept frame, as the frames stage wrote it."""
-    index = _frames_index(scene)
-    default = index.get("frame_size")
-    return {r["name"]: tuple(r.get("size") or default or (0, 0)) for r in index["kept"]}
-
-
 def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, frames_dir: Path) -> None:
     """One shared camera (or one calibration) needs one image size: refuse at once, naming
     the sizes, rather than let COLMAP drop the odd images silently."""
@@ -202,20 +185,6 @@ def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, fram
                              hint=f"{opts.camera_model} takes {', '.join(info.names)} in pixels of these images")
 
 
-def sequential_pairs(names: list[str], overlap: int, loop_stride: int) -> list[tuple[str, str]]:
-    """Pairs of frames close in time, plus (optionally) every frame with every k-th frame."""
-    pairs: set[tuple[int, int]] = set()
-    n = len(names)
-    for i in range(n):
-        for j in range(i + 1, min(n, i + overlap + 1)):
-            pairs.add((i, j))
-        if loop_stride:
-            for j in range(0, n, loop_stride):
-                if j != i:
-                    pairs.add((min(i, j), max(i, j)))
-    return [(names[i], names[j]) for i, j in sorted(pairs)]
-
-
 def matching_mode(num_images: int, opts: SfmOptions) -> str:
     if opts.matching != "auto":
         return opts.matching
@@ -224,8 +193,8 @@ def matching_mode(num_images: int, opts: SfmOptions) -> str:
 
 def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     backend = opts.backend
-    names = frame_names(scene)
-    check_camera_sizes(frame_sizes(scene), opts, scene.frames_dir)
+    names = frames_index.frame_names(scene.frames_index_path)
+    check_camera_sizes(frames_index.frame_sizes(scene.frames_index_path), opts, scene.frames_dir)
     mode = matching_mode(len(names), opts)
     motion = None
     if opts.motion_check and opts.camera_mode == "single" and len(names) > 1:
@@ -251,7 +220,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         pairs_path, selection = None, {"mode": mode, "pairs": len(names) * (len(names) - 1) // 2}
         if mode in ("sequential", "retrieval"):
             if mode == "sequential":
-                pairs = sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
+                pairs = match_pairs.sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
             else:
                 selected = _retrieval_pairs(database, names, opts)
                 pairs = [(p.first, p.second) for p in selected]
@@ -284,14 +253,13 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
 
 
 def _retrieval_pairs(database: Path, names: list[str], opts: SfmOptions) -> list:
-    """Neighbours and look-alike frames (d2p_data.retrieval) from the descriptors just extracted."""
-    from .. import retrieval
+    """Neighbours and look-alike frames (d2p_data/match_pairs.py) from the descriptors just extracted."""
 
     images = colmap.database_images(database)
-    samples = [retrieval.descriptor_sample(colmap.read_features(database, images[n][0])[1], opts.retrieval_keypoints)
+    samples = [match_pairs.descriptor_sample(colmap.read_features(database, images[n][0])[1], opts.retrieval_keypoints)
                for n in names]
-    counts = retrieval.mutual_neighbour_counts(samples)
-    return retrieval.select_pairs(names, counts, opts.retrieval_neighbours, opts.retrieval_candidates)
+    counts = match_pairs.mutual_neighbour_counts(samples)
+    return match_pairs.select_pairs(names, counts, opts.retrieval_neighbours, opts.retrieval_candidates)
 
 
 def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:

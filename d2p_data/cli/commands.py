@@ -1,8 +1,6 @@
 """d2p-data command line. Thin: parse flags, build options, call the library, map errors.
 
-main.py: the pipeline commands; models.py: `d2p-data models`; stages.py: one command per stage;
-output.py: what the commands print; options.py: stage options as flags; common.py: what
-d2p-eval shares."""
+The app and the pipeline commands; the package docstring lists the other modules."""
 
 from __future__ import annotations
 

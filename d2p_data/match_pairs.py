@@ -1,5 +1,8 @@
-"""Which frame pairs the sfm stage matches in `retrieval` mode: neighbours in time, and for
-every frame the other frames that look most alike by a cheap signal (loop closure included).
+"""Which frame pairs the sfm stage matches when it does not match every pair.
+
+`sequential`: each frame with the next few, plus (loop_closure_stride) every k-th frame.
+`retrieval`: neighbours in time, and for every frame the other frames that look most alike
+by a cheap signal (loop closure included).
 
 The signal is the number of mutual nearest neighbours between a few hundred descriptors of
 each frame (the features the backend already extracted: ALIKED's or SIFT's), one matrix
@@ -75,3 +78,17 @@ def select_pairs(names: list[str], counts: np.ndarray, neighbours: int, candidat
         for j in ranked[:candidates]:
             chosen.setdefault((min(i, j), max(i, j)), "similar")
     return [SelectedPair(names[i], names[j], reason, int(counts[i, j])) for (i, j), reason in sorted(chosen.items())]
+
+
+def sequential_pairs(names: list[str], overlap: int, loop_stride: int) -> list[tuple[str, str]]:
+    """Pairs of frames close in time, plus (optionally) every frame with every k-th frame."""
+    pairs: set[tuple[int, int]] = set()
+    n = len(names)
+    for i in range(n):
+        for j in range(i + 1, min(n, i + overlap + 1)):
+            pairs.add((i, j))
+        if loop_stride:
+            for j in range(0, n, loop_stride):
+                if j != i:
+                    pairs.add((min(i, j), max(i, j)))
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
