@@ -14,7 +14,7 @@ per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the def
 2x). Recall of the default against the reference, per image: the share of the reference's
 masked pixels, of each reference person's mask (worst person) and of the reference's faces
 (a face counts when 90 % of its ellipse is masked); and the IoU of both with easy-anon's
-reference mask of the quidditch photo. Models come from the registry (d2p-data models fetch /
+reference mask of the quidditch photo. Models come from weights/cache.py (d2p-data models fetch /
 export first).
 """
 

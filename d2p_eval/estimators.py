@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .solvers.minimal import SOLVERS
-from .solvers.models import Models, PairData, sampson_sq
+from .solvers.hypotheses import Hypotheses, PairData, sampson_sq
 from .solvers.ransac import FreeParams, RansacConfig, Thresholds, lo_ransac
 
 
@@ -87,7 +87,7 @@ def gt_consistent(pair: PairInput, max_px: float) -> np.ndarray:
     (the oracle filter the reference applies before every R-variant)."""
     x1, x2 = normalised(pair.kp1, pair.K1), normalised(pair.kp2, pair.K2)
     f_avg = 0.25 * (pair.K1[0, 0] + pair.K1[1, 1] + pair.K2[0, 0] + pair.K2[1, 1])
-    model = Models.one(pair.R_gt, pair.t_gt)
+    model = Hypotheses.one(pair.R_gt, pair.t_gt)
     sq = sampson_sq(model, PairData(x1, x2, np.ones(len(x1)), np.ones(len(x1))))[0]
     return sq < (max_px / f_avg) ** 2
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from d2p_data.errors import InputError
+from d2p_data.io.hashing import sha256_text
 
 from . import depth as depthmod
 from .dataset import EvalScene, find_scene_dirs, load_scene, relative_gt
@@ -43,7 +44,7 @@ class RunOptions:
 
         text = json.dumps({"v": CACHE_VERSION, "version": __version__, "settings": asdict(self.settings),
                            "matcher": "file" if self.matches else self.matcher}, sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return sha256_text(text)[:16]
 
 
 def input_key(base: str, pair: PairInput) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .estimators import PairInput
-from .solvers.models import rodrigues
+from .solvers.hypotheses import rodrigues
 
 
 def synthetic_pair(rng: np.random.Generator, *, n: int = 1000, focal: float = 800.0, size=(1024, 768),

@@ -12,7 +12,7 @@ from d2p_data.errors import InputError
 from d2p_eval import depth as depthmod
 from d2p_eval.dataset import load_scene
 from d2p_eval.matches import read_h5_matches
-from d2p_eval.solvers.models import rodrigues
+from d2p_eval.solvers.hypotheses import rodrigues
 
 SIZE = (64, 48)  # (w, h)
 

@@ -1,5 +1,5 @@
 """The compiled refinement loops (d2p_eval.solvers.kernels) against the numpy residuals of
-solvers.models: the same cost, the same scores, and normal equations whose analytic Jacobian
+solvers.hypotheses: the same cost, the same scores, and normal equations whose analytic Jacobian
 matches central differences of those residuals, for every free-parameter set."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d2p_eval.solvers.models import Models, PairData, reprojection, rodrigues, sampson
+from d2p_eval.solvers.hypotheses import Hypotheses, PairData, reprojection, rodrigues, sampson
 from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _Objective, apply_step, score_models
 
 THR = Thresholds(0.004, 0.03)
@@ -18,11 +18,11 @@ def _pair(rng, n=60):
     large and varied, which exercises every term) and one model with non-trivial s, u, v, q."""
     data = PairData(rng.normal(size=(n, 2)) * 0.4, rng.normal(size=(n, 2)) * 0.4,
                     rng.uniform(3, 6, n), rng.uniform(3, 6, n))
-    model = Models.one(rodrigues(rng.normal(size=(1, 3)) * 0.2)[0], rng.normal(size=3), 1.3, 0.2, -0.1, 1.4)
+    model = Hypotheses.one(rodrigues(rng.normal(size=(1, 3)) * 0.2)[0], rng.normal(size=3), 1.3, 0.2, -0.1, 1.4)
     return data, model
 
 
-def _residual_vector(model: Models, data: PairData, w_s: float) -> np.ndarray:
+def _residual_vector(model: Hypotheses, data: PairData, w_s: float) -> np.ndarray:
     """(N, 5) [sqrt(w_s) e_S, sqrt(lam) r_fwd, sqrt(lam) r_bwd] from the numpy residuals."""
     fwd, bwd, _, _ = reprojection(model, data)
     sl = np.sqrt(THR.lam)
@@ -30,9 +30,9 @@ def _residual_vector(model: Models, data: PairData, w_s: float) -> np.ndarray:
     return np.column_stack([e, sl * fwd[0].T, sl * bwd[0].T])
 
 
-def _fixed(model: Models, free: FreeParams) -> Models:
+def _fixed(model: Hypotheses, free: FreeParams) -> Hypotheses:
     """The model with the parameters that `free` does not refine at their neutral values."""
-    return Models(model.R, model.t, model.s, model.u if free.shift else np.zeros(1),
+    return Hypotheses(model.R, model.t, model.s, model.u if free.shift else np.zeros(1),
                   model.v if free.shift else np.zeros(1), model.q if free.focal else np.ones(1))
 
 
@@ -98,7 +98,7 @@ def test_reprojection_scores_equal_the_numpy_msac_scores():
     rng = np.random.default_rng(9)
     data, _ = _pair(rng, n=200)
     B = 40
-    models = Models(rodrigues(rng.normal(size=(B, 3)) * 0.2), rng.normal(size=(B, 3)), rng.uniform(0.5, 2, B),
+    models = Hypotheses(rodrigues(rng.normal(size=(B, 3)) * 0.2), rng.normal(size=(B, 3)), rng.uniform(0.5, 2, B),
                     rng.normal(size=B) * 0.1, rng.normal(size=B) * 0.1, rng.uniform(0.8, 1.5, B))
     models.t[:10, 2] = 4.0  # some points behind camera 1 in the backward direction
     # the first model explains the first half of the points exactly (q = 1, u = v = 0)

@@ -12,7 +12,7 @@ import pytest
 from d2p_eval.estimators import EstimatorSettings, catalogue, gt_consistent, make_estimator
 from d2p_eval.geometry import pose_error_deg, rotation_error_deg
 from d2p_eval.solvers.minimal import SOLVERS, real_roots
-from d2p_eval.solvers.models import rodrigues
+from d2p_eval.solvers.hypotheses import rodrigues
 from d2p_eval.synthetic import synthetic_pair
 
 pytest.importorskip("poselib")

@@ -23,6 +23,7 @@ import numpy as np
 from ..errors import InputError, MissingDependencyError
 from ..io import colmap
 from ..io.hashing import sha256_file
+from ..io.pair_lists import read_pairs
 from ..log import get_logger, progress_bar
 
 log = get_logger(__name__)
@@ -263,5 +264,4 @@ def _write_h5(path: Path, groups: dict[str, tuple[np.ndarray, np.ndarray]], name
 def _pairs(names, pairs_path: Path | None) -> list[tuple[str, str]]:
     if pairs_path is None:
         return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-    lines = pairs_path.read_text(encoding="utf-8").splitlines()
-    return [tuple(line.split()[:2]) for line in lines if line.strip()]
+    return read_pairs(pairs_path)

@@ -13,6 +13,7 @@ from typing import Literal, Protocol, get_args
 
 from ..errors import InputError
 from ..io import colmap
+from ..io.pair_lists import read_pairs
 from ..log import progress_bar
 from .aliked_lightglue import AlikedLightGlueBackend, AlikedLightGlueOptions
 
@@ -74,8 +75,7 @@ class SiftBackend:
 
     def match(self, job: FeatureJob, pairs_path: Path | None) -> dict:
         n = len(job.names)
-        total = n * (n - 1) // 2 if pairs_path is None else sum(
-            1 for line in pairs_path.read_text(encoding="utf-8").splitlines() if line.strip())
+        total = n * (n - 1) // 2 if pairs_path is None else len(read_pairs(pairs_path))
         with progress_bar(desc="sfm: matching", total=total, unit="pair") as bar:
             if pairs_path is None:
                 colmap.match_exhaustive(job.database, job.num_threads, on_progress=bar.update)

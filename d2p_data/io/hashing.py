@@ -1,4 +1,4 @@
-"""Canonical JSON and sha256 helpers."""
+"""Canonical JSON and sha256: the one home of how d2p-data hashes a file, bytes, text or JSON."""
 
 from __future__ import annotations
 
@@ -14,8 +14,12 @@ def canonical_json(data: Any) -> str:
     return json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
 
 
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def sha256_text(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return sha256_bytes(text.encode("utf-8"))
 
 
 def sha256_json(data: Any) -> str:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import errno
 import gzip
-import hashlib
 import io
 import shutil
 import tarfile
@@ -21,6 +20,7 @@ from pathlib import Path, PurePosixPath
 
 from ..errors import InputError
 from ..protocol import MANIFEST_FILE
+from .hashing import sha256_bytes, sha256_file
 
 # The published format's names and members are the protocol's (d2p_data/protocol.py).
 MAX_MEMBER_BYTES = 2 << 30
@@ -32,7 +32,7 @@ def manifest_text(files: dict[str, bytes | Path]) -> str:
     lines = []
     for name in sorted(files):
         data = files[name]
-        digest = hashlib.sha256(data if isinstance(data, bytes) else Path(data).read_bytes()).hexdigest()
+        digest = sha256_bytes(data) if isinstance(data, bytes) else sha256_file(Path(data))
         lines.append(f"{digest}  {name}\n")
     return "".join(lines)
 

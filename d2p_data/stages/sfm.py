@@ -24,7 +24,7 @@ from typing import ClassVar, Literal
 from .. import match_pairs, parallax
 from ..backends import features
 from ..errors import InputError, StageError
-from ..io import colmap, frames_index
+from ..io import colmap, frames_index, pair_lists
 from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ..log import get_logger, progress_bar
 from ..options import runtime_option
@@ -229,7 +229,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
                                  matched=[p.as_row() for p in selected])  # [first, second, reason, mutual NN]
             selection["pairs"] = len(pairs)
             pairs_path = work / scene.match_pairs_path.name
-            pairs_path.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+            pair_lists.write_pairs(pairs_path, pairs)
         log.info("sfm: %s matching of %d pairs", mode, selection["pairs"])
         feature_stats.update(backend.match(job, pairs_path))
         models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)

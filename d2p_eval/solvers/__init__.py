@@ -7,6 +7,6 @@ coordinates: normalised camera coordinates for the calibrated estimators (q = 1)
 rescaled pixels for the shared-focal ones (q = focal length in those units).
 """
 
-from .models import Models
+from .hypotheses import Hypotheses
 
-__all__ = ["Models"]
+__all__ = ["Hypotheses"]

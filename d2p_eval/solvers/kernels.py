@@ -7,7 +7,7 @@ over the points (one per array operation), so the refinement took most of an est
 One numba loop per evaluation visits each point once. No fastmath and no parallel loops: the
 sums run in point order, so a result does not depend on the machine's threads.
 
-The model is (R, t, s, u, v, q) as in solvers.models: a point of image 1 is D (d1 + u) X1 with
+The model is (R, t, s, u, v, q) as in solvers.hypotheses: a point of image 1 is D (d1 + u) X1 with
 D = diag(1/q, 1/q, 1) and X = [x, 1]; forward Z1 = R P1 + t is projected into image 2, backward
 Z2 = R^T (s D (d2 + v) X2 - t) into image 1, and the Sampson error is that of F = D [t]x R D.
 Parameters of a step (ransac.apply_step): [w (3), t (3), s, (u, v), (q)], R' = exp([w]x) R.
@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 TRUNCATED, CAUCHY, TRUNCATED_CAUCHY = 0, 1, 2
-_Z_MIN = 1e-12  # a point at or behind this depth is behind the camera (models.reprojection's rule)
+_Z_MIN = 1e-12  # a point at or behind this depth is behind the camera (hypotheses.reprojection's rule)
 _TINY = np.finfo(np.float64).tiny
 
 

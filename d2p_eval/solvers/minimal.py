@@ -2,7 +2,7 @@
 
 Each solver takes samples of k correspondences as arrays x1, x2 (S, k, 2) in working
 coordinates and depths d1, d2 (S, k), and returns every real, physically valid model (positive
-scale, positive shifted depths) as `Models` plus the index of the sample each came from.
+scale, positive shifted depths) as `Hypotheses` plus the index of the sample each came from.
 
 Depths are divided by their sample mean before solving and the solution is mapped back, so
 the polynomial coefficients stay well scaled whatever the depth unit.
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .models import Models
+from .hypotheses import Hypotheses
 
 # ---------------------------------------------------------------- polynomials (batched, lowest degree first)
 
@@ -92,12 +92,12 @@ def _normalised_depths(d1: np.ndarray, d2: np.ndarray):
     return d1 / a[:, None], d2 / b[:, None], a, b
 
 
-def _models_from_points(x1, x2, d1s, d2s, q, s, u, v, a, b, sample) -> tuple[Models, np.ndarray]:
+def _models_from_points(x1, x2, d1s, d2s, q, s, u, v, a, b, sample) -> tuple[Hypotheses, np.ndarray]:
     """Align the lifted sample points; map the normalised solution back to the input depth units."""
     P1 = lift(x1, d1s + u[:, None], q)
     P2 = lift(x2, d2s + v[:, None], q) * s[:, None, None]
     R, t = kabsch(P1, P2)
-    models = Models(R, t * a[:, None], s * a / b, u * a, v * b, np.asarray(q, float) * np.ones_like(s))
+    models = Hypotheses(R, t * a[:, None], s * a / b, u * a, v * b, np.asarray(q, float) * np.ones_like(s))
     return models, sample
 
 
@@ -111,7 +111,7 @@ def _valid(s, u, v, d1, d2, *extra) -> np.ndarray:
 # ---------------------------------------------------------------- H: calibrated, scale only (P3P)
 
 
-def solve_h(x1: np.ndarray, x2: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> tuple[Models, np.ndarray]:
+def solve_h(x1: np.ndarray, x2: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> tuple[Hypotheses, np.ndarray]:
     """3 points: lift image-1 points with their depths, P3P against image-2 bearings, relative
     scale from the first point's z (the safe component; the reference uses x)."""
     import poselib
@@ -126,13 +126,13 @@ def solve_h(x1: np.ndarray, x2: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> t
             ts.append(pose.t)
             idx.append(k)
     if not Rs:
-        return Models.empty(), np.zeros(0, np.int64)
+        return Hypotheses.empty(), np.zeros(0, np.int64)
     R, t, idx = np.array(Rs), np.array(ts), np.array(idx)
     z = np.einsum("bj,bj->b", R[:, 2], X[idx, 0]) + t[:, 2]
     s = z / d2[idx, 0]
     ok = np.isfinite(s) & (s > 0)
     n = int(ok.sum())
-    return Models(R[ok], t[ok], s[ok], np.zeros(n), np.zeros(n), np.ones(n)), idx[ok]
+    return Hypotheses(R[ok], t[ok], s[ok], np.zeros(n), np.zeros(n), np.ones(n)), idx[ok]
 
 
 # ---------------------------------------------------------------- H_a: calibrated, scale + shifts (3PT_suv)
@@ -140,7 +140,7 @@ def solve_h(x1: np.ndarray, x2: np.ndarray, d1: np.ndarray, d2: np.ndarray) -> t
 _PAIRS3 = ((0, 1), (0, 2), (1, 2))
 
 
-def solve_ha(x1, x2, d1, d2) -> tuple[Models, np.ndarray]:
+def solve_ha(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
     """3 points, unknowns s, u, v: distance preservation gives [s²v², s²v, s²] = G [u², u, 1]; the
     consistency (s²v)² = s²v² · s² is a quartic in u."""
     d1s, d2s, a, b = _normalised_depths(d1, d2)
@@ -177,7 +177,7 @@ def solve_ha(x1, x2, d1, d2) -> tuple[Models, np.ndarray]:
 # ---------------------------------------------------------------- H_f: shared focal, scale only (3PT_s00f)
 
 
-def solve_hf(x1, x2, d1, d2) -> tuple[Models, np.ndarray]:
+def solve_hf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
     """3 points, unknowns f and s; the third depth of image 2 is dropped and solved for (δ) to make
     the problem minimal. With F = f², each squared distance times F is affine in F:
     A_ij = F (d1_i - d1_j)² + |d1_i x1_i - d1_j x1_j|², and A_ij = s² B_ij. Subtracting the two
@@ -226,7 +226,7 @@ def solve_hf(x1, x2, d1, d2) -> tuple[Models, np.ndarray]:
 _PAIRS4 = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
 
-def solve_haf(x1, x2, d1, d2) -> tuple[Models, np.ndarray]:
+def solve_haf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
     """4 points, unknowns s, u, v, f. Each of the 6 pairwise distances gives one equation linear in
     the monomials m = [F, u², u, s²F, s²v², s²v, s², 1]; their 2-dimensional null space with
     m[7] = 1 is a line, and u² = u·u picks at most two points on it (a simpler route than the

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .models import Models, PairData, fundamental, reprojection, rodrigues, sampson_sq, skew
+from .hypotheses import Hypotheses, PairData, fundamental, reprojection, rodrigues, sampson_sq, skew
 
 # LM stops when a step lowers the cost by less than this fraction: later steps move the pose by
 # far less than the noise (benchmarks/eval.py prints the errors to check a change of it).
@@ -72,7 +72,7 @@ class FreeParams:
 # ---------------------------------------------------------------- scoring
 
 
-def score_models(models: Models, data: PairData, thr: Thresholds, reprojection_scoring: bool):
+def score_models(models: Hypotheses, data: PairData, thr: Thresholds, reprojection_scoring: bool):
     """MSAC score and inlier count of each model: Sampson (hybrid) or symmetric reprojection (R)."""
     scores = np.empty(len(models))
     counts = np.empty(len(models), np.int64)
@@ -91,7 +91,7 @@ def score_models(models: Models, data: PairData, thr: Thresholds, reprojection_s
     return scores, counts
 
 
-def inlier_mask(model: Models, data: PairData, thr: Thresholds, reprojection_scoring: bool) -> np.ndarray:
+def inlier_mask(model: Hypotheses, data: PairData, thr: Thresholds, reprojection_scoring: bool) -> np.ndarray:
     if not reprojection_scoring:
         return sampson_sq(model, data)[0] < thr.sampson**2
     fwd, bwd, ok1, ok2 = reprojection(model, data)
@@ -133,8 +133,8 @@ class RobustLoss:
         return float(self.rho(np.array(100.0 * self.c2)))
 
 
-def apply_step(model: Models, delta: np.ndarray, free: FreeParams) -> Models:
-    """Models (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]."""
+def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
+    """Hypotheses (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]."""
     delta = np.atleast_2d(delta)
     B = delta.shape[0]
     R = rodrigues(delta[:, :3]) @ model.R[0]
@@ -144,7 +144,7 @@ def apply_step(model: Models, delta: np.ndarray, free: FreeParams) -> Models:
     u = model.u[0] + (delta[:, cu] if cu >= 0 else np.zeros(B))
     v = model.v[0] + (delta[:, cv] if cv >= 0 else np.zeros(B))
     q = model.q[0] + (delta[:, cq] if cq >= 0 else np.zeros(B))
-    return Models(R, t, s, u, v, q)
+    return Hypotheses(R, t, s, u, v, q)
 
 
 class _Objective:
@@ -160,7 +160,7 @@ class _Objective:
         self.lam, self.w_s, self.loss, self.free = thr.lam, w_sampson, loss, free
         self.invalid_cost = loss.invalid_cost
 
-    def cost(self, model: Models):
+    def cost(self, model: Hypotheses):
         """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
         n = len(self.x1)
         sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
@@ -169,7 +169,7 @@ class _Objective:
                                         self.loss.c2, self.invalid_cost, sq, valid)
         return cost, sq, valid
 
-    def normal_equations(self, model: Models, weights: np.ndarray):
+    def normal_equations(self, model: Hypotheses, weights: np.ndarray):
         """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
         F, dF = _epipolar(model, self.free)
         return self.kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, self.x1, self.x2,
@@ -177,14 +177,14 @@ class _Objective:
                                              *self.free.columns)
 
 
-def _scalars(model: Models) -> tuple[float, float, float, float]:
+def _scalars(model: Hypotheses) -> tuple[float, float, float, float]:
     return float(model.s[0]), float(model.u[0]), float(model.v[0]), float(model.q[0])
 
 
 _GEN = skew(np.eye(3))  # _GEN[k] = [e_k]x
 
 
-def _epipolar(model: Models, free: FreeParams | None = None):
+def _epipolar(model: Hypotheses, free: FreeParams | None = None):
     """F = D [t]x R D of one model; with `free`, also dF (P, 3, 3), its derivative by each step
     parameter (R' = exp([w]x) R: dE/dw_k = [t]x [e_k]x R, dE/dt_k = [e_k]x R; s, u, v: none)."""
     F = fundamental(model)[0]
@@ -202,9 +202,9 @@ def _epipolar(model: Models, free: FreeParams | None = None):
     return F, dF
 
 
-def refine(model: Models, data: PairData, thr: Thresholds, free: FreeParams, *, w_sampson: float,
+def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams, *, w_sampson: float,
            loss: RobustLoss, max_iterations: int, gradient_tol: float = 1e-10, step_tol: float = 1e-8,
-           cost_tol: float | None = None) -> Models:
+           cost_tol: float | None = None) -> Hypotheses:
     """Levenberg–Marquardt on the robust hybrid cost (IRLS weights per residual block).
 
     The Jacobian is analytic, and the cost and the normal equations are each one compiled pass
@@ -259,7 +259,7 @@ def draw_samples(n: int, k: int, iterations: int, rng: np.random.Generator) -> n
 
 
 def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams, cfg: RansacConfig):
-    """Best model (a Models of length 1, or None) and RansacInfo."""
+    """Best model (a Hypotheses of length 1, or None) and RansacInfo."""
     info = RansacInfo(iterations=cfg.iterations)
     n = len(data)
     if n < k:
@@ -275,7 +275,7 @@ def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams,
     scores, counts = score_models(models, data, thr, r_scoring)
     lo_loss = RobustLoss("truncated", thr.sampson)
 
-    def local_opt(m: Models) -> Models:
+    def local_opt(m: Hypotheses) -> Hypotheses:
         return refine(m, data, thr, free, w_sampson=max(cfg.weight_sampson, 0.0), loss=lo_loss,
                       max_iterations=cfg.lo_iterations)
 

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from ...parallel import resolve_threads
+from ..pair_lists import pairs_text, read_pairs, write_pairs
 from ._runtime import _BA_THREADS, _pycolmap
 
 
@@ -134,7 +135,7 @@ def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.n
     with contextlib.closing(pc.Database.open(database)) as db:
         for (id0, id1), pair_matches in matches.items():
             db.write_matches(id0, id1, np.ascontiguousarray(pair_matches, dtype=np.uint32))
-    pairs_path.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in matches), encoding="utf-8")
+    write_pairs(pairs_path, [(names[a], names[b]) for a, b in matches])
     _, verification = _matching_options(-1)  # verification runs on COLMAP's own thread pool
     pc.verify_matches(database, pairs_path, options=verification)
 
@@ -158,8 +159,7 @@ def match_exhaustive(database: Path, num_threads: int, on_progress: Callable[[in
 def match_pairs_file(database: Path, pairs_path: Path, num_threads: int,
                      on_progress: Callable[[int], None] | None = None) -> None:
     """Match the image pairs listed (one 'name1 name2' per line) in pairs_path."""
-    lines = Path(pairs_path).read_text(encoding="utf-8").splitlines()
-    _match_pairs(database, [tuple(line.split()[:2]) for line in lines if line.strip()], num_threads, on_progress)
+    _match_pairs(database, read_pairs(Path(pairs_path)), num_threads, on_progress)
 
 
 def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: int,
@@ -169,7 +169,7 @@ def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: 
     with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
         listed = Path(tmp) / "pairs.txt"
         for chunk in _chunks(pairs, resolve_threads(num_threads), "pairs"):
-            listed.write_text("".join(f"{a} {b}\n" for a, b in chunk), encoding="utf-8")
+            listed.write_text(pairs_text(chunk), encoding="utf-8")
             pairing = pc.ImportedPairingOptions()
             pairing.match_list_path = listed
             pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,

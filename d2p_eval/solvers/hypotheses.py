@@ -1,4 +1,4 @@
-"""A batch of two-view models with depth scale, shifts and focal length, and their residuals."""
+"""A batch of two-view pose hypotheses (RANSAC models) with depth scale, shifts and focal length, and their residuals."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 
 
 @dataclass
-class Models:
-    """B models as arrays: R (B,3,3), t (B,3), s, u, v, q (B,)."""
+class Hypotheses:
+    """B pose hypotheses as arrays: R (B,3,3), t (B,3), s, u, v, q (B,)."""
 
     R: np.ndarray
     t: np.ndarray
@@ -21,18 +21,18 @@ class Models:
     def __len__(self) -> int:
         return self.R.shape[0]
 
-    def __getitem__(self, index) -> Models:
+    def __getitem__(self, index) -> Hypotheses:
         index = np.atleast_1d(np.arange(len(self))[index])
-        return Models(self.R[index], self.t[index], self.s[index], self.u[index], self.v[index], self.q[index])
+        return Hypotheses(self.R[index], self.t[index], self.s[index], self.u[index], self.v[index], self.q[index])
 
     @staticmethod
-    def empty() -> Models:
+    def empty() -> Hypotheses:
         z = np.zeros(0)
-        return Models(np.zeros((0, 3, 3)), np.zeros((0, 3)), z, z.copy(), z.copy(), z.copy())
+        return Hypotheses(np.zeros((0, 3, 3)), np.zeros((0, 3)), z, z.copy(), z.copy(), z.copy())
 
     @staticmethod
-    def one(R, t, s=1.0, u=0.0, v=0.0, q=1.0) -> Models:
-        return Models(np.asarray(R, float)[None], np.asarray(t, float)[None], np.array([s], float),
+    def one(R, t, s=1.0, u=0.0, v=0.0, q=1.0) -> Hypotheses:
+        return Hypotheses(np.asarray(R, float)[None], np.asarray(t, float)[None], np.array([s], float),
                       np.array([u], float), np.array([v], float), np.array([q], float))
 
 
@@ -97,7 +97,7 @@ def _homogeneous(x: np.ndarray) -> np.ndarray:
     return np.vstack([x.T, np.ones(x.shape[0])])
 
 
-def fundamental(models: Models) -> np.ndarray:
+def fundamental(models: Hypotheses) -> np.ndarray:
     """D E D with E = [t]x R and D = diag(1/q, 1/q, 1): the epipolar matrix in working coordinates."""
     E = skew(models.t) @ models.R
     d = np.ones((len(models), 3))
@@ -109,7 +109,7 @@ _IU = np.triu_indices(3)
 _SYM = np.where(_IU[0] == _IU[1], 1.0, 2.0)
 
 
-def _sampson_terms(models: Models, data: PairData, single: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _sampson_terms(models: Hypotheses, data: PairData, single: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Numerator x2' F x1 and denominator |(F x1)_12|² + |(F' x2)_12|², each (B, N), as two GEMMs
     against per-point outer products (the denominator is a quadratic form in x1 and in x2).
     single=True computes in float32 (scoring: half the memory traffic, ample precision for
@@ -127,21 +127,21 @@ def _sampson_terms(models: Models, data: PairData, single: bool = False) -> tupl
     return num, np.maximum(den, np.finfo(dtype).tiny)
 
 
-def sampson(models: Models, data: PairData) -> np.ndarray:
+def sampson(models: Hypotheses, data: PairData) -> np.ndarray:
     """Signed Sampson error (B, N) in working units of the epipolar matrix D E D: q times the
     Sampson error of E in normalised coordinates, i.e. pixels when q is the focal length."""
     num, den = _sampson_terms(models, data)
     return num / np.sqrt(den)
 
 
-def sampson_sq(models: Models, data: PairData, single: bool = False) -> np.ndarray:
+def sampson_sq(models: Hypotheses, data: PairData, single: bool = False) -> np.ndarray:
     num, den = _sampson_terms(models, data, single)
     num *= num
     num /= den
     return num
 
 
-def reprojection(models: Models, data: PairData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def reprojection(models: Hypotheses, data: PairData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Forward and backward reprojection residuals (B, 2, N) in working units, and masks (B, N)
     of the directions whose point lies in front of the camera it is projected into.
 
