@@ -10,7 +10,7 @@ on first use, so `import d2p_data` stays cheap.
 # Loading the system zlib first makes every later library bind to it.
 import zlib  # noqa: F401
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402
 __all__ = ["build_dataset", "ingest_source", "open_scene", "protocol", "run_stages", "validate_path"]
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__
+from ._version import __version__
 from .categories import CATEGORY_DEFAULTS
 from .errors import InputError
 from .io.fsutil import ensure_writable_dir, exclusive_lock

@@ -18,7 +18,7 @@ import json
 import shutil
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .errors import InputError
 from .io import colmap, pair_lists
 from .io import reference_layout as layout

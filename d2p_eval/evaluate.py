@@ -40,7 +40,7 @@ class RunOptions:
 
     def cache_key(self) -> str:
         """What every result depends on besides its pair's inputs: settings and code version."""
-        from d2p_data import __version__
+        from d2p_data._version import __version__
 
         text = json.dumps({"v": CACHE_VERSION, "version": __version__, "settings": asdict(self.settings),
                            "matcher": "file" if self.matches else self.matcher}, sort_keys=True)

@@ -290,7 +290,7 @@ def write_run_record(out: Path, opts, methods: list[str], depth_folders: list[st
     """`run.json`: what a run was made with, so its results can be merged with another's."""
     from dataclasses import asdict
 
-    from d2p_data import __version__
+    from d2p_data._version import __version__
     from d2p_data.io.fsutil import atomic_write_json
 
     record = {"version": __version__, "settings": asdict(opts.settings), "matcher": opts.matcher,

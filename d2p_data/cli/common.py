@@ -15,7 +15,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from .. import __version__
+from .._version import __version__
 from ..errors import D2PError
 from ..io.fsutil import is_disk_full, no_space_error
 from ..log import configure_cli_logging
