@@ -15,12 +15,10 @@ __all__ = ["build_dataset", "ingest_source", "open_scene", "protocol", "run_stag
 
 
 def __getattr__(name: str):
+    import importlib
+
     if name == "protocol":
-        from . import protocol
-
-        return protocol
+        return importlib.import_module(f"{__name__}.protocol")
     if name in __all__:
-        from . import api
-
-        return getattr(api, name)
+        return getattr(importlib.import_module(f"{__name__}.api"), name)
     raise AttributeError(f"module 'd2p_data' has no attribute {name!r}")
