@@ -40,7 +40,7 @@ def write_scene(root: Path, name: str, seed: int, num_pairs: int, num_matches: i
     import pycolmap
 
     import d2p_data  # noqa: F401  (loads zlib before pycolmap)
-    from d2p_eval.matches import write_h5_matches
+    from d2p_data.io.reference_layout import write_matches_h5
 
     options = pycolmap.SyntheticDatasetOptions(
         num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=23, num_points3D=12000,
@@ -83,7 +83,7 @@ def write_scene(root: Path, name: str, seed: int, num_pairs: int, num_matches: i
         m[bad, 2:] = rng.uniform([0, 0], SIZE, size=(int(bad.sum()), 2))
         matches[(a, b)] = np.clip(m, 0, [SIZE[0] - 0.1, SIZE[1] - 0.1] * 2)
     (root / "matches").mkdir(exist_ok=True)
-    write_h5_matches(root / "matches" / f"{name}.h5", matches, {"matcher": "synthetic"})
+    write_matches_h5(root / "matches" / f"{name}.h5", matches, {"matcher": "synthetic"})
 
 
 def main() -> None:

@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError
-from .ingest import IngestResult
+from .ingest import IngestResult, ingest, options_from_meta, scene_spec
+from .runner import run_stages as run_selected
 from .scene import SceneDir
 
 
@@ -26,8 +27,6 @@ def ingest_source(source: str | Path, out: str | Path = "runs", *, category: str
     """A video (or a folder of images) through every stage into `out/<category>/<name>`, as
     `d2p-data ingest` does. `options`: stage -> option -> value, e.g. {"frames": {"fps": 2}}
     (the command line's --set); `manifest`: take presets and this scene's entry from it."""
-    from .ingest import ingest, scene_spec
-
     spec, categories = scene_spec(Path(source), name=name, category=category,
                                   manifest=Path(manifest) if manifest else None, anonymise=anonymise)
     return ingest(spec, Path(out), manifest_categories=categories, overrides=options or {}, force=force,
@@ -47,10 +46,7 @@ def run_stages(scene: SceneDir, stages: list[str] | None = None, *,
                options: dict[str, dict[str, Any]] | None = None, force: bool = False):
     """Run some stages of a scene again with its recorded options (and `options` on top), as
     `d2p-data STAGE SCENE` does; stages: names in pipeline order (default: all)."""
-    from .ingest import options_from_meta
-    from .runner import run_stages as run
-
-    return run(scene, options_from_meta(scene, options or {}), select=stages, force=force)
+    return run_selected(scene, options_from_meta(scene, options or {}), select=stages, force=force)
 
 
 def validate_path(path: str | Path):

@@ -22,11 +22,11 @@ from .io.fsutil import ensure_writable_dir, exclusive_lock
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
 from .log import get_logger
-from .manifest import SceneSpec
+from .manifest import SceneSpec, load_manifest
 from .options import merge_layers, options_from_dict, result_options
 from .runner import StageOutcome, run_stages
 from .scene import SceneDir
-from .stages import STAGES, stage_by_name
+from .stages import STAGE_NAMES, STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
 from .state import SceneState, now_iso
 
@@ -119,8 +119,6 @@ def scene_spec(source: Path, *, name: str | None = None, category: str = "statue
     """The scene to ingest and the manifest's category presets: the manifest's entry of that
     name when there is one (its options, licence, anonymise switch), else a bare spec; the
     source, the ground truth and the anonymise switch given here win."""
-    from .manifest import load_manifest
-
     name = name or Path(source).stem
     categories: dict = {}
     spec = SceneSpec(name=name, category=category, source=Path(source), ground_truth=ground_truth)
@@ -170,10 +168,9 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
 def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], scene_root: Path | None,
                    force: bool, from_stage: str | None, until: str | None) -> IngestResult:
     scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
-    names = [s.name for s in STAGES]
     if until:
         stage_by_name(until)  # an unknown stage is an input error
-    select = names[: names.index(until) + 1] if until else names
+    select = list(STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else STAGE_NAMES)
     try:
         outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
     except BaseException as exc:

@@ -29,6 +29,14 @@ def _nested(value: Any, convert) -> Any:
     return convert(value) if dataclasses.is_dataclass(value) else value
 
 
+@functools.cache
+def nested_options(cls: type) -> dict[str, type]:
+    """The fields of an options dataclass that are options dataclasses themselves (a backend's
+    settings), with their types: read from a mapping, layered key by key, flagged with a prefix."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if dataclasses.is_dataclass(hints[f.name])}
+
+
 def runtime_option(default: Any) -> Any:
     """A field that says how to run, not what to compute (a thread count): changing it must
     not change a result, so it is left out of the options hash and never reruns a stage."""
@@ -141,12 +149,13 @@ def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "optio
             hint="known options: " + ", ".join(sorted(fields))
         )
     values = {name: getattr(base, name) for name in fields} if base is not None else {}
+    nested = nested_options(cls)
     for key, value in data.items():
-        if dataclasses.is_dataclass(hints[key]):
+        if key in nested:
             if not isinstance(value, dict):
                 raise InputError(f"{where}.{key}: expected a mapping of {key} settings, got {value!r}")
             inner = values.get(key, fields[key].default)
-            values[key] = options_from_dict(hints[key], value, where=f"{where}.{key}", base=inner)
+            values[key] = options_from_dict(nested[key], value, where=f"{where}.{key}", base=inner)
         else:
             values[key] = coerce_value(hints[key], value, f"{where}.{key}")
     try:
@@ -158,7 +167,7 @@ def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "optio
 def merge_layers(cls: type, layers: list[dict[str, Any]]) -> dict[str, Any]:
     """Option mappings of several layers (category preset, manifest, command line), later
     layers winning key by key, also inside a nested options dataclass's mapping."""
-    nested = {f.name for f in dataclasses.fields(cls) if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name])}
+    nested = nested_options(cls)
     merged: dict[str, Any] = {}
     for layer in layers:
         for key, value in layer.items():

@@ -4,7 +4,7 @@ The stages build scenes to these rules, `validate` checks them again from the da
 d2p_eval reads scenes through the same names; none keeps a copy of its own. This module
 holds numbers, names and pure functions over arrays only (no file access, no pycolmap):
 io/ produces the arrays (`colmap.reprojection_errors`, `colmap.observations`), the rest
-of the package asks here what they have to satisfy. ../shared/docs/protocol.md and
+of the package asks here what they have to satisfy. ../shared/docs/paper.md and
 formats.md are the sources; docs/package-format.md the long form for users.
 """
 
@@ -240,9 +240,9 @@ def _bbox_area(xy: np.ndarray, cut: np.ndarray) -> np.ndarray:
     return np.prod(hi - lo, axis=1)
 
 
-def pair_passes(covisible: int, overlap: float, min_overlap: float = MIN_OVERLAP,
-                min_covisible: int = MIN_COVISIBLE) -> bool:
-    return covisible >= min_covisible and overlap >= min_overlap
+def pair_passes(covisible, overlap, min_overlap: float = MIN_OVERLAP, min_covisible: int = MIN_COVISIBLE):
+    """Whether a pair (or, over arrays, each pair) has enough co-visible points and overlap."""
+    return (np.asarray(covisible) >= min_covisible) & (np.asarray(overlap) >= min_overlap)
 
 
 def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, seed: int) -> np.ndarray:
@@ -285,7 +285,7 @@ def select_pairs(obs: Observations, *, max_pairs: int = MAX_PAIRS, min_overlap: 
                  min_covisible: int = MIN_COVISIBLE, seed: int = PAIR_SEED, on_track_length=None) -> Selection:
     """Valid pairs (co-visible points and overlap), then the weighted draw down to max_pairs."""
     cov = covisibility(obs, on_track_length)
-    valid = (cov.covisible >= min_covisible) & (cov.overlap >= min_overlap)
+    valid = pair_passes(cov.covisible, cov.overlap, min_overlap, min_covisible)
     vi, vj, vc, vo = cov.image1[valid], cov.image2[valid], cov.covisible[valid], cov.overlap[valid]
     keep = sample_pairs(vi, vj, len(obs.names), max_pairs, seed)
     return Selection(vi[keep], vj[keep], vc[keep], vo[keep], int(valid.sum()))

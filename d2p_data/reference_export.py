@@ -48,8 +48,8 @@ def export_scene(scene: SceneDir, data_dir: Path, work_dir: Path) -> dict:
     recon = colmap.read_model(scene.sparse_dir)
     posed = dict(sorted(colmap.posed_images(recon).items()))
     work_dir.mkdir(parents=True, exist_ok=True)
-    layout.write_poses_h5(work_dir / layout.poses_h5_name(name),
-                          {n: (img.pinhole_K(), (img.width, img.height), img.R, img.t) for n, img in posed.items()},
+    cameras = {n: (img.pinhole_K(scene.sparse_dir), (img.width, img.height), img.R, img.t) for n, img in posed.items()}
+    layout.write_poses_h5(work_dir / layout.poses_h5_name(name), cameras,
                           {"tool": f"d2p-data {__version__}", "scene": name})
     image_list = "".join(f"{layout.image_key(n)}\n" for n in posed)
     pairs = pair_lists.read_pairs(scene.pairs_path)  # in the order drawn
@@ -57,8 +57,8 @@ def export_scene(scene: SceneDir, data_dir: Path, work_dir: Path) -> dict:
     for folder in (work_dir, data_dir):
         atomic_write_text(folder / layout.image_list_name(name), image_list)
         atomic_write_text(folder / layout.image_pairs_name(name), pair_list)
-    cameras = "shared" if len(recon.cameras) == 1 else "varying"
-    return {"name": name, "images": len(posed), "pairs": len(pairs), "cameras": cameras}
+    return {"name": name, "images": len(posed), "pairs": len(pairs),
+            "cameras": "shared" if len(recon.cameras) == 1 else "varying"}
 
 
 def _scene_max_pairs(scene: SceneDir, listed: int) -> int:

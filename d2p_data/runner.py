@@ -23,7 +23,7 @@ from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
 from .options import options_to_dict, result_options
 from .scene import SceneDir
-from .stages import STAGES, Stage, stage_by_name
+from .stages import STAGE_NAMES, STAGES, Stage, stage_by_name
 from .stages.base import StageResult
 from .state import SceneState, now_iso
 
@@ -93,7 +93,7 @@ def run_stages(
         force: rerun every selected stage even when unchanged.
         from_stage: rerun this stage and everything after it.
     """
-    names = [s.name for s in STAGES]
+    names = list(STAGE_NAMES)
     selected = select or names
     for name in selected + ([from_stage] if from_stage else []):
         stage_by_name(name)  # raises InputError on an unknown name
@@ -228,7 +228,7 @@ def _refresh_rewritten_outputs(scene: SceneDir, state: SceneState, stage: Stage)
     """A stage may rewrite an earlier stage's output on purpose (anonymise masks the images
     undistort wrote): what is there now is what the earlier stage's entry must expect."""
     written = set(stage.outputs(scene))
-    for earlier in STAGES[: [s.name for s in STAGES].index(stage.name)]:
+    for earlier in STAGES[: STAGE_NAMES.index(stage.name)]:
         entry = state.get(earlier.name)
         shared = [p for p in earlier.outputs(scene) if p in written]
         if entry and shared and "outputs" in entry:

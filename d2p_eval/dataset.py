@@ -44,15 +44,6 @@ class EvalScene:
         return protocol.PublishedLayout(self.root).images_dir
 
 
-def _intrinsics(img: colmap.PosedImage, path: Path) -> np.ndarray:
-    """K of an undistorted camera (the reference accepts distortion models with zero coefficients)."""
-    K = img.pinhole_K()
-    if K is None:
-        raise InputError(f"image {img.name} has a {img.camera_model} camera with distortion; the evaluator needs "
-                         "undistorted (PINHOLE) scenes", path=path, hint="run 'd2p-data undistort' on the scene")
-    return K
-
-
 def is_scene(path: Path) -> bool:
     layout = protocol.PublishedLayout(path)
     return layout.sparse_dir.is_dir() and layout.images_dir.is_dir()
@@ -110,7 +101,7 @@ def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
         raise InputError(f"cannot read the COLMAP model ({exc})", path=sparse) from None
     images = {}
     for name, img in colmap.posed_images(recon).items():
-        images[name] = EvalImage(name, _intrinsics(img, sparse), (img.width, img.height), img.R, img.t)
+        images[name] = EvalImage(name, img.pinhole_K(sparse), (img.width, img.height), img.R, img.t)
     if not images:
         raise InputError("the model has no registered image", path=sparse)
     pairs, source = _read_pairs(root, root.name, images)

@@ -132,9 +132,11 @@ class ResultCache:
 
 
 def _scene_matches(scene: EvalScene, opts: RunOptions, out: Path) -> dict[tuple[str, str], np.ndarray]:
-    from .matches import compute_matches, find_matches_file, read_h5_matches
+    from d2p_data.io.reference_layout import read_matches_h5
+
+    from .matches import compute_matches, find_matches_file
     if opts.matches is not None:
-        return read_h5_matches(find_matches_file(opts.matches, scene.name), scene.pairs)
+        return read_matches_h5(find_matches_file(opts.matches, scene.name), scene.pairs)
     return compute_matches(scene, opts.matcher, out / "matches")
 
 

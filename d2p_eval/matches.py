@@ -29,26 +29,6 @@ log = logging.getLogger(__name__)
 MATCHERS = ("sift", "aliked_lightglue")
 
 
-def read_h5_matches(path: Path, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:
-    import h5py
-    out = {}
-    with h5py.File(path, "r") as fh:
-        for a, b in pairs:
-            dataset, swapped = reference_layout.pair_dataset(fh, a, b)
-            if dataset is None:
-                raise InputError(f"holds no matches for pair {a} {b}", path=path,
-                                 hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
-            m = np.asarray(dataset, dtype=np.float64)
-            if m.ndim != 2 or m.shape[1] < 4:
-                raise InputError(f"matches of {a} {b} have shape {m.shape}, expected (N, 4) or (N, 5)", path=path)
-            out[(a, b)] = m[:, [2, 3, 0, 1]] if swapped else m[:, :4]
-    return out
-
-
-def write_h5_matches(path: Path, matches: dict[tuple[str, str], np.ndarray], meta: dict) -> None:
-    reference_layout.write_matches_h5(path, matches, meta)
-
-
 def holds_matches(path: Path) -> bool:
     """Whether an HDF5 file is a matches file, by its content: datasets named '<key1>-<key2>'
     of shape (N, 4) or (N, 5). A scene file (<scene>.h5: '<key>_R', '_K', ...) or a depth file
@@ -93,7 +73,7 @@ def _reuse(cached: Path, pairs: list[tuple[str, str]], meta: dict) -> dict[tuple
         log.info("%s: made with other settings or models; recomputing", cached)
         return None
     try:
-        return read_h5_matches(cached, pairs)
+        return reference_layout.read_matches_h5(cached, pairs)
     except InputError:
         log.info("%s: cached matches do not cover the pairs; recomputing", cached)
         return None
@@ -144,8 +124,8 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
             with progress_bar(desc=f"{scene.name}: matching", total=len(scene.pairs), unit="pair") as bar:
                 colmap.match_pairs_file(db, pairs_txt, num_threads, on_progress=bar.update)
         matches = colmap.raw_matches(db, scene.pairs)
-    write_h5_matches(cached, matches, meta)
-    return read_h5_matches(cached, scene.pairs)  # as a rerun reads them (float32 on disk)
+    reference_layout.write_matches_h5(cached, matches, meta)
+    return reference_layout.read_matches_h5(cached, scene.pairs)  # as a rerun reads them (float32 on disk)
 
 
 def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
@@ -190,5 +170,5 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
             index = result.matches
             matches[(a, b)] = np.hstack([k0[index[:, 0]], k1[index[:, 1]]]) if len(index) else np.zeros((0, 4))
             bar.update(1)
-    write_h5_matches(cached, matches, meta)
-    return read_h5_matches(cached, scene.pairs)  # as a rerun reads them (float32 on disk)
+    reference_layout.write_matches_h5(cached, matches, meta)
+    return reference_layout.read_matches_h5(cached, scene.pairs)  # as a rerun reads them (float32 on disk)

@@ -11,7 +11,7 @@ import pytest
 from d2p_data.errors import InputError
 from d2p_eval import depth as depthmod
 from d2p_eval.dataset import load_scene
-from d2p_eval.matches import read_h5_matches
+from d2p_data.io.reference_layout import read_matches_h5
 from d2p_eval.solvers.hypotheses import rodrigues
 
 SIZE = (64, 48)  # (w, h)
@@ -99,10 +99,10 @@ def test_reference_matches_are_found_in_either_order(tmp_path):
     m = np.array([[1.0, 2.0, 3.0, 4.0, 0.9]])
     with h5py.File(path, "w") as fh:
         fh.create_dataset(r"images\b.jpg-images\a.jpg", data=m)
-    got = read_h5_matches(path, [("a.jpg", "b.jpg")])
+    got = read_matches_h5(path, [("a.jpg", "b.jpg")])
     assert got[("a.jpg", "b.jpg")].tolist() == [[3.0, 4.0, 1.0, 2.0]]
     with pytest.raises(InputError, match="holds no matches for pair a.jpg c.jpg"):
-        read_h5_matches(path, [("a.jpg", "c.jpg")])
+        read_matches_h5(path, [("a.jpg", "c.jpg")])
 
 
 def _scene_with_camera(tmp_path, model: str, params):

@@ -5,26 +5,17 @@ The app and the pipeline commands; the package docstring lists the other modules
 from __future__ import annotations
 
 import dataclasses
-import logging
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from ..errors import InputError
-from .common import error_handler, json_text, make_app, run
+from .common import json_text, make_app, run
 from .options import parse_set
-from .output import exit_for, print_outcomes
+from .output import EXIT_CODES, exit_for, handle_errors, print_outcomes
 
 app = make_app("d2p-data", "Turn handheld videos into Depth2Pose benchmark scenes.", "d2p_data")
-log = logging.getLogger("d2p_data.cli")
-
-EXIT_CODES = """Exit codes: 0 done; 1 a stage failed; 2 bad input or usage; 3 missing optional
-dependency or model; 4 scene rejected by a rule (too few registered frames, the 1 px gate);
-130 interrupted."""
-
-
-handle_errors = error_handler(log, "interrupted; rerun the same command to resume")
 
 
 @app.command(epilog=EXIT_CODES)
@@ -186,7 +177,7 @@ def _register_subcommands() -> None:
     from . import models, stages
 
     app.add_typer(models.models_app, name="models")
-    stages.register(app, EXIT_CODES, handle_errors)
+    stages.register(app)
 
 
 _register_subcommands()

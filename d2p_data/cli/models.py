@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from .common import error_handler
-
-log = logging.getLogger("d2p_data.cli")
-handle_errors = error_handler(log, "interrupted")
-EXIT_CODES = "Exit codes: 0 done; 2 bad input or usage; 3 missing optional dependency or model; 130 interrupted."
+from .output import EXIT_CODES, handle_errors, log
 
 models_app = typer.Typer(no_args_is_help=True, help="Model files: list, fetch, export, verify, import (docs/models.md).")
 

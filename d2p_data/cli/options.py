@@ -5,11 +5,11 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import typing
-from typing import Annotated, Any, Literal, Optional, get_origin
+from typing import Annotated, Any, Optional, get_origin
 
 import typer
 
-from ..options import field_help
+from ..options import field_help, nested_options
 
 
 def flag_name(field: str) -> str:
@@ -24,10 +24,11 @@ NESTED = "__"
 def option_parameters(options_type: type, prefix: str = "") -> list[inspect.Parameter]:
     """One keyword parameter per field, default None (= not given on the command line)."""
     hints = typing.get_type_hints(options_type)
+    nested = nested_options(options_type)
     params = []
     for f in dataclasses.fields(options_type):
         tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
+        if f.name in nested:
             params += option_parameters(tp, prefix=f"{prefix}{f.name}{NESTED}")
             continue
         doc = field_help(options_type, f.name)
@@ -39,17 +40,15 @@ def option_parameters(options_type: type, prefix: str = "") -> list[inspect.Para
         name = f"{prefix}{f.name}"
         flag = flag_name(name.replace(NESTED, "_"))
         help_text = f"{doc} [default: {default}]"
+        annotation: Any
         if get_origin(tp) is tuple:  # a repeatable flag: --person-sizes 640 --person-sizes 1280
             item = typing.get_args(tp)[0]
             info = typer.Option(flag, help=help_text + " (repeat the flag for each value)", show_default=False)
             annotation = Annotated[Optional[list[item]], info]
-        elif get_origin(tp) is Literal:
-            info = typer.Option(flag, help=help_text, show_default=False)
-            annotation: Any = Annotated[Optional[tp], info]
         elif tp is bool:
             info = typer.Option(f"{flag}/--no-{flag[2:]}", help=help_text, show_default=False)
             annotation = Annotated[Optional[bool], info]
-        else:
+        else:  # a Literal becomes a choice, the rest typed values
             info = typer.Option(flag, help=help_text, show_default=False)
             annotation = Annotated[Optional[tp], info]
         params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,

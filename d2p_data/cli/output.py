@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import typer
@@ -11,6 +12,15 @@ import typer
 from ..ground_truth import ground_truth_summary
 from ..scene import SceneDir
 from ..state import SceneState
+from .common import error_handler
+
+log = logging.getLogger("d2p_data.cli")
+
+# The epilog of every d2p-data command, and the error mapping every command is wrapped in.
+EXIT_CODES = """Exit codes: 0 done; 1 a stage failed; 2 bad input or usage; 3 missing optional
+dependency or model; 4 scene rejected by a rule (too few registered frames, the 1 px gate);
+130 interrupted."""
+handle_errors = error_handler(log, "interrupted; rerun the same command to resume")
 
 
 def print_outcomes(result) -> None:

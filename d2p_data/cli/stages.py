@@ -10,10 +10,10 @@ from typing import Annotated
 import typer
 
 from .options import given_values, option_parameters
-from .output import exit_for, print_outcomes
+from .output import EXIT_CODES, exit_for, handle_errors, print_outcomes
 
 
-def _frames_command(app: typer.Typer, epilog: str, handle_errors) -> None:
+def _frames_command(app: typer.Typer) -> None:
     from ..stages.frames import FramesOptions
 
     def frames(video: Path, out: Path, category: str, force: bool, **kwargs) -> None:
@@ -40,18 +40,18 @@ def _frames_command(app: typer.Typer, epilog: str, handle_errors) -> None:
         *option_parameters(FramesOptions),
     ]
     frames.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
-    app.command("frames", epilog=epilog)(handle_errors(frames))
+    app.command("frames", epilog=EXIT_CODES)(handle_errors(frames))
 
 
-def _stage_command(app: typer.Typer, stage, epilog: str, handle_errors) -> None:
+def _stage_command(app: typer.Typer, stage) -> None:
     def command(scene_dir: Path, force: bool, **kwargs) -> None:
-        from ..ingest import IngestResult, options_from_meta
-        from ..runner import run_stages
+        from ..api import run_stages
+        from ..ingest import IngestResult
         from ..scene import SceneDir
 
         scene = SceneDir(Path(scene_dir))
-        options = options_from_meta(scene, {stage.name: given_values(stage.options_type, kwargs)})
-        outcomes = run_stages(scene, options, select=[stage.name], force=force)
+        outcomes = run_stages(scene, [stage.name], options={stage.name: given_values(stage.options_type, kwargs)},
+                              force=force)
         result = IngestResult(scene, outcomes)
         print_outcomes(result)
         exit_for(result)
@@ -66,14 +66,14 @@ def _stage_command(app: typer.Typer, stage, epilog: str, handle_errors) -> None:
         *option_parameters(stage.options_type),
     ]
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
-    app.command(stage.name, epilog=epilog)(handle_errors(command))
+    app.command(stage.name, epilog=EXIT_CODES)(handle_errors(command))
 
 
-def register(app: typer.Typer, epilog: str, handle_errors) -> None:
+def register(app: typer.Typer) -> None:
     """The frames command (it creates a scene folder) and one command per later stage."""
     from ..stages import STAGES
 
-    _frames_command(app, epilog, handle_errors)
+    _frames_command(app)
     for stage in STAGES:
         if stage.name != "frames":
-            _stage_command(app, stage, epilog, handle_errors)
+            _stage_command(app, stage)

@@ -51,13 +51,9 @@ def frames_by_time(path: Path) -> dict[float, str]:
     return {round(r["time_s"], 3): r["name"] for r in kept_frames(path) if "time_s" in r}
 
 
-def frame_names(path: Path) -> list[str]:
-    """The kept frames' names, in order (an input error when the frames stage has not run)."""
-    return [record["name"] for record in read_frames_index(path)["kept"]]
-
-
 def frame_sizes(path: Path) -> dict[str, tuple[int, int]]:
-    """name -> (width, height) of every kept frame, as the frames stage wrote it."""
+    """name -> (width, height) of every kept frame in order, as the frames stage wrote it (an
+    input error when the frames stage has not run)."""
     index = read_frames_index(path)
     default = index.get("frame_size")
     return {r["name"]: tuple(r.get("size") or default or (0, 0)) for r in index["kept"]}

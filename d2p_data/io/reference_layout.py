@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path, PureWindowsPath
 
+from ..errors import InputError
 from ..protocol import IMAGES_DIR
 
 CONFIG_FILE = "d2p_benchmark.json"
@@ -91,20 +92,15 @@ def is_per_image_dataset(name: str) -> bool:
     return name.endswith((*POSE_SUFFIXES, DEPTH_SUFFIX))
 
 
-def write_poses_h5(path: Path, cameras: dict[str, tuple], attrs: dict[str, str]) -> None:
-    """The scene file: for each image name (K, size, R, t) under its key, the original
-    intrinsics equal to the undistorted ones (a D2P scene is published undistorted)."""
+def _write_h5(path: Path, datasets, attrs: dict) -> None:
+    """A reference-layout HDF5 file, written to a temp name and renamed: the datasets in the
+    order given, `attrs` in its `metadata` group, and the `completed` group its readers expect."""
     import h5py
-    import numpy as np
 
     tmp = path.with_suffix(".h5.tmp")
     with h5py.File(tmp, "w") as fh:
-        for name, (K, size, R, t) in cameras.items():
-            key = image_key(name)
-            K = np.asarray(K, np.float64)
-            size = np.asarray(size, np.int64)
-            for suffix, data in zip(POSE_SUFFIXES, (np.asarray(R), np.asarray(t), K, size, K, size)):
-                fh.create_dataset(f"{key}{suffix}", data=data)
+        for name, data in datasets:
+            fh.create_dataset(name, data=data)
         meta = fh.create_group("metadata")
         for k, v in attrs.items():
             meta.attrs[k] = v
@@ -112,17 +108,44 @@ def write_poses_h5(path: Path, cameras: dict[str, tuple], attrs: dict[str, str])
     tmp.replace(path)
 
 
+def write_poses_h5(path: Path, cameras: dict[str, tuple], attrs: dict[str, str]) -> None:
+    """The scene file: for each image name (K, size, R, t) under its key, the original
+    intrinsics equal to the undistorted ones (a D2P scene is published undistorted)."""
+    import numpy as np
+
+    def datasets():
+        for name, (K, size, R, t) in cameras.items():
+            K, size = np.asarray(K, np.float64), np.asarray(size, np.int64)
+            for suffix, data in zip(POSE_SUFFIXES, (np.asarray(R), np.asarray(t), K, size, K, size)):
+                yield f"{image_key(name)}{suffix}", data
+
+    _write_h5(path, datasets(), attrs)
+
+
 def write_matches_h5(path: Path, matches: dict, attrs: dict) -> None:
     """A matches file: float32 rows [x1, y1, x2, y2] per pair, `attrs` in its metadata group."""
+    import numpy as np
+
+    _write_h5(path, ((pair_dataset_name(a, b), np.asarray(m).astype(np.float32)) for (a, b), m in matches.items()),
+              attrs)
+
+
+def read_matches_h5(path: Path, pairs: list[tuple[str, str]]) -> dict:
+    """(name1, name2) -> (N, 4) float64 [x1, y1, x2, y2] for every pair, whichever key spelling
+    and order the file uses (a score column is dropped); an input error for a missing pair or
+    a dataset of another shape."""
     import h5py
     import numpy as np
 
-    tmp = path.with_suffix(".h5.tmp")
-    with h5py.File(tmp, "w") as fh:
-        for (a, b), m in matches.items():
-            fh.create_dataset(pair_dataset_name(a, b), data=np.asarray(m).astype(np.float32))
-        group = fh.create_group("metadata")
-        for k, v in attrs.items():
-            group.attrs[k] = v
-        fh.create_group("completed")
-    tmp.replace(path)
+    out = {}
+    with h5py.File(path, "r") as fh:
+        for a, b in pairs:
+            dataset, swapped = pair_dataset(fh, a, b)
+            if dataset is None:
+                raise InputError(f"holds no matches for pair {a} {b}", path=path,
+                                 hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
+            m = np.asarray(dataset, dtype=np.float64)
+            if m.ndim != 2 or m.shape[1] < 4:
+                raise InputError(f"matches of {a} {b} have shape {m.shape}, expected (N, 4) or (N, 5)", path=path)
+            out[(a, b)] = m[:, [2, 3, 0, 1]] if swapped else m[:, :4]
+    return out

@@ -193,8 +193,9 @@ def matching_mode(num_images: int, opts: SfmOptions) -> str:
 
 def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     backend = opts.backend
-    names = frames_index.frame_names(scene.frames_index_path)
-    check_camera_sizes(frames_index.frame_sizes(scene.frames_index_path), opts, scene.frames_dir)
+    sizes = frames_index.frame_sizes(scene.frames_index_path)  # in the order kept
+    names = list(sizes)
+    check_camera_sizes(sizes, opts, scene.frames_dir)
     mode = matching_mode(len(names), opts)
     motion = None
     if opts.motion_check and opts.camera_mode == "single" and len(names) > 1:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from ..errors import D2PError, MissingDependencyError
 from . import cache, catalogue
 
+
 def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
     """The models each kind of scene loads, from the code that loads them: the anonymise
     detectors; the default ALIKED and the matchers in the order the sfm stage tries them (the

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from ...errors import InputError
 from ...protocol import Observations
 
 
@@ -21,9 +23,10 @@ class PosedImage:
     R: np.ndarray  # cam_from_world rotation
     t: np.ndarray  # cam_from_world translation
 
-    def pinhole_K(self) -> np.ndarray | None:
-        """The 3x3 intrinsics when the camera has no distortion (a PINHOLE or SIMPLE_PINHOLE
-        camera, or a distortion model with all its coefficients 0); None otherwise."""
+    def pinhole_K(self, model_dir: Path) -> np.ndarray:
+        """The 3x3 intrinsics of a camera without distortion (a PINHOLE or SIMPLE_PINHOLE camera,
+        or a distortion model with all its coefficients 0, as the reference evaluator accepts);
+        an input error naming `model_dir` for any other camera."""
         p = self.params
         if self.camera_model == "PINHOLE":
             fx, fy, cx, cy = p
@@ -36,7 +39,9 @@ class PosedImage:
         elif self.camera_model == "OPENCV" and not any(p[4:]):
             fx, fy, cx, cy = p[:4]
         else:
-            return None
+            raise InputError(f"image {self.name} has a {self.camera_model} camera with distortion; the evaluator "
+                             "needs undistorted (PINHOLE) scenes", path=model_dir,
+                             hint="run 'd2p-data undistort' on the scene")
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
