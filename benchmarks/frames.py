@@ -1,15 +1,18 @@
 """Frames stage vs `ffmpeg -vf fps=1` on the same 1080p video, in the same run.
 
     pip install -e '.[bench]'      # imageio-ffmpeg: an ffmpeg binary, when none is on PATH
-    python benchmarks/frames.py [--seconds 60] [--video PATH] [--repeat 3]
+    python benchmarks/frames.py [--seconds 60] [--gop N] [--video PATH] [--repeat 3]
 
 Inputs: a test video generated once from a fixed seed (1920x1080, 30 fps, H.264 CRF 23, a
-textured scene panning with motion-blurred frames in between) and cached in benchmarks/.cache/,
-or --video. Both commands run --repeat times, interleaved, each in a process of its own; the
-best wall time of each counts. Peak memory is the child's maximum resident set (getrusage),
-measured in a separate wrapper process per command. Prints the frames stage's peak memory on
-a video half as long too (memory must not grow with the video's length). Goal (issue 18): the
-ratio on the last line <= 1.0 with the same frames chosen.
+textured scene panning with motion-blurred frames in between; a keyframe every 250 frames,
+x264's default, or every --gop frames: phones write one about every second) and cached in
+benchmarks/.cache/, or --video. Both commands run --repeat times, interleaved, each in a
+process of its own; the best wall time of each counts. Peak memory is the child's maximum
+resident set (getrusage), measured in a separate wrapper process per command. Prints the
+frames stage's peak memory on a video half as long too (memory must not grow with the video's
+length), and checks that the stage on one core (taskset, where there is one: one decoder, no
+segments) writes the same frames, byte for byte. Goal (issue 18): the ratio on the last line
+<= 1.0 with the same frames chosen.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ HERE = Path(__file__).resolve().parent
 CACHE = HERE / ".cache"
 
 
-def make_video(path: Path, seconds: int) -> Path:
+def make_video(path: Path, seconds: int, gop: int | None = None) -> Path:
     import cv2
 
     from d2p_data.synthetic import write_video
@@ -54,7 +57,7 @@ def make_video(path: Path, seconds: int) -> Path:
             yield i / 30, image
 
     print(f"generating {path.name} ({seconds} s of 1080p) ...", file=sys.stderr)
-    write_video(path, frames(), fps=30, crf=23)
+    write_video(path, frames(), fps=30, crf=23, encoder_options={"g": str(gop)} if gop else None)
     return path
 
 
@@ -98,18 +101,27 @@ def ffmpeg(video: Path, out: Path) -> tuple[float, float]:
     return timed([ffmpeg_binary(), "-v", "error", "-i", str(video), "-vf", "fps=1", "-q:v", "2", str(out / "%05d.jpg")])
 
 
+def _written(scene: Path) -> tuple[list, dict[str, str]]:
+    """The frames a run kept (frames.json's records) and the sha256 of each written file."""
+    kept = json.loads((scene / "frames.json").read_text())["kept"]
+    return kept, {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((scene / "frames").iterdir())}
+
+
 def main() -> None:
     if sys.argv[1:2] == ["--measure"]:
         return _measure(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=int, default=60)
+    parser.add_argument("--gop", type=int, help="keyframe interval of the generated video (default: x264's 250)")
     parser.add_argument("--video", type=Path)
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     print(f"ffmpeg: {ffmpeg_binary()}")
     CACHE.mkdir(exist_ok=True)
-    video = args.video or make_video(CACHE / f"bench_{args.seconds}s_1080p.mp4", args.seconds)
-    half = make_video(CACHE / f"bench_{args.seconds // 2}s_1080p.mp4", args.seconds // 2) if not args.video else None
+    gop = f"_gop{args.gop}" if args.gop else ""
+    video = args.video or make_video(CACHE / f"bench_{args.seconds}s_1080p{gop}.mp4", args.seconds, args.gop)
+    half = (make_video(CACHE / f"bench_{args.seconds // 2}s_1080p{gop}.mp4", args.seconds // 2, args.gop)
+            if not args.video else None)
     work = Path(tempfile.mkdtemp())
     try:
         results = {"ours": [], "ffmpeg": []}
@@ -129,6 +141,11 @@ def main() -> None:
             _, half_peak = ours(half, work / "half")
             print(f"peak memory at {args.seconds // 2} s: {half_peak:.0f} MB, at {args.seconds} s: "
                   f"{best['ours'][1]:.0f} MB (ratio {best['ours'][1] / half_peak:.2f})")
+        if shutil.which("taskset"):
+            subprocess.run(["taskset", "-c", "0", sys.executable, "-m", "d2p_data", "-q", "frames", str(video),
+                            "--out", str(work / "one_core")], check=True, capture_output=True)
+            same = _written(work / "one_core") == _written(work / "ours")
+            print(f"same frames and bytes on one core (one decoder): {'yes' if same else 'NO'}")
         print(f"wall-time ratio d2p-data / ffmpeg: {best['ours'][0] / best['ffmpeg'][0]:.2f}")
     finally:
         shutil.rmtree(work, ignore_errors=True)

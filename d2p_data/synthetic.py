@@ -224,10 +224,12 @@ def render_orbit(spec: OrbitSpec, pictures: tuple[Picture, ...] = ()) -> Iterato
 
 
 def write_video(path: Path, frames: Iterator[tuple[float, np.ndarray]], *, fps: float, rotation: int = 0,
-                crf: int = 20, codec: str = "libx264", faststart: bool = False) -> None:
+                crf: int = 20, codec: str = "libx264", faststart: bool = False,
+                encoder_options: dict[str, str] | None = None) -> None:
     """Encode BGR frames at the given presentation times (seconds; may be irregular).
 
-    faststart puts the index (moov) before the data, as streaming-friendly files do."""
+    faststart puts the index (moov) before the data, as streaming-friendly files do.
+    encoder_options go to the encoder as given (e.g. {"g": "7"}: a keyframe every 7 frames)."""
     import av
     from fractions import Fraction
 
@@ -243,7 +245,9 @@ def write_video(path: Path, frames: Iterator[tuple[float, np.ndarray]], *, fps: 
                 stream.time_base = Fraction(1, 1000)
                 stream.codec_context.time_base = Fraction(1, 1000)  # keep irregular times exact
                 if codec == "libx264":
-                    stream.options = {"crf": str(crf), "preset": "medium"}
+                    stream.options = {"crf": str(crf), "preset": "medium", **(encoder_options or {})}
+                elif encoder_options:
+                    stream.options = dict(encoder_options)
                 if rotation:
                     stream.set_display_rotation(rotation)
             frame = av.VideoFrame.from_ndarray(image, format="bgr24")

@@ -9,12 +9,14 @@ luma image) is kept. A window whose best frame is still much softer than the res
 video (sharpness below blur_threshold x the median over windows) is dropped as blurred.
 Images of a folder keep their names where d2p_data/names.py's alphabet allows, and get the
 nearest safe name otherwise (the source's own name is recorded as `source_name`).
+
+On several cores an H.264 / HEVC video is decoded as segments cut at IDR keyframes, side by
+side, with the same frames chosen as one decoder's (frame_windows.py).
 """
 
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -25,11 +27,12 @@ from ..errors import InputError
 from ..io.frames_index import write_frames_index
 from ..io.fsutil import atomic_dir, require_free_space
 from ..io.images import decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
-from ..io.video import iter_frames, probe_video
+from ..io.video import UnsplittableStream, probe_video
 from ..log import get_logger, progress_bar
 from ..names import safe_stems
 from ..scene import SceneDir
 from .base import StageResult
+from .frame_windows import select_frames
 
 log = get_logger(__name__)
 VERSION = 3
@@ -105,32 +108,6 @@ def run(scene: SceneDir, opts: FramesOptions) -> StageResult:
     return _run_video(scene, source, opts)
 
 
-class _WindowSelector:
-    """Keeps the sharpest frame of the current window; hands it over when the window ends."""
-
-    def __init__(self, fps: float):
-        self.fps = fps
-        self.window: int | None = None
-        self.best: tuple[float, object] | None = None
-
-    def add(self, dec, score: float):
-        win = math.floor(dec.time_s * self.fps + 1e-9)
-        finished = None
-        if self.window is not None and win != self.window:
-            finished = self.finish()
-        self.window = win
-        if self.best is None or score > self.best[0]:
-            self.best = (score, dec)
-        return finished
-
-    def finish(self):
-        if self.best is None:
-            return None
-        done = (self.window, self.best[0], self.best[1])
-        self.best = None
-        return done
-
-
 def _frame_name(index: int, opts: FramesOptions) -> str:
     return f"frame_{index:05d}.{opts.image_format}"
 
@@ -171,37 +148,29 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         per_pixel = 0.6 if opts.image_format == "jpg" else 3.0
         require_free_space(scene.root, int(math.ceil(info.duration_s * opts.fps) * out_w * out_h * per_pixel),
                            "the frames")
-    decoded = 0
-    last_time = 0.0
 
     with atomic_dir(scene.frames_dir) as tmp:
         total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
-        selector = _WindowSelector(opts.fps)
 
-        def write(win: int, score: float, dec) -> dict:
+        def score(gray: np.ndarray) -> float:
+            return sharpness(gray, opts.sharpness_size)
+
+        def write(win: int, score: float, dec, segment: int) -> tuple[int, dict]:
             image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
-            return {"name": name, "window": win, "time_s": round(dec.time_s, 6),
-                    "source_frame": dec.index, "sharpness": round(score, 4)}
+            return segment, {"name": name, "window": win, "time_s": round(dec.time_s, 6),
+                             "source_frame": dec.index, "sharpness": round(score, 4)}
 
-        # Scoring runs in line (about 0.2 ms a frame); converting and encoding the kept frames
-        # runs on a worker thread (OpenCV and FFmpeg's scaler release the GIL) while the
-        # decoder goes on. Only the current window's best frame and the frames being written
-        # are alive, so memory does not grow with the video.
-        with ThreadPoolExecutor(max_workers=1) as pool, \
-                progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
-            writes = []
-            for dec in iter_frames(source):
-                decoded += 1
-                bar.update(1)
-                last_time = dec.time_s
-                done = selector.add(dec, sharpness(dec.luma(), opts.sharpness_size))
-                if done is not None:
-                    writes.append(pool.submit(write, *done))
-            if (done := selector.finish()) is not None:
-                writes.append(pool.submit(write, *done))
-            windows = [w.result() for w in writes]
+        with progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
+            try:
+                windows, decoded, last_time = select_frames(source, info, opts.fps, score, write, bar)
+            except UnsplittableStream as exc:
+                log.info("frames: decoding %s as one segment (%s)", source.name, exc)
+                for leftover in tmp.iterdir():
+                    leftover.unlink()
+                bar.reset()
+                windows, decoded, last_time = select_frames(source, info, opts.fps, score, write, bar, split=False)
         if info.duration_s and last_time + 1.0 < 0.9 * info.duration_s:
             raise InputError(
                 f"video ends at {last_time:.1f} s although its header says {info.duration_s:.1f} s",
