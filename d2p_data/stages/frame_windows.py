@@ -134,7 +134,11 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
     # every core busy to the end; taken in time order, so that a window cut by a boundary is
     # decided soon after its frames are decoded and few candidate frames wait at a time.
     segments = split_at_keyframes(source, 4 * cores) if split else [WHOLE_STREAM]
-    threads = max(1, cores // len(segments))
+    # One thread a decoder while the segments outnumber the cores. The last segment is the
+    # one left running alone at the end: it gets FFmpeg's frame threads on every core, which
+    # take over the cores the other decoders leave (frame threads give the same pixels).
+    def threads(k: int) -> int:
+        return cores if k == len(segments) - 1 else max(1, cores // len(segments))
     shared = SharedWindows(segments, t0 or 0.0, fps)
     # Converting and encoding the kept frames runs on a worker thread (OpenCV and FFmpeg's
     # scaler release the GIL) while the decoders go on. The decoders wait while 2 x cores
@@ -154,7 +158,7 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
             return future
 
         def scan(k: int) -> _Scan:
-            return _scan_segment(source, segments[k], fps, score, t0=t0, threads=threads, first=k == 0,
+            return _scan_segment(source, segments[k], fps, score, t0=t0, threads=threads(k), first=k == 0,
                                  last=k == len(segments) - 1, bar=bar, stop=stop,
                                  submit=lambda win, value, dec: submit_write(win, value, dec, k))
 
