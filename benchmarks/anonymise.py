@@ -8,8 +8,10 @@ Images: every photo in <data>/people (0.26-0.91 MP) and two frames of each share
 call per case: CenterFace at full resolution and at 640 px long, YOLOv5s-seg at 640 and at 1280,
 the default (faces at 640 px, persons at 640, the zoom pass with persons at 1280 and faces at
 full resolution on the tiles that need it), the default with faces at full resolution
-everywhere (`face_max_size: 0`, the previous default) and the reference (`zoom_pass: full`,
-`face_max_size: 0`: every pass over the whole image). Reported per image set: the median seconds
+everywhere (`face_max_size: 0`, the previous default), the default without its zoom pass
+(`person_sizes: [640]`: what fits the 2x goal, and what it loses) and the reference
+(`zoom_pass: full`, `face_max_size: 0`: every pass over the whole image). Reported per image
+set: the median seconds
 per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the default is at most
 2x). Recall of the default against the reference, per image: the share of the reference's
 masked pixels, of each reference person's mask (worst person) and of the reference's faces
@@ -52,6 +54,7 @@ def main() -> None:
              "video frames": [f"{v} #{k}" for v, fs in frames.items() for k in range(len(fs))]}
     opts = AnonymiseOptions()
     configs = {"default": opts, "faces at full resolution": replace(opts, face_max_size=0),
+               "no zoom pass (persons 640 only)": replace(opts, person_sizes=(640,)),
                "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0)}
     detectors = {name: Detectors(o) for name, o in configs.items()}
     faces, persons = detectors["default"].faces, detectors["default"].persons
@@ -89,12 +92,19 @@ def main() -> None:
         judged[label] = results["default"] / base
         print("recall of the default against the reference, per image:")
         print(f"{'image':24s} {'masked':>7s} {'ref':>7s} {'pixels':>7s} {'persons':>8s} {'faces':>7s}")
+        without_zoom = []
         for k, bgr in enumerate(images):
             mask, _ = anonymise_image(bgr, detectors["default"], opts)
             reference, regions = anonymise_image(bgr, detectors["reference (every pass whole)"],
                                                  configs["reference (every pass whole)"])
             print(f"{names[label][k][:24]:24s} {mask.mean():7.3f} {reference.mean():7.3f} "
                   + " ".join(f"{v:>7s}" for v in recall(mask, reference, regions)))
+            small_only, _ = anonymise_image(bgr, detectors["no zoom pass (persons 640 only)"],
+                                            configs["no zoom pass (persons 640 only)"])
+            if reference.any():
+                without_zoom.append((small_only & reference).sum() / reference.sum())
+        print(f"without the zoom pass ({results['no zoom pass (persons 640 only)'] / base:.2f}x): reference pixels "
+              f"masked {min(without_zoom):.3f} worst, {np.mean(without_zoom):.3f} mean")
     quidditch = args.data / "people" / "quidditch_vancouver.jpg"
     reference = cv2.imread(str(args.data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
     bgr = cv2.imread(str(quidditch))
