@@ -60,8 +60,9 @@ WHOLE_STREAM = Segment()
 
 
 class UnsplittableStream(Exception):
-    """A segment met a frame without a timestamp: its times cannot be told apart from its
-    neighbours'; decode the stream as one segment instead."""
+    """A segment cannot be shown to give what one decoder from the start gives (a frame
+    without a timestamp, a keyframe not found again, frames out of order or missing): decode
+    the stream as one segment instead."""
 
 
 @dataclass
@@ -180,8 +181,7 @@ def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None
 
     threads: decoder threads (default: the available cores). stop: an optional
     threading.Event that ends the decode early. Raises InputError when decoding fails part-way
-    (a corrupt or truncated file); in a segment, UnsplittableStream for a frame without a
-    timestamp."""
+    (a corrupt or truncated file); in a segment, UnsplittableStream (see there)."""
     import av
 
     path = Path(path)
