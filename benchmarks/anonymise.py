@@ -38,6 +38,9 @@ from d2p_data.stages.anonymise import AnonymiseOptions
 from d2p_data.stages.anonymise.detection import Detectors, anonymise_image  # noqa: E402
 
 
+NO_ZOOM = "no zoom pass (persons 640 only)"  # what fits the 2x goal: the config and its row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
@@ -54,7 +57,7 @@ def main() -> None:
              "video frames": [f"{v} #{k}" for v, fs in frames.items() for k in range(len(fs))]}
     opts = AnonymiseOptions()
     configs = {"default": opts, "faces at full resolution": replace(opts, face_max_size=0),
-               "no zoom pass (persons 640 only)": replace(opts, person_sizes=(640,)),
+               NO_ZOOM: replace(opts, person_sizes=(640,)),
                "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0)}
     detectors = {name: Detectors(o) for name, o in configs.items()}
     faces, persons = detectors["default"].faces, detectors["default"].persons
@@ -99,11 +102,10 @@ def main() -> None:
                                                  configs["reference (every pass whole)"])
             print(f"{names[label][k][:24]:24s} {mask.mean():7.3f} {reference.mean():7.3f} "
                   + " ".join(f"{v:>7s}" for v in recall(mask, reference, regions)))
-            small_only, _ = anonymise_image(bgr, detectors["no zoom pass (persons 640 only)"],
-                                            configs["no zoom pass (persons 640 only)"])
+            small_only, _ = anonymise_image(bgr, detectors[NO_ZOOM], configs[NO_ZOOM])
             if reference.any():
                 without_zoom.append((small_only & reference).sum() / reference.sum())
-        print(f"without the zoom pass ({results['no zoom pass (persons 640 only)'] / base:.2f}x): reference pixels "
+        print(f"without the zoom pass ({results[NO_ZOOM] / base:.2f}x): reference pixels "
               f"masked {min(without_zoom):.3f} worst, {np.mean(without_zoom):.3f} mean")
     quidditch = args.data / "people" / "quidditch_vancouver.jpg"
     reference = cv2.imread(str(args.data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128

@@ -193,7 +193,6 @@ def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None
         # One decoding thread per usable core: FFmpeg's automatic count (cores + 1) was ~15%
         # slower on 2 cores, where the extra thread only competes with the others.
         stream.codec_context.thread_count = threads or available_cores()
-        time_base = float(stream.time_base) if stream.time_base else None
         fallback_rate = float(stream.average_rate) if stream.average_rate else 30.0
         if segment.start_pts is not None:
             container.seek(segment.start_pts, stream=stream, backward=True)
@@ -203,12 +202,12 @@ def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None
         def timed(frame) -> DecodedFrame:
             nonlocal t0, index, last_pts
             ts = frame.pts if frame.pts is not None else frame.dts
-            if ts is not None and time_base is not None:
-                t = ts * time_base
-            elif whole:
+            # the same arithmetic as a Segment's start_s / stop_s, so windows compare exactly
+            t = _time_of(ts, stream)
+            if t is None:
+                if not whole:
+                    raise UnsplittableStream(f"{path}: a frame has no timestamp")
                 t = index / fallback_rate
-            else:
-                raise UnsplittableStream(f"{path}: a frame has no timestamp")
             if not whole:
                 # A decoder started mid-stream that must guess how far frames are reordered
                 # (no bitstream restriction in the SPS) may emit one early or drop one: what

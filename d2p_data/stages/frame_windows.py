@@ -60,10 +60,12 @@ class _Scan:
 
 
 def _scan_segment(source: Path, segment: Segment, fps: float, score, *, t0: float | None, threads: int,
-                  first: bool, last: bool, submit, bar, stop: threading.Event) -> _Scan:
+                  submit, bar, stop: threading.Event) -> _Scan:
     scan = _Scan()
     selector = WindowSelector(fps)
-    opening = not first  # the segment's first window may have begun in the segment before
+    # A segment after the first may share its first window with the one before, and one before
+    # the last its last window with the one after.
+    opening = segment.start_pts is not None
 
     def hand_over(done, closing: bool) -> None:
         nonlocal opening
@@ -81,7 +83,7 @@ def _scan_segment(source: Path, segment: Segment, fps: float, score, *, t0: floa
         if done is not None:
             hand_over(done, closing=False)
     if (done := selector.finish()) is not None:
-        hand_over(done, closing=not last)
+        hand_over(done, closing=segment.stop_pts is not None)
     return scan
 
 
@@ -158,8 +160,7 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
             return future
 
         def scan(k: int) -> _Scan:
-            return _scan_segment(source, segments[k], fps, score, t0=t0, threads=threads(k), first=k == 0,
-                                 last=k == len(segments) - 1, bar=bar, stop=stop,
+            return _scan_segment(source, segments[k], fps, score, t0=t0, threads=threads(k), bar=bar, stop=stop,
                                  submit=lambda win, value, dec: submit_write(win, value, dec, k))
 
         futures = {decoders.submit(scan, k): k for k in range(len(segments))}

@@ -155,12 +155,12 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         def score(gray: np.ndarray) -> float:
             return sharpness(gray, opts.sharpness_size)
 
-        def write(win: int, score: float, dec, segment: int) -> tuple[int, dict]:
+        def write(win: int, value: float, dec, segment: int) -> tuple[int, dict]:
             image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
             return segment, {"name": name, "window": win, "time_s": round(dec.time_s, 6),
-                             "source_frame": dec.index, "sharpness": round(score, 4)}
+                             "source_frame": dec.index, "sharpness": round(value, 4)}
 
         with progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
             try:
