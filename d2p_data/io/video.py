@@ -92,6 +92,13 @@ def _normalise_rotation(degrees: float) -> int:
     return int(round(degrees / 90.0)) % 4 * 90
 
 
+# Opening a container decodes its first frames to fill in the streams' parameters (1080p: 25 ms,
+# for the probe and again for every segment); nothing here reads those before decoding, and a
+# decoder learns the pixel format from its own first frame, with the same pixels. (Where a
+# container declares no streams before probing, MPEG-TS, FFmpeg leaves the option unused.)
+_SKIP_PROBE_DECODING = {"skip_frame": "all"}
+
+
 def _open(path: Path):
     import av
 
@@ -100,7 +107,7 @@ def _open(path: Path):
     if path.is_dir():
         raise InputError("is a folder, not a video", path=path)
     try:
-        return av.open(str(path), mode="r", metadata_errors="ignore")
+        return av.open(str(path), mode="r", metadata_errors="ignore", options=_SKIP_PROBE_DECODING)
     except av.error.FFmpegError as exc:
         raise InputError(
             f"cannot be read as a video ({exc.strerror or exc})",
@@ -185,8 +192,8 @@ def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None
     import av
 
     path = Path(path)
-    container = _open(path)
     whole = segment == WHOLE_STREAM
+    container = _open(path)
     try:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"  # frame + slice threads
