@@ -76,6 +76,15 @@ class SceneDir:
         return self.root / "frames.json"
 
     @property
+    def previews_dir(self) -> Path:
+        """A small JPEG of every sampled frame, dropped ones included (io/previews.py): the
+        frames stage writes them beside the frames, the report shows them."""
+        return self.root / "previews"
+
+    def preview_path(self, frame_name: str) -> Path:
+        return self.previews_dir / f"{Path(frame_name).stem}.jpg"
+
+    @property
     def colmap_dir(self) -> Path:
         return self.root / "colmap"
 

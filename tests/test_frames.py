@@ -26,6 +26,27 @@ def test_sharpness_orders_blur_levels():
     assert scores[3] < 0.2 * scores[0]
 
 
+@pytest.mark.parametrize("size", [(1920, 1080), (1080, 1920), (3840, 2160), (1280, 720), (1440, 1080),
+                                  (1920, 1088), (1000, 700), (641, 480)])
+def test_sharpness_samples_the_pixels_opencvs_nearest_resize_samples(size):
+    """Where the sizes divide, the score slices instead of resizing: the same pixels, the same
+    score to the last bit (the frames chosen must not change); elsewhere it resizes."""
+    import cv2
+
+    from d2p_data.io.images import fit_size
+
+    w, h = size
+    gray = np.random.default_rng(w * h).integers(0, 256, (h, w), dtype=np.uint8)
+    tw, th = fit_size(w, h, 640)
+    small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST)
+    _, std = cv2.meanStdDev(cv2.Laplacian(small, cv2.CV_16S, ksize=3))
+    assert sharpness(gray, 640) == float(std[0, 0] ** 2)
+    # a view with a row stride, as the decoder's luma plane is
+    padded = np.zeros((h, w + 32), np.uint8)
+    padded[:, :w] = gray
+    assert sharpness(padded[:, :w], 640) == sharpness(gray, 640)
+
+
 def test_blurred_mask_relative_and_absolute():
     opts = FramesOptions(blur_threshold=0.5, min_sharpness=20)
     mask = blurred_mask(np.array([100, 110, 90, 40, 15, 105]), opts)
@@ -60,6 +81,17 @@ def test_picks_sharpest_frame_per_window_and_drops_blurred_window(tmp_path, cli)
     assert index["decoded"] == fps * seconds
     assert sorted(p.name for p in (out / "frames").iterdir()) == sorted(r["name"] for r in index["kept"])
     assert "kept=7" in result.output and "dropped_blurred=1" in result.output
+    # a preview of every sampled frame, the dropped one too, for the report's frame strip
+    import cv2
+
+    sampled = index["kept"] + index["dropped_blurred"]
+    assert sorted(p.name for p in (out / "previews").iterdir()) == sorted(r["name"] for r in sampled)
+    frame = cv2.imread(str(out / "frames" / index["kept"][0]["name"]))
+    preview = cv2.imread(str(out / "previews" / index["kept"][0]["name"]))
+    assert preview.shape == (150, 200, 3)  # 320 x 240 scaled to the preview width
+    small = cv2.resize(frame, (200, 150), interpolation=cv2.INTER_AREA).astype(float)
+    # the same picture, two JPEG encodings apart (of a noise texture, the hardest case)
+    assert np.corrcoef(preview.astype(float).ravel(), small.ravel())[0, 1] > 0.95
 
 
 @pytest.mark.parametrize("rotation", [90, 270])

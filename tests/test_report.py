@@ -152,6 +152,49 @@ def test_report_figures_are_the_scenes_own(dataset):
     assert f.pairs["overlaps"] and min(f.pairs["overlaps"]) >= 0.1
 
 
+def test_frame_strip_shows_the_frames_stages_previews(tmp_path, cli):
+    """The report copies the previews the frames stage wrote from the decoded pixels, and scales
+    a frame down itself where there is none (a scene from before previews)."""
+    from d2p_data.io.previews import PREVIEW_WIDTH
+
+    out = tmp_path / "scene"
+    result = cli("frames", REPO / "examples" / "orbit" / "orbit.mp4", "--out", out, "--fps", 0.5)
+    assert result.exit_code == 0, result.output
+    scene = SceneDir(out)
+    names = sorted(p.name for p in scene.frames_dir.iterdir())
+    thumbs = scene.report_assets_dir / "frames"
+    for name in names:
+        assert (thumbs / name).read_bytes() == scene.preview_path(name).read_bytes()
+    first = thumbs / names[0]
+    scene.preview_path(names[0]).unlink()
+    render_scene(scene)
+    import cv2
+
+    remade = cv2.imread(str(first))
+    assert remade.shape[1] == PREVIEW_WIDTH and first.read_bytes() != scene.frames_dir.joinpath(names[0]).read_bytes()
+    shutil.rmtree(scene.previews_dir)
+    render_scene(scene)
+    assert sorted(p.name for p in thumbs.iterdir()) == names
+
+
+def test_jpeg_width_reads_the_frame_header(tmp_path):
+    import cv2
+    from PIL import Image
+
+    from d2p_data.io.images import jpeg_width
+
+    image = np.random.default_rng(0).integers(0, 256, (48, 72, 3), dtype=np.uint8)
+    for name, params in (("baseline.jpg", []), ("progressive.jpg", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])):
+        cv2.imwrite(str(tmp_path / name), image, params)
+        data = (tmp_path / name).read_bytes()
+        assert jpeg_width(data) == Image.open(tmp_path / name).size[0] == 72
+    Image.fromarray(image).save(tmp_path / "exif.jpg", exif=Image.Exif().tobytes())
+    assert jpeg_width((tmp_path / "exif.jpg").read_bytes()) == 72
+    cv2.imwrite(str(tmp_path / "x.png"), image)
+    assert jpeg_width((tmp_path / "x.png").read_bytes()) is None
+    assert jpeg_width((tmp_path / "baseline.jpg").read_bytes()[:20]) is None  # cut before the header
+
+
 def test_frame_rows_tell_what_became_of_each_frame(tmp_path):
     scene = SceneDir(tmp_path / "s")
     scene.images_dir.mkdir(parents=True)

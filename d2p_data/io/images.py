@@ -101,6 +101,20 @@ def _segments(data: bytes):
         yield 0, len(data), None
 
 
+# Start-of-frame markers: baseline, extended, progressive, lossless (Huffman and arithmetic).
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def jpeg_width(data: bytes) -> int | None:
+    """The width a JPEG's frame header declares (None: not a JPEG, or no frame header)."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    for start, end, _ in _segments(data):
+        if end - start >= 9 and data[start] == 0xFF and data[start + 1] in _JPEG_SOF:
+            return int.from_bytes(data[start + 7:start + 9], "big")
+    return None
+
+
 def metadata_segments(data: bytes) -> list[str]:
     """Names of the metadata segments an encoded image carries (empty: none)."""
     return [label for _, _, label in _segments(data) if label]

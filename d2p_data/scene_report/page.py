@@ -8,6 +8,7 @@ packaged: its frame strip shows the sampled frames before masking.
 from __future__ import annotations
 
 import html
+import shutil
 from pathlib import Path
 from urllib.parse import quote
 
@@ -15,13 +16,14 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.fsutil import atomic_dir, atomic_write_text
+from ..io.previews import PREVIEW_WIDTH, read_for_preview, write_preview
 from ..log import get_logger, progress
 from ..scene import SceneDir
 from . import plots
 from .facts import BLURRED, PUBLISHED, REMOVED, UNREGISTERED, SceneFacts, distortion_curve, gather
 
 log = get_logger(__name__)
-THUMB_WIDTH = 200
+THUMB_WIDTH = PREVIEW_WIDTH
 COMPARE_WIDTH = 320
 COVER_WIDTH = 240
 
@@ -79,31 +81,9 @@ def fmt(value) -> str:
     return str(value)
 
 
-# JPEG decoding scaled by 1/2, 1/4 or 1/8 in the DCT (libjpeg): a 1080p frame's 200-px thumbnail
-# decodes in a fraction of a full decode; the area resize then only goes the rest of the way.
-_REDUCED = ((8, "IMREAD_REDUCED_COLOR_8"), (4, "IMREAD_REDUCED_COLOR_4"), (2, "IMREAD_REDUCED_COLOR_2"))
-
-
 def _write_thumb(source: Path, target: Path, width: int) -> bool:
-    import cv2
-
-    if not source.is_file():
-        return False
-    flag = cv2.IMREAD_COLOR
-    from PIL import Image
-    try:
-        with Image.open(source) as image:  # reads the header only
-            full_width, is_jpeg = image.size[0], image.format == "JPEG"
-    except OSError:
-        return False
-    if is_jpeg:
-        flag = next((getattr(cv2, name) for factor, name in _REDUCED if full_width // factor >= width), flag)
-    bgr = cv2.imread(str(source), flag)
-    if bgr is None:
-        return False
-    scale = width / bgr.shape[1]
-    small = cv2.resize(bgr, (width, max(1, round(bgr.shape[0] * scale))), interpolation=cv2.INTER_AREA)
-    return bool(cv2.imwrite(str(target), small, [cv2.IMWRITE_JPEG_QUALITY, 82]))
+    image = read_for_preview(source, width)
+    return image is not None and write_preview(target, image, width)
 
 
 def _figure(src: str, alt: str, caption: str = "", data: str = "") -> str:
@@ -202,8 +182,13 @@ def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
 
     def thumb_of(row) -> bool:
         stem = Path(row.name).stem
+        target = assets / "frames" / f"{stem}.jpg"
+        preview = scene.preview_path(row.name)  # written by the frames stage from the decoded pixels
+        if preview.is_file():
+            shutil.copyfile(preview, target)
+            return True
         source = scene.frames_dir / row.name if (scene.frames_dir / row.name).is_file() else scene.images_dir / row.name
-        return _write_thumb(source, assets / "frames" / f"{stem}.jpg", THUMB_WIDTH)
+        return _write_thumb(source, target, THUMB_WIDTH)
 
     # each thumbnail is its own file (the same bytes whatever the order); OpenCV releases the GIL
     with ThreadPoolExecutor(max_workers=available_cores()) as pool:

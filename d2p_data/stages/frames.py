@@ -1,6 +1,8 @@
 """frames: a video (or a folder of images) -> sharp, metadata-free frames at a fixed rate.
 
-Reads: scene.json[source]. Writes: frames_dir, frames_index_path.
+Reads: scene.json[source]. Writes: frames_dir, frames_index_path, and previews_dir (the
+report's small copy of every sampled frame, dropped ones included; not an output the runner
+checks: the report makes what is missing from the frames).
 
 Sampling is by presentation timestamp: window k holds the frames with
 k <= t * fps < k + 1, so variable frame rate videos are sampled evenly in time. In each
@@ -16,6 +18,7 @@ side, with the same frames chosen as one decoder's (frame_windows.py).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +30,7 @@ from ..errors import InputError
 from ..io.frames_index import write_frames_index
 from ..io.fsutil import atomic_dir, require_free_space
 from ..io.images import decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
+from ..io.previews import write_preview
 from ..io.video import UnsplittableStream, probe_video
 from ..log import get_logger, progress_bar
 from ..names import safe_stems
@@ -74,17 +78,51 @@ class FramesOptions:
 def sharpness(gray: np.ndarray, size: int) -> float:
     """Variance of the Laplacian of `gray` point-sampled to a long side of `size`.
 
-    Point sampling (not area averaging) keeps this at ~0.15 ms for a 1080p frame, so scoring
-    every decoded frame costs little next to decoding it. Motion blur removes the high
-    frequencies before sampling, so blurred frames still score lower than sharp ones."""
+    Point sampling (not area averaging) keeps this well under a millisecond for a 1080p frame,
+    so scoring every decoded frame costs little next to decoding it. Motion blur removes the
+    high frequencies before sampling, so blurred frames still score lower than sharp ones."""
     import cv2
 
     h, w = gray.shape[:2]
     tw, th = fit_size(w, h, size)
-    small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST) if (tw, th) != (w, h) else gray
+    if (tw, th) == (w, h):
+        small = gray
+    elif steps := _nearest_steps(w, h, tw, th):
+        small = np.ascontiguousarray(gray[::steps[1], ::steps[0]])
+    else:
+        small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST)
     lap = cv2.Laplacian(small, cv2.CV_16S, ksize=3)
     _, std = cv2.meanStdDev(lap)
     return float(std[0, 0] ** 2)
+
+
+@functools.lru_cache(maxsize=16)
+def _nearest_steps(w: int, h: int, tw: int, th: int) -> tuple[int, int] | None:
+    """Column and row steps whose slice picks exactly the pixels OpenCV's nearest-neighbour
+    resize from (w, h) to (tw, th) picks, or None. Where the sizes divide, slicing gives the
+    same image for a fifth less of the scoring's CPU time (every frame of a video is scored);
+    whether it is the same is checked here, once per size, on images whose values are their
+    own column and row indices, so OpenCV's rounding never has to be assumed."""
+    import cv2
+
+    if w % tw or h % th or max(w, h) > np.iinfo(np.uint16).max:
+        return None
+    sx, sy = w // tw, h // th
+    cols = np.broadcast_to(np.arange(w, dtype=np.uint16), (h, w))
+    rows = np.broadcast_to(np.arange(h, dtype=np.uint16)[:, None], (h, w))
+    for index in (cols, rows):
+        picked = cv2.resize(np.ascontiguousarray(index), (tw, th), interpolation=cv2.INTER_NEAREST)
+        if not np.array_equal(picked, index[::sy, ::sx]):
+            return None
+    return sx, sy
+
+
+def median_score(scores) -> float:
+    """The median of the windows' best scores (0 for none), what blur is measured against.
+    (statistics, not numpy: np.median's first call imports numpy.ma, 18 ms; same value.)"""
+    import statistics
+
+    return float(statistics.median(float(s) for s in scores)) if len(scores) else 0.0
 
 
 def blurred_mask(scores: np.ndarray, opts: FramesOptions) -> np.ndarray:
@@ -92,8 +130,7 @@ def blurred_mask(scores: np.ndarray, opts: FramesOptions) -> np.ndarray:
     scores = np.asarray(scores, dtype=np.float64)
     if scores.size == 0:
         return np.zeros(0, bool)
-    median = float(np.median(scores))
-    relative = scores < opts.blur_threshold * median
+    relative = scores < opts.blur_threshold * median_score(scores)
     return relative | (scores < opts.min_sharpness)
 
 
@@ -149,7 +186,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         require_free_space(scene.root, int(math.ceil(info.duration_s * opts.fps) * out_w * out_h * per_pixel),
                            "the frames")
 
-    with atomic_dir(scene.frames_dir) as tmp:
+    with atomic_dir(scene.frames_dir) as tmp, atomic_dir(scene.previews_dir) as previews:
         total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
 
         def score(gray: np.ndarray) -> float:
@@ -159,6 +196,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
             image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
+            write_preview(previews / scene.preview_path(name).name, image)
             return segment, {"name": name, "window": win, "time_s": round(dec.time_s, 6),
                              "source_frame": dec.index, "sharpness": round(value, 4)}
 
@@ -167,7 +205,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
                 windows, decoded, last_time = select_frames(source, info, opts.fps, score, write, bar)
             except UnsplittableStream as exc:
                 log.info("frames: decoding %s as one segment (%s)", source.name, exc)
-                for leftover in tmp.iterdir():
+                for leftover in [*tmp.iterdir(), *previews.iterdir()]:
                     leftover.unlink()
                 bar.reset()
                 windows, decoded, last_time = select_frames(source, info, opts.fps, score, write, bar, split=False)
@@ -204,7 +242,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
         )
     records = []
     published = safe_stems(stems)  # the source's names may hold commas, spaces, a leading dash
-    with atomic_dir(scene.frames_dir) as tmp:
+    with atomic_dir(scene.frames_dir) as tmp, atomic_dir(scene.previews_dir) as previews:
         with progress_bar(desc=f"frames {source.name}", total=len(paths), unit="image") as bar:
             for i, (path, stem) in enumerate(zip(paths, published)):
                 import cv2
@@ -218,6 +256,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
                 score = sharpness(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), opts.sharpness_size)
                 name = f"{stem}.{opts.image_format}"
                 write_image(tmp / name, image, opts.jpeg_quality)
+                write_preview(previews / scene.preview_path(name).name, image)
                 records.append({"name": name, "window": i, "source_name": path.name,
                                 "size": [tw, th], "sharpness": round(score, 4)})
                 bar.update(1)
@@ -232,7 +271,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
 def _drop_blurred(folder: Path, records: list[dict], opts: FramesOptions) -> tuple[list[dict], list[dict]]:
     scores = np.array([r["sharpness"] for r in records])
     mask = blurred_mask(scores, opts)
-    median = float(np.median(scores)) if scores.size else 0.0
+    median = median_score(scores)
     kept, dropped = [], []
     for record, is_blurred in zip(records, mask):
         record["sharpness_rel"] = round(record["sharpness"] / median, 4) if median > 0 else 0.0
