@@ -10,7 +10,6 @@ import ast
 import dataclasses
 import functools
 import inspect
-import textwrap
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
@@ -50,17 +49,46 @@ def result_options(opts: Any) -> dict[str, Any]:
 
 
 @functools.cache
+def _class_nodes(filename: str) -> dict[str, ast.ClassDef]:
+    """Every class statement of a source file, by qualified name. One parse per module:
+    inspect.getsource parses the whole module again for each class it is asked for, which
+    took 57 ms of every command's start for the stages' options."""
+    try:
+        with open(filename, encoding="utf-8") as fh:
+            tree = ast.parse(fh.read(), filename)
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return {}
+    found: dict[str, ast.ClassDef] = {}
+
+    def visit(body: list[ast.stmt], prefix: str) -> None:
+        for node in body:
+            if isinstance(node, ast.ClassDef):
+                found[prefix + node.name] = node
+                visit(node.body, f"{prefix}{node.name}.")
+
+    visit(tree.body, "")
+    return found
+
+
+def _class_node(klass: type) -> ast.ClassDef | None:
+    try:
+        filename = inspect.getsourcefile(klass)
+    except TypeError:  # a class defined in C, or in a module without a file
+        return None
+    return _class_nodes(filename).get(klass.__qualname__) if filename else None
+
+
+@functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """Attribute docstrings of a dataclass, by field name."""
     docs: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
             continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError):
+        node = _class_node(klass)
+        if node is None:
             continue
-        body = tree.body[0].body  # type: ignore[attr-defined]
+        body = node.body
         for node, following in zip(body, body[1:]):
             if (
                 isinstance(node, ast.AnnAssign)

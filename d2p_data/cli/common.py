@@ -6,6 +6,7 @@ Errors: project errors become one `error:` line and their exit code, an interrup
 
 
 import functools
+import gc
 import json
 import logging
 import math
@@ -34,7 +35,15 @@ def hoist_global_flags(argv: list[str]) -> list[str]:
 
 
 def run(app) -> None:
-    app(args=hoist_global_flags(sys.argv[1:]))
+    """The console scripts' entry: run the app on sys.argv, then let the process end."""
+    try:
+        app(args=hoist_global_flags(sys.argv[1:]))
+    finally:
+        # The process ends here. Freezing what is alive leaves it to the OS instead of the
+        # interpreter's final garbage collections, which took 0.1 s of every command's exit
+        # with numpy, OpenCV and PyAV loaded (files are closed, and atexit handlers such as
+        # logging's still run).
+        gc.freeze()
 
 
 def _plain(value: Any) -> Any:
