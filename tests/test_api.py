@@ -26,7 +26,8 @@ def test_open_validate_and_load_a_built_scene(orbit_scene):  # noqa: F811
     assert ev.pairs == pair_lists.read_pairs(scene.pairs_path) and ev.pairs_source == "pairs.txt"
     a, b = ev.pairs[0]
     R, t = d2p_eval.relative_pose(ev.images[a].R, ev.images[a].t, ev.images[b].R, ev.images[b].t)
-    assert d2p_eval.pose_error_deg(R, t, R, t) == 0.0
+    # zero to arccos's resolution at 1: sqrt(2 x 2.2e-16) rad = 1.2e-6 deg (the rounding of R^T R)
+    assert d2p_eval.pose_error_deg(R, t, R, t) < 1e-5
     assert ev.images[a].K.shape == (3, 3) and ev.images[a].K[0, 0] > 0
     assert [p.name for p in d2p_eval.find_scene_dirs(scene.root)] == [scene.name]
 
