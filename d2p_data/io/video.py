@@ -192,8 +192,8 @@ def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None
     import av
 
     path = Path(path)
-    whole = segment == WHOLE_STREAM
     container = _open(path)
+    whole = segment == WHOLE_STREAM
     try:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"  # frame + slice threads

@@ -23,7 +23,6 @@ from . import plots
 from .facts import BLURRED, PUBLISHED, REMOVED, UNREGISTERED, SceneFacts, distortion_curve, gather
 
 log = get_logger(__name__)
-THUMB_WIDTH = PREVIEW_WIDTH
 COMPARE_WIDTH = 320
 COVER_WIDTH = 240
 
@@ -188,7 +187,7 @@ def _frames(f: SceneFacts, scene: SceneDir, assets: Path) -> str:
             shutil.copyfile(preview, target)
             return True
         source = scene.frames_dir / row.name if (scene.frames_dir / row.name).is_file() else scene.images_dir / row.name
-        return _write_thumb(source, target, THUMB_WIDTH)
+        return _write_thumb(source, target, PREVIEW_WIDTH)
 
     # each thumbnail is its own file (the same bytes whatever the order); OpenCV releases the GIL
     with ThreadPoolExecutor(max_workers=available_cores()) as pool:
