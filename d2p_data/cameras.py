@@ -100,3 +100,48 @@ def check_cameras(recon) -> list[CameraCheck]:
 def check_recorded(record: dict) -> CameraCheck:
     """The rule on a camera recorded as {camera_id, model, width, height, params}."""
     return check_camera(colmap.camera_from_record(record))
+
+
+# Bounds a recorded camera must meet before any geometry runs on it: COLMAP's undistorter
+# walks the image border, so a crafted width of 1e9 would run for hours.
+MAX_IMAGE_SIDE = 1 << 15  # 32768 px: 8K video is 7680
+MAX_FOCAL_PER_SIDE = 100.0  # a focal length of 100x the image side is a 0.6 deg field of view
+MAX_DISTORTION_PARAM = 1e3
+
+
+def record_problem(record: dict, published_size: tuple[int, int]) -> str | None:
+    """Why a recorded source camera {camera_id, model, width, height, params} is absurd, or
+    None: sizes and parameters of the right type and count, finite, within bounds, and the
+    camera's pixel count within the plausibility rule's ratio of the published (undistorted)
+    camera it became; all checked without building a camera."""
+    import math
+
+    cid = record.get("camera_id")
+    width, height, params = record.get("width"), record.get("height"), record.get("params")
+    sizes_ok = all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_IMAGE_SIDE
+                   for v in (width, height))
+    if not sizes_ok:
+        return f"camera {cid}: size {width!r} x {height!r} is not two whole numbers in 1..{MAX_IMAGE_SIDE}"
+    if not isinstance(params, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                               and math.isfinite(v) for v in params):
+        return f"camera {cid}: params are not a list of finite numbers"
+    try:
+        info = colmap.camera_model_info(str(record.get("model")))
+    except ValueError as exc:
+        return f"camera {cid}: {exc}"
+    if len(params) != len(info.names):
+        return f"camera {cid}: {record.get('model')} takes {len(info.names)} parameters, the record has {len(params)}"
+    side = max(width, height)
+    if not all(0 < params[i] <= MAX_FOCAL_PER_SIDE * side for i in info.focal):
+        return f"camera {cid}: focal length outside (0, {MAX_FOCAL_PER_SIDE:g} x the image side]"
+    cx, cy = (params[i] for i in info.principal_point)
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        return f"camera {cid}: principal point ({cx:g}, {cy:g}) outside the {width}x{height} image"
+    extra = [v for i, v in enumerate(params) if i not in info.focal and i not in info.principal_point]
+    if any(abs(v) > MAX_DISTORTION_PARAM for v in extra):
+        return f"camera {cid}: a distortion parameter beyond +-{MAX_DISTORTION_PARAM:g}"
+    ratio = published_size[0] * published_size[1] / float(width * height)
+    if not (MIN_AREA_RATIO * 0.5 <= ratio <= MAX_AREA_RATIO * 2):
+        return (f"camera {cid}: {width}x{height} cannot have become the published {published_size[0]}x"
+                f"{published_size[1]} camera by undistortion")
+    return None

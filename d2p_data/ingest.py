@@ -10,7 +10,6 @@ values.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,11 +17,12 @@ from typing import Any
 from ._version import __version__
 from .categories import CATEGORY_DEFAULTS
 from .errors import InputError
-from .io.fsutil import ensure_writable_dir, exclusive_lock
+from .io.fsutil import CreatedPaths, ensure_writable_dir, exclusive_lock, is_inside, require_regular_file
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import list_images
 from .log import get_logger
 from .manifest import SceneSpec, load_manifest
+from .protocol import SCENE_SCHEMA
 from .options import merge_layers, options_from_dict, result_options
 from .runner import StageOutcome, run_stages
 from .scene import SceneDir
@@ -32,7 +32,7 @@ from .state import SceneState, now_iso
 
 log = get_logger(__name__)
 
-META_SCHEMA = 1
+META_SCHEMA = SCENE_SCHEMA  # d2p_data/protocol.py: the published scene.json's version
 
 
 def describe_source(source: Path, frames_opts: FramesOptions) -> dict[str, Any]:
@@ -40,6 +40,8 @@ def describe_source(source: Path, frames_opts: FramesOptions) -> dict[str, Any]:
     source = Path(source).expanduser().resolve()
     if not source.exists():
         raise InputError("no such file or folder", path=source, hint="check the path")
+    if not source.is_dir():
+        require_regular_file(source, "source", hint="give a video file or a folder of images")
     if source.is_dir():
         images = list_images(source)
         if not images:
@@ -54,7 +56,8 @@ def describe_source(source: Path, frames_opts: FramesOptions) -> dict[str, Any]:
     return {"path": str(source), "kind": "video", "sha256": sha256_file(source),
             "bytes": source.stat().st_size, "container": info.container, "codec": info.codec,
             "size": [info.width, info.height], "rotation": info.rotation,
-            "duration_s": info.duration_s, "average_fps": info.average_fps}
+            "duration_s": info.duration_s, "average_fps": info.average_fps,
+            "colour": info.colour.record() if info.colour else None}
 
 
 def resolve_options(category: str, *, manifest_categories: dict | None = None,
@@ -136,10 +139,11 @@ def scene_spec(source: Path, *, name: str | None = None, category: str = "statue
 
 
 def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any],
-                         scene_root: Path | None = None) -> tuple[SceneDir, bool]:
+                         scene_root: Path | None = None, record: dict | None = None) -> tuple[SceneDir, bool]:
     """The scene folder for spec (OUT/CATEGORY/SCENE unless scene_root is given), (re)writing
-    scene.json; True if this call created it."""
-    record = describe_source(spec.source, options["frames"])
+    scene.json; True if this call created it. `record` is describe_source's, when the caller
+    already checked the source."""
+    record = record or describe_source(spec.source, options["frames"])
     scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(out_root, spec.category, spec.name)
     created = not scene.scene_json_path.exists()  # the folder itself may hold just the run's lock
     ensure_writable_dir(scene.root)
@@ -152,32 +156,68 @@ def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any
     return scene, created
 
 
+def check_output_place(record: dict, scene: SceneDir, out_root: Path | None) -> None:
+    """Refuse, before anything is written, a scene folder that would put the source at risk or
+    overwrite what a user made: inside the source folder (a failed first run would remove
+    it with its photos), or an existing folder that is not a scene and holds entries of the
+    scene layout's names (frames/, images/, report/, ...)."""
+    source = Path(record["path"])
+    if record["kind"] == "images":
+        for place, what in ((scene.root, "scene folder"), (out_root, "--out folder")):
+            if place is not None and is_inside(place, source):
+                raise InputError(f"the {what} {place} is the source folder or lies inside it", path=source,
+                                 hint="give an --out outside the folder of source images")
+    if scene.root.exists() and not scene.root.is_dir():
+        raise InputError("the scene folder exists and is not a folder", path=scene.root, hint="choose another --out")
+    if scene.root.is_dir() and not scene.exists():
+        taken = sorted({p.name for p in scene.root.iterdir()} & (scene.layout_names() - {scene.lock_path.name}))
+        if taken:
+            raise InputError(f"the folder is not a d2p-data scene but holds {', '.join(taken)}, names a scene "
+                             "writes", path=scene.root,
+                             hint="give a new or empty folder with --out; nothing was changed")
+
+
 def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None = None,
            overrides: dict | None = None, force: bool = False, from_stage: str | None = None,
            until: str | None = None, scene_root: Path | None = None) -> IngestResult:
-    """Run every available stage on one scene; a bad input leaves no new scene folder behind."""
+    """Run every available stage on one scene. The source, the options and the output place
+    are checked before anything is written; a run that fails before any stage is done
+    removes what it created, and nothing else."""
     options = resolve_options(spec.category, manifest_categories=manifest_categories,
                               scene_options=spec.options, overrides=overrides)
     options = with_anonymise_flag(options, spec.anonymise)
-    ensure_writable_dir(Path(out_root))
+    if until:
+        stage_by_name(until)  # an unknown stage is an input error
+    record = describe_source(spec.source, options["frames"])
     scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(Path(out_root), spec.category, spec.name)
+    check_output_place(record, scene, None if scene_root else Path(out_root))
+    created_paths = CreatedPaths.snapshot(scene.root)
+    new_scene = not scene.exists()
+    try:
+        ensure_writable_dir(Path(out_root))
+    except BaseException:
+        created_paths.remove_created()
+        raise
+    # A lock held by another run is refused before this run owns anything of the folder.
     with exclusive_lock(scene.lock_path, f"scene {spec.name}"):
-        return _ingest_locked(spec, Path(out_root), options, scene_root, force, from_stage, until)
+        try:
+            return _ingest_locked(spec, Path(out_root), options, scene_root, force, from_stage, until, record)
+        except BaseException:
+            # A scene this call created and that never finished a stage is not left behind;
+            # a folder that was there before keeps everything it held.
+            if new_scene and not _any_stage_done(scene):
+                created_paths.remove_created()
+            raise
 
 
 def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], scene_root: Path | None,
-                   force: bool, from_stage: str | None, until: str | None) -> IngestResult:
-    scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root)
-    if until:
-        stage_by_name(until)  # an unknown stage is an input error
+                   force: bool, from_stage: str | None, until: str | None, record: dict) -> IngestResult:
+    scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root, record)
     select = list(STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else STAGE_NAMES)
     try:
         outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
     except BaseException as exc:
-        # A scene this call created and that never finished a stage is not left behind.
-        if created and not _any_stage_done(scene):
-            _remove_new_scene(scene, Path(out_root))
-        elif isinstance(exc, Exception):
+        if not (created and not _any_stage_done(scene)) and isinstance(exc, Exception):
             write_report(scene)  # where it stopped, and why, is what its report is most needed for
         raise
     write_report(scene)
@@ -196,13 +236,6 @@ def write_report(scene: SceneDir) -> Path | None:
         return None
     log.info("report: %s", path)
     return path
-
-
-def _remove_new_scene(scene: SceneDir, out_root: Path) -> None:
-    shutil.rmtree(scene.root, ignore_errors=True)
-    category_dir = scene.root.parent
-    if category_dir != out_root and category_dir.is_dir() and not any(category_dir.iterdir()):
-        category_dir.rmdir()
 
 
 def _any_stage_done(scene: SceneDir) -> bool:

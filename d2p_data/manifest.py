@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError, ManifestError
+from .io.fsutil import require_regular_file
 from .scene import check_name
 
 SCENE_KEYS = {"name", "category", "source", "device", "licence", "ground_truth", "anonymise", "options", "notes"}
@@ -100,15 +101,61 @@ class _Reader:
         return out
 
 
+MAX_MANIFEST_BYTES = 16 << 20
+MAX_DEPTH = 32  # a manifest nests 6 levels deep (scenes, a scene, options, a stage, a backend, a value)
+
+
+def _compose(text: str):
+    """The YAML node tree, refusing what a manifest never needs and an attacker uses: aliases
+    (a 1.3 kB file of nested anchors expands to gigabytes), nesting past MAX_DEPTH, and tags
+    (`!!python/object` and the like)."""
+    import yaml
+
+    class Composer(yaml.SafeLoader):
+        depth = 0
+
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                event = self.peek_event()
+                raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a manifest: "
+                                                  "write the value out", event.start_mark)
+            event = self.peek_event()
+            tag = getattr(event, "tag", None)
+            if tag is not None and tag != "!":  # an explicit tag; '!' is the plain non-specific one
+                raise yaml.composer.ComposerError(None, None, f"tags ({tag}) are not allowed in a manifest",
+                                                  event.start_mark)
+            self.depth += 1
+            if self.depth > MAX_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels",
+                                                  event.start_mark)
+            try:
+                return super().compose_node(parent, index)
+            finally:
+                self.depth -= 1
+
+    loader = Composer(text)
+    try:
+        return loader.get_single_node()
+    finally:
+        loader.dispose()
+
+
 def load_manifest(path: Path) -> Manifest:
     import yaml
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("manifest not found", path=path)
+    path = require_regular_file(Path(path), "manifest")
     reader = _Reader(path)
+    if path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise ManifestError(f"manifest larger than {MAX_MANIFEST_BYTES >> 20} MiB", path=path)
+    raw = path.read_bytes()
     try:
-        root = yaml.compose(path.read_text(encoding="utf-8"))
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ManifestError("not UTF-8 text", path=f"{path}:{line}",
+                            hint="save the manifest as UTF-8") from None
+    try:
+        root = _compose(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)
@@ -135,6 +182,7 @@ def load_manifest(path: Path) -> Manifest:
 
     known_categories = set(CATEGORY_DEFAULTS) | set(categories)
     specs: list[SceneSpec] = []
+    names: set[str] = set()
     for i, node in enumerate(scenes_node.value):
         where = f"scenes[{i}]"
         fields = reader.mapping(node, where, SCENE_KEYS)
@@ -146,8 +194,9 @@ def load_manifest(path: Path) -> Manifest:
             check_name("scene", name)
         except InputError as exc:
             raise reader.fail(fields["name"], f"{where}.name: {exc.message}") from None
-        if any(s.name == name for s in specs):
+        if name in names:
             raise reader.fail(fields["name"], f"{where}.name: scene {name!r} is listed twice")
+        names.add(name)
         category = reader.scalar(fields["category"], f"{where}.category", str)
         if category not in known_categories:
             raise reader.fail(fields["category"], f"{where}.category: unknown category {category!r} "

@@ -33,18 +33,31 @@ def safe_stem(stem: str) -> str:
 
 
 def safe_stems(stems: list[str]) -> list[str]:
-    """safe_stem of each, made unique in the given order (`a_b`, `a_b_2`, ...); a stem that is
-    already safe keeps its name."""
-    taken = {s for s in stems if is_safe(s)}
+    """safe_stem of each, made unique in the given order and in any case (`a_b`, `a_b_2`, ...;
+    `Case`, `case_2`); a safe stem keeps its name unless one before it differs only in case."""
+    # Compared case-folded: `Case` and `case` are one file on a case-insensitive file system.
+    taken = {s.casefold() for s in stems if is_safe(s)}
     out: list[str] = []
     used: set[str] = set()
     for stem in stems:
         name = stem if is_safe(stem) else safe_stem(stem)
-        if name in used or (name != stem and name in taken):
+        if name.casefold() in used or (name != stem and name.casefold() in taken):
             k = 2
-            while f"{name}_{k}" in used or f"{name}_{k}" in taken:
+            while f"{name}_{k}".casefold() in used or f"{name}_{k}".casefold() in taken:
                 k += 1
             name = f"{name}_{k}"
-        used.add(name)
+        used.add(name.casefold())
         out.append(name)
     return out
+
+
+def case_collisions(names) -> list[str]:
+    """Names that differ only in case (`Case.jpg`, `case.jpg`): one file on a case-insensitive
+    file system (macOS, Windows), so one image would overwrite the other."""
+    seen: dict[str, str] = {}
+    clashes = []
+    for name in sorted(names):
+        other = seen.setdefault(name.casefold(), name)
+        if other != name:
+            clashes.append(f"{other} / {name}")
+    return clashes

@@ -10,6 +10,7 @@ import ast
 import dataclasses
 import functools
 import inspect
+import math
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
@@ -34,6 +35,15 @@ def nested_options(cls: type) -> dict[str, type]:
     settings), with their types: read from a mapping, layered key by key, flagged with a prefix."""
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls) if dataclasses.is_dataclass(hints[f.name])}
+
+
+def check_bounds(opts: Any, bounds: dict[str, tuple[float, float]]) -> None:
+    """Raise ValueError naming the first field outside its closed interval [lo, hi]: every
+    numeric option is checked when the options are read, never when a stage first uses it."""
+    for name, (lo, hi) in bounds.items():
+        value = getattr(opts, name)
+        if not lo <= value <= hi:
+            raise ValueError(f"{name} must be in [{lo!r}, {hi!r}], got {value!r}")
 
 
 def runtime_option(default: Any) -> Any:
@@ -145,6 +155,8 @@ def coerce_value(tp: Any, value: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise InputError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

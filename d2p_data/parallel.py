@@ -24,5 +24,12 @@ def available_cores() -> int:
 
 
 def resolve_threads(requested: int) -> int:
-    """A thread option's value: a positive count as given; 0 or -1 (all) the available cores."""
-    return requested if requested > 0 else available_cores()
+    """A thread option's value: a positive count capped at the available cores (more threads
+    than cores only cost memory: 10000 took 3.7 GB or aborted COLMAP), 0 or -1 all of them."""
+    return min(requested, available_cores()) if requested > 0 else available_cores()
+
+
+def check_thread_option(value: int, name: str = "num_threads") -> None:
+    """-1 or 0 (every core) or a count; resolve_threads caps a count at the cores."""
+    if value < -1:
+        raise ValueError(f"{name} must be -1 (all cores) or a count >= 1, got {value}")

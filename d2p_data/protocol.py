@@ -10,6 +10,7 @@ formats.md are the sources; docs/package-format.md the long form for users.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import NamedTuple
@@ -34,8 +35,61 @@ OPTIONAL_MODEL_FILES = (f"{SPARSE_DIR}/rigs.bin", f"{SPARSE_DIR}/frames.bin")  #
 REQUIRED_MEMBERS = (MANIFEST_FILE, SCENE_FILE, PAIRS_FILE, PAIRS_RECORD_FILE, *MODEL_FILES)
 
 # Fields of a published scene.json and their JSON types.
+SCENE_SCHEMA = 1
 SCENE_JSON_FIELDS = {"schema": int, "name": str, "category": str, "tool": dict, "source": dict,
                      "device": str, "licence": str, "anonymisation": dict, "options": dict}
+# Fields a scene.json may hold besides, and their types (None: null allowed).
+SCENE_JSON_OPTIONAL = {"anonymise": bool, "created": str, "ground_truth": (str, type(None)), "stats": dict,
+                       "gate": dict, "cameras": list}
+# The anonymisation record's fields and their types.
+ANONYMISATION_FIELDS = {"applied": bool, "requested": bool, "reason": str, "fill": str, "fill_color": list}
+
+
+def _type_problems(doc: dict, fields: dict, where: str, required: bool) -> list[str]:
+    problems = []
+    for key, kind in fields.items():
+        if key not in doc:
+            if required:
+                problems.append(f"{where}{key} is missing")
+        elif isinstance(doc[key], bool) and kind is int or not isinstance(doc[key], kind):
+            problems.append(f"{where}{key} is not of type {getattr(kind, '__name__', 'str or null')}")
+    return problems
+
+
+def scene_json_problems(meta, *, packaged: bool, folder_name: str | None = None,
+                        is_safe_name: Callable[[str], bool] = lambda name: True) -> list[str]:
+    """What keeps a scene.json from being one (empty: nothing): its shape, the types of its
+    fields and of the records validate reads (options, gate cameras, anonymisation), its
+    schema version, a name equal to the scene folder's (the package's), and a name and a
+    category that pass `is_safe_name` (d2p_data/names.py's rule, which io/ and this module
+    sit below). `packaged`: every published field is required."""
+    if not isinstance(meta, dict):
+        return [f"scene.json is a JSON {type(meta).__name__}, not an object"]
+    problems = _type_problems(meta, SCENE_JSON_FIELDS, "", required=packaged)
+    problems += _type_problems(meta, SCENE_JSON_OPTIONAL, "", required=False)
+    if "schema" in meta and meta["schema"] != SCENE_SCHEMA:
+        problems.append(f"schema {meta['schema']!r} is not {SCENE_SCHEMA}, the version this tool reads")
+    name, category = meta.get("name"), meta.get("category")
+    if isinstance(name, str) and folder_name is not None and name != folder_name:
+        problems.append(f"name {name!r} is not the scene folder's, {folder_name!r}")
+    for key, value in (("name", name), ("category", category)):
+        if isinstance(value, str) and not is_safe_name(value):
+            problems.append(f"{key} {value!r} is not a safe name (d2p_data/names.py)")
+    if isinstance(meta.get("options"), dict):
+        bad = sorted(str(k) for k, v in meta["options"].items() if not isinstance(v, dict))
+        if bad:
+            problems.append(f"options.{bad[0]} is not a mapping")
+    if isinstance(meta.get("gate"), dict) and "cameras" in meta["gate"]:
+        cameras = meta["gate"]["cameras"]
+        if not isinstance(cameras, list) or not all(isinstance(c, dict) for c in cameras):
+            problems.append("gate.cameras is not a list of camera records")
+    if isinstance(meta.get("anonymisation"), dict):
+        problems += _type_problems(meta["anonymisation"], ANONYMISATION_FIELDS, "anonymisation.", required=False)
+        colour = meta["anonymisation"].get("fill_color")
+        if isinstance(colour, list) and (len(colour) != 3 or not all(
+                isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255 for c in colour)):
+            problems.append("anonymisation.fill_color is not three values 0..255")
+    return problems
 
 
 def mask_name(image_name: str) -> str:
@@ -254,6 +308,31 @@ def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, 
     weights = 1.0 / (freq[i] + freq[j])
     weights /= weights.sum()
     return np.random.RandomState(seed).choice(i.size, size=max_pairs, replace=False, p=weights)
+
+
+def pairs_record_problems(record) -> list[str]:
+    """The shape of pairs.json (the pairs stage writes it): {options, valid_pairs, pairs: [{image1,
+    image2, covisible, overlap}, ...]}, every field of its type."""
+    if not isinstance(record, dict):
+        return [f"{PAIRS_RECORD_FILE} is not an object"]
+    problems = []
+    if not isinstance(record.get("options"), dict):
+        problems.append("options is not a mapping")
+    valid = record.get("valid_pairs")
+    if not isinstance(valid, int) or isinstance(valid, bool) or valid < 0:
+        problems.append("valid_pairs is not a count")
+    rows = record.get("pairs")
+    if not isinstance(rows, list):
+        return problems + ["pairs is not a list"]
+    for k, row in enumerate(rows):
+        ok = isinstance(row, dict) and isinstance(row.get("image1"), str) and isinstance(row.get("image2"), str) \
+            and isinstance(row.get("covisible"), int) and not isinstance(row.get("covisible"), bool) \
+            and isinstance(row.get("overlap"), (int, float)) and not isinstance(row.get("overlap"), bool) \
+            and 0 <= row["overlap"] <= 1
+        if not ok:
+            problems.append(f"pairs[{k}] is not {{image1, image2, covisible, overlap in [0, 1]}}")
+            break
+    return problems
 
 
 def redraw(pairs: list[tuple[str, str]], max_pairs: int, seed: int = PAIR_SEED) -> list[tuple[str, str]]:

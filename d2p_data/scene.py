@@ -19,23 +19,22 @@ docs/scene-format.md is the long form of this table.
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .errors import InputError
 from .io.fsutil import atomic_write_json
+from .names import is_safe
 from .protocol import SCENE_FILE, PublishedLayout
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-
-
 def check_name(kind: str, name: str) -> str:
-    if not _NAME_RE.match(name):
+    """A category, scene or group name becomes a folder: it must pass the one safe-name rule
+    (d2p_data/names.py), which no absolute path, '..' or separator passes."""
+    if not isinstance(name, str) or not is_safe(name):
         raise InputError(
             f"invalid {kind} name {name!r}",
-            hint="use letters, digits, '_', '-' or '.', starting with a letter or digit",
+            hint="use letters, digits, '_', '-' or '.', starting with a letter, a digit or '_'",
         )
     return name
 
@@ -215,6 +214,12 @@ class SceneDir:
     def contact_sheet_dir(self) -> Path:
         return self.report_dir / "anonymise"
 
+    def layout_names(self) -> set[str]:
+        """The names of the entries a scene writes directly inside its folder."""
+        paths = [getattr(self, name) for name, attr in vars(SceneDir).items()
+                 if isinstance(attr, property) and name.endswith(("_dir", "_path")) and name != "source_path"]
+        return {p.relative_to(self.root).parts[0] for p in paths if isinstance(p, Path) and p != self.root}
+
     # scene.json: provenance (source, category, device, licence), options, stats.
 
     def exists(self) -> bool:
@@ -227,10 +232,14 @@ class SceneDir:
                 path=self.root,
                 hint="create one with 'd2p-data frames SOURCE --out DIR' or 'd2p-data ingest'",
             )
-        try:
-            return json.loads(self.scene_json_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise InputError(f"scene.json is not valid JSON ({exc})", path=self.scene_json_path) from None
+        meta = read_json_file(self.scene_json_path, "scene.json",
+                              hint="restore it from the scene's package, or ingest the source into a new folder")
+        if not isinstance(meta, dict) or not isinstance(meta.get("source"), dict) \
+                or not isinstance(meta.get("category"), str) or not isinstance(meta.get("options", {}), dict):
+            raise InputError("scene.json is not a scene record (a mapping with source, category and options)",
+                             path=self.scene_json_path,
+                             hint="restore it from the scene's package, or ingest the source into a new folder")
+        return meta
 
     def write_meta(self, meta: dict[str, Any]) -> None:
         atomic_write_json(self.scene_json_path, meta)
@@ -244,6 +253,27 @@ class SceneDir:
     @property
     def source_path(self) -> Path:
         return Path(self.read_meta()["source"]["path"])
+
+
+MAX_JSON_BYTES = 64 << 20
+
+
+def read_json_file(path: Path, what: str, hint: str | None = None) -> Any:
+    """A JSON working file, or an InputError naming it: too large, not UTF-8, not JSON,
+    nested past the parser's depth, or not a regular file."""
+    from .io.fsutil import require_regular_file
+
+    require_regular_file(path, what, hint)
+    if path.stat().st_size > MAX_JSON_BYTES:
+        raise InputError(f"{what} is larger than {MAX_JSON_BYTES >> 20} MiB", path=path, hint=hint)
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(f"{what} is not UTF-8 text", path=path, hint=hint) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{what} is not valid JSON ({exc})", path=path, hint=hint) from None
+    except RecursionError:
+        raise InputError(f"{what} is nested too deeply", path=path, hint=hint) from None
 
 
 TARBALL_SUFFIXES = (".tar.gz", ".tgz", ".tar")
@@ -265,7 +295,10 @@ def path_kind(path: Path) -> str:
     path = Path(path)
     if not path.exists():
         raise InputError("no such file or folder", path=path)
-    if path.is_file():
+    if not path.is_dir():
+        from .io.fsutil import require_regular_file
+
+        require_regular_file(path, "scene tarball")
         if not path.name.endswith(TARBALL_SUFFIXES):
             raise InputError("not a scene tarball (.tar.gz)", path=path)
         return "tarball"

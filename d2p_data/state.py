@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any
 
 from .errors import InputError
 from .io.fsutil import atomic_write_json
-from .scene import SceneDir
+from .scene import SceneDir, read_json_file
 
 SCHEMA = 1
 
@@ -28,15 +27,17 @@ class SceneState:
         path = scene.state_path
         if not path.is_file():
             return cls(scene)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise InputError(
-                f"state file is corrupt ({exc})", path=path, hint="delete it to rerun every stage"
-            ) from None
+        hint = "delete it to rerun every stage"
+        data = read_json_file(path, "state file", hint=hint)
+        if not isinstance(data, dict):
+            raise InputError("state file is not a mapping", path=path, hint=hint)
         if data.get("schema") != SCHEMA:
-            raise InputError(f"unsupported state schema {data.get('schema')!r}", path=path)
-        return cls(scene, dict(data.get("stages", {})))
+            raise InputError(f"unsupported state schema {data.get('schema')!r}", path=path, hint=hint)
+        stages = data.get("stages", {})
+        if not isinstance(stages, dict) or not all(isinstance(k, str) and isinstance(v, dict)
+                                                   for k, v in stages.items()):
+            raise InputError("state file's stages are not a mapping of stage records", path=path, hint=hint)
+        return cls(scene, dict(stages))
 
     def save(self) -> None:
         atomic_write_json(self.scene.state_path, {"schema": SCHEMA, "stages": self.stages})

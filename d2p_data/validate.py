@@ -6,9 +6,6 @@ overlaps, the camera models, the image set and the hashes are all computed again
 
 from __future__ import annotations
 
-import json
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -18,9 +15,11 @@ from . import protocol
 from .errors import D2PError, InputError
 from .io import colmap, pair_lists
 from .io.hashing import sha256_file
-from .io.images import decoded_size, list_images, metadata_segments
+from .io.fsutil import is_regular_file, private_temp_dir
+from .io.images import decoded_size, list_images, published_image_problems
 from .io.package import parse_manifest, safe_unpack
-from .names import is_safe
+from .names import case_collisions, is_safe
+from .scene import read_json_file
 from .protocol import MANIFEST_FILE, PublishedLayout, anonymisation_record
 
 
@@ -103,17 +102,19 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) ->
     if packaged:
         _check_manifest(root, report)
         _check_members(root, report)
-    meta_path = root.scene_json_path
     try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        report.add("scene_json", False, f"unreadable scene.json ({exc})")
+        meta = read_json_file(root.scene_json_path, protocol.SCENE_FILE)
+    except InputError as exc:
+        report.add("scene_json", False, exc.message)
         return
-    if packaged:
-        wrong = [k for k, t in protocol.SCENE_JSON_FIELDS.items() if not isinstance(meta.get(k), t)]
-        report.add("scene_json", not wrong, "all fields present" if not wrong else f"missing or wrong: {wrong}")
-    else:
-        report.add("scene_json", isinstance(meta.get("name"), str) and "options" in meta, "working scene.json")
+    problems = protocol.scene_json_problems(meta, packaged=packaged, folder_name=Path(folder).name,
+                                            is_safe_name=is_safe)
+    if not packaged and isinstance(meta, dict) and not problems and "options" not in meta:
+        problems = ["options is missing"]
+    report.add("scene_json", not problems, ("all fields present and of their types" if packaged
+                                            else "working scene.json") if not problems else "; ".join(problems[:3]))
+    if problems:
+        return  # the checks below read its records
     try:
         recon = colmap.read_model(root.sparse_dir)
     except (D2PError, ValueError) as exc:
@@ -132,8 +133,11 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) ->
     missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
     _check_images_decode(report, root, recon)
     unsafe = sorted(n for n in all_images if not is_safe(n))
-    report.add("image_names", not unsafe, f"{len(all_images)} names in the safe alphabet (d2p_data/names.py)"
-               if not unsafe else f"names outside the safe alphabet: {unsafe[:3]}")
+    clashes = case_collisions(all_images | on_disk)
+    report.add("image_names", not (unsafe or clashes),
+               f"{len(all_images)} names in the safe alphabet (d2p_data/names.py), distinct in any case"
+               if not (unsafe or clashes) else f"names outside the safe alphabet: {unsafe[:3]}" if unsafe
+               else f"names that differ only in case (one file on a case-insensitive disk): {clashes[:3]}")
     report.add("images_registered", not (missing or extra or unregistered),
                f"{len(in_model)} images, all registered and present" if not (missing or extra or unregistered)
                else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")
@@ -141,11 +145,12 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) ->
     report.add("reprojection_error", error.passed, error.describe())
     _check_pairs(root, recon, report, meta)
     _check_anonymisation(report, root, meta, in_model)
-    problems = {p.name: metadata_segments(p.read_bytes()) for p in list_images(root.images_dir)} \
-        if root.images_dir.is_dir() else {}
+    files = [p for folder in (root.images_dir, root.masks_dir) if folder.is_dir() for p in list_images(folder)]
+    problems = {p.relative_to(root.root).as_posix(): published_image_problems(p.read_bytes(), p.name) for p in files}
     dirty = {k: v for k, v in problems.items() if v}
-    report.add("image_metadata", not dirty, f"{len(problems)} images without metadata" if not dirty
-               else f"{len(dirty)} images carry metadata, e.g. {next(iter(dirty.items()))}")
+    report.add("image_metadata", not dirty, f"{len(problems)} images and masks of the format their names say, "
+               "without metadata or trailing bytes" if not dirty
+               else f"{len(dirty)} files carry what a published image must not, e.g. {next(iter(dirty.items()))}")
 
 
 def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
@@ -160,6 +165,10 @@ def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
         record = recorded.get(cid)
         if record is None:
             problems.append(f"camera {cid}: scene.json records no source camera (gate.cameras)")
+            continue
+        absurd = camera_rule.record_problem(record, (published[cid]["width"], published[cid]["height"]))
+        if absurd:
+            problems.append(absurd)
             continue
         try:
             check = camera_rule.check_recorded(record)
@@ -197,17 +206,51 @@ def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict) 
         report.add("pairs_overlap", False, f"pairs naming images not in the model: {unknown[:3]}" if unknown
                    else f"{protocol.PAIRS_FILE} lists no pair")
         return
+    repeated = pair_lists.repeated_pairs(pairs)
+    if repeated:
+        report.add("pairs_overlap", False, f"pairs listed twice or pairing an image with itself: {repeated[:3]}")
+        return
     table = protocol.covisibility(obs).lookup()
     failing = []
     worst = 1.0
+    measured = {}
     for a, b in pairs:
         c, o = table.get(tuple(sorted((index[a], index[b]))), (0, 0.0))
+        measured[(a, b)] = (c, o)
         worst = min(worst, o)
         if not protocol.pair_passes(c, o, min_overlap, min_cov):
             failing.append(f"{a} {b} ({c} points, {o:.3f})")
     report.add("pairs_overlap", not failing,
                f"{len(pairs)} pairs, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
                if not failing else f"{len(failing)} pairs below the rule: {failing[:3]}")
+    _check_pairs_record(root, report, measured, len(pairs))
+
+
+def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: dict, listed: int) -> None:
+    """pairs.json against pairs.txt (the same pairs in the same order) and the model (each
+    pair's co-visible count and overlap, recomputed)."""
+    try:
+        record = read_json_file(root.pairs_json_path, protocol.PAIRS_RECORD_FILE)
+    except InputError as exc:
+        report.add("pairs_record", False, exc.message)
+        return
+    problems = protocol.pairs_record_problems(record)
+    if not problems:
+        rows = record["pairs"]
+        order = [(r["image1"], r["image2"]) for r in rows]
+        if order != list(measured):
+            problems.append(f"lists other pairs than {protocol.PAIRS_FILE} ({len(order)} against {listed}, "
+                            "or in another order)")
+        else:
+            wrong = [f"{r['image1']} {r['image2']}" for r in rows
+                     if r["covisible"] != measured[(r["image1"], r["image2"])][0]
+                     or abs(r["overlap"] - measured[(r["image1"], r["image2"])][1]) > 1e-5]
+            if wrong:
+                problems.append(f"co-visible counts or overlaps the model does not give: {wrong[:3]}")
+            if record["valid_pairs"] < len(rows):
+                problems.append(f"valid_pairs {record['valid_pairs']} is fewer than the {len(rows)} pairs listed")
+    report.add("pairs_record", not problems, f"{protocol.PAIRS_RECORD_FILE} holds the {listed} pairs with the "
+               "model's counts and overlaps" if not problems else "; ".join(problems[:3]))
 
 
 def _check_members(root: PublishedLayout, report: SceneReport) -> None:
@@ -261,8 +304,7 @@ def _check_manifest(root: PublishedLayout, report: SceneReport) -> None:
 
 def validate_tarball(path: Path) -> SceneReport:
     report = SceneReport(str(path), "tarball")
-    work = Path(tempfile.mkdtemp(prefix="d2p-validate-"))
-    try:
+    with private_temp_dir("validate") as work:
         try:
             unpacked = safe_unpack(path, work)
         except InputError as exc:  # not a tarball at all: one failed check, not an error
@@ -276,8 +318,6 @@ def validate_tarball(path: Path) -> SceneReport:
                        else f"the package holds {unpacked.tops} top-level folders, not one scene folder")
             return report
         validate_scene_root(work / unpacked.top, report, packaged=True)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     return report
 
 
@@ -288,20 +328,32 @@ def validate_path(path: Path) -> list[SceneReport]:
     path = Path(path)
     kind = path_kind(path)
     if kind == "tarball":
-        return [validate_tarball(path)]
+        return _guarded(lambda p: [validate_tarball(p)], path, "tarball")
     if kind == "scene":
-        return _validate_scene_folder(path)
+        return _guarded(_validate_scene_folder, path, "scene folder")
     reports: list[SceneReport] = []
     for scene in find_scene_dirs(path):
-        reports.extend(_validate_scene_folder(scene.root))
+        reports.extend(_guarded(_validate_scene_folder, scene.root, "scene folder"))
     known = {Path(r.path).resolve() for r in reports}
     for tarball in sorted(path.rglob("*.tar.gz")):
-        if tarball.resolve() not in known:
-            reports.append(validate_tarball(tarball))
+        if tarball.resolve() not in known and is_regular_file(tarball):
+            reports.extend(_guarded(lambda p: [validate_tarball(p)], tarball, "tarball"))
     if not reports:
         raise InputError("holds no scene folder and no scene tarball", path=path,
                          hint="give a scene folder, a .tar.gz, or a dataset root built by 'd2p-data build'")
     return reports
+
+
+def _guarded(check, path: Path, kind: str) -> list[SceneReport]:
+    """One scene's reports; whatever goes wrong with it is a FAIL row of that scene, so the
+    other scenes of a dataset are still validated."""
+    try:
+        return check(path)
+    except Exception as exc:  # noqa: BLE001 - reported as that scene's failed check
+        report = SceneReport(str(path), kind)
+        report.add("readable", False, exc.one_line() if isinstance(exc, D2PError) else
+                   f"could not be checked ({type(exc).__name__}: {exc})")
+        return [report]
 
 
 def _validate_scene_folder(root: Path) -> list[SceneReport]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import logging
 from pathlib import Path
 from typing import Annotated, Optional
@@ -128,6 +127,7 @@ def list_estimators() -> None:
 
 
 @app.command()
+@handle_errors
 def maa(
     errors_csv: Annotated[Path, typer.Argument(help="CSV with a column of pose errors in degrees (pairs.csv of a run).")],
     column: Annotated[str, typer.Option(help="Name of the error column.")] = "pose_err_deg",
@@ -138,26 +138,24 @@ def maa(
     pooled: Annotated[bool, typer.Option(help="One number over every row left, instead of a row per depth x estimator.")] = False,
 ) -> None:
     """Both mAA definitions (continuous AUC as the paper reports, IMC step mean) of a CSV of errors: a row per depth x estimator (pairs.csv), or one number."""
-    try:
-        with open(errors_csv, newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
-        for r in rows:
-            r[column] = float(r[column]) if r[column] not in ("", "nan") else float("nan")
-    except FileNotFoundError:
-        typer.echo(f"error: {errors_csv}: no such file", err=True)
-        raise typer.Exit(2) from None
-    except (KeyError, ValueError) as exc:
-        typer.echo(f"error: {errors_csv}: cannot read column {column!r} as numbers ({exc})", err=True)
-        raise typer.Exit(2) from None
+    import math
+
+    from .report import MAX_ERROR_DEG, error_value, read_csv_rows
+
+    if not (math.isfinite(threshold) and 1 <= threshold <= MAX_ERROR_DEG):
+        raise InputError(f"--threshold {threshold:g} is not an angle in [1, {MAX_ERROR_DEG:g}] deg")
+    rows = read_csv_rows(errors_csv)
+    if rows and column not in rows[0]:
+        raise InputError(f"has no column {column!r}", path=errors_csv, hint=f"columns: {', '.join(rows[0])}")
+    for number, r in enumerate(rows, 2):
+        r[column] = error_value(r[column], errors_csv, column, number)
     for key, wanted in (("depth", depth), ("estimator", estimator), ("scene", scene)):
         if wanted:
             if rows and key not in rows[0]:
-                typer.echo(f"error: {errors_csv}: has no column {key!r} to filter on", err=True)
-                raise typer.Exit(2)
+                raise InputError(f"has no column {key!r} to filter on", path=errors_csv)
             rows = [r for r in rows if r[key] in wanted]
     if not rows:
-        typer.echo(f"error: {errors_csv}: no row left after the filters", err=True)
-        raise typer.Exit(2)
+        raise InputError("no row left after the filters", path=errors_csv)
     grouped = not pooled and rows and {"depth", "estimator"} <= set(rows[0])
     groups: dict[tuple[str, ...], list[float]] = {}
     for r in rows:

@@ -17,6 +17,7 @@ import numpy as np
 from d2p_data import protocol
 from d2p_data.errors import InputError
 from d2p_data.io import colmap, pair_lists, reference_layout
+from d2p_data.names import is_safe, safe_stem
 
 from .geometry import relative_pose
 
@@ -68,13 +69,14 @@ def _category(root: Path, dataset: Path) -> str:
     if meta.is_file():
         try:
             category = json.loads(meta.read_text(encoding="utf-8")).get("category")
-            if category:
-                return str(category)
-        except (OSError, json.JSONDecodeError):
+            # the category names cache folders: only a name of the safe alphabet is taken
+            if isinstance(category, str) and is_safe(category):
+                return category
+        except (OSError, ValueError, AttributeError, RecursionError):
             pass
     # a folder of scenes is a category (d2p/<group>/<scene> in the reference layout); a single
     # scene takes its parent's name, as d2p-data places it under <out>/<category>/<scene>
-    return root.parent.name or "all"
+    return safe_stem(root.parent.name) if root.parent.name else "all"
 
 
 def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[list[tuple[str, str]], str]:
@@ -86,6 +88,10 @@ def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[li
         pairs, source = pair_lists.read_reference_pairs(reference), reference.name
     else:
         return [], "sampled"
+    repeated = pair_lists.repeated_pairs(pairs)
+    if repeated:
+        raise InputError(f"lists pairs twice or an image with itself ({repeated[0]}): each would be scored again",
+                         path=root / source, hint="list each pair once")
     for pair in pairs:
         if pair[0] not in images or pair[1] not in images:
             raise InputError(f"pair {' '.join(pair)} names an image the model does not hold", path=root / source)

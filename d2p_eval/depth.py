@@ -54,10 +54,10 @@ class DepthMethod:
         for folder in (self.root / scene, self.root):
             for candidate in (folder / f"{stem}.npy", folder / f"{image}.npy"):
                 if candidate.is_file():
-                    return _validated(_read_npy(candidate), candidate, size)
+                    return _validated(_read_npy(candidate, size), candidate, size)
             candidate = folder / f"{stem}.npz"
             if candidate.is_file():
-                return _validated(_read_npz(candidate), candidate, size)
+                return _validated(_read_npz(candidate, size), candidate, size)
             candidate = folder / f"{stem}.png"
             if candidate.is_file():
                 return _validated(_read_png16(candidate) * self.png_scale, candidate, size, png=True)
@@ -66,6 +66,7 @@ class DepthMethod:
             with h5py.File(h5, "r") as fh:
                 dataset = reference_layout.depth_dataset(fh, image)
                 if dataset is not None:
+                    _check_declared(dataset.shape, dataset.dtype, h5, size)  # before a byte is read
                     return _validated(np.asarray(dataset), h5, size)
         raise InputError(f"no depth map for image {image} of scene {scene}", path=self.root,
                          hint=f"expected {scene}/{stem}.npy|.npz|.png or {scene}_depth_<method>.h5 (see docs/eval.md)")
@@ -77,20 +78,54 @@ _NPY_ERRORS = (ValueError, OSError, EOFError, MemoryError, ZeroDivisionError, Ke
 _NPY_HINT = "write it with numpy.save(path, depth) from a float array of shape (H, W)"
 
 
-def _read_npy(path: Path) -> np.ndarray:
+# A depth map may be larger than its image, but not by more than this on a side: what a file
+# declares is checked before it is read, so a few kB declaring a huge array cannot take GBs.
+MAX_UPSCALE = 4
+
+
+def _check_declared(shape: tuple, dtype, path: Path, size: tuple[int, int]) -> None:
+    w, h = size
+    dims = [d for d in shape if d != 1] if len(shape) == 3 else list(shape)
+    if len(dims) != 2 or np.dtype(dtype).hasobject or np.dtype(dtype).itemsize > 8:
+        raise InputError(f"cannot be read as a depth map: it declares a {np.dtype(dtype)} array of shape "
+                         f"{tuple(shape)}, not an (H, W) depth map", path=path, hint=_NPY_HINT)
+    if dims[0] > MAX_UPSCALE * h or dims[1] > MAX_UPSCALE * w:
+        raise InputError(f"declares a {dims[1]}x{dims[0]} depth map, more than {MAX_UPSCALE}x its {w}x{h} image on "
+                         "a side", path=path, hint="write depth at the image resolution")
+
+
+def _npy_header(fh) -> tuple[tuple, np.dtype]:
+    version = np.lib.format.read_magic(fh)
+    reader = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+    if reader is None:
+        raise ValueError(f"unsupported .npy version {version}")
+    shape, _, dtype = reader(fh)
+    return shape, dtype
+
+
+def _read_npy(path: Path, size: tuple[int, int]) -> np.ndarray:
     try:
+        with open(path, "rb") as fh:
+            _check_declared(*_npy_header(fh), path, size)
         return np.load(path, allow_pickle=False)
     except _NPY_ERRORS as exc:
         raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
                          hint=_NPY_HINT) from None
 
 
-def _read_npz(path: Path) -> np.ndarray:
+def _read_npz(path: Path, size: tuple[int, int]) -> np.ndarray:
+    import zipfile
+
     try:
         with np.load(path, allow_pickle=False) as z:
             if "depth" not in z:
                 raise InputError(f"has no array 'depth' (found {', '.join(z.files)})", path=path)
+            with z.zip.open("depth.npy") as member:
+                _check_declared(*_npy_header(member), path, size)
             return z["depth"]
+    except zipfile.BadZipFile as exc:
+        raise InputError(f"cannot be read as a depth map (BadZipFile: {str(exc)[:120]})", path=path,
+                         hint="write it with numpy.savez(path, depth=depth)") from None
     except _NPY_ERRORS as exc:
         raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
                          hint="write it with numpy.savez(path, depth=depth)") from None

@@ -206,7 +206,7 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
             wanted = tuple(e for e in estimators if method.name != depthmod.NONE or not specs[e].needs_depth)
             if not wanted:
                 continue
-            cache = ResultCache(out / "cache" / scene.name / f"{method.name}.jsonl")
+            cache = ResultCache(out / "cache" / scene.category / scene.name / f"{method.name}.jsonl")
             depth_cache: dict = {}
             tasks, key_of, dropped = [], {}, []
             for a, b in scene.pairs:

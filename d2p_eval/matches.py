@@ -2,13 +2,14 @@
 
 Reference layout (formats.md): one HDF5 file per scene, dataset `"<key1>-<key2>"` with rows
 `[x1, y1, x2, y2]` (optionally a 5th score column), keys like `images\\frame_00012.jpg`.
-Computed matches are written in that same layout to `<out>/matches/<scene>_<matcher>.h5`, so
-a rerun reuses them and the reference can read them:
+Computed matches are written in that same layout to `<out>/matches/<category>/<scene>_<matcher>.h5`,
+so a rerun reuses them and the reference can read them (`d2p-data export --matches` copies them):
 * `sift`: COLMAP SIFT and its nearest-neighbour matcher with ratio and cross check;
 * `aliked_lightglue`: the sfm stage's ALIKED keypoints and LightGlue matcher through
   onnxruntime (d2p_data.backends.aliked_lightglue), the same models and settings.
 Neither applies geometric verification: the estimators' RANSAC sees every match. A cached file
-is reused only when its metadata (the matcher's settings and model sha256) equal the run's.
+is reused only when its metadata (the matcher's settings and model sha256, the scene's category
+and name, and the sha256 of its pair list and images) equal the run's.
 """
 
 from __future__ import annotations
@@ -86,6 +87,26 @@ def compute_matches(scene: EvalScene, matcher: str, cache_dir: Path) -> dict[tup
     return compute(scene, cache_dir)
 
 
+def cached_matches_path(scene: EvalScene, matcher: str, cache_dir: Path) -> Path:
+    """Where compute_matches keeps a scene's matches: a folder per category, so two scenes of
+    one name in two categories never share a file, and the name the reference's matchers give
+    it (`<scene>_<matcher>.h5`)."""
+    return Path(cache_dir) / scene.category / f"{scene.name}_{matcher}.h5"
+
+
+def scene_content(scene: EvalScene) -> str:
+    """sha256 of what a pair's matches are computed from: the names and bytes of the scene's
+    images (a pair's matches depend on its two images only; whether a cached file covers the
+    pairs asked for is checked when it is read). A file made for other images (a rebuilt
+    scene, another scene of the same name) is never reused."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name in sorted(scene.images):
+        digest.update(f"{name} {sha256_file(scene.image_dir / name)}\n".encode())
+    return digest.hexdigest()
+
+
 def check_matcher(matcher: str, *, models: bool = True) -> None:
     """Fail before any work when a matcher is unknown or (models) its model files are missing."""
     if matcher not in MATCHERS:
@@ -98,9 +119,10 @@ def check_matcher(matcher: str, *, models: bool = True) -> None:
 def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,
                  max_image_size: int = 1600, num_threads: int = 2) -> dict[tuple[str, str], np.ndarray]:
     """SIFT matches of every pair, computed once with COLMAP and cached in the reference layout."""
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    cached = cache_dir / f"{scene.name}_sift.h5"
-    meta = {"matcher": "sift", "max_num_features": max_num_features, "max_image_size": max_image_size}
+    cached = cached_matches_path(scene, "sift", cache_dir)
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"matcher": "sift", "max_num_features": max_num_features, "max_image_size": max_image_size,
+            "scene": f"{scene.category}/{scene.name}", "content_sha256": scene_content(scene)}
     reused = _reuse(cached, scene.pairs, meta)
     if reused is not None:
         return reused
@@ -111,7 +133,7 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
     except ImportError as exc:  # pragma: no cover - pycolmap is a core dependency
         raise MissingDependencyError("pycolmap is needed to compute SIFT matches") from exc
     names = sorted({n for pair in scene.pairs for n in pair})
-    with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".sift-") as tmp:
+    with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".sift-") as tmp:
         db = Path(tmp) / "database.db"
         pairs_txt = Path(tmp) / "pairs.txt"
         pair_lists.write_pairs(pairs_txt, scene.pairs)
@@ -144,9 +166,10 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
     meta = {"matcher": "aliked_lightglue", "extractor": s.extractor,
             "extractor_sha256": sha256_file(extractor_path), "lightglue": matcher_name,
             "lightglue_sha256": sha256_file(matcher_path), "max_image_size": s.max_image_size,
-            "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score}
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    cached = cache_dir / f"{scene.name}_aliked_lightglue.h5"
+            "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score,
+            "scene": f"{scene.category}/{scene.name}", "content_sha256": scene_content(scene)}
+    cached = cached_matches_path(scene, "aliked_lightglue", cache_dir)
+    cached.parent.mkdir(parents=True, exist_ok=True)
     reused = _reuse(cached, scene.pairs, meta)
     if reused is not None:
         return reused

@@ -301,15 +301,75 @@ def write_run_record(out: Path, opts, methods: list[str], depth_folders: list[st
     return path
 
 
+MAX_CSV_BYTES = 1 << 30
+MAX_ERROR_DEG = 180.0  # a pose error is an angle; NaN (a failed estimate) counts as 180
+
+
+def read_csv_rows(path: Path) -> list[dict]:
+    """The rows of a CSV file with a header, or an InputError naming it (not a regular file,
+    too large, not UTF-8, malformed, no header)."""
+    from d2p_data.errors import InputError
+    from d2p_data.io.fsutil import require_regular_file
+
+    path = require_regular_file(Path(path), "CSV file")
+    if path.stat().st_size > MAX_CSV_BYTES:
+        raise InputError(f"larger than {MAX_CSV_BYTES >> 20} MiB", path=path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            header = reader.fieldnames
+    except UnicodeDecodeError:
+        raise InputError("is not UTF-8 text", path=path) from None
+    except csv.Error as exc:
+        raise InputError(f"is not a readable CSV file ({exc})", path=path) from None
+    if not header:
+        raise InputError("is an empty CSV file (no header line)", path=path)
+    if any(None in r or None in r.values() for r in rows):
+        raise InputError("has rows with more or fewer fields than its header", path=path)
+    return rows
+
+
+def error_value(text: str, path: Path, column: str, row: int) -> float:
+    """A pose error in degrees from a CSV cell: '' or 'nan' is a failed estimate (NaN); any
+    other value must be a number in [0, 180]."""
+    from d2p_data.errors import InputError
+
+    if text in ("", "nan", "NaN"):
+        return float("nan")
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(f"row {row}: {column} {text!r} is not a number", path=path) from None
+    if not 0.0 <= value <= MAX_ERROR_DEG:
+        raise InputError(f"row {row}: {column} {text!r} is not an angle in [0, {MAX_ERROR_DEG:g}] deg", path=path,
+                         hint="pose errors are angles in degrees (nan for a failed estimate)")
+    return value
+
+
+PAIRS_CSV_KEYS = ("scene", "depth", "estimator", "image1", "image2", "pose_err_deg")
+_ANGLE_COLUMNS = {"rot_err_deg", "t_err_deg", "pose_err_deg"}
+
+
 def read_pairs_csv(path: Path) -> list[dict]:
-    """pairs.csv back into records (numbers as floats)."""
+    """pairs.csv back into records (numbers as floats), every angle checked."""
+    from d2p_data.errors import InputError
+
     numeric = {"num_matches", "invalid_depth", "num_input", "num_inliers", "rot_err_deg", "t_err_deg",
                "pose_err_deg", "runtime_s", "scale", "shift1", "shift2", "focal_px", "focal_gt_px"}
-    with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
+    rows = read_csv_rows(path)
+    missing = [k for k in PAIRS_CSV_KEYS if rows and k not in rows[0]]
+    if missing:
+        raise InputError(f"is not a d2p-eval pairs.csv (no column {missing[0]!r})", path=path)
+    for number, r in enumerate(rows, 2):
         for k in numeric & set(r):
-            r[k] = float(r[k]) if r[k] not in ("", "nan") else float("nan")
+            if k in _ANGLE_COLUMNS:
+                r[k] = error_value(r[k], path, k, number)
+                continue
+            try:
+                r[k] = float(r[k]) if r[k] not in ("", "nan") else float("nan")
+            except ValueError:
+                raise InputError(f"row {number}: {k} {r[k]!r} is not a number", path=path) from None
     return rows
 
 
@@ -317,16 +377,17 @@ def merge_runs(runs: list[Path], out: Path) -> tuple[list[dict], dict[str, Path]
     """The records of several runs (shards of one evaluation, or runs on separate machines) in
     one report. Runs made with other settings, matches or versions are refused; a pair and
     estimator in two runs must agree, and is kept once."""
-    import json
-
     from d2p_data.errors import InputError
+    from d2p_data.scene import read_json_file
 
     reference, records, seen = None, [], {}
     for run in runs:
         record_path, pairs_path = Path(run) / RUN_RECORD, Path(run) / "pairs.csv"
         if not record_path.is_file() or not pairs_path.is_file():
             raise InputError("is not the output folder of a d2p-eval run (no run.json and pairs.csv)", path=run)
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        record = read_json_file(record_path, "run.json")
+        if not isinstance(record, dict):
+            raise InputError("run.json is not a run record (a JSON object)", path=record_path)
         shared = {k: record.get(k) for k in _MERGE_KEYS}
         if reference is None:
             reference = (run, shared)

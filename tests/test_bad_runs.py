@@ -157,7 +157,7 @@ def test_a_full_disk_stops_with_one_line_before_the_big_write(tmp_path, size, st
 
 def test_small_input_classes(tmp_path, cli):
     out = tmp_path / "runs"
-    _check_error(cli("ingest", ORBIT, "--out", out, "--fps", "inf"), "fps must be > 0 and finite")
+    _check_error(cli("ingest", ORBIT, "--out", out, "--fps", "inf"), "fps: expected a finite number")
     evil = tmp_path / "evil.yaml"
     evil.write_text("version: 1\ncategories:\n  ../evil:\n    sfm: {matching: exhaustive}\nscenes:\n"
                     f"  - {{name: orbit, category: statues, source: {ORBIT}}}\n")

@@ -69,7 +69,7 @@ def test_rerun_resumes_from_the_cache_and_jobs_give_the_same_numbers(synth, tmp_
             return [(r["image1"], r["estimator"], float(r["pose_err_deg"])) for r in csv.DictReader(fh)]
 
     first = errors(out)
-    cache = out / "cache" / "synth" / "gt.jsonl"
+    cache = next(out.glob("cache/*/synth/gt.jsonl"))
     lines = cache.read_text().splitlines()
     cache.write_text("\n".join(lines[:-3]) + "\n" + lines[-3][:20])  # an interrupted run: last line cut
     start = time.perf_counter()
@@ -90,7 +90,7 @@ def test_changed_settings_are_not_served_from_the_cache(synth, tmp_path):
     assert _invoke(*base, "--iterations", "50").exit_code == 0
     result = _invoke(*base, "--iterations", "60")
     assert result.exit_code == 0 and f"{len(synth['pairs'])} results computed, 0 reused" in result.output
-    keys = {json.loads(line)["_key"] for line in (out / "cache" / "synth" / "gt.jsonl").read_text().splitlines()}
+    keys = {json.loads(line)["_key"] for line in (next(out.glob("cache/*/synth/gt.jsonl"))).read_text().splitlines()}
     assert len(keys) == 2 * len(synth["pairs"])  # a key per pair and setting
 
 
@@ -148,7 +148,7 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
     run = _invoke("run", "--dataset", tmp_path / "ds", "--out", out, "--depth", corrupt.parent,
                   "--estimators", "B,H,H_a,H_R", "--jobs", "2")
     assert run.exit_code == 0, run.output
-    assert (out / "matches" / "sacre_coeur_sift.h5").is_file()
+    assert list(out.glob("matches/*/sacre_coeur_sift.h5"))
     gt_h, bad_h = _maa(out, "gt", "H"), _maa(out, "corrupt", "H")
     print(f"sacre_coeur mAA@10: B {_maa(out, 'none', 'B'):.1f}, H gt {gt_h:.1f}, H corrupt {bad_h:.1f}, "
           f"H_R gt {_maa(out, 'gt', 'H_R'):.1f}, H_R corrupt {_maa(out, 'corrupt', 'H_R'):.1f}")

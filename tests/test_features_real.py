@@ -241,7 +241,7 @@ def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data,
         print(f"{a} {b}: {len(m)} matches, {est.num_inliers} B inliers, rotation error {errors[-1]:.2f} deg")
         assert len(m) > 200 and est.num_inliers > 0.5 * len(m)
     assert max(errors) < 2.0
-    cached = cache / "sacre_coeur_aliked_lightglue.h5"
+    cached = cache / "statues" / "sacre_coeur_aliked_lightglue.h5"  # a folder per category
     stamp = cached.stat().st_mtime_ns
     again = aliked_lightglue_matches(scene, cache)
     assert cached.stat().st_mtime_ns == stamp and all(np.array_equal(again[p], matches[p])

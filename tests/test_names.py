@@ -65,7 +65,7 @@ def test_awkward_names_go_through_ingest_export_and_the_evaluator(shared_data, t
     work = tmp_path / "ref" / "work" / "statues"
     gt_file = work / "kermit" / "kermit.h5"
     assert not holds_matches(gt_file)
-    shutil.copy(tmp_path / "eval" / "matches" / "kermit_sift.h5", work / "kermit" / "kermit_sift_8192_noresize.h5")
+    shutil.copy(next((tmp_path / "eval" / "matches").glob("*/kermit_sift.h5")), work / "kermit" / "kermit_sift_8192_noresize.h5")
     assert find_matches_file(work, "kermit").name == "kermit_sift_8192_noresize.h5"
     again = CliRunner().invoke(eval_app, ["run", "--dataset", str(tmp_path / "ref" / "data"), "--out",
                                           str(tmp_path / "eval2"), "--no-gt", "--estimators", "B",

@@ -384,8 +384,8 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
     orbit = scenes[("statues", "orbit")]
     ours = [tuple(line.split()) for line in (orbit_scene.pairs_path).read_text().splitlines()]
     assert orbit["pairs"] == [(rf"images\{a}", rf"images\{b}") for a, b in ours]  # same pairs, same order
-    recorded = json.loads(orbit_scene.pairs_json_path.read_text())["options"]["max_pairs"]
-    assert orbit["max_pairs"] == recorded and len(orbit["pairs"]) <= orbit["max_pairs"]
+    # the list written is the one evaluated: the reference takes it whole, never draws again
+    assert orbit["max_pairs"] == len(orbit["pairs"])
     images = _read_images_bin(orbit["data"] / "sparse" / "images.bin")
     for key, gt in orbit["gt"].items():
         name = PureWindowsPath(key).name
@@ -398,12 +398,18 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
 
         height, width = cv2.imread(str(orbit["data"] / "images" / name)).shape[:2]
         assert gt["K"][2, 2] == 1 and gt["K"][0, 0] > 0 and list(gt["size"]) == [width, height]
-    # A second export with another group merges into the same JSON instead of replacing it.
+    # A second export with another group merges into the same JSON instead of replacing it, and
+    # the scene moves there (a scene lives in one group: it is evaluated once); its list is
+    # drawn down to 7 as d2p-eval --max-pairs 7 draws it.
+    from d2p_data.protocol import redraw
+
     again = cli("export", dataset / "statues" / "orbit", "--out", moved, "--group", "extra", "--max-pairs", "7")
     assert again.exit_code == 0, again.output
     merged = reference_scenes(moved)
-    assert set(merged) == {("statues", "orbit"), ("vegetation", "orbit_v"), ("extra", "orbit")}
-    assert merged[("extra", "orbit")]["max_pairs"] == 7 and "draws 7" in again.output
+    assert set(merged) == {("vegetation", "orbit_v"), ("extra", "orbit")}
+    assert "statues/orbit: moved to extra/orbit" in again.output and not (moved / "data" / "statues").exists()
+    assert merged[("extra", "orbit")]["max_pairs"] == 7
+    assert merged[("extra", "orbit")]["pairs"] == [(rf"images\{a}", rf"images\{b}") for a, b in redraw(ours, 7)]
 
 
 def test_a_longer_fixed_list_is_drawn_as_the_reference_draws(orbit_scene):

@@ -31,7 +31,7 @@ def test_all_cores_means_the_cores_this_process_may_use(monkeypatch):
     monkeypatch.delenv("SLURM_CPUS_PER_TASK", raising=False)
     assert parallel.available_cores() == 3
     assert parallel.resolve_threads(-1) == 3 and parallel.resolve_threads(0) == 3
-    assert parallel.resolve_threads(7) == 7
+    assert parallel.resolve_threads(7) == 3 and parallel.resolve_threads(2) == 2  # capped at the cores
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "2")
     assert parallel.available_cores() == 2
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "")

@@ -6,8 +6,19 @@ common.py: what d2p-eval's command line shares. The app is built on first use, s
 `d2p_data.cli.common` (as d2p-eval does) loads no stage.
 """
 
+import os as _os
+import signal as _signal
+
+
+def _quiet_interrupt(signum, frame) -> None:
+    # Ctrl-C while the command line is still loading (numpy, pycolmap, typer): nothing has
+    # been written yet, so leave at once, without a traceback of the import that was running.
+    _os.write(2, b"interrupted\n")
+    _os._exit(130)
+
 
 def main() -> None:
+    _signal.signal(_signal.SIGINT, _quiet_interrupt)
     from .commands import main as run_commands
 
     run_commands()

@@ -111,7 +111,7 @@ def validate(
 @handle_errors
 def report(
     path: Annotated[Path, typer.Argument(help="A scene folder, a dataset root or a scene tarball (.tar.gz).")],
-    out: Annotated[Optional[Path], typer.Option(help="For a tarball: the folder to write the report to [default: <tarball>_report next to it].")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="For a tarball: a new folder to write the report to, or one an earlier report wrote (an existing folder of anything else is refused) [default: <tarball>_report next to it].")] = None,
 ) -> None:
     """Write the HTML report of a scene (report/index.html), of a dataset (index.html, with every scene's) or of a tarball, and print its path."""
     from ..scene_report import render_path
@@ -161,14 +161,16 @@ def export(
     group: Annotated[Optional[str], typer.Option(
         help="Benchmark group for every scene (default: each scene's category, as the reference groups).")] = None,
     max_pairs: Annotated[int, typer.Option(
-        help="max_pairs written into the benchmark JSON (default 0: each scene's own pair setting).")] = 0,
+        help="Draw each scene's pair list down to N, as d2p-eval --max-pairs does; the list written is what the reference evaluates (default 0: the whole list).")] = 0,
+    matches: Annotated[Optional[str], typer.Option(
+        help="Also write each scene's matches as <scene>_<matcher>.h5 for the reference's --matches: a matcher (sift, aliked_lightglue; computed, cached in OUT) or the --out folder of a d2p-eval run.")] = None,
 ) -> None:
     """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
     from ..reference_export import export_reference
 
     if max_pairs < 0:
         raise InputError("--max-pairs must be >= 0")
-    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None)
+    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None, matches=matches)
     for line in summary:
         typer.echo(line)
 

@@ -34,10 +34,28 @@ def hoist_global_flags(argv: list[str]) -> list[str]:
     return flags + rest + argv[cut:]
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch system's stop, `kill`), raised where the process is, as Ctrl-C is: every
+    `finally` and cleanup runs (temporary folders, a new scene's half-made folder)."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
+
+
 def run(app) -> None:
     """The console scripts' entry: run the app on sys.argv, then let the process end."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
+    # the quiet handler of the first moments (d2p_data/cli/__init__.py) gives way to the
+    # ordinary one: from here an interrupt unwinds, cleaning up, and the command says so
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         app(args=hoist_global_flags(sys.argv[1:]))
+    except KeyboardInterrupt as exc:  # before or after a command's own handler
+        typer.echo("terminated" if isinstance(exc, Terminated) else "interrupted", err=True)
+        sys.exit(143 if isinstance(exc, Terminated) else 130)
     finally:
         # The process ends here. Freezing what is alive leaves it to the OS instead of the
         # interpreter's final garbage collections, which took 0.1 s of every command's exit
@@ -76,7 +94,10 @@ def error_handler(log: logging.Logger, interrupted: str):
             except D2PError as exc:
                 typer.echo(f"error: {exc.one_line()}", err=True)
                 raise typer.Exit(exc.exit_code) from None
-            except KeyboardInterrupt:
+            except KeyboardInterrupt as exc:
+                if isinstance(exc, Terminated):
+                    typer.echo("terminated (SIGTERM); " + interrupted.partition("; ")[2], err=True)
+                    raise typer.Exit(143) from None
                 typer.echo(interrupted, err=True)
                 raise typer.Exit(130) from None
             except (typer.Exit, typer.Abort, typer.BadParameter):

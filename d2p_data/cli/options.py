@@ -9,6 +9,7 @@ from typing import Annotated, Any, Optional, get_origin
 
 import typer
 
+from ..errors import InputError
 from ..options import field_help, nested_options
 
 
@@ -90,10 +91,41 @@ def parse_set(values: list[str]) -> dict[str, dict[str, Any]]:
         if not sep or not dot or not stage or not option:
             raise typer.BadParameter(f"{item!r}: expected STAGE.OPTION=VALUE, e.g. sfm.matching=sequential",
                                      param_hint="--set")
-        value = yaml.safe_load(raw) if raw else ""
+        try:
+            value = yaml.safe_load(raw) if raw else ""
+        except yaml.YAMLError:
+            raise typer.BadParameter(f"{item!r}: the value is not a plain YAML value", param_hint="--set") from None
         outer, nested, inner = option.partition(".")  # sfm.aliked_lightglue.max_keypoints=1024
+        _check_set_target(item, stage, outer, inner if nested else None)
         if nested:
             out.setdefault(stage, {}).setdefault(outer, {})[inner] = value
         else:
             out.setdefault(stage, {})[option] = value
     return out
+
+
+def _check_set_target(item: str, stage: str, option: str, inner: str | None) -> None:
+    """--set names a stage and an option it has (a nested setting: one of that backend's), as
+    the manifest requires; anything else is an input error (one `error:` line, exit 2) before
+    any work."""
+    from ..stages import STAGE_NAMES, stage_by_name
+
+    where = f"--set {item!r}"
+    if stage not in STAGE_NAMES:
+        raise InputError(f"{where}: unknown stage {stage!r}", hint=f"stages: {', '.join(STAGE_NAMES)}")
+    options_type = stage_by_name(stage).options_type
+    fields = {f.name for f in dataclasses.fields(options_type)}
+    if option not in fields:
+        renamed = getattr(options_type, "RENAMED", {}).get(option)
+        if renamed:
+            raise InputError(f"{where}: unknown option {option!r} of the {stage} stage (it is {renamed!r} now)")
+        raise InputError(f"{where}: unknown option {option!r} of the {stage} stage",
+                         hint=f"options: {', '.join(sorted(fields))}")
+    nested = nested_options(options_type)
+    if inner is not None:
+        if option not in nested:
+            raise InputError(f"{where}: {stage}.{option} is not a group of settings")
+        known = {f.name for f in dataclasses.fields(nested[option])}
+        if inner not in known:
+            raise InputError(f"{where}: {stage}.{option} has no setting {inner!r}",
+                             hint=f"settings: {', '.join(sorted(known))}")

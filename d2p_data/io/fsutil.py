@@ -8,6 +8,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -154,3 +155,151 @@ def exclusive_lock(path: Path, what: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def require_regular_file(path: Path, what: str, hint: str | None = None) -> Path:
+    """`path` as a regular file, checked with one stat before anything opens it: a FIFO, a
+    socket or a device would block a reader (or never end), a folder is not a file."""
+    import stat
+
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise InputError(f"{what}: no such file", path=path, hint=hint or "check the path") from None
+    except OSError as exc:
+        raise InputError(f"{what} cannot be read ({exc.strerror or exc})", path=path) from None
+    if stat.S_ISDIR(mode):
+        raise InputError(f"{what} is a folder, not a file", path=path, hint=hint)
+    if not stat.S_ISREG(mode):
+        raise InputError(f"{what} is not a regular file (a pipe, socket or device)", path=path,
+                         hint=hint or "give a regular file")
+    return path
+
+
+def is_regular_file(path: Path) -> bool:
+    """A regular file (not a FIFO, socket, device or folder), without following a dangling link."""
+    import stat
+
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
+def is_inside(path: Path, folder: Path) -> bool:
+    """Whether `path` is `folder` or lies below it (both resolved: links and '..' followed)."""
+    path, folder = Path(path).resolve(), Path(folder).resolve()
+    return path == folder or folder in path.parents
+
+
+@dataclass
+class CreatedPaths:
+    """What one run adds to the file system under `root`, so a failed run removes only that.
+
+    Taken before the run writes anything: the folders it will have to create (from the
+    topmost missing one down to `root`) and, when `root` already exists, the entries it
+    holds. `remove_created` then removes the folders the run made and, in a folder that was
+    there before, only the entries that were not."""
+
+    root: Path
+    made: list[Path]
+    before: frozenset[str] | None
+
+    @classmethod
+    def snapshot(cls, root: Path) -> CreatedPaths:
+        root = Path(root).absolute()
+        missing = []
+        probe = root
+        while not probe.exists() and probe != probe.parent:
+            missing.append(probe)
+            probe = probe.parent
+        before = frozenset(os.listdir(root)) if root.is_dir() else None
+        return cls(root, missing[::-1], before)
+
+    def remove_created(self) -> None:
+        if self.before is None:
+            if self.root.is_dir() and not self.root.is_symlink():
+                shutil.rmtree(self.root, ignore_errors=True)
+        elif self.root.is_dir():
+            for name in os.listdir(self.root):
+                if name not in self.before:
+                    remove_path(self.root / name)
+        for folder in reversed(self.made[:-1] if self.made and self.made[-1] == self.root else self.made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only when empty: another run may have put something there since
+
+
+# Private temporary folders carry the pid of the process that made them, so a later run can
+# tell the folders of a process that died (SIGKILL, a power cut) from those of one still at work.
+_TEMP_PREFIX = "d2p-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def remove_dead_temps(kind: str, directory: Path | None = None) -> None:
+    """Remove the temporary folders of `kind` that processes of this user no longer running left."""
+    import tempfile
+
+    base = Path(directory or tempfile.gettempdir())
+    prefix = f"{_TEMP_PREFIX}{kind}-"
+    try:
+        entries = list(base.iterdir())
+    except OSError:
+        return
+    for entry in entries:
+        if not entry.name.startswith(prefix):
+            continue
+        pid_text = entry.name[len(prefix):].partition("-")[0]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid():
+            continue
+        try:
+            if entry.is_symlink() or not entry.is_dir() or entry.lstat().st_uid != os.getuid():
+                continue
+        except OSError:
+            continue
+        if not _pid_alive(int(pid_text)):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def private_temp_dir(kind: str) -> Iterator[Path]:
+    """A temporary folder `d2p-<kind>-<pid>-XXXX` removed when the block ends, however it ends
+    (an exception, Ctrl-C, SIGTERM through the CLI's handler); those of dead processes are
+    cleared first."""
+    import tempfile
+
+    remove_dead_temps(kind)
+    work = Path(tempfile.mkdtemp(prefix=f"{_TEMP_PREFIX}{kind}-{os.getpid()}-"))
+    try:
+        yield work
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+# A folder a command writes as a whole outside a scene (a tarball's report) carries this file,
+# so the next run knows it may replace it: a folder without it was not made by this tool.
+OWNER_MARK = ".d2p-data-output"
+
+
+def check_replaceable_dir(path: Path, what: str) -> None:
+    """Refuse `path` when it exists and is not a folder this tool wrote (no OWNER_MARK)."""
+    path = Path(path)
+    if not (path.exists() or path.is_symlink()):
+        return
+    if path.is_symlink() or not path.is_dir() or not (path / OWNER_MARK).is_file():
+        raise InputError(f"exists and is not a {what} written by d2p-data; it is left as it is", path=path,
+                         hint="give a new folder, or remove this one yourself")
+
+
+def mark_owned(path: Path, what: str) -> None:
+    (Path(path) / OWNER_MARK).write_text(f"written by d2p-data: {what}; the next run may replace this folder\n",
+                                         encoding="utf-8")

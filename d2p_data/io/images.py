@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,18 @@ def decoded_size(path: Path) -> tuple[int, int]:
 
     try:
         with Image.open(path) as image:
+            width, height = image.size
+            # Refused from the header, before any pixel is decoded (a few bytes can declare
+            # gigapixels): PIL's own decompression-bomb limit, as an input error.
+            limit = Image.MAX_IMAGE_PIXELS
+            if limit and width * height > limit:
+                raise InputError(f"image of {width}x{height} pixels, over the pixel limit of {limit}", path=path,
+                                 hint="downscale it, or remove it from the folder")
             image.load()
             return image.size
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"image over the pixel limit ({exc})", path=path,
+                         hint="downscale it, or remove it from the folder") from None
     except (OSError, SyntaxError, ValueError) as exc:
         raise InputError(f"image does not decode to its end ({exc})", path=path,
                          hint="the file is truncated or corrupt; replace it or remove it from the folder") from None
@@ -70,35 +81,126 @@ def rotate_ccw(image: np.ndarray, degrees: int) -> np.ndarray:
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_METADATA_CHUNKS = (b"tEXt", b"zTXt", b"iTXt", b"eXIf", b"tIME")
+# The chunks an image needs; every other (ancillary) chunk is metadata or colour management
+# (text, EXIF, time, ICC profile, gamma, ...), none of which a published image carries.
+_PNG_CRITICAL = (b"IHDR", b"PLTE", b"IDAT", b"IEND", b"tRNS")
+# In entropy-coded data a 0xFF is followed by 0x00 (a stuffed byte) or a restart marker
+# (0xD0-0xD7); any other byte after 0xFF is the next marker.
+_NEXT_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+# JFIF's APP0 without a thumbnail: 'JFIF\0', version, units, densities, 0x0 thumbnail.
+_PLAIN_JFIF_LENGTH = 16
+
+
+def _jpeg_label(data: bytes, k: int, marker: int, length: int) -> str | None:
+    if 0xE1 <= marker <= 0xEF or marker == 0xFE:
+        return f"JPEG segment 0x{marker:02X}"
+    if marker == 0xE0 and (length != _PLAIN_JFIF_LENGTH or data[k + 4:k + 9] != b"JFIF\0"
+                           or data[k + 16:k + 18] != b"\x00\x00"):
+        return "JPEG segment 0xE0 (not a plain JFIF header: a thumbnail or another application's data)"
+    return None
+
+
+def _jpeg_segments(data: bytes):
+    """Every span of a JPEG from SOI to EOI: marker segments (wherever they stand, between
+    progressive scans too), entropy-coded scans, and whatever follows EOI (labelled)."""
+    yield 0, 2, None
+    k = 2
+    while k < len(data):
+        if data[k] != 0xFF or k + 1 >= len(data):
+            yield k, len(data), "bytes that are not JPEG structure"
+            return
+        marker = data[k + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            yield k, k + 1, None
+            k += 1
+            continue
+        if marker == 0xD9:  # end of image
+            yield k, k + 2, None
+            if k + 2 < len(data):
+                yield k + 2, len(data), f"{len(data) - k - 2} bytes after the end of the image"
+            return
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # standalone markers
+            yield k, k + 2, None
+            k += 2
+            continue
+        if k + 4 > len(data):
+            yield k, len(data), "a truncated JPEG segment"
+            return
+        length = int.from_bytes(data[k + 2:k + 4], "big")
+        end = k + 2 + length
+        if length < 2 or end > len(data):
+            yield k, len(data), "a truncated JPEG segment"
+            return
+        yield k, end, _jpeg_label(data, k, marker, length)
+        k = end
+        if marker == 0xDA:  # start of scan: its entropy-coded data runs to the next marker
+            found = _NEXT_MARKER.search(data, k)
+            stop = found.start() if found else len(data)
+            yield k, stop, None
+            k = stop
+    yield len(data), len(data), "no end-of-image marker"
+
+
+def _png_segments(data: bytes):
+    yield 0, 8, None
+    k = 8
+    while k < len(data):
+        if k + 12 > len(data):
+            yield k, len(data), "a truncated PNG chunk"
+            return
+        end = k + 12 + int.from_bytes(data[k:k + 4], "big")
+        kind = data[k + 4:k + 8]
+        if end > len(data):
+            yield k, len(data), "a truncated PNG chunk"
+            return
+        yield k, end, None if kind in _PNG_CRITICAL else f"PNG chunk {kind.decode('latin-1')}"
+        k = end
+        if kind == b"IEND":
+            if k < len(data):
+                yield k, len(data), f"{len(data) - k} bytes after the end of the image"
+            return
+    yield len(data), len(data), "no IEND chunk"
 
 
 def _segments(data: bytes):
-    """Yield (start, end, label or None) for every header segment of a JPEG or PNG file;
-    label names a metadata segment (JPEG APP1..APP15 and COM: EXIF, XMP, ICC, maker notes,
-    comments; PNG text/EXIF/time chunks). A JPEG's entropy-coded data after the start of
-    scan is yielded last as one unlabelled span."""
+    """Yield (start, end, label or None) spans covering a JPEG or PNG file; a label names
+    what a published image must not carry: metadata (JPEG APP1..APP15 and COM: EXIF, XMP,
+    ICC, maker notes, comments; an APP0 other than a plain JFIF header; PNG ancillary
+    chunks) and bytes outside the image's structure (after EOI or IEND)."""
     if data[:2] == b"\xff\xd8":
-        yield 0, 2, None
-        k = 2
-        while k + 4 <= len(data) and data[k] == 0xFF:
-            marker = data[k + 1]
-            if marker in (0xD9, 0xDA):  # end of image, start of scan: no metadata after this
-                break
-            end = k + 2 + int.from_bytes(data[k + 2:k + 4], "big")
-            yield k, end, f"JPEG segment 0x{marker:02X}" if 0xE1 <= marker <= 0xEF or marker == 0xFE else None
-            k = end
-        yield k, len(data), None
+        yield from _jpeg_segments(data)
     elif data[:8] == _PNG_SIGNATURE:
-        yield 0, 8, None
-        k = 8
-        while k + 8 <= len(data):
-            end = k + 12 + int.from_bytes(data[k:k + 4], "big")
-            kind = data[k + 4:k + 8]
-            yield k, end, f"PNG chunk {kind.decode('latin-1')}" if kind in _PNG_METADATA_CHUNKS else None
-            k = end
+        yield from _png_segments(data)
     else:
         yield 0, len(data), None
+
+
+def image_format(data: bytes) -> str:
+    """'jpeg', 'png' or what else the first bytes say (tiff, webp, gif, bmp, unknown)."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == _PNG_SIGNATURE:
+        return "png"
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return "tiff"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "webp"
+    if data[:3] == b"GIF":
+        return "gif"
+    return "bmp" if data[:2] == b"BM" else "unknown"
+
+
+_FORMAT_OF_SUFFIX = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
+
+
+def published_image_problems(data: bytes, name: str) -> list[str]:
+    """What keeps an encoded image from being published: a format other than its name says,
+    metadata, or bytes outside its structure (empty: none)."""
+    suffix = Path(name).suffix.lower()
+    expected, actual = _FORMAT_OF_SUFFIX.get(suffix), image_format(data)
+    if expected is None or actual != expected:
+        return [f"a {actual} file named {suffix or 'without a suffix'}"]
+    return metadata_segments(data)
 
 
 # Start-of-frame markers: baseline, extended, progressive, lossless (Huffman and arithmetic).

@@ -28,10 +28,36 @@ def write_pairs(path: Path, pairs: Iterable[Pair]) -> None:
     atomic_write_text(path, pairs_text(pairs))
 
 
+MAX_LIST_BYTES = 64 << 20  # 250 pairs of a scene take 10 kB; a million pairs fit
+
+
+def _lines(path: Path) -> list[str]:
+    path = Path(path)
+    if path.stat().st_size > MAX_LIST_BYTES:
+        raise InputError(f"pair list larger than {MAX_LIST_BYTES >> 20} MiB", path=path)
+    try:
+        return path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise InputError("pair list is not UTF-8 text", path=path) from None
+
+
+def repeated_pairs(pairs: Iterable[Pair]) -> list[str]:
+    """Pairs listed more than once (in either order) or pairing an image with itself: each
+    would be scored again, weighing its pair twice in the mAA."""
+    seen: set[frozenset[str]] = set()
+    out = []
+    for a, b in pairs:
+        key = frozenset((a, b))
+        if a == b or key in seen:
+            out.append(f"{a} {b}")
+        seen.add(key)
+    return out
+
+
 def read_pairs(path: Path) -> list[Pair]:
     """`name1 name2` lines (blank lines skipped); any other line is an input error."""
     pairs = []
-    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+    for number, line in enumerate(_lines(path), 1):
         if not line.strip():
             continue
         fields = line.split()
@@ -48,7 +74,7 @@ def reference_pairs_text(pairs: Iterable[Pair]) -> str:
 def read_reference_pairs(path: Path) -> list[Pair]:
     """The reference's `key1,key2` lines, as image names."""
     pairs = []
-    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+    for number, line in enumerate(_lines(path), 1):
         if not line.strip():
             continue
         fields = line.strip().split(",")

@@ -19,9 +19,12 @@ import numpy as np
 
 from ..errors import InputError
 from ..parallel import available_cores
+from .colour import ColourTags, check_supported, has_dolby_vision, hdr_to_sdr, read_tags, swscale_matrix
 
 # Planar formats whose first plane is the 8-bit luma: read it without any conversion.
 _LUMA_FIRST = {"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21", "gray"}
+# ... and those whose first plane is 10-bit luma in 16-bit words (HDR phone video): its top 8 bits.
+_LUMA10_FIRST = {"yuv420p10le", "yuv422p10le", "yuv444p10le", "p010le"}
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,8 @@ class VideoInfo:
     first_time_s: float | None = None
     """Presentation time (s) of the first frame, the origin of every frame's time (None where
     the first frame has no timestamp)."""
+    colour: ColourTags | None = None
+    """Transfer, primaries, matrix and range the stream declares (io/colour.py)."""
 
 
 @dataclass(frozen=True)
@@ -78,11 +83,25 @@ class DecodedFrame:
             plane = frame.planes[0]  # type: ignore[attr-defined]
             buf = np.frombuffer(plane, np.uint8)
             return buf.reshape(plane.height, plane.line_size)[:, : plane.width]
+        if frame.format.name in _LUMA10_FIRST:  # type: ignore[attr-defined]
+            plane = frame.planes[0]  # type: ignore[attr-defined]
+            words = np.frombuffer(plane, np.uint16).reshape(plane.height, plane.line_size // 2)[:, : plane.width]
+            return (words >> 2).astype(np.uint8)
         return frame.to_ndarray(format="gray")  # type: ignore[attr-defined]
 
-    def bgr(self, width: int, height: int) -> np.ndarray:
-        """(height, width, 3) uint8 BGR, scaled by swscale with area averaging."""
+    def bgr(self, width: int, height: int, colour: ColourTags | None = None) -> np.ndarray:
+        """(height, width, 3) uint8 BGR, scaled by swscale with area averaging; HDR converted to
+        SDR BT.709 (io/colour.py), an untagged stream read with the matrix its size implies."""
         frame = self.frame
+        if colour is not None and colour.hdr:
+            signal = frame.reformat(width=width, height=height, format="rgb48le", interpolation="AREA",  # type: ignore[attr-defined]
+                                    src_colorspace=swscale_matrix(colour),
+                                    src_color_range=1 if colour.range_used == "tv" else 2).to_ndarray()
+            return np.ascontiguousarray(hdr_to_sdr(signal, colour)[..., ::-1])
+        if colour is not None and colour.matrix == "unknown" and colour.matrix_used != "smpte170m":
+            # swscale's default for an untagged stream is BT.601, right for SD only
+            return frame.reformat(width=width, height=height, format="bgr24", interpolation="AREA",  # type: ignore[attr-defined]
+                                  src_colorspace=swscale_matrix(colour)).to_ndarray()
         if (width, height) == (frame.width, frame.height):  # type: ignore[attr-defined]
             return frame.to_ndarray(format="bgr24")  # type: ignore[attr-defined]
         return frame.reformat(width=width, height=height, format="bgr24", interpolation="AREA").to_ndarray()  # type: ignore[attr-defined]
@@ -160,6 +179,8 @@ def _probe(path: Path) -> VideoInfo:
         if first is None:
             raise InputError("video stream holds no decodable frame", path=path, hint="the file is corrupt or truncated")
         rotation = _normalise_rotation(first.rotation or 0)
+        colour = read_tags(first, stream.codec_context)
+        check_supported(colour, has_dolby_vision(first), path)
         fps = float(stream.average_rate) if stream.average_rate else None
         return VideoInfo(
             path=path,
@@ -172,6 +193,7 @@ def _probe(path: Path) -> VideoInfo:
             container=container.format.name,
             frame_count=int(stream.frames) if stream.frames and stream.frames > 0 else None,
             first_time_s=_time_of(first.pts, stream),
+            colour=colour,
         )
     finally:
         container.close()

@@ -4,17 +4,28 @@
 from __future__ import annotations
 
 import shutil
-import tempfile
 from pathlib import Path
 
-from ..errors import InputError
-from ..io.fsutil import atomic_write_text
+from ..errors import D2PError, InputError
+from ..io.fsutil import atomic_dir, atomic_write_text, check_replaceable_dir, is_inside, mark_owned, private_temp_dir
 from ..log import progress
 from ..scene import TARBALL_SUFFIXES, SceneDir, find_scene_dirs, path_kind
 from .facts import gather
 from .page import STYLE, asset_url, esc, fmt, render_scene
 
 DATASET_PAGE = "index.html"
+# The dataset page says who wrote it, so a later run overwrites only its own page.
+GENERATOR_META = '<meta name="generator" content="d2p-data">'
+
+
+def _is_our_page(path: Path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return False
+    # pages of earlier versions carry no generator tag, but their title says who wrote them
+    return GENERATOR_META.encode() in head or b": d2p-data dataset</title>" in head
 
 
 def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
@@ -28,10 +39,17 @@ def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
     rows = []
     for folder in progress(folders, desc="report: scenes", unit="scene"):
         scene = SceneDir(folder)
-        facts = gather(scene)
-        if scenes_too or not scene.report_index_path.is_file():
-            render_scene(scene, facts)
         rel = folder.relative_to(root).as_posix()
+        try:
+            facts = gather(scene)
+            if scenes_too or not scene.report_index_path.is_file():
+                render_scene(scene, facts)
+        except Exception as exc:  # noqa: BLE001 - one broken scene is a row, the others are still shown
+            reason = exc.one_line() if isinstance(exc, D2PError) else f"{type(exc).__name__}: {exc}"
+            rows.append(f"<tr data-scene='{esc(rel)}'><td></td><td>{esc(rel)}</td>{'<td></td>' * 5}"
+                        f"<td><span class='verdict failed'>unreadable</span><div class='muted reason'>"
+                        f"{esc(reason)}</div></td></tr>")
+            continue
         cover = scene.report_assets_dir / "cover.jpg"
         img = f"<img src='{asset_url(f'{rel}/report/assets/cover.jpg')}' alt='{esc(facts.name)}'>" if cover.is_file() else ""
         s = facts.summary
@@ -45,6 +63,7 @@ def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
     done = sum(1 for r in rows if "class='verdict ok'" in r)
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
+{GENERATOR_META}
 <title>{esc(root.resolve().name)}: d2p-data dataset</title><style>{STYLE}
 td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-width: 520px; font-size: 12px; }}</style></head><body>
 <header><h1>{esc(root.resolve().name)}</h1><span class="muted" data-figure="scenes">{len(rows)} scenes,
@@ -54,29 +73,34 @@ td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-wi
 {''.join(rows)}</table></section></main></body></html>
 """
     path = root / DATASET_PAGE
+    if path.exists() and not _is_our_page(path):
+        raise InputError(f"holds an {DATASET_PAGE} that d2p-data did not write; it is left as it is", path=path,
+                         hint="move it away to write the dataset page")
     atomic_write_text(path, page)
     return path
 
 
 def render_tarball(tarball: Path, out: Path) -> Path:
-    """Unpack a scene tarball (safely, as validate does) and write its report to `out`."""
+    """Unpack a scene tarball (safely, as validate does) and write its report to `out`: a new
+    folder, or one an earlier report of this tool wrote (replaced as a whole); any other
+    existing path is refused before anything is unpacked."""
     from ..io.package import safe_unpack
 
-    work = Path(tempfile.mkdtemp(prefix="d2p-report-"))
-    try:
+    out = Path(out)
+    check_replaceable_dir(out, "report folder")
+    if is_inside(tarball, out):
+        raise InputError("the report folder would hold the tarball itself", path=out, hint="give another --out")
+    with private_temp_dir("report") as work:
         unpacked = safe_unpack(Path(tarball), work)
         if unpacked.top is None or unpacked.problems:
             raise InputError("not a valid scene tarball: " + "; ".join(unpacked.problems[:2] or ["no scene folder"]),
                              path=tarball, hint="d2p-data validate tells what is wrong with it")
         scene = SceneDir(work / unpacked.top)
         render_scene(scene)
-        out = Path(out)
-        if out.exists():
-            shutil.rmtree(out)
-        shutil.copytree(scene.report_dir, out)
+        with atomic_dir(out) as tmp:
+            shutil.copytree(scene.report_dir, tmp, dirs_exist_ok=True)
+            mark_owned(tmp, f"the report of {Path(tarball).name}")
         return out / scene.report_index_path.name
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 def render_path(path: Path, out: Path | None = None) -> Path:

@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import InputError
+from ..io.colour import sdr_luma_lut
 from ..io.frames_index import write_frames_index
 from ..io.fsutil import atomic_dir, require_free_space
 from ..io.images import decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
@@ -34,12 +35,13 @@ from ..io.previews import write_preview
 from ..io.video import UnsplittableStream, probe_video
 from ..log import get_logger, progress_bar
 from ..names import safe_stems
+from ..options import check_bounds
 from ..scene import SceneDir
 from .base import StageResult
 from .frame_windows import select_frames
 
 log = get_logger(__name__)
-VERSION = 3
+VERSION = 4  # 4: HDR converted to SDR, untagged HD read as BT.709 (io/colour.py)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,6 +75,8 @@ class FramesOptions:
             raise ValueError("max_size must be >= 0, sharpness_size >= 16 and min_frames >= 1")
         if not 0 <= self.blur_threshold < 1:
             raise ValueError(f"blur_threshold must be in [0, 1), got {self.blur_threshold}")
+        check_bounds(self, {"fps": (1e-3, 1000), "max_size": (0, 1 << 15), "sharpness_size": (16, 1 << 15),
+                            "min_frames": (1, 1 << 20), "min_sharpness": (0, 1e9)})
 
 
 def sharpness(gray: np.ndarray, size: int) -> float:
@@ -189,11 +193,14 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
     with atomic_dir(scene.frames_dir) as tmp, atomic_dir(scene.previews_dir) as previews:
         total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
 
+        # HDR: the score is taken on the luma as the SDR frame will show it (io/colour.py)
+        to_sdr = sdr_luma_lut(info.colour) if info.colour is not None and info.colour.hdr else None
+
         def score(gray: np.ndarray) -> float:
-            return sharpness(gray, opts.sharpness_size)
+            return sharpness(gray if to_sdr is None else to_sdr[gray], opts.sharpness_size)
 
         def write(win: int, value: float, dec, segment: int) -> tuple[int, dict]:
-            image = rotate_ccw(dec.bgr(out_w, out_h), rotation)
+            image = rotate_ccw(dec.bgr(out_w, out_h, info.colour), rotation)
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
             write_preview(previews / scene.preview_path(name).name, image)
@@ -223,6 +230,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
             "duration_s": round(last_time, 6), "rotation": rotation,
             "source_size": [info.width, info.height], "frame_size": list(_rotated(out_w, out_h, rotation)),
             "kept": kept, "dropped_blurred": dropped,
+            "colour": info.colour.record() if info.colour else None,
         }
     write_frames_index(scene.frames_index_path, index)
     return _result(index)

@@ -33,6 +33,7 @@ from ..io import colmap
 from ..io.frames_index import relative_sharpness
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
+from ..options import check_bounds
 from ..scene import SceneDir
 from .base import StageResult
 from .sfm import intrinsics_fixed
@@ -65,6 +66,8 @@ class GateOptions:
 
     def __post_init__(self) -> None:
         protocol.check_error_limit(self.max_mean_error, "max_mean_error")
+        check_bounds(self, {"soft_sharpness": (0, 1), "min_image_observations": (0, 1 << 20),
+                            "max_steps": (1, 10_000), "max_image_error": (0, 1e4), "max_observation_error": (0, 1e4)})
         if self.max_image_error <= 0 or self.max_observation_error <= 0:
             raise ValueError("error thresholds must be > 0")
         if not 0 <= self.max_removed_fraction < 1:

@@ -18,6 +18,7 @@ from .. import protocol
 from ..io import colmap, pair_lists
 from ..io.fsutil import atomic_write_json
 from ..log import get_logger, progress
+from ..options import check_bounds
 from ..scene import SceneDir
 from .base import StageResult
 
@@ -37,6 +38,7 @@ class PairsOptions:
     """Seed of the weighted sampling (the reference's default)."""
 
     def __post_init__(self) -> None:
+        check_bounds(self, {"seed": (0, 2**32 - 1), "max_pairs": (0, 1 << 24)})  # numpy's RandomState seeds
         if self.max_pairs < 0:
             raise ValueError("max_pairs must be >= 0")
         protocol.check_pair_rule(self.min_overlap, self.min_covisible)

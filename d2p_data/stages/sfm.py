@@ -27,7 +27,8 @@ from ..errors import InputError, StageError
 from ..io import colmap, frames_index, pair_lists
 from ..io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ..log import get_logger, progress_bar
-from ..options import runtime_option
+from ..options import check_bounds, runtime_option
+from ..parallel import check_thread_option
 from ..scene import SceneDir
 from .base import StageResult
 
@@ -95,6 +96,10 @@ class SfmOptions:
     """Random seed of COLMAP's RANSAC and mapper."""
 
     def __post_init__(self) -> None:
+        check_bounds(self, {"max_num_features": (1, 1 << 20), "seed": (0, 2**31 - 1),
+                            "exhaustive_max_images": (2, 1 << 20), "min_triangulation_angle": (0, 90),
+                            "min_registered_images": (2, 1 << 20), "max_image_size": (64, 1 << 15)})
+        check_thread_option(self.num_threads)
         if not 0 < self.min_registered_fraction <= 1:
             raise ValueError("min_registered_fraction must be in (0, 1]")
         if self.sequential_overlap < 1 or self.loop_closure_stride < 0 or self.max_image_size < 64:

@@ -17,6 +17,7 @@ from ..io.fsutil import atomic_dir, require_free_space, temp_sibling, tree_bytes
 from ..io.images import list_images, strip_metadata
 from ..log import get_logger
 from ..options import runtime_option
+from ..parallel import check_thread_option
 from ..scene import SceneDir
 from .base import StageResult
 
@@ -28,6 +29,9 @@ VERSION = 2
 class UndistortOptions:
     num_threads: int = runtime_option(-1)
     """Threads for image warping (-1: the cores this process may use); never changes the result."""
+
+    def __post_init__(self) -> None:
+        check_thread_option(self.num_threads)
 
 
 def outputs(scene: SceneDir) -> list[Path]:

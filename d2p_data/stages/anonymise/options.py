@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from ...backends import faces as face_backend, persons as person_backend
+from ...options import check_bounds
 
 BACKENDS = ("faces", "persons", "external")
 # The model file each detector backend loads (the registry's names).
@@ -54,6 +55,10 @@ class AnonymiseOptions:
     """Per image (manifest only): {image: {mask: [[x1, y1, x2, y2], ...], keep: [[x1, y1, x2, y2], ...]}}: boxes always masked; detections centred in a keep box stay unmasked."""
 
     def __post_init__(self) -> None:
+        check_bounds(self, {"face_threshold": (0, 1), "person_threshold": (0, 1), "face_grow": (1, 10),
+                            "face_max_size": (0, 1 << 15), "dilate": (0, 0.5), "statue_min_points": (0, 1 << 20),
+                            "statue_min_views": (2, 1 << 20), "statue_min_codetection": (0, 1),
+                            "statue_min_track_ratio": (0, 100), "statue_min_parallax_ratio": (0, 100)})
         unknown = [b for b in self.backend_list if b not in BACKENDS]
         if unknown or not self.backend_list:
             raise ValueError(f"backends must be a comma separated choice of {', '.join(BACKENDS)}")
