@@ -1,7 +1,16 @@
-"""Frames stage vs `ffmpeg -vf fps=1` on the same 1080p video, in the same run.
+"""Frames stage vs `ffmpeg -vf fps=1` on the same video, in the same run.
 
     pip install -e '.[bench]'      # imageio-ffmpeg: an ffmpeg binary, when none is on PATH
-    python benchmarks/frames.py [--seconds 60] [--gop N] [--video PATH] [--repeat 3]
+    python benchmarks/frames.py [--profile 1080p-h264|4k-hevc-sdr|4k-hevc-hlg] [--seconds 60] [--gop N]
+                                [--video PATH] [--repeat 3]
+
+Profiles: `1080p-h264` (the default below); `4k-hevc-sdr`, 3840x2160 8-bit HEVC tagged BT.709,
+and `4k-hevc-hlg`, 3840x2160 10-bit HEVC HLG tagged BT.2020 (an iPhone's default), both with a
+keyframe every 30 frames as phones write them. The frames stage writes 1920 px frames
+(max_size), so ffmpeg is given the same scale; for HLG it is given ffmpeg's own HDR-to-SDR chain
+(zimg's linearisation with SDR white at 203 cd/m2, BT.709 primaries, `tonemap=mobius` with
+its knee at 0.9 and the HLG peak, BT.709 transfer and matrix): the same work, by its own
+formulas (docs/frames.md, "Colour", gives ours).
 
 Inputs: a test video generated once from a fixed seed (1920x1080, 30 fps, H.264 CRF 23, a
 textured scene panning with motion-blurred frames in between; a keyframe every 250 frames,
@@ -31,6 +40,68 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 CACHE = HERE / ".cache"
+
+
+PROFILES = {"1080p-h264": (1920, 1080, "libx264", None), "4k-hevc-sdr": (3840, 2160, "libx265", "sdr"),
+            "4k-hevc-hlg": (3840, 2160, "libx265", "hlg")}
+HLG_TO_SDR = ("zscale=t=linear:npl=203,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0:"
+              "peak=4.926,zscale=t=bt709:m=bt709:r=tv,format=yuv420p")
+
+
+def make_hevc_video(path: Path, seconds: int, width: int, height: int, kind: str) -> Path:
+    """The panning texture at width x height, HEVC: 8-bit tagged BT.709, or 10-bit HLG BT.2020
+    made with BT.2408's mapping (SDR white at 203 cd/m2), a keyframe every 30 frames."""
+    from d2p_data.synthetic import write_tagged_video
+
+    if path.exists():
+        return path
+    big = _texture(height, width)
+    if kind == "hlg":  # converted once; the frames pan and blur over the HLG signal itself
+        big = _hlg_signal(big[..., ::-1])
+    print(f"generating {path.name} ({seconds} s of {width}x{height} HEVC {kind}) ...", file=sys.stderr)
+    frames = (image if kind == "hlg" else np.ascontiguousarray(image[..., ::-1])
+              for _, image in _panning(big, seconds, width, height))
+    # closed GOPs, an IDR picture every 30 frames, as phone encoders write them
+    options = {"preset": "ultrafast", "x265-params": "log-level=error:keyint=30:min-keyint=30:open-gop=0"}
+    return write_tagged_video(path, frames, fps=30, kind=kind, encoder_options=options)
+
+
+def _hlg_signal(rgb8: np.ndarray) -> np.ndarray:
+    """SDR RGB -> HLG BT.2020 R'G'B' (uint16): BT.1886 display light, SDR white at 203 cd/m2,
+    BT.2087's primaries, the inverse OOTF of a 1000 cd/m2 display, the HLG OETF."""
+    to2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]], np.float32)
+    display = (np.power(rgb8.astype(np.float32) / 255.0, 2.4) * (203.0 / 1000.0)) @ to2020.T
+    luminance = np.maximum(display @ np.array([0.2627, 0.6780, 0.0593], np.float32), 1e-9)[..., None]
+    scene = display * np.power(luminance, -0.2 / 1.2)
+    a = 0.17883277
+    b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
+    e = np.where(scene <= 1 / 12, np.sqrt(3 * np.maximum(scene, 0)), a * np.log(np.maximum(12 * scene - b, 1e-9)) + c)
+    return np.rint(np.clip(e, 0, 1) * 65535).astype(np.uint16)
+
+
+def _texture(height: int, width: int) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    big = np.zeros((height + 400 * height // 1080, width + 2400 * width // 1920, 3), np.float32)
+    for cells in (8, 32, 128, 512):
+        small = rng.random((max(2, big.shape[0] * cells // big.shape[1]), cells, 3)).astype(np.float32)
+        big += cv2.resize(small, (big.shape[1], big.shape[0]), interpolation=cv2.INTER_CUBIC)
+    return ((big - big.min()) / (big.max() - big.min()) * 255).astype(np.uint8)
+
+
+def _panning(big: np.ndarray, seconds: int, width: int, height: int):
+    """(index, BGR frame): a crop panning across the texture, two frames of three motion-blurred."""
+    import cv2
+
+    span, rise = big.shape[1] - width, (big.shape[0] - height) // 2
+    for i in range(seconds * 30):
+        x = int(i * span / (seconds * 30))
+        y = int(rise + 0.75 * rise * np.sin(i / 40))
+        image = np.ascontiguousarray(big[y:y + height, x:x + width])
+        if i % 3:
+            image = cv2.blur(image, (9 * width // 1920, 1))
+        yield i, image
 
 
 def make_video(path: Path, seconds: int, gop: int | None = None) -> Path:
@@ -95,10 +166,10 @@ def ours(video: Path, out: Path) -> tuple[float, float]:
     return timed([sys.executable, "-m", "d2p_data", "-q", "frames", str(video), "--out", str(out)])
 
 
-def ffmpeg(video: Path, out: Path) -> tuple[float, float]:
+def ffmpeg(video: Path, out: Path, filters: str = "fps=1") -> tuple[float, float]:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    return timed([ffmpeg_binary(), "-v", "error", "-i", str(video), "-vf", "fps=1", "-q:v", "2", str(out / "%05d.jpg")])
+    return timed([ffmpeg_binary(), "-v", "error", "-i", str(video), "-vf", filters, "-q:v", "2", str(out / "%05d.jpg")])
 
 
 def _written(scene: Path) -> tuple[list, dict[str, str]]:
@@ -111,6 +182,7 @@ def main() -> None:
     if sys.argv[1:2] == ["--measure"]:
         return _measure(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="1080p-h264")
     parser.add_argument("--seconds", type=int, default=60)
     parser.add_argument("--gop", type=int, help="keyframe interval of the generated video (default: x264's 250)")
     parser.add_argument("--video", type=Path)
@@ -119,14 +191,24 @@ def main() -> None:
     print(f"ffmpeg: {ffmpeg_binary()}")
     CACHE.mkdir(exist_ok=True)
     gop = f"_gop{args.gop}" if args.gop else ""
-    video = args.video or make_video(CACHE / f"bench_{args.seconds}s_1080p{gop}.mp4", args.seconds, args.gop)
-    half = (make_video(CACHE / f"bench_{args.seconds // 2}s_1080p{gop}.mp4", args.seconds // 2, args.gop)
-            if not args.video else None)
+    width, height, _, kind = PROFILES[args.profile]
+    filters = "fps=1" if width <= 1920 else f"fps=1,scale=1920:-2:flags=area"
+    if kind == "hlg":
+        filters = f"fps=1,scale=1920:-2:flags=area,{HLG_TO_SDR}"
+    print(f"ffmpeg -vf {filters}")
+
+    def generated(seconds: int) -> Path:
+        if kind is None:
+            return make_video(CACHE / f"bench_{seconds}s_1080p{gop}.mp4", seconds, args.gop)
+        return make_hevc_video(CACHE / f"bench_{seconds}s_{args.profile}.mp4", seconds, width, height, kind)
+
+    video = args.video or generated(args.seconds)
+    half = generated(args.seconds // 2) if not args.video else None
     work = Path(tempfile.mkdtemp())
     try:
         results = {"ours": [], "ffmpeg": []}
         for _ in range(args.repeat):  # interleaved, so both see the same machine state
-            results["ffmpeg"].append(ffmpeg(video, work / "ffmpeg"))
+            results["ffmpeg"].append(ffmpeg(video, work / "ffmpeg", filters))
             results["ours"].append(ours(video, work / "ours"))
         index = json.loads((work / "ours" / "frames.json").read_text())
         chosen = [k["source_frame"] for k in index["kept"]]

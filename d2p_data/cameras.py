@@ -30,12 +30,17 @@ from .io import colmap
 MAX_AREA_RATIO = 1.25
 MIN_AREA_RATIO = 0.8
 # Refit order: each model keeps the parameters of the next (f, cx, cy, then k1).
+# A fisheye camera is refit within its family: no rectilinear model follows a 120-150 deg lens.
 SIMPLER = {"FULL_OPENCV": "OPENCV", "OPENCV": "RADIAL", "RADIAL": "SIMPLE_RADIAL",
-           "SIMPLE_RADIAL": "SIMPLE_PINHOLE"}
+           "SIMPLE_RADIAL": "SIMPLE_PINHOLE",
+           "THIN_PRISM_FISHEYE": "OPENCV_FISHEYE", "OPENCV_FISHEYE": "RADIAL_FISHEYE",
+           "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE"}
 # Directions and radial steps of the invertibility scan; rays up to 80 deg off the axis.
 _DIRECTIONS = 72
 _STEPS = 2000
 _MAX_RAY_ANGLE_DEG = 80.0
+# A fisheye image reaches further off the axis; its scan is uniform in angle, up to 89.5 deg.
+_MAX_FISHEYE_RAY_ANGLE_DEG = 89.5
 
 
 @dataclass(frozen=True)
@@ -68,8 +73,10 @@ def invertible(camera) -> bool:
         return True
     width, height = camera.width, camera.height
     cx, cy = camera.principal_point_x, camera.principal_point_y
-    reach = np.tan(np.radians(_MAX_RAY_ANGLE_DEG))
-    radii = np.linspace(0.0, reach, _STEPS)[1:]
+    if colmap.is_fisheye(camera):
+        radii = np.tan(np.radians(np.linspace(0.0, _MAX_FISHEYE_RAY_ANGLE_DEG, _STEPS)[1:]))
+    else:
+        radii = np.linspace(0.0, np.tan(np.radians(_MAX_RAY_ANGLE_DEG)), _STEPS)[1:]
     for theta in np.linspace(0.0, 2 * np.pi, _DIRECTIONS, endpoint=False):
         direction = np.array([np.cos(theta), np.sin(theta)])
         rays = np.c_[radii[:, None] * direction, np.ones(len(radii))]
@@ -144,4 +151,34 @@ def record_problem(record: dict, published_size: tuple[int, int]) -> str | None:
     if not (MIN_AREA_RATIO * 0.5 <= ratio <= MAX_AREA_RATIO * 2):
         return (f"camera {cid}: {width}x{height} cannot have become the published {published_size[0]}x"
                 f"{published_size[1]} camera by undistortion")
+    return None
+
+
+# A rectilinear model (RADIAL, OPENCV, ...) fitted to a wider field than this is most likely an
+# action camera's fisheye mode: on a synthetic 122 deg fisheye orbit RADIAL fitted 120.6 deg
+# and the gate could not bring it under 1 px.
+WIDE_LENS_FOV_DEG = 100.0
+
+
+_FISHEYE_FIX = "set sfm.camera_model to RADIAL_FISHEYE or OPENCV_FISHEYE (ingest --camera-model)"
+
+
+def wide_lens_hint(recon) -> str | None:
+    """For a rejected model: when a camera in use has a rectilinear model over a wider field
+    than WIDE_LENS_FOV_DEG, or an implausible distortion (what a rectilinear model fits to a
+    fisheye's image: k1 -1.35, 1.47x the pixels undistorted, on the synthetic 122 deg orbit where
+    only two frames registered), a sentence naming the lens and the models that follow it."""
+    for cid in colmap.cameras_in_use(recon):
+        camera = recon.cameras[cid]
+        if colmap.is_fisheye(camera):
+            continue
+        name = colmap.camera_model_name(camera)
+        horizontal, vertical = colmap.field_of_view_deg(camera)
+        if max(horizontal, vertical) > WIDE_LENS_FOV_DEG:
+            return (f"camera {cid} ({name}) spans {horizontal:.0f} x {vertical:.0f} deg: a wide (fisheye) lens that "
+                    f"a rectilinear model cannot follow; {_FISHEYE_FIX}")
+        check = check_camera(camera)
+        if not check.plausible:
+            return (f"{check.reason()}: a rectilinear model fits such a distortion to a wide (fisheye) lens; if the "
+                    f"footage is from one, {_FISHEYE_FIX}")
     return None

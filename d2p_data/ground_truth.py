@@ -40,13 +40,24 @@ def load_ground_truth(path: Path, scene: SceneDir) -> dict[str, tuple[np.ndarray
     return out
 
 
+def latest_model_dir(scene: SceneDir) -> Path | None:
+    """The most finished model a scene has: published, gated, or sfm's (a rejected gate leaves
+    its folder empty)."""
+    from .io.model_files import has_binary_model
+
+    for folder in (scene.sparse_dir, scene.gated_model_dir, scene.sfm_model_dir):
+        if folder.is_dir() and has_binary_model(folder):
+            return folder
+    return None
+
+
 def ground_truth_summary(scene: SceneDir, gt_path: Path) -> dict | None:
-    """The poses of the published (else gated) model against a ground-truth file, aligned;
-    None without a model, {"error": ...} when they cannot be compared."""
+    """The poses of the published (else gated, else sfm's) model against a ground-truth file,
+    aligned; None without a model, {"error": ...} when they cannot be compared."""
     from .io import colmap
 
-    model_dir = scene.sparse_dir if scene.sparse_dir.is_dir() else scene.gated_model_dir
-    if not model_dir.is_dir():
+    model_dir = latest_model_dir(scene)
+    if model_dir is None:
         return None
     est = colmap.world_from_cam_poses(colmap.read_model(model_dir))
     true = load_ground_truth(gt_path, scene)

@@ -328,9 +328,10 @@ def pairs_record_problems(record) -> list[str]:
         ok = isinstance(row, dict) and isinstance(row.get("image1"), str) and isinstance(row.get("image2"), str) \
             and isinstance(row.get("covisible"), int) and not isinstance(row.get("covisible"), bool) \
             and isinstance(row.get("overlap"), (int, float)) and not isinstance(row.get("overlap"), bool) \
-            and 0 <= row["overlap"] <= 1
+            and 0 <= row["overlap"] < float("inf")
         if not ok:
-            problems.append(f"pairs[{k}] is not {{image1, image2, covisible, overlap in [0, 1]}}")
+            # overlap may pass 1: observations outside the cropped undistorted view still count
+            problems.append(f"pairs[{k}] is not {{image1, image2, covisible, overlap >= 0}}")
             break
     return problems
 

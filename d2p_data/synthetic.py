@@ -33,7 +33,9 @@ class OrbitSpec:
     height: int = 480
     focal: float = 560.0
     k1: float = -0.04
-    """SIMPLE_RADIAL distortion of the rendering camera."""
+    """Distortion of the rendering camera: SIMPLE_RADIAL's k (lens "radial") or RADIAL_FISHEYE's k1 (lens "fisheye")."""
+    lens: str = "radial"
+    """radial: a rectilinear lens (SIMPLE_RADIAL); fisheye: an equidistant fisheye (RADIAL_FISHEYE, an action camera's wide mode)."""
     radius: float = 7.0
     height_m: float = 2.2
     target_z: float = 1.2
@@ -91,11 +93,33 @@ def orbit_pose(spec: OrbitSpec, time_s: float) -> tuple[np.ndarray, np.ndarray]:
     return look_at(centre, np.array([0.0, 0.0, spec.target_z]))
 
 
+def _fisheye_rays(xd: np.ndarray, yd: np.ndarray, k1: float) -> np.ndarray:
+    """RADIAL_FISHEYE (COLMAP): theta_d = theta (1 + k1 theta^2), the image radius theta_d;
+    solved for the ray's angle theta by Newton's method."""
+    theta_d = np.hypot(xd, yd)
+    theta = theta_d.copy()
+    for _ in range(20):
+        theta -= (theta * (1 + k1 * theta**2) - theta_d) / (1 + 3 * k1 * theta**2)
+    scale = np.where(theta_d > 0, np.sin(theta) / np.maximum(theta_d, 1e-12), 1.0)
+    return np.stack([xd * scale, yd * scale, np.cos(theta)], axis=-1)
+
+
+def camera_record(spec: OrbitSpec) -> dict:
+    """The rendering camera in COLMAP's terms (the ground truth's `camera`)."""
+    if spec.lens == "fisheye":
+        return {"model": "RADIAL_FISHEYE", "width": spec.width, "height": spec.height,
+                "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1, 0.0]}
+    return {"model": "SIMPLE_RADIAL", "width": spec.width, "height": spec.height,
+            "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1]}
+
+
 def _undistorted_rays(spec: OrbitSpec) -> np.ndarray:
-    """(H, W, 3) unit ray directions in camera coordinates, inverting the radial distortion."""
+    """(H, W, 3) unit ray directions in camera coordinates, inverting the lens's distortion."""
     u, v = np.meshgrid(np.arange(spec.width) + 0.5, np.arange(spec.height) + 0.5)
     xd = (u - spec.width / 2) / spec.focal
     yd = (v - spec.height / 2) / spec.focal
+    if spec.lens == "fisheye":
+        return _fisheye_rays(xd, yd, spec.k1)
     xu, yu = xd.copy(), yd.copy()
     for _ in range(20):  # fixed point: x_d = x_u (1 + k1 r_u^2)
         factor = 1 + spec.k1 * (xu**2 + yu**2)
@@ -272,8 +296,45 @@ def make_orbit_video(video_path: Path, gt_path: Path, spec: OrbitSpec = OrbitSpe
 
     write_video(Path(video_path), frames(), fps=spec.fps, crf=crf)
     gt = {"convention": "cam_from_world: x_cam = R @ X_world + t",
-          "camera": {"model": "SIMPLE_RADIAL", "width": spec.width, "height": spec.height,
-                     "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1]},
+          "camera": camera_record(spec),
           "spec": {k: v for k, v in spec.__dict__.items()}, "frames": records}
     Path(gt_path).write_text(json.dumps(gt, indent=1) + "\n", encoding="utf-8")
     return gt
+
+
+# The tags a phone writes, as FFmpeg's numbers: (primaries, transfer, matrix, range).
+STREAM_TAGS = {"sdr": (1, 1, 1, 1), "hlg": (9, 18, 9, 1), "pq": (9, 16, 9, 1)}
+
+
+def write_tagged_video(path: Path, frames: Iterator[np.ndarray], *, fps: float, kind: str, codec: str = "libx265",
+                       encoder_options: dict[str, str] | None = None) -> Path:
+    """Encode frames as a phone tags them: `sdr`, RGB uint8 to 8-bit BT.709 (limited range);
+    `hlg` or `pq`, R'G'B' signal uint16 (full scale, BT.2020 primaries) to 10-bit BT.2020 NCL
+    tagged with that transfer. The caller makes the signal (tests/test_hdr.py, benchmarks/)."""
+    import av
+
+    tags = STREAM_TAGS[kind]
+    with av.open(str(path), "w") as out:
+        stream = None
+        for i, image in enumerate(frames):
+            if stream is None:
+                stream = out.add_stream(codec, rate=fps)
+                stream.width, stream.height = image.shape[1], image.shape[0]
+                stream.pix_fmt = "yuv420p" if kind == "sdr" else "yuv420p10le"
+                stream.options = dict(encoder_options or {})
+                cc = stream.codec_context
+                cc.color_primaries, cc.color_trc, cc.colorspace, cc.color_range = tags
+            if kind == "sdr":
+                frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(
+                    format="yuv420p", dst_colorspace="ITU709", dst_color_range=1)
+            else:
+                frame = av.VideoFrame.from_ndarray(image, format="rgb48le").reformat(
+                    format="yuv420p10le", dst_colorspace="BT2020", dst_color_range=1)
+            frame.color_primaries, frame.color_trc, frame.colorspace, frame.color_range = tags
+            frame.pts = i
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        if stream is not None:
+            for packet in stream.encode(None):
+                out.mux(packet)
+    return path

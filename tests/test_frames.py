@@ -94,8 +94,13 @@ def test_picks_sharpest_frame_per_window_and_drops_blurred_window(tmp_path, cli)
     assert np.corrcoef(preview.astype(float).ravel(), small.ravel())[0, 1] > 0.95
 
 
+# Phones write HEVC (iPhones, Pixels at 4K): rotation and variable frame rate are checked on both.
+CODECS = {"libx264": None, "libx265": {"x265-params": "log-level=error"}}
+
+
+@pytest.mark.parametrize("codec", CODECS)
 @pytest.mark.parametrize("rotation", [90, 270])
-def test_rotation_metadata_is_applied(tmp_path, cli, rotation):
+def test_rotation_metadata_is_applied(tmp_path, cli, rotation, codec):
     import cv2
 
     frames = []
@@ -103,7 +108,8 @@ def test_rotation_metadata_is_applied(tmp_path, cli, rotation):
         image = textured(120, 160, 2).copy()
         image[:20, :40] = 255  # marker in the stored top-left corner
         frames.append(image)
-    video = write_av_video(tmp_path / "rotated.mp4", frames, fps=5, rotation=rotation)
+    video = write_av_video(tmp_path / "rotated.mp4", frames, fps=5, rotation=rotation, codec=codec,
+                           encoder_options=CODECS[codec])
     out = tmp_path / "scene"
     result = cli("frames", video, "--out", out, "--min-frames", 3)
     assert result.exit_code == 0, result.output
@@ -120,7 +126,8 @@ def test_rotation_metadata_is_applied(tmp_path, cli, rotation):
         assert row < 40 and col > 90
 
 
-def test_variable_frame_rate_is_sampled_by_time(tmp_path, cli):
+@pytest.mark.parametrize("codec", CODECS)
+def test_variable_frame_rate_is_sampled_by_time(tmp_path, cli, codec):
     # 0-2 s at 30 fps, 2-5 s at 4 fps, 5-7 s at 12 fps: windows follow time, not frame count.
     times = [i / 30 for i in range(60)] + [2 + i / 4 for i in range(12)] + [5 + i / 12 for i in range(24)]
     base = textured(120, 160, 3)
@@ -131,7 +138,8 @@ def test_variable_frame_rate_is_sampled_by_time(tmp_path, cli):
         if not any(abs(t - s) < 1e-6 for s in sharp_times.values()):
             image = blur(image, 2.0)
         frames.append(image)
-    video = write_av_video(tmp_path / "vfr.mp4", frames, times=times, fps=30)
+    video = write_av_video(tmp_path / "vfr.mp4", frames, times=times, fps=30, codec=codec,
+                           encoder_options=CODECS[codec])
     out = tmp_path / "scene"
     result = cli("frames", video, "--out", out)
     assert result.exit_code == 0, result.output

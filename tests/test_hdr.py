@@ -61,36 +61,12 @@ def _to_hdr_signal(rgb8: np.ndarray, transfer: str) -> np.ndarray:
 
 
 def _write(path: Path, frames: list[np.ndarray], transfer: str | None) -> Path:
-    import av
+    from d2p_data.synthetic import write_tagged_video
 
-    with av.open(str(path), "w") as out:
-        if transfer is None:
-            stream = out.add_stream("libx264", rate=10)
-            stream.pix_fmt = "yuv420p"
-            tags = (1, 1, 1, 1)  # bt709 primaries, transfer, matrix; tv range
-        else:
-            stream = out.add_stream("libx265", rate=10)
-            stream.pix_fmt = "yuv420p10le"
-            stream.options = {"x265-params": "log-level=error"}
-            tags = (9, 16 if transfer == "pq" else 18, 9, 1)
-        stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
-        cc = stream.codec_context
-        cc.color_primaries, cc.color_trc, cc.colorspace, cc.color_range = tags
-        for i, rgb in enumerate(frames):
-            if transfer is None:
-                frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(
-                    format="yuv420p", dst_colorspace="ITU709", dst_color_range=1)
-            else:
-                signal = np.rint(_to_hdr_signal(rgb, transfer) * 65535).astype(np.uint16)
-                frame = av.VideoFrame.from_ndarray(signal, format="rgb48le").reformat(
-                    format="yuv420p10le", dst_colorspace="BT2020", dst_color_range=1)
-            frame.color_primaries, frame.color_trc, frame.colorspace, frame.color_range = tags
-            frame.pts = i
-            for packet in stream.encode(frame):
-                out.mux(packet)
-        for packet in stream.encode(None):
-            out.mux(packet)
-    return path
+    if transfer is None:
+        return write_tagged_video(path, iter(frames), fps=10, kind="sdr", codec="libx264")
+    signals = (np.rint(_to_hdr_signal(rgb, transfer) * 65535).astype(np.uint16) for rgb in frames)
+    return write_tagged_video(path, signals, fps=10, kind=transfer, encoder_options={"x265-params": "log-level=error"})
 
 
 @pytest.fixture(scope="module")
@@ -175,3 +151,59 @@ def test_the_roll_off_keeps_sdr_and_reaches_white_at_the_peak():
     y = mobius(x, 5.0)
     assert np.array_equal(y[x <= KNEE], x[x <= KNEE]) and abs(y[-1] - 1.0) < 1e-6
     assert np.all(np.diff(y) >= -1e-9) and y.max() <= 1.0
+
+
+@pytest.mark.parametrize("name, fmt, telemetry", [("IMG_0001.mov", "mov", False), ("GX010001.MP4", "mp4", True)],
+                         ids=["iphone-mov", "gopro-mp4"])
+def test_phone_containers_publish_only_pixels(tmp_path, cli, name, fmt, telemetry):
+    """An iPhone-like .mov (HEVC after an audio stream, location and device tags) and a
+    GoPro-like .MP4 (also a timed-data stream, like GPMF telemetry, carrying the location): the
+    video stream is the one decoded, and no tag or data reaches a published file."""
+    from fractions import Fraction
+
+    import av
+
+    from helpers import textured
+
+    path = tmp_path / name
+    location, device = "+48.8584+002.2945+035.000/", "iPhone 15 Pro"
+    with av.open(str(path), "w", format=fmt) as out:
+        out.metadata.update({"location": location, "model": device, "make": "Apple"})
+        audio = out.add_stream("aac", rate=8000)
+        data = out.add_data_stream("bin_data") if telemetry else None
+        if data is not None:
+            data.time_base = Fraction(1, 10)
+        video = out.add_stream("libx265", rate=10)
+        video.width, video.height, video.pix_fmt = 160, 120, "yuv420p"
+        video.options = {"x265-params": "log-level=error"}
+        for i in range(70):
+            frame = av.VideoFrame.from_ndarray(textured(120, 160, i % 4), format="bgr24")
+            frame.pts = i
+            for packet in video.encode(frame):
+                out.mux(packet)
+            sound = av.AudioFrame(format="fltp", layout="mono", samples=800)
+            for plane in sound.planes:
+                plane.update(bytes(plane.buffer_size))
+            sound.sample_rate, sound.pts = 8000, i * 800
+            for packet in audio.encode(sound):
+                out.mux(packet)
+            if data is not None:
+                packet = av.Packet(location.encode())
+                packet.stream, packet.pts, packet.dts, packet.time_base = data, i, i, Fraction(1, 10)
+                out.mux(packet)
+        for packet in video.encode(None):
+            out.mux(packet)
+        for packet in audio.encode(None):
+            out.mux(packet)
+    with av.open(str(path)) as check:
+        kinds = [s.type for s in check.streams]
+        assert kinds[0] == "audio" and "video" in kinds and ("data" in kinds) == telemetry, kinds
+        assert check.metadata.get("location") == location or fmt == "mp4"
+    out_dir = tmp_path / "scene"
+    result = cli("frames", path, "--out", out_dir)
+    assert result.exit_code == 0, result.output
+    frames = json.loads((out_dir / "frames.json").read_text())
+    assert len(frames["kept"]) == 7 and frames["colour"]["hdr"] is False
+    for published in [*(out_dir / "frames").iterdir(), out_dir / "frames.json", out_dir / "scene.json"]:
+        content = published.read_bytes()
+        assert b"48.8584" not in content and device.encode() not in content and b"Apple" not in content, published

@@ -274,6 +274,10 @@ def _scene_value(meta: dict, key: str):
         return Path(meta["source"]["path"]).name
     if key == "source.size":
         return "x".join(map(str, meta["source"]["size"]))
+    if key in ("source.colour", "source.published_colour"):  # scene.json's colour record, in words
+        from d2p_data.scene_report.facts import colour_text, published_text
+
+        return (colour_text if key == "source.colour" else published_text)(meta["source"]["colour"])
     value = meta
     for part in key.split("."):
         value = value[part]

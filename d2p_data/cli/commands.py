@@ -26,6 +26,7 @@ def ingest(
     scene: Annotated[Optional[str], typer.Option(help="Scene name [default: the source's file name].")] = None,
     out: Annotated[Path, typer.Option(help="Dataset root; the scene goes to OUT/CATEGORY/SCENE.")] = Path("runs"),
     fps: Annotated[Optional[float], typer.Option(help="Frames per second to keep [default: 1].")] = None,
+    camera_model: Annotated[Optional[str], typer.Option(help="COLMAP camera model (sfm.camera_model): RADIAL_FISHEYE or OPENCV_FISHEYE for an action camera's wide modes, FULL_OPENCV for a wide rectilinear lens [default: the category's, auto].")] = None,
     manifest: Annotated[Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")] = None,
     ground_truth: Annotated[Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")] = None,
@@ -42,6 +43,8 @@ def ingest(
     overrides = parse_set(set_ or [])
     if fps is not None:
         overrides.setdefault("frames", {})["fps"] = fps
+    if camera_model is not None:
+        overrides.setdefault("sfm", {})["camera_model"] = camera_model
     spec, categories = scene_spec(Path(source), name=scene, category=category, manifest=manifest,
                                   ground_truth=ground_truth, anonymise=anonymise)
     result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,

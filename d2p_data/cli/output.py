@@ -106,9 +106,14 @@ def ground_truth_lines(scene: SceneDir, gt_path: Path) -> list[str]:
         f"max {100 * s['position_max_rel']:.2f} % of the trajectory radius",
         f"  relative rotation error (all pairs): median {s['relative_rotation_median_deg']:.3f} deg",
     ]
+    from ..io.model_files import has_binary_model
+
     true_camera = json.loads(Path(gt_path).read_text(encoding="utf-8")).get("camera")
-    if true_camera and scene.gated_model_dir.is_dir():
-        cameras = colmap.camera_summaries(colmap.read_model(scene.gated_model_dir))
+    # the distorted camera: the gate's model, or sfm's where the gate rejected the scene
+    distorted = next((d for d in (scene.gated_model_dir, scene.sfm_model_dir) if d.is_dir() and has_binary_model(d)),
+                     None)
+    if true_camera and distorted is not None:
+        cameras = colmap.camera_summaries(colmap.read_model(distorted))
         if len(cameras) == 1:
             est = cameras[0]
             lines.append(f"  focal length: {est['params'][0]:.1f} px recovered, {true_camera['params'][0]:.1f} px "

@@ -23,6 +23,7 @@ SDR sources are decoded exactly as before (steps 1 and the 8-bit conversion only
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -178,25 +179,66 @@ def mobius(x: np.ndarray, peak: float, knee: float = KNEE) -> np.ndarray:
     (x and peak relative to SDR white)."""
     if peak <= 1.0:
         return np.minimum(x, 1.0)
-    a = -knee * knee * (peak - 1) / (knee * knee - 2 * knee + peak)
-    b = (knee * knee - 2 * knee * peak + peak) / (peak - 1)
+    a, b = _mobius_coefficients(peak, knee)
     rolled = (b * b + 2 * b * knee + knee * knee) / (b - a) * (x + a) / (x + b)
     return np.where(x <= knee, x, np.minimum(rolled, 1.0))
 
 
+@functools.lru_cache(maxsize=4)
+def _signal_table(transfer: str) -> np.ndarray:
+    """65536 entries, one per 16-bit code of a channel: PQ -> display light relative to SDR
+    white; HLG -> normalised scene light (the OOTF, which mixes the channels, comes after).
+    The transfer functions are per channel: a table lookup replaces a power or an exp per
+    sample (0.44 s a 1080p frame in numpy, most of a 4K HDR video's extra time)."""
+    e = np.arange(65536, dtype=np.float64) / 65535.0
+    if transfer == "smpte2084":
+        return (pq_eotf(e) / HDR_REFERENCE_WHITE_NITS).astype(np.float32)
+    return hlg_inverse_oetf(e).astype(np.float32)
+
+
+_ENCODE_STEPS = 1 << 18
+
+
+@functools.lru_cache(maxsize=1)
+def _encode_table() -> np.ndarray:
+    """Relative display light in [0, 1], in 2^18 steps -> the 8-bit SDR signal (inverse BT.1886):
+    fine enough that the first step above black is 1.4 codes."""
+    x = np.arange(_ENCODE_STEPS + 1, dtype=np.float64) / _ENCODE_STEPS
+    return np.clip(np.rint(np.power(x, 1 / SDR_GAMMA) * 255.0), 0, 255).astype(np.uint8)
+
+
 def hdr_to_sdr(signal_rgb: np.ndarray, tags: ColourTags) -> np.ndarray:
-    """Non-linear BT.2020 R'G'B' (uint16 full scale, as swscale's rgb48) -> SDR BT.709 RGB uint8."""
-    e = signal_rgb.astype(np.float32) / 65535.0
-    if tags.transfer == "smpte2084":
-        light, peak = pq_eotf(e), tags.peak_nits or PQ_DEFAULT_PEAK_NITS
-    else:
-        light, peak = hlg_display_light(e), HLG_DISPLAY_PEAK_NITS
-    relative = (light / HDR_REFERENCE_WHITE_NITS).astype(np.float32) @ BT2020_TO_BT709.T
-    relative = np.maximum(relative, 0)
-    top = relative.max(axis=-1, keepdims=True)
-    scale = np.where(top > KNEE, mobius(top, peak / HDR_REFERENCE_WHITE_NITS) / np.maximum(top, 1e-6), 1.0)
-    sdr = np.power(np.clip(relative * scale, 0, 1), 1 / SDR_GAMMA)
-    return np.clip(np.rint(sdr * 255.0), 0, 255).astype(np.uint8)
+    """Non-linear BT.2020 R'G'B' (uint16 full scale, as swscale's rgb48) -> SDR BT.709 RGB uint8.
+
+    One compiled loop visits each pixel once (numba, no fastmath, no parallel loop: the same
+    bytes on any machine load): table lookups for the per-channel transfer and the final gamma,
+    the OOTF, the primaries, the roll-off. In numpy the same steps took 0.44 s a 1080p frame
+    (0.08 in cache-sized bands with cv2.transform), most of a 4K HDR video's extra time."""
+    from ._colour_kernel import convert
+
+    hlg = tags.transfer != "smpte2084"
+    peak = HLG_DISPLAY_PEAK_NITS if hlg else (tags.peak_nits or PQ_DEFAULT_PEAK_NITS)
+    peak_rel = peak / HDR_REFERENCE_WHITE_NITS
+    a, b = _mobius_coefficients(peak_rel, KNEE)
+    out = np.empty(signal_rgb.shape, np.uint8)
+    convert(np.ascontiguousarray(signal_rgb), _signal_table(tags.transfer), hlg, _ootf_table(),
+            BT2020_TO_BT709.astype(np.float64), KNEE, peak_rel, a, b, _encode_table(), _ENCODE_STEPS, out)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _ootf_table() -> np.ndarray:
+    """HLG scene luminance Ys in [0, 1], in 2^18 steps -> BT.2100's OOTF factor Lw Ys^(gamma - 1)
+    relative to SDR white (the reference 1000 cd/m2 display: gamma 1.2)."""
+    gamma = 1.2 + 0.42 * np.log10(HLG_DISPLAY_PEAK_NITS / 1000.0)
+    ys = np.arange(_ENCODE_STEPS + 1, dtype=np.float64) / _ENCODE_STEPS
+    return HLG_DISPLAY_PEAK_NITS / HDR_REFERENCE_WHITE_NITS * np.power(ys, gamma - 1)
+
+
+def _mobius_coefficients(peak: float, knee: float) -> tuple[float, float]:
+    a = -knee * knee * (peak - 1) / (knee * knee - 2 * knee + peak)
+    b = (knee * knee - 2 * knee * peak + peak) / (peak - 1)
+    return a, b
 
 
 def sdr_luma_lut(tags: ColourTags) -> np.ndarray:

@@ -77,16 +77,16 @@ class DecodedFrame:
     frame: object  # av.VideoFrame; kept opaque so callers need not import av
 
     def luma(self) -> np.ndarray:
-        """(H, W) uint8 luma, a view on the decoder buffer where the format allows it."""
+        """(H, W) luma, a view on the decoder buffer where the format allows it: uint8, or the
+        10-bit codes in uint16 for 10-bit formats."""
         frame = self.frame
         if frame.format.name in _LUMA_FIRST:  # type: ignore[attr-defined]
             plane = frame.planes[0]  # type: ignore[attr-defined]
             buf = np.frombuffer(plane, np.uint8)
             return buf.reshape(plane.height, plane.line_size)[:, : plane.width]
-        if frame.format.name in _LUMA10_FIRST:  # type: ignore[attr-defined]
+        if frame.format.name in _LUMA10_FIRST:  # uint16 words: frames.sharpness samples, then shifts
             plane = frame.planes[0]  # type: ignore[attr-defined]
-            words = np.frombuffer(plane, np.uint16).reshape(plane.height, plane.line_size // 2)[:, : plane.width]
-            return (words >> 2).astype(np.uint8)
+            return np.frombuffer(plane, np.uint16).reshape(plane.height, plane.line_size // 2)[:, : plane.width]
         return frame.to_ndarray(format="gray")  # type: ignore[attr-defined]
 
     def bgr(self, width: int, height: int, colour: ColourTags | None = None) -> np.ndarray:

@@ -208,6 +208,8 @@ def summary(meta: dict, rows: list[StageRow], frames: list[FrameRow]) -> dict[st
         "source.duration_s": source.get("duration_s"),
         "source.size": "x".join(str(v) for v in source["size"]) if source.get("size") else None,
         "source.rotation": source.get("rotation"),
+        "source.colour": colour_text(source.get("colour")),
+        "source.published_colour": published_text(source.get("colour")),
         "stats.frames.decoded": frames_stats.get("decoded"),
         "stats.frames.kept": frames_stats.get("kept"),
         "stats.frames.dropped_blurred": frames_stats.get("dropped_blurred"),
@@ -223,6 +225,27 @@ def summary(meta: dict, rows: list[StageRow], frames: list[FrameRow]) -> dict[st
     if not frames_stats and frames:
         out["images"] = len(frames)
     return {k: v for k, v in out.items() if v is not None}
+
+
+_TRANSFER_NAMES = {"arib-std-b67": "HLG", "smpte2084": "PQ"}
+
+
+def colour_text(colour) -> str | None:
+    """`HDR HLG: arib-std-b67, bt2020, bt2020nc, tv` (transfer, primaries, matrix, range as the
+    stream declares them)."""
+    if not isinstance(colour, dict):
+        return None
+    kind = f"HDR {_TRANSFER_NAMES.get(colour.get('transfer'), '')}".strip() if colour.get("hdr") else "SDR"
+    return f"{kind}: " + ", ".join(str(colour.get(k)) for k in ("transfer", "primaries", "matrix", "range"))
+
+
+def published_text(colour) -> str | None:
+    """What the published frames are, in a few words (frames.json holds the whole conversion)."""
+    if not isinstance(colour, dict):
+        return None
+    if colour.get("hdr"):
+        return "SDR BT.709, tone-mapped (BT.2100, BT.2408 reference white, Mobius roll-off)"
+    return f"as decoded ({colour.get('matrix_used')} matrix)"
 
 
 def anonymisation_facts(scene: SceneDir) -> dict[str, Any] | None:

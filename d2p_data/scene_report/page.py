@@ -92,7 +92,8 @@ def _figure(src: str, alt: str, caption: str = "", data: str = "") -> str:
 
 SUMMARY_LABELS = {
     "category": "category", "source.name": "source", "source.duration_s": "duration (s)",
-    "source.size": "source size (px)", "source.rotation": "rotation (deg)", "stats.frames.decoded": "frames decoded",
+    "source.size": "source size (px)", "source.rotation": "rotation (deg)", "source.colour": "colour (as the stream declares it)",
+    "source.published_colour": "published colour", "stats.frames.decoded": "frames decoded",
     "stats.frames.kept": "frames kept", "stats.frames.dropped_blurred": "frames dropped as blurred",
     "stats.sfm.registered": "registered", "stats.sfm.total": "of frames", "images": "published images",
     "stats.gate.error_before": "reprojection error before the gate (px)",

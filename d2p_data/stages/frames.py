@@ -79,7 +79,7 @@ class FramesOptions:
                             "min_frames": (1, 1 << 20), "min_sharpness": (0, 1e9)})
 
 
-def sharpness(gray: np.ndarray, size: int) -> float:
+def sharpness(gray: np.ndarray, size: int, lut: np.ndarray | None = None) -> float:
     """Variance of the Laplacian of `gray` point-sampled to a long side of `size`.
 
     Point sampling (not area averaging) keeps this well under a millisecond for a 1080p frame,
@@ -95,6 +95,10 @@ def sharpness(gray: np.ndarray, size: int) -> float:
         small = np.ascontiguousarray(gray[::steps[1], ::steps[0]])
     else:
         small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST)
+    if small.dtype == np.uint16:  # 10-bit luma in 16-bit words (HDR video): its top 8 bits
+        small = (small >> 2).astype(np.uint8)
+    if lut is not None:  # after the sampling, which picks pixels: the same as before it, on fewer
+        small = lut[small]
     lap = cv2.Laplacian(small, cv2.CV_16S, ksize=3)
     _, std = cv2.meanStdDev(lap)
     return float(std[0, 0] ** 2)
@@ -197,7 +201,7 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         to_sdr = sdr_luma_lut(info.colour) if info.colour is not None and info.colour.hdr else None
 
         def score(gray: np.ndarray) -> float:
-            return sharpness(gray if to_sdr is None else to_sdr[gray], opts.sharpness_size)
+            return sharpness(gray, opts.sharpness_size, to_sdr)
 
         def write(win: int, value: float, dec, segment: int) -> tuple[int, dict]:
             image = rotate_ccw(dec.bgr(out_w, out_h, info.colour), rotation)

@@ -242,6 +242,7 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
              "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
              "observations_removed": initial.observations - current.observations}
     if not passed:
-        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}")
+        lens = cameras.wide_lens_hint(recon)
+        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""))
     return StageResult("done", stats)
 

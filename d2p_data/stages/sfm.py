@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
 
-from .. import match_pairs, parallax
+from .. import cameras, match_pairs, parallax
 from ..backends import features
 from ..errors import InputError, StageError
 from ..io import colmap, frames_index, pair_lists
@@ -35,7 +35,10 @@ from .base import StageResult
 log = get_logger(__name__)
 VERSION = 3
 
-CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]
+# FULL_OPENCV for wide rectilinear lenses; the fisheye models for action cameras' wide modes
+# (GoPro Wide, SuperView: 120-150 deg), which RADIAL's two coefficients cannot follow.
+CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
+                      "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -385,6 +388,8 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, mapper
     too_few = best is None or rejected is not None
     if rejected is None:
         rejected = parallax.rejection(evidence, opts.min_triangulation_angle)
+    if rejected is not None and best is not None and (lens := cameras.wide_lens_hint(best)):
+        rejected += f"; {lens}"
     return {
         **_header(mode, mapper, opts),
         "total": total, "registered": count, "num_models": len(models),

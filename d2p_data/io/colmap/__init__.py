@@ -23,22 +23,22 @@ from .model import (
     camera_model_name, camera_is_undistorted, project_normalised, undistorted_camera,
     undistorted_size, camera_from_record, radial_displacement, simplify_camera, reprojection_errors,
     deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
-    undistort,
+    undistort, FISHEYE_MODELS, is_fisheye, undistort_options, field_of_view_deg,
 )
 from .views import (
     PosedImage, posed_images, ImagePoints, image_points, observations,
 )
 
 __all__ = [
-    "CHUNKS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
+    "CHUNKS", "FISHEYE_MODELS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
     "ImagePoints", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
     "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
     "camera_model_name", "camera_summaries", "cameras_in_use", "colmap_log", "create_database",
-    "database_image_stats", "database_images", "deregister_images", "extract_sift",
-    "filter_observations", "image_points", "import_images", "map_global", "map_incremental",
+    "database_image_stats", "database_images", "deregister_images", "field_of_view_deg", "extract_sift",
+    "filter_observations", "image_points", "is_fisheye", "import_images", "map_global", "map_incremental",
     "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images",
     "project_normalised", "radial_displacement", "raw_matches", "read_features", "read_model",
     "reprojection_errors", "shared_observations", "simplify_camera", "triangulation_angles",
-    "two_view_configurations", "undistort", "undistorted_camera", "undistorted_size", "version",
+    "two_view_configurations", "undistort", "undistort_options", "undistorted_camera", "undistorted_size", "version",
     "world_from_cam_poses", "write_features", "write_matches_and_verify", "write_model",
 ]

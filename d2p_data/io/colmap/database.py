@@ -91,7 +91,34 @@ def import_images(database: Path, image_dir: Path, names: Sequence[str],
     reader, mode = _reader(camera)
     create_database(database)  # import_images needs the file and its tables
     pc.import_images(database, image_dir, camera_mode=mode, image_names=sorted(names), options=reader)
+    if not camera.params:
+        _fisheye_focal_prior(database)
     return database_images(database)
+
+
+# COLMAP starts every camera without known intrinsics at a focal length of 1.2 x its long side,
+# a rectilinear lens of about 45 deg. An equidistant fisheye maps angle to radius (r = f theta):
+# started there, a 120-150 deg lens verifies no pair at all (0 of 190 on a synthetic 122 deg
+# orbit); started at the focal length of a 120 deg lens it reconstructs (20 of 20 registered).
+FISHEYE_PRIOR_FOV_DEG = 120.0
+
+
+def _fisheye_focal_prior(database: Path) -> None:
+    from .model import is_fisheye
+
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for camera in db.read_all_cameras():
+            if is_fisheye(camera) and not camera.has_prior_focal_length:
+                focal = max(camera.width, camera.height) / 2 / np.radians(FISHEYE_PRIOR_FOV_DEG / 2)
+                params = np.array(camera.params, dtype=np.float64)
+                params[list(camera.focal_length_idxs())] = focal
+                camera.params = params.tolist()
+                # COLMAP verifies pairs of cameras without a prior with a fundamental matrix,
+                # which no fisheye image follows; with one, through the camera model (the
+                # focal length is still refined by mapping and the gate)
+                camera.has_prior_focal_length = True
+                db.update_camera(camera)
 
 
 def database_images(database: Path) -> dict[str, tuple[int, int, int]]:

@@ -178,11 +178,47 @@ def project_normalised(camera, rays: np.ndarray) -> np.ndarray:
     return camera.img_from_cam(np.ascontiguousarray(rays, dtype=np.float64), check_cheirality=False)
 
 
-def undistorted_camera(camera):
-    """The PINHOLE camera COLMAP's undistorter (default options, as the undistort stage runs
-    it) makes of `camera`."""
+# Lenses wider than a rectilinear model reaches (action cameras' Wide and SuperView modes).
+FISHEYE_MODELS = ("SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "THIN_PRISM_FISHEYE",
+                  "RAD_TAN_THIN_PRISM_FISHEYE", "FOV")
+
+
+def is_fisheye(camera) -> bool:
+    return camera.model.name in FISHEYE_MODELS
+
+
+def undistort_options(camera):
+    """COLMAP's undistorter options for `camera`, the published view's policy. Rectilinear
+    models: COLMAP's defaults (the focal length kept, the valid region's inscribed rectangle).
+    Fisheye models: the same view, whose periphery a pinhole stretches to 1.5-2.5x the
+    pixels at 100-150 deg, scaled down (max_image_size) to at most the original's pixel count:
+    the whole field the pinhole can show, at the original resolution's budget."""
     pc = _pycolmap()
-    return pc.undistort_camera(pc.UndistortCameraOptions(), camera)
+    options = pc.UndistortCameraOptions()
+    if is_fisheye(camera):
+        full = pc.undistort_camera(options, camera)
+        ratio = full.width * full.height / float(camera.width * camera.height)
+        if ratio > 1.0:
+            options.max_image_size = int(max(full.width, full.height) / np.sqrt(ratio))
+    return options
+
+
+def field_of_view_deg(camera) -> tuple[float, float]:
+    """(horizontal, vertical) angle between the rays through the middles of opposite image
+    edges, through the camera's distortion."""
+    edges = np.array([[0, camera.height / 2], [camera.width, camera.height / 2],
+                      [camera.width / 2, 0], [camera.width / 2, camera.height]], np.float64)
+    rays = np.c_[camera.cam_from_img(edges), np.ones(4)]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return (float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1, 1)))),
+            float(np.degrees(np.arccos(np.clip(rays[2] @ rays[3], -1, 1)))))
+
+
+def undistorted_camera(camera):
+    """The PINHOLE camera COLMAP's undistorter (with undistort_options, as the undistort stage
+    runs it) makes of `camera`."""
+    pc = _pycolmap()
+    return pc.undistort_camera(undistort_options(camera), camera)
 
 
 def undistorted_size(camera) -> tuple[int, int]:
@@ -317,7 +353,13 @@ def world_from_cam_poses(recon) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 def undistort(model_dir: Path, image_dir: Path, work_dir: Path, num_threads: int) -> tuple[Path, Path]:
     """Undistort to PINHOLE; returns (images folder, sparse folder) inside work_dir."""
     pc = _pycolmap()
-    pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP",
+    recon = pc.Reconstruction(model_dir)
+    in_use = [recon.cameras[cid] for cid in cameras_in_use(recon)]
+    options = undistort_options(in_use[0]) if in_use else pc.UndistortCameraOptions()
+    if len({undistort_options(c).max_image_size for c in in_use}) > 1:
+        raise StageError("fisheye cameras of several sizes cannot share one undistortion: use one shared camera",
+                         path=model_dir)
+    pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP", undistort_options=options,
                         num_threads=resolve_threads(num_threads))
     images, sparse = work_dir / "images", work_dir / "sparse"
     if not images.is_dir() or not sparse.is_dir():
