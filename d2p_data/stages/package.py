@@ -28,7 +28,7 @@ from ..validate import validate_tarball
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 1
+VERSION = 2  # 2: the source's colour record is published
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,10 +45,12 @@ def published_meta(meta: dict) -> dict:
     """scene.json as published: provenance, options, stats; no local paths, no times."""
     source = meta.get("source", {})
     return {
-        "schema": 1, "name": meta["name"], "category": meta["category"], "tool": meta["tool"],
+        "schema": protocol.SCENE_SCHEMA, "name": meta["name"], "category": meta["category"], "tool": meta["tool"],
         "source": {"name": Path(source.get("path", "")).name, "kind": source.get("kind"),
                    "sha256": source.get("sha256"), "bytes": source.get("bytes"),
-                   "duration_s": source.get("duration_s"), "size": source.get("size")},
+                   "duration_s": source.get("duration_s"), "size": source.get("size"),
+                   # what the video declared and what was published (an HDR source tone-mapped)
+                   **({"colour": source["colour"]} if source.get("colour") else {})},
         "device": meta.get("device", "unknown"), "licence": meta.get("licence", "unknown"),
         "anonymisation": anonymisation_record(meta),
         "options": meta.get("options", {}),
