@@ -166,14 +166,6 @@ def hlg_inverse_oetf(signal: np.ndarray) -> np.ndarray:
     return np.where(e <= 0.5, low, high)
 
 
-def hlg_display_light(signal_rgb: np.ndarray, peak: float = HLG_DISPLAY_PEAK_NITS) -> np.ndarray:
-    """HLG R'G'B' -> display light (cd/m2) through BT.2100's OOTF (gamma 1.2 at 1000 cd/m2)."""
-    scene = hlg_inverse_oetf(signal_rgb)
-    luminance = np.maximum(scene @ _BT2020_LUMA, 0)[..., None]
-    gamma = 1.2 + 0.42 * np.log10(peak / 1000.0)
-    return peak * np.power(luminance, gamma - 1) * scene
-
-
 def mobius(x: np.ndarray, peak: float, knee: float = KNEE) -> np.ndarray:
     """The Mobius roll-off: identity up to `knee`, then a smooth curve that reaches 1 at `peak`
     (x and peak relative to SDR white)."""
@@ -219,11 +211,19 @@ def hdr_to_sdr(signal_rgb: np.ndarray, tags: ColourTags) -> np.ndarray:
     hlg = tags.transfer != "smpte2084"
     peak = HLG_DISPLAY_PEAK_NITS if hlg else (tags.peak_nits or PQ_DEFAULT_PEAK_NITS)
     peak_rel = peak / HDR_REFERENCE_WHITE_NITS
-    a, b = _mobius_coefficients(peak_rel, KNEE)
     out = np.empty(signal_rgb.shape, np.uint8)
-    convert(np.ascontiguousarray(signal_rgb), _signal_table(tags.transfer), hlg, _ootf_table(),
-            BT2020_TO_BT709.astype(np.float64), KNEE, peak_rel, a, b, _encode_table(), _ENCODE_STEPS, out)
+    convert(np.ascontiguousarray(signal_rgb), _signal_table(tags.transfer), hlg, _BT2020_LUMA.astype(np.float64),
+            _ootf_table(), BT2020_TO_BT709.astype(np.float64), KNEE, peak_rel, _rolloff_table(peak_rel),
+            _encode_table(), _ENCODE_STEPS, out)
     return out
+
+
+@functools.lru_cache(maxsize=4)
+def _rolloff_table(peak_rel: float) -> np.ndarray:
+    """max(R, G, B) from the knee to the peak, in 2^18 steps -> the factor `mobius` scales the
+    pixel by (above the peak the curve is 1: the factor is 1 / max)."""
+    top = KNEE + (peak_rel - KNEE) * np.arange(_ENCODE_STEPS + 1, dtype=np.float64) / _ENCODE_STEPS
+    return mobius(top, peak_rel) / np.maximum(top, 1e-12)
 
 
 @functools.lru_cache(maxsize=1)
