@@ -139,13 +139,11 @@ def scene_spec(source: Path, *, name: str | None = None, category: str = "statue
 
 
 def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any],
-                         scene_root: Path | None = None, record: dict | None = None) -> tuple[SceneDir, bool]:
+                         scene_root: Path | None = None, record: dict | None = None) -> SceneDir:
     """The scene folder for spec (OUT/CATEGORY/SCENE unless scene_root is given), (re)writing
-    scene.json; True if this call created it. `record` is describe_source's, when the caller
-    already checked the source."""
+    scene.json. `record` is describe_source's, when the caller already checked the source."""
     record = record or describe_source(spec.source, options["frames"])
     scene = SceneDir(Path(scene_root)) if scene_root else SceneDir.create(out_root, spec.category, spec.name)
-    created = not scene.scene_json_path.exists()  # the folder itself may hold just the run's lock
     ensure_writable_dir(scene.root)
     meta = new_meta(spec, record, options)
     if scene.exists():
@@ -153,7 +151,7 @@ def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any
         meta["created"] = old.get("created", meta["created"])
         meta.update({k: old[k] for k in ("stats", "gate", "cameras") if k in old})
     scene.write_meta(meta)
-    return scene, created
+    return scene
 
 
 def check_output_place(record: dict, scene: SceneDir, out_root: Path | None) -> None:
@@ -201,25 +199,17 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
     # A lock held by another run is refused before this run owns anything of the folder.
     with exclusive_lock(scene.lock_path, f"scene {spec.name}"):
         try:
-            return _ingest_locked(spec, Path(out_root), options, scene_root, force, from_stage, until, record)
-        except BaseException:
-            # A scene this call created and that never finished a stage is not left behind;
-            # a folder that was there before keeps everything it held.
+            scene = open_or_create_scene(spec, Path(out_root), options, scene_root, record)
+            select = list(STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else STAGE_NAMES)
+            outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
+        except BaseException as exc:
             if new_scene and not _any_stage_done(scene):
+                # A scene this call created and that never finished a stage is not left behind;
+                # a folder that was there before keeps everything it held.
                 created_paths.remove_created()
+            elif isinstance(exc, Exception):
+                write_report(scene)  # where it stopped, and why, is what its report is most needed for
             raise
-
-
-def _ingest_locked(spec: SceneSpec, out_root: Path, options: dict[str, Any], scene_root: Path | None,
-                   force: bool, from_stage: str | None, until: str | None, record: dict) -> IngestResult:
-    scene, created = open_or_create_scene(spec, Path(out_root), options, scene_root, record)
-    select = list(STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else STAGE_NAMES)
-    try:
-        outcomes = run_stages(scene, options, select=select, force=force, from_stage=from_stage)
-    except BaseException as exc:
-        if not (created and not _any_stage_done(scene)) and isinstance(exc, Exception):
-            write_report(scene)  # where it stopped, and why, is what its report is most needed for
-        raise
     write_report(scene)
     return IngestResult(scene, outcomes)
 
