@@ -3,15 +3,10 @@
 # Keys are checked strictly: an unknown key, a wrong type or a missing file is an error with its line.
 version: 1
 
-# Category presets on top of the built-in ones (statues: SIFT + exhaustive brute-force matching;
-# vegetation: ALIKED + LightGlue, exhaustive up to 30 frames, else each frame with its next 10).
-# Any stage option may be set here.
-categories:
-  statues:
-    sfm: {feature_backend: sift, matching: exhaustive}
-  vegetation:
-    sfm: {feature_backend: aliked_lightglue, matching: auto, exhaustive_max_images: 30}
-    gate: {max_observation_error: 2.0}
+# The category presets are the built-in ones (d2p_data/categories.py, docs/stages.md): statues,
+# SIFT + COLMAP's brute-force matcher on each frame's next 10 and 5 look-alike frames; vegetation,
+# ALIKED + LightGlue on each frame's next 3 and 3 look-alike frames, 2 px gate filter. Add a
+# `categories:` mapping here to change one (e.g. statues: {sfm: {matching: exhaustive}}) or add one.
 
 scenes:
   - name: orbit

@@ -7,7 +7,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from .errors import InputError
-from .log import get_logger, progress_bar
+from .build_progress import BuildProgress
+from .log import get_logger
 from .io.fsutil import ensure_writable_dir
 from .manifest import Manifest, SceneSpec
 from .parallel import available_cores
@@ -41,11 +42,12 @@ def _build_local(specs: list[SceneSpec], out: Path, categories: dict, jobs: int,
                  timeout: float | None) -> list[SceneOutcome]:
     threads = max(1, available_cores() // max(1, jobs))
     outcomes: list[SceneOutcome] = []
-    with progress_bar(desc="build", total=len(specs), unit="scene") as bar:
+    with BuildProgress(specs, out, parallel=jobs) as progress:
         if jobs <= 1:
             for spec in specs:
+                progress.started(spec)
                 outcomes.append(build_one(spec, out, categories, threads, force, timeout))
-                bar.update(1)
+                progress.finished(outcomes[-1])
         else:
             # spawn, not fork: forking a process that already runs COLMAP/FFmpeg threads deadlocks.
             with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -53,7 +55,7 @@ def _build_local(specs: list[SceneSpec], out: Path, categories: dict, jobs: int,
                            for spec in specs]
                 for future in as_completed(futures):
                     outcomes.append(future.result())
-                    bar.update(1)
+                    progress.finished(outcomes[-1])
     return outcomes
 
 

@@ -67,3 +67,12 @@ def configure_cli_logging(verbosity: int, package: str = PACKAGE_LOGGER) -> None
     handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     handler._d2p_console = True  # type: ignore[attr-defined]
     logger.addHandler(handler)
+
+
+def format_duration(seconds: float) -> str:
+    """'45 s', '12 min', '2.5 h': a figure a person plans with."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"

@@ -92,3 +92,13 @@ def sequential_pairs(names: list[str], overlap: int, loop_stride: int) -> list[t
                 if j != i:
                     pairs.add((min(i, j), max(i, j)))
     return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def retrieval_pairs(database, names: list[str], neighbours: int, candidates: int, keypoints: int) -> list[SelectedPair]:
+    """Neighbours and look-alike frames from the descriptors already in a COLMAP database, a
+    sample of `keypoints` descriptors per frame."""
+    from .io import colmap
+
+    images = colmap.database_images(database)
+    samples = [descriptor_sample(colmap.read_features(database, images[n][0])[1], keypoints) for n in names]
+    return select_pairs(names, mutual_neighbour_counts(samples), neighbours, candidates)

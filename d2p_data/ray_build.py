@@ -19,8 +19,9 @@ import socket
 import uuid
 from pathlib import Path
 
+from .build_progress import BuildProgress
 from .build_scene import SceneOutcome, build_one
-from .log import get_logger, progress_bar
+from .log import get_logger
 from .ray_executor import MAX_RETRIES, ray_session
 
 log = get_logger(__name__)
@@ -60,16 +61,19 @@ def build_on_ray(specs: list, out: Path, categories: dict, *, force: bool, addre
     try:
         with ray_session(address) as ray:
             task = ray.remote(max_retries=MAX_RETRIES, retry_exceptions=False)(_scene_task)
-            refs = {}
+            refs, cpus = {}, []
             for spec in specs:
                 res = scene_resources(spec, categories)
+                cpus.append(res["num_cpus"])
                 refs[task.options(name=f"d2p-build:{spec.category}/{spec.name}", **res).remote(
                     spec, Path(out), categories, int(res["num_cpus"]), force, timeout, token)] = spec
             log.info("build: %d scenes submitted to Ray (%s)", len(refs), ", ".join(
                 f"{k}={v:g}" for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")))
             outcomes, pending = [], list(refs)
             try:
-                with progress_bar(desc="build (ray)", total=len(refs), unit="scene") as bar:
+                # scenes at a time, for the ETA: the cluster's CPUs over a scene's ask
+                parallel = max(1, int(ray.cluster_resources().get("CPU", 1) // max(1.0, max(cpus, default=1))))
+                with BuildProgress(specs, Path(out), parallel=parallel, desc="build (ray)") as progress:
                     while pending:
                         done, pending = ray.wait(pending, num_returns=1)
                         for ref in done:
@@ -80,7 +84,7 @@ def build_on_ray(specs: list, out: Path, categories: dict, *, force: bool, addre
                                 outcomes.append(SceneOutcome(spec.name, spec.category, "failed", "-",
                                                              f"{type(exc).__name__}: {str(exc).splitlines()[0]}",
                                                              0.0, "?"))
-                            bar.update(1)
+                            progress.finished(outcomes[-1])
             except KeyboardInterrupt:
                 for ref in pending:
                     ray.cancel(ref, force=True)  # every scene stays resumable: its finished stages are kept

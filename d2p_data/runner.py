@@ -21,6 +21,7 @@ from .errors import D2PError, InputError, MissingDependencyError
 from .io.fsutil import exclusive_lock, is_disk_full, no_space_error, remove_stale_temps
 from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
+from . import resources
 from .options import options_to_dict, result_options
 from .scene import SceneDir
 from .stages import STAGE_NAMES, STAGES, Stage, stage_by_name
@@ -201,6 +202,7 @@ def _run_one(
             "options": options_to_dict(opts), "started": now_iso()}
     state.set(stage.name, {**base, "status": "running"})
     log.debug("%s: running with %s", stage.name, options_to_dict(opts))
+    measured = resources.reset_peak()
     start = time.perf_counter()
     try:
         result = stage.run(scene, opts)
@@ -216,8 +218,10 @@ def _run_one(
         pkg_logger.removeHandler(handler)
         handler.close()
     seconds = time.perf_counter() - start
+    peak = resources.peak_rss_mb() if measured else None
     state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
                            "finished": now_iso(), "seconds": round(seconds, 3),
+                           **({"peak_rss_mb": round(peak, 1)} if peak is not None else {}),
                            "outputs": outputs_fingerprint(scene, stage.outputs(scene))})
     _refresh_rewritten_outputs(scene, state, stage)
     _record_stats(scene, stage.name, result)

@@ -55,3 +55,23 @@ class SceneState:
             changed |= self.stages.pop(name, None) is not None
         if changed:
             self.save()
+
+
+@dataclass(frozen=True)
+class StageCost:
+    """What a stage's last run took: wall seconds, and the process's peak memory while it ran, where measured."""
+
+    seconds: float
+    peak_rss_mb: float | None
+
+
+def stage_costs(state: SceneState) -> dict[str, StageCost]:
+    """The recorded cost of each stage that ran to an end (done or rejected), in stage order;
+    stages skipped as unchanged keep the cost of the run that made their outputs."""
+    costs = {}
+    for name, entry in state.stages.items():
+        seconds = entry.get("seconds")
+        if entry.get("status") in ("done", "rejected") and isinstance(seconds, (int, float)):
+            peak = entry.get("peak_rss_mb")
+            costs[name] = StageCost(float(seconds), float(peak) if isinstance(peak, (int, float)) else None)
+    return costs

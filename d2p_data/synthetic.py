@@ -165,9 +165,10 @@ def _hit_picture(pic: Picture, centre: np.ndarray, d: np.ndarray, best_t: np.nda
     colour[hit] = pic.image[row, col, ::-1].astype(np.float32) / 255.0  # BGR picture, RGB buffer
 
 
-def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray,
-           pictures: tuple[Picture, ...] = ()) -> np.ndarray:
-    """(H, W, 3) uint8 BGR image of the scene from the camera cam_from_world = (R, t)."""
+def _trace(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.ndarray,
+           pictures: tuple[Picture, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along each ray to the first surface (inf: sky) and its RGB colour (float, 0-1;
+    zeros without `noise`: a depth-only trace skips the texture, the costly part)."""
     centre = -R.T @ t
     d = rays_cam.reshape(-1, 3) @ R  # world directions (R^T applied to each row)
     n = d.shape[0]
@@ -180,8 +181,9 @@ def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_ca
     tg[np.linalg.norm(ground_hit, axis=1) > GROUND_RADIUS] = np.inf  # a bounded field: no aliased horizon
     hit = np.isfinite(tg)
     best_t[hit] = tg[hit]
-    p = centre + d[hit] * tg[hit, None]
-    colour[hit] = noise(p[:, 0] + 100, p[:, 1] + 100, np.array([0.55, 0.75, 0.70], np.float32))
+    if noise is not None:
+        p = centre + d[hit] * tg[hit, None]
+        colour[hit] = noise(p[:, 0] + 100, p[:, 1] + 100, np.array([0.55, 0.75, 0.70], np.float32))
     for b, (lo, hi) in enumerate(BOXES):
         with np.errstate(divide="ignore", invalid="ignore"):
             t1 = (lo - centre) / d
@@ -195,6 +197,8 @@ def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_ca
         if not hit.any():
             continue
         best_t[hit] = t_near[hit]
+        if noise is None:
+            continue
         p = centre + d[hit] * t_near[hit, None]
         ax = axis[hit]
         # Texture coordinates: the two coordinates of the face plane, offset per box and axis.
@@ -205,10 +209,32 @@ def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_ca
         colour[hit] = noise(u, v, tint) * shade
     for pic in pictures:
         _hit_picture(pic, centre, d, best_t, colour)
+    return best_t, colour
+
+
+def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray,
+           pictures: tuple[Picture, ...] = ()) -> np.ndarray:
+    """(H, W, 3) uint8 BGR image of the scene from the camera cam_from_world = (R, t)."""
+    best_t, colour = _trace(spec, R, t, noise, rays_cam, pictures)
+    d = rays_cam.reshape(-1, 3) @ R
     sky = ~np.isfinite(best_t)
     colour[sky] = np.array([0.95, 0.8, 0.6], np.float32) * (0.8 + 0.2 * d[sky, 2:3].clip(0, 1))
     image = (colour.reshape(spec.height, spec.width, 3) * 255).astype(np.uint8)
     return np.ascontiguousarray(image[..., ::-1])
+
+
+def render_depth(R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                 pictures: tuple[Picture, ...] = ()) -> np.ndarray:
+    """(h, w) float32 z-depth (metres along the optical axis; 0 where the ray meets no surface)
+    of a PINHOLE camera K of `size` (w, h) at cam_from_world (R, t): the exact depth of the
+    scene an undistorted image of it shows, sampled at pixel centres."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    best_t, _ = _trace(OrbitSpec(width=w, height=h), R, t, None, rays, pictures)
+    depth = best_t * rays.reshape(-1, 3)[:, 2]
+    return np.where(np.isfinite(depth), depth, 0.0).reshape(h, w).astype(np.float32)
 
 
 def motion_blur(image: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
@@ -338,3 +364,4 @@ def write_tagged_video(path: Path, frames: Iterator[np.ndarray], *, fps: float, 
             for packet in stream.encode(None):
                 out.mux(packet)
     return path
+

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from d2p_data.errors import InputError, MissingDependencyError
+from d2p_data.errors import InputError
 from d2p_data.io import pair_lists, reference_layout
 from d2p_data.io.hashing import sha256_file
 
@@ -121,17 +121,17 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
     """SIFT matches of every pair, computed once with COLMAP and cached in the reference layout."""
     cached = cached_matches_path(scene, "sift", cache_dir)
     cached.parent.mkdir(parents=True, exist_ok=True)
+    from d2p_data.io import colmap
+
+    # the device is part of the key: GPU SIFT's features are not the CPU's
     meta = {"matcher": "sift", "max_num_features": max_num_features, "max_image_size": max_image_size,
-            "scene": f"{scene.category}/{scene.name}", "content_sha256": scene_content(scene)}
+            "device": colmap.sift_device(), "scene": f"{scene.category}/{scene.name}",
+            "content_sha256": scene_content(scene)}
     reused = _reuse(cached, scene.pairs, meta)
     if reused is not None:
         return reused
     from d2p_data.log import progress_bar
 
-    try:
-        from d2p_data.io import colmap
-    except ImportError as exc:  # pragma: no cover - pycolmap is a core dependency
-        raise MissingDependencyError("pycolmap is needed to compute SIFT matches") from exc
     names = sorted({n for pair in scene.pairs for n in pair})
     with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".sift-") as tmp:
         db = Path(tmp) / "database.db"
@@ -157,6 +157,7 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
     SIFT's (the first pixel spans [0, 1))."""
     from d2p_data.backends import aliked_lightglue as al
     from d2p_data.backends.lightglue_runner import LightGlueRunner
+    from d2p_data.backends.onnx_session import device_in_use
     from d2p_data.log import progress_bar
     from d2p_data.weights import cache
 
@@ -167,7 +168,8 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
             "extractor_sha256": sha256_file(extractor_path), "lightglue": matcher_name,
             "lightglue_sha256": sha256_file(matcher_path), "max_image_size": s.max_image_size,
             "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score,
-            "scene": f"{scene.category}/{scene.name}", "content_sha256": scene_content(scene)}
+            "device": device_in_use(s.providers), "scene": f"{scene.category}/{scene.name}",
+            "content_sha256": scene_content(scene)}
     cached = cached_matches_path(scene, "aliked_lightglue", cache_dir)
     cached.parent.mkdir(parents=True, exist_ok=True)
     reused = _reuse(cached, scene.pairs, meta)

@@ -173,6 +173,7 @@ def test_vegetation_scene_end_to_end_on_real_frames(shared_data, learned_models,
     print("kermit, aliked_lightglue:", {k: sfm[k] for k in ("registered", "mean_reprojection_error")},
           sfm["features"], result.outcomes[2].stats)
     assert sfm["feature_backend"] == "aliked_lightglue" and sfm["features"]["matcher"] == "aliked-lightglue-adaptive"
+    assert sfm["device"] == "cpu"  # what ran: this onnxruntime has no CUDA provider
     assert sfm["registered"] == 11 and sfm["mean_reprojection_error"] < 1.2
     gate = result.outcomes[2].stats
     assert gate["passed"] and gate["error_after"] < 1.0 and gate["images_after"] >= 8

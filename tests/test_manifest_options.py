@@ -48,6 +48,8 @@ GOOD = """\
 def test_repo_manifest_loads():
     manifest = load_manifest(REPO / "scene_manifest.yaml")
     assert manifest.scene("orbit").source.is_file()
+    # the presets have one home (d2p_data/categories.py): the bundled manifest restates none
+    assert manifest.categories == {}
 
 
 def test_good_manifest_and_layering(tmp_path):
@@ -59,7 +61,8 @@ def test_good_manifest_and_layering(tmp_path):
     assert opts["sfm"].matching == "sequential" and opts["sfm"].sequential_overlap == 5
     assert opts["sfm"].seed == 3
     statues = resolve_options("statues")
-    assert statues["sfm"].feature_backend == "sift" and statues["sfm"].matching == "exhaustive"
+    assert statues["sfm"].feature_backend == "sift" and statues["sfm"].matching == "retrieval"
+    assert (statues["sfm"].retrieval_neighbours, statues["sfm"].retrieval_candidates) == (10, 5)
     assert resolve_options("vegetation")["sfm"].feature_backend == "aliked_lightglue"
 
 

@@ -104,6 +104,25 @@ def test_dataset_page_links_every_scene(dataset, cli):
         assert (out / ref).is_file(), ref
 
 
+def test_dataset_page_lists_time_per_stage(dataset, cli):
+    """The page sums what the build cost per scene and stage, from each scene's state.json."""
+    from d2p_data.state import SceneState, stage_costs
+
+    out, published, rejected = dataset
+    assert cli("report", out).exit_code == 0
+    text = (out / "index.html").read_text()
+    section = text[text.index("<h2>Time per stage</h2>"):]
+    costs = stage_costs(SceneState.load(published))
+    assert list(costs)[:3] == ["frames", "sfm", "gate"] and "package" in costs
+    assert all(c.seconds > 0 for c in costs.values())
+    row = re.search(r"<tr data-costs='statues/orbit'>(.*?)</tr>", section).group(1)
+    assert row.count("<td class='num'>") == len([s for s in ("frames", "sfm", "gate", "undistort", "anonymise",
+                                                              "pairs", "package") if s in section]) + 2
+    assert "<tr data-costs='statues/tripod'>" in section and "<tr data-costs='total'>" in section
+    if all(c.peak_rss_mb is not None for c in costs.values()):  # Linux: each stage's own peak
+        assert " GB</div>" in row
+
+
 def test_report_of_a_tarball_needs_nothing_but_the_tarball(dataset, cli, tmp_path):
     _, scene, _ = dataset
     tarball = tmp_path / "orbit.tar.gz"

@@ -136,7 +136,11 @@ def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data
     result = _ingest(shared_data / "sfm" / "lund", tmp_path, sfm={"num_threads": 2})
     assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     sfm = result.outcomes[1].stats
-    assert sfm["mapper"] == "global (fallback)"
+    assert sfm["mapper"] == "global"
+    assert sfm["mappers"].startswith("incremental ") and "global 2" in sfm["mappers"] and sfm["mappers"].endswith(", kept)")
+    record = json.loads(result.scene.sfm_summary_path.read_text())["mappers"]
+    assert [(m["mapper"], m["kept"]) for m in record] == [("incremental", False), ("global", True)]
+    assert record[0]["registered"] < record[1]["registered"] == sfm["registered"]
     assert sfm["registered"] >= 27 and sfm["total"] == 29
     assert result.outcomes[2].stats["error_after"] < 1.0
     assert sfm["median_triangulation_angle_deg"] > 3.0

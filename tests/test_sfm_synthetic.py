@@ -255,3 +255,50 @@ def test_known_intrinsics_held_fixed_beat_a_centred_principal_point(tmp_path):
             assert gated[0]["model"] == "PINHOLE" and gated[0]["params"] == [1228.8, 1228.8, 552.0, 354.0]
             assert json.loads(result.scene.gate_report_path.read_text())["intrinsics_fixed"]
     assert errors["calibrated"] < 0.5 * errors["estimated"], errors
+
+
+def test_a_fully_registered_scene_runs_one_mapper(synthetic_scene):
+    _, result = synthetic_scene
+    summary = json.loads(result.scene.sfm_summary_path.read_text())
+    assert summary["registered"] == summary["total"]
+    assert summary["mappers"] == [{"mapper": "incremental", "registered": summary["total"], "total": summary["total"],
+                                   "mean_reprojection_error": summary["mean_reprojection_error"], "kept": True}]
+    assert "mappers" not in result.outcomes[1].stats
+
+
+def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
+    """Two frames of noise no mapper can register: the global mapper runs after the incremental
+    one, both are recorded, and the model with more frames (then the lower error) is kept."""
+    import cv2
+
+    from d2p_data.stages.sfm import better_model
+
+    _, result = synthetic_scene
+    source = tmp_path / "images"
+    shutil.copytree(result.scene.frames_dir, source)
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        cv2.imwrite(str(source / f"zz_noise{k}.png"), rng.integers(0, 255, (768, 1024, 3), dtype=np.uint8))
+    spec = SceneSpec(name="noisy", category="statues", source=source)
+    run = ingest(spec, tmp_path / "runs", until="sfm", overrides={
+        "frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}})
+    summary = json.loads(run.scene.sfm_summary_path.read_text())
+    tried = summary["mappers"]
+    assert [m["mapper"] for m in tried] == ["incremental", "global"]
+    assert all(m["total"] == summary["total"] == 12 and m["registered"] <= 10 for m in tried)
+    kept = [m for m in tried if m["kept"]]
+    assert len(kept) == 1 and kept[0]["mapper"] == summary["mapper"]
+    assert not better_model(*[m for m in tried if not m["kept"]], kept[0])
+    assert run.outcomes[1].stats["mappers"].count("/12 (") == 2
+
+
+def test_more_frames_win_then_the_lower_error():
+    from d2p_data.stages.sfm import better_model
+
+    def summary(registered, error):
+        return {"registered": registered, "mean_reprojection_error": error}
+
+    assert better_model(summary(16, 0.9), summary(13, 0.5))
+    assert better_model(summary(16, 0.5), summary(16, 0.6))
+    assert not better_model(summary(16, 0.6), summary(16, 0.6))  # a tie keeps the first mapper's
+    assert better_model(summary(3, 2.0), summary(0, None))

@@ -8,8 +8,10 @@ from pathlib import Path
 
 from ..errors import D2PError, InputError
 from ..io.fsutil import atomic_dir, atomic_write_text, check_replaceable_dir, is_inside, mark_owned, private_temp_dir
-from ..log import progress
+from ..log import format_duration, progress
 from ..scene import TARBALL_SUFFIXES, SceneDir, find_scene_dirs, path_kind
+from ..stages import STAGE_NAMES
+from ..state import SceneState, stage_costs
 from .facts import gather
 from .page import STYLE, asset_url, esc, fmt, render_scene
 
@@ -36,11 +38,12 @@ def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
     if not folders:
         raise InputError("holds no scene folder (<category>/<scene>/scene.json)", path=root,
                          hint="give a dataset root built by 'd2p-data build' or 'ingest --out'")
-    rows = []
+    rows, costs = [], {}
     for folder in progress(folders, desc="report: scenes", unit="scene"):
         scene = SceneDir(folder)
         rel = folder.relative_to(root).as_posix()
         try:
+            costs[rel] = stage_costs(SceneState.load(scene))
             facts = gather(scene)
             if scenes_too or not scene.report_index_path.is_file():
                 render_scene(scene, facts)
@@ -70,7 +73,8 @@ td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-wi
 {done} published</span></header>
 <main><section><table><tr><th></th><th>scene</th><th>frames kept</th><th>registered</th>
 <th>error after the gate (px)</th><th>pairs</th><th>people masked</th><th>verdict</th></tr>
-{''.join(rows)}</table></section></main></body></html>
+{''.join(rows)}</table></section>
+{_cost_table(costs)}</main></body></html>
 """
     path = root / DATASET_PAGE
     if path.exists() and not _is_our_page(path):
@@ -78,6 +82,37 @@ td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-wi
                          hint="move it away to write the dataset page")
     atomic_write_text(path, page)
     return path
+
+
+def _cost_table(costs: dict[str, dict]) -> str:
+    """Time per scene and stage (and the peak memory while each ran, where measured), with the sums:
+    what the build cost, to plan the next one with."""
+    stages = [name for name in STAGE_NAMES if any(name in c for c in costs.values())]
+    if not stages:
+        return ""
+
+    def cell(cost) -> str:
+        if cost is None:
+            return "<td class='num'></td>"
+        peak = f"<div class='muted'>{cost.peak_rss_mb / 1024:.1f} GB</div>" if cost.peak_rss_mb is not None else ""
+        return f"<td class='num'>{esc(format_duration(cost.seconds))}{peak}</td>"
+
+    rows = []
+    for rel, scene_costs in costs.items():
+        total = sum(c.seconds for c in scene_costs.values())
+        peaks = [c.peak_rss_mb for c in scene_costs.values() if c.peak_rss_mb is not None]
+        peak = f"{max(peaks) / 1024:.1f} GB" if peaks else ""
+        rows.append(f"<tr data-costs='{esc(rel)}'><td>{esc(rel)}</td>{''.join(cell(scene_costs.get(s)) for s in stages)}"
+                    f"<td class='num'>{esc(format_duration(total))}</td><td class='num'>{peak}</td></tr>")
+    sums = [sum(c[s].seconds for c in costs.values() if s in c) for s in stages]
+    rows.append("<tr data-costs='total'><th>all scenes</th>" + "".join(
+        f"<th class='num'>{esc(format_duration(v))}</th>" for v in sums)
+        + f"<th class='num'>{esc(format_duration(sum(sums)))}</th><th></th></tr>")
+    head = "".join(f"<th>{esc(s)}</th>" for s in stages)
+    return (f"<section><h2>Time per stage</h2><p class='muted'>Wall time of each stage's last run (under it, "
+            f"the process's peak memory while it ran); a stage skipped as unchanged keeps the time of the run "
+            f"that made its outputs.</p><table><tr><th>scene</th>{head}<th>total</th><th>peak memory</th></tr>"
+            f"{''.join(rows)}</table></section>")
 
 
 def render_tarball(tarball: Path, out: Path) -> Path:

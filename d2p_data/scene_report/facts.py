@@ -215,6 +215,7 @@ def summary(meta: dict, rows: list[StageRow], frames: list[FrameRow]) -> dict[st
         "stats.frames.dropped_blurred": frames_stats.get("dropped_blurred"),
         "stats.sfm.registered": sfm.get("registered"),
         "stats.sfm.total": sfm.get("total"),
+        "stats.sfm.mappers": sfm.get("mappers"),
         "stats.gate.error_before": gate.get("error_before"),
         "stats.gate.error_after": gate.get("error_after"),
         "stats.gate.images_removed": gate.get("images_removed"),

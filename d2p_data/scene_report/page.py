@@ -96,6 +96,7 @@ SUMMARY_LABELS = {
     "source.published_colour": "published colour", "stats.frames.decoded": "frames decoded",
     "stats.frames.kept": "frames kept", "stats.frames.dropped_blurred": "frames dropped as blurred",
     "stats.sfm.registered": "registered", "stats.sfm.total": "of frames", "images": "published images",
+    "stats.sfm.mappers": "mappers tried (registered, error)",
     "stats.gate.error_before": "reprojection error before the gate (px)",
     "stats.gate.error_after": "reprojection error after the gate (px)",
     "stats.gate.images_removed": "images removed by the gate", "stats.pairs.pairs": "pairs",

@@ -33,7 +33,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 3
+VERSION = 4  # 4: a second mapper runs whenever the first leaves frames out (not only too few)
 
 # FULL_OPENCV for wide rectilinear lenses; the fisheye models for action cameras' wide modes
 # (GoPro Wide, SuperView: 120-150 deg), which RADIAL's two coefficients cannot follow.
@@ -84,7 +84,7 @@ class SfmOptions:
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP incremental mapper, or the global mapper (GLOMAP)."""
     global_fallback: bool = True
-    """When the incremental mapper registers too few frames, also run the global mapper and keep the larger model."""
+    """When the mapper leaves frames unregistered, also run the other one (global for incremental, incremental for global) and keep the model with more frames registered, then the lower reprojection error."""
     min_triangulation_angle: float = 3.0
     """Reject a model whose median triangulation angle (deg) is smaller: too little parallax for reliable poses."""
     motion_check: bool = True
@@ -231,7 +231,8 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
             if mode == "sequential":
                 pairs = match_pairs.sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
             else:
-                selected = _retrieval_pairs(database, names, opts)
+                selected = match_pairs.retrieval_pairs(database, names, opts.retrieval_neighbours,
+                                                        opts.retrieval_candidates, opts.retrieval_keypoints)
                 pairs = [(p.first, p.second) for p in selected]
                 selection.update(neighbours=opts.retrieval_neighbours, candidates=opts.retrieval_candidates,
                                  keypoints=opts.retrieval_keypoints,
@@ -243,13 +244,20 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         feature_stats.update(backend.match(job, pairs_path))
         models = _map(database, scene.frames_dir, work / scene.sfm_models_dir.name, len(names), opts.mapper, opts)
         summary = _summarise(database, models, names, mode, opts.mapper, opts)
-        if summary["too_few_registered"] and opts.mapper == "incremental" and opts.global_fallback:
-            log.info("sfm: incremental mapper registered %d/%d frames; trying the global mapper",
-                     summary["registered"], summary["total"])
-            fallback = _map(database, scene.frames_dir, work / scene.sfm_fallback_models_dir.name, len(names), "global", opts)
-            if fallback and (not models or fallback[0].num_reg_images() > models[0].num_reg_images()):
-                models = fallback
-                summary = _summarise(database, models, names, mode, "global (fallback)", opts)
+        tried = [_mapper_record(opts.mapper, summary)]
+        if summary["registered"] < summary["total"] and opts.global_fallback:
+            # a reference that leaves out frames another mapper registers is not the best COLMAP gives
+            other = "global" if opts.mapper == "incremental" else "incremental"
+            log.info("sfm: the %s mapper registered %d/%d frames; trying the %s mapper", opts.mapper,
+                     summary["registered"], summary["total"], other)
+            second = _map(database, scene.frames_dir, work / scene.sfm_fallback_models_dir.name, len(names), other, opts)
+            second_summary = _summarise(database, second, names, mode, other, opts)
+            tried.append(_mapper_record(other, second_summary))
+            if better_model(second_summary, summary):
+                models, summary = second, second_summary
+        for record in tried:
+            record["kept"] = record["mapper"] == summary["mapper"]
+        summary["mappers"] = tried
         summary["features"] = feature_stats
         summary["pair_selection"] = selection
         summary["frame_motion"] = motion.as_dict() if motion else None
@@ -261,21 +269,10 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     return _result(summary)
 
 
-def _retrieval_pairs(database: Path, names: list[str], opts: SfmOptions) -> list:
-    """Neighbours and look-alike frames (d2p_data/match_pairs.py) from the descriptors just extracted."""
-
-    images = colmap.database_images(database)
-    samples = [match_pairs.descriptor_sample(colmap.read_features(database, images[n][0])[1], opts.retrieval_keypoints)
-               for n in names]
-    counts = match_pairs.mutual_neighbour_counts(samples)
-    return match_pairs.select_pairs(names, counts, opts.retrieval_neighbours, opts.retrieval_candidates)
-
-
 def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
-    """About what the database will hold: keypoints (24 B) and descriptors (SIFT 128 B, ALIKED
-    512 B) of every image, and matches plus verified inliers (16 B a match, ~2000 a pair) of
-    every matched pair. COLMAP aborts the process when SQLite meets a full disk, so this is
-    checked first."""
+    """About what the database will hold: keypoints (24 B) and descriptors (SIFT 128 B, ALIKED 512 B)
+    of every image, matches and inliers (16 B a match, ~2000 a pair) of every matched pair. COLMAP
+    aborts the process when SQLite meets a full disk, so this is checked first."""
     sift = opts.feature_backend == "sift"
     keypoints = opts.max_num_features if sift else opts.aliked_lightglue.max_keypoints
     if mode == "exhaustive":
@@ -291,6 +288,9 @@ def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
 def _result(summary: dict) -> StageResult:
     stats = {k: summary[k] for k in ("registered", "total", "num_models", "matching", "mapper",
                                      "mean_reprojection_error", "median_triangulation_angle_deg")}
+    if len(summary.get("mappers", [])) > 1:  # both mappers' models, for the report
+        stats["mappers"] = "; ".join(f"{m['mapper']} {m['registered']}/{m['total']} ({m['mean_reprojection_error']} px"
+                                     f"{', kept' if m['kept'] else ''})" for m in summary["mappers"])
     log.info("sfm: registered %d/%d frames in the largest of %d models", summary["registered"],
              summary["total"], summary["num_models"])
     if summary["rejected"]:
@@ -305,7 +305,7 @@ def _reject_early(scene: SceneDir, names: list[str], mode: str, motion: parallax
                "model_sizes": [], "model_index": None, "mean_reprojection_error": None,
                "median_triangulation_angle_deg": None, "parallax": None, "features": None,
                "frame_motion": motion.as_dict(),
-               "unregistered": {}, "rejected": motion.reason(), "too_few_registered": True}
+               "unregistered": {}, "rejected": motion.reason()}
     with atomic_dir(scene.colmap_dir) as work:
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         (work / scene.sfm_model_dir.name).mkdir()
@@ -321,6 +321,20 @@ def _check_all_imported(database: Path, names: list[str], frames_dir: Path) -> N
                          path=frames_dir, hint="see logs/sfm.log for COLMAP's reason")
 
 
+def better_model(candidate: dict, current: dict) -> bool:
+    """Whether a mapper's model (its summary) beats another: more frames registered, then the
+    lower mean reprojection error; on a tie the first mapper's model stays."""
+    def key(summary: dict) -> tuple[int, float]:
+        error = summary["mean_reprojection_error"]
+        return summary["registered"], -(error if error is not None else math.inf)
+    return key(candidate) > key(current)
+
+
+def _mapper_record(mapper: str, summary: dict) -> dict:
+    return {"mapper": mapper, "registered": summary["registered"], "total": summary["total"],
+            "mean_reprojection_error": summary["mean_reprojection_error"]}
+
+
 def _map(database: Path, image_dir: Path, out: Path, total: int, mapper: str, opts: SfmOptions) -> list:
     out.mkdir(parents=True, exist_ok=True)
     if mapper == "global":
@@ -334,7 +348,12 @@ def _map(database: Path, image_dir: Path, out: Path, total: int, mapper: str, op
 
 
 def _header(mode: str, mapper: str, opts: SfmOptions) -> dict:
-    return {"pycolmap": colmap.version(), "feature_backend": opts.feature_backend, "matching": mode,
+    if opts.feature_backend == "sift":
+        device = colmap.sift_device()
+    else:  # what runs, not what was asked: the CUDA provider only where onnxruntime has it
+        from ..backends.onnx_session import device_in_use
+        device = device_in_use(opts.aliked_lightglue.providers)
+    return {"pycolmap": colmap.version(), "feature_backend": opts.feature_backend, "device": device, "matching": mode,
             "mapper": mapper, "camera_mode": opts.camera_mode, "camera_model": opts.resolved_camera_model,
             "intrinsics": {"given": list(opts.given_params()) if opts.camera_params.strip() else None,
                            "refined": opts.refine_intrinsics}}
@@ -385,7 +404,6 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, mapper
             rejected = (f"largest model registers only {count}/{total} frames, {needed} needed "
                         f"(min_registered_fraction {opts.min_registered_fraction:g}, "
                         f"min_registered_images {opts.min_registered_images})")
-    too_few = best is None or rejected is not None
     if rejected is None:
         rejected = parallax.rejection(evidence, opts.min_triangulation_angle)
     if rejected is not None and best is not None and (lens := cameras.wide_lens_hint(best)):
@@ -398,5 +416,5 @@ def _summarise(database: Path, models: list, names: list[str], mode: str, mapper
         "mean_reprojection_error": round(float(best.compute_mean_reprojection_error()), 4) if best else None,
         "median_triangulation_angle_deg": round(evidence.median_angle_deg, 3) if evidence else 0.0,
         "parallax": evidence.as_dict() if evidence else None,
-        "unregistered": reasons, "rejected": rejected, "too_few_registered": too_few,
+        "unregistered": reasons, "rejected": rejected,
     }

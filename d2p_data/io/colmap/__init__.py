@@ -15,7 +15,7 @@ from .database import (
     CameraSettings, SiftSettings, extract_sift, create_database, import_images, database_images,
     write_features, read_features, write_matches_and_verify, match_exhaustive, match_pairs_file,
     map_incremental, map_global, DatabaseImageStats, database_image_stats, two_view_configurations,
-    raw_matches, CHUNKS, ITEMS_PER_THREAD,
+    raw_matches, sift_device, CHUNKS, ITEMS_PER_THREAD,
 )
 from .model import (
     CameraModelInfo, camera_model_info, read_model, write_model, SharedObservations,
@@ -38,7 +38,7 @@ __all__ = [
     "filter_observations", "image_points", "is_fisheye", "import_images", "map_global", "map_incremental",
     "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images",
     "project_normalised", "radial_displacement", "raw_matches", "read_features", "read_model",
-    "reprojection_errors", "shared_observations", "simplify_camera", "triangulation_angles",
+    "reprojection_errors", "shared_observations", "sift_device", "simplify_camera", "triangulation_angles",
     "two_view_configurations", "undistort", "undistort_options", "undistorted_camera", "undistorted_size", "version",
     "world_from_cam_poses", "write_features", "write_matches_and_verify", "write_model",
 ]

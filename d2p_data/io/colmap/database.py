@@ -57,6 +57,18 @@ def _chunks(items: Sequence, threads: int, kind: str) -> list[Sequence]:
     return [items[k:k + size] for k in range(0, len(items), size)]
 
 
+def sift_device() -> str:
+    """Where COLMAP's SIFT extraction and matching run: `cuda` with a CUDA build of pycolmap
+    (pycolmap.has_cuda), else `cpu`. GPU SIFT gives other features than the CPU's, so the
+    device is recorded with what it made (sfm.json, the evaluator's matches cache)."""
+    return "cuda" if getattr(_pycolmap(), "has_cuda", False) else "cpu"
+
+
+def _device():
+    pc = _pycolmap()
+    return pc.Device.cuda if sift_device() == "cuda" else pc.Device.cpu
+
+
 def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings,
                  on_progress: Callable[[int], None] | None = None) -> None:
     """SIFT features of the named images; on_progress(n) after every n images."""
@@ -71,7 +83,7 @@ def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftS
     reader, mode = _reader(s.camera)
     for chunk in _chunks(sorted(names), options.num_threads, "images"):
         pc.extract_features(database, image_dir, image_names=list(chunk), camera_mode=mode,
-                            reader_options=reader, extraction_options=options, device=pc.Device.cpu)
+                            reader_options=reader, extraction_options=options, device=_device())
         if on_progress:
             on_progress(len(chunk))
 
@@ -200,7 +212,7 @@ def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: 
             pairing = pc.ImportedPairingOptions()
             pairing.match_list_path = listed
             pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                                 verification_options=verification, device=pc.Device.cpu)
+                                 verification_options=verification, device=_device())
             if on_progress:
                 on_progress(len(chunk))
 
