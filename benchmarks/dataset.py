@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 import time
@@ -47,6 +46,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from statue_matching import parse_setting, prepare_work, real_scenes, relative_rotation_differences  # noqa: E402
+
 CACHE = Path(__file__).resolve().parent / ".cache"
 D2P_STATUES, D2P_VEGETATION, D2P_FRAMES, D2P_PAIRS = 12, 12, 80, 250
 STAGES = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
@@ -145,11 +147,11 @@ def main() -> None:
                              "are the relative rotations of the two published models (e.g. exhaustive vs retrieval)")
     parser.add_argument("--inputs-only", action="store_true", help="render the inputs and stop")
     args = parser.parse_args()
+    if not args.inputs_only:  # refused before any rendering, when it is a folder of yours
+        prepare_work(args.work, "benchmarks/dataset.py --work")
     inputs = make_inputs(args.data, args.seconds)
     if args.inputs_only:
         return
-    shutil.rmtree(args.work, ignore_errors=True)
-    args.work.mkdir(parents=True)
     manifest = write_manifest(args.work, inputs, args.data, args.statue_matching)
     out = args.work / "dataset"
     build_s = timed_run([sys.executable, "-m", "d2p_data", "build", str(manifest), "--out", str(out),
@@ -160,7 +162,7 @@ def main() -> None:
         compare_models(args.compare_with / "dataset", out)
     if args.skip_eval:
         return project(rows, None, args.jobs)
-    evaluation = evaluate(args.work, out, inputs, args.seconds)
+    evaluation = evaluate(args.work, out, inputs, args.seconds, args.data)
     project(rows, evaluation, args.jobs)
 
 
@@ -168,22 +170,15 @@ def write_manifest(work: Path, inputs: dict, data: Path, statue_matching: str | 
     """The sample's manifest: the two synthetic scenes and the real image folders there are."""
     lines = ["version: 1"]
     if statue_matching:
-        sys.path.insert(0, str(REPO / "benchmarks"))
-        from statue_matching import parse_setting
-
         sfm = ", ".join(f"{k}: {v}" for k, v in parse_setting(statue_matching).items())
         lines += ["categories:", "  statues:", f"    sfm: {{{sfm}}}"]
     lines.append("scenes:")
     for name, category in (("statue", "statues"), ("hedges", "vegetation")):
         video, gt = inputs[name]
         lines.append(f"  - {{name: {name}, category: {category}, source: {video}, ground_truth: {gt}}}")
-    real = {"kermit": (data / "sfm" / "kermit", ""), "lund": (data / "sfm" / "lund", ""),
-            "sacre_coeur": (data / "sfm" / "sacre_coeur" / "images", ", options: {sfm: {camera_mode: per_image}}")}
-    for name, (folder, extra) in real.items():
-        if folder.is_dir():
-            lines.append(f"  - {{name: {name}, category: statues, source: {folder}{extra}}}")
-        else:
-            print(f"skipping {name}: {folder} is not there", file=sys.stderr)
+    for name, folder, sfm in real_scenes(data):
+        extra = f", options: {{sfm: {{{', '.join(f'{k}: {v}' for k, v in sfm.items())}}}}}" if sfm else ""
+        lines.append(f"  - {{name: {name}, category: statues, source: {folder}{extra}}}")
     path = work / "scene_manifest.yaml"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -255,9 +250,6 @@ def print_build_table(rows: list[dict], build_s: float) -> None:
 def compare_models(before: Path, after: Path) -> None:
     """Per scene built in both: the same frames registered? relative rotations (deg) of every
     pair of frames in both models, the later against the earlier (the gauge cancels)."""
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    from statue_matching import relative_rotation_differences
-
     from d2p_data.ground_truth import latest_model_dir
     from d2p_data.io import colmap
     from d2p_data.scene import SceneDir, find_scene_dirs
@@ -286,7 +278,6 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
     from d2p_data.ground_truth import load_ground_truth
     from d2p_data.io import colmap
     from d2p_data.io.frames_index import frames_by_time
-    from d2p_data.io.pair_lists import read_pairs
     from d2p_data.scene import find_scene_dirs
     from d2p_eval.dataset import load_scene
 
@@ -295,13 +286,13 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
     for scene in find_scene_dirs(out):
         if scene.name not in inputs or not scene.package_path.is_file():
             continue
-        spec, static, walkers = specs[scene.name]
+        _, static, walkers = specs[scene.name]
         truth = load_ground_truth(inputs[scene.name][1], scene)  # name -> (R_world_from_cam, centre)
         times = {name: t for t, name in frames_by_time(scene.frames_index_path).items()}
         est = colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir))
         names = sorted(set(est) & set(truth))
         scale, _, _ = umeyama(np.array([truth[n][1] for n in names]), np.array([est[n][1] for n in names]))
-        published = load_scene(scene.sparse_dir.parent)
+        published = load_scene(scene.root)
         rng = np.random.default_rng(sum(map(ord, scene.name)))
         for name in sorted(published.images):
             image = published.images[name]
@@ -317,15 +308,14 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
                 np.save(folder / f"{Path(name).stem}.npy", noisy.astype(np.float32))
         link = evalset / scene.root.parent.name / scene.name
         link.parent.mkdir(parents=True, exist_ok=True)
-        link.symlink_to(scene.sparse_dir.parent.resolve())
-        pairs[scene.name] = len(read_pairs(scene.pairs_path))
+        link.symlink_to(scene.root.resolve())
+        pairs[scene.name] = len(published.pairs)
     return pairs
 
 
-def evaluate(work: Path, out: Path, inputs: dict, seconds: int, data: Path | None = None) -> dict:
+def evaluate(work: Path, out: Path, inputs: dict, seconds: int, data: Path) -> dict:
     """d2p-eval run with one depth method (matching included), then with a second one added
     (the matches and the first method's results reused); seconds and pairs of each."""
-    data = data or REPO.parent / "shared" / "data"
     evalset, depth_root, results = work / "evalset", work / "depth", work / "eval"
     pairs = write_depths(out, evalset, depth_root, inputs, seconds, data)
     total = sum(pairs.values())

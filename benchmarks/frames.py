@@ -192,7 +192,7 @@ def main() -> None:
     CACHE.mkdir(exist_ok=True)
     gop = f"_gop{args.gop}" if args.gop else ""
     width, height, _, kind = PROFILES[args.profile]
-    filters = "fps=1" if width <= 1920 else f"fps=1,scale=1920:-2:flags=area"
+    filters = "fps=1" if width <= 1920 else "fps=1,scale=1920:-2:flags=area"
     if kind == "hlg":
         filters = f"fps=1,scale=1920:-2:flags=area,{HLG_TO_SDR}"
     print(f"ffmpeg -vf {filters}")

@@ -20,6 +20,7 @@ rotations within 0.05 deg median and 0.2 deg max of exhaustive's.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import time
@@ -58,7 +59,6 @@ def build(source: Path, name: str, setting: str, work: Path, gt: Path | None, sf
     folder = latest_model_dir(result.scene)
     poses = colmap.world_from_cam_poses(colmap.read_model(folder)) if folder else {}
     truth = ground_truth_summary(result.scene, gt) if gt else None
-    import json
     selection = json.loads(result.scene.sfm_summary_path.read_text()).get("pair_selection", {})
     return {"setting": setting, "seconds": seconds, "sfm_s": sfm.seconds if sfm else 0.0,
             "pairs": selection.get("pairs"), "registered": set(poses), "poses": poses,
@@ -68,31 +68,46 @@ def build(source: Path, name: str, setting: str, work: Path, gt: Path | None, sf
 
 def relative_rotation_differences(a: dict, b: dict) -> np.ndarray:
     """Angle (deg) between the relative rotations R_i^T R_j of two models, for every pair of images
-    both hold (world_from_cam rotations: the gauge cancels)."""
-    from d2p_data.compare import rotation_angle_deg
+    both hold (world_from_cam poses: the gauge cancels); none for fewer than 3 common images."""
+    from d2p_data.compare import compare_poses
 
-    names = sorted(set(a) & set(b))
-    out = []
-    for i in range(len(names)):
-        for j in range(i + 1, len(names)):
-            Ra = a[names[i]][0].T @ a[names[j]][0]
-            Rb = b[names[i]][0].T @ b[names[j]][0]
-            out.append(rotation_angle_deg(Ra.T @ Rb))
-    return np.array(out)
+    try:
+        return compare_poses(b, a).relative_rotation_error_deg
+    except ValueError:
+        return np.array([])
+
+
+def real_scenes(data: Path) -> list[tuple[str, Path, dict | None]]:
+    """The real image folders of <data>/sfm there are: (name, folder, the scene's sfm options;
+    sacre_coeur's photos come from 10 cameras)."""
+    listed = (("kermit", data / "sfm" / "kermit", None), ("lund", data / "sfm" / "lund", None),
+              ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"}))
+    return [entry for entry in listed if entry[1].is_dir()]
 
 
 def default_sources(data: Path, video: bool) -> list[tuple[str, Path, Path | None, dict | None]]:
     """(name, source, exact poses or None, sfm options of the scene)."""
-    found = []
-    for name, folder, sfm in (("kermit", data / "sfm" / "kermit", None), ("lund", data / "sfm" / "lund", None),
-                              ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"})):
-        if folder.is_dir():
-            found.append((name, folder, None, sfm))
+    found = [(name, folder, None, sfm) for name, folder, sfm in real_scenes(data)]
     found.append(("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json", None))
     statue = CACHE / "dataset_statue_80s.mp4"
     if video and statue.is_file():
         found.append(("statue80", statue, CACHE / "dataset_statue_80s_gt.json", None))
     return found
+
+
+def prepare_work(work: Path, what: str) -> None:
+    """An empty --work folder: a new one, or one an earlier run of a benchmark marked as its own
+    (replaced); any other existing path, a folder of yours, is refused and left as it is."""
+    from d2p_data.errors import InputError
+    from d2p_data.io.fsutil import check_replaceable_dir, mark_owned
+
+    try:
+        check_replaceable_dir(work, "benchmark work folder")
+    except InputError as exc:
+        sys.exit(f"error: {exc.one_line()}")
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    mark_owned(work, what)
 
 
 def main() -> None:
@@ -110,6 +125,7 @@ def main() -> None:
         sources = [s for s in sources if s[0] in args.only]
     print(f"{'source':<12} {'setting':<16} {'pairs':>6} {'sfm s':>7} {'registered':>10} {'same':>5} "
           f"{'relrot med':>10} {'relrot max':>10} {'rot vs exact':>12}")
+    prepare_work(args.work, "benchmarks/statue_matching.py --work")
     verdicts = {}
     for name, source, gt, sfm in sources:
         work = args.work / name

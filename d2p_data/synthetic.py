@@ -165,10 +165,11 @@ def _hit_picture(pic: Picture, centre: np.ndarray, d: np.ndarray, best_t: np.nda
     colour[hit] = pic.image[row, col, ::-1].astype(np.float32) / 255.0  # BGR picture, RGB buffer
 
 
-def _trace(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.ndarray,
-           pictures: tuple[Picture, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
-    """Distance along each ray to the first surface (inf: sky) and its RGB colour (float, 0-1;
-    zeros without `noise`: a depth-only trace skips the texture, the costly part)."""
+def _trace(R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.ndarray,
+           pictures: tuple[Picture, ...] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance along each ray to the first surface (inf: sky), its RGB colour (float, 0-1;
+    zeros without `noise`: a depth-only trace skips the texture, the costly part) and the rays'
+    world directions."""
     centre = -R.T @ t
     d = rays_cam.reshape(-1, 3) @ R  # world directions (R^T applied to each row)
     n = d.shape[0]
@@ -209,14 +210,13 @@ def _trace(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: "_Noise | None"
         colour[hit] = noise(u, v, tint) * shade
     for pic in pictures:
         _hit_picture(pic, centre, d, best_t, colour)
-    return best_t, colour
+    return best_t, colour, d
 
 
 def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray,
            pictures: tuple[Picture, ...] = ()) -> np.ndarray:
     """(H, W, 3) uint8 BGR image of the scene from the camera cam_from_world = (R, t)."""
-    best_t, colour = _trace(spec, R, t, noise, rays_cam, pictures)
-    d = rays_cam.reshape(-1, 3) @ R
+    best_t, colour, d = _trace(R, t, noise, rays_cam, pictures)
     sky = ~np.isfinite(best_t)
     colour[sky] = np.array([0.95, 0.8, 0.6], np.float32) * (0.8 + 0.2 * d[sky, 2:3].clip(0, 1))
     image = (colour.reshape(spec.height, spec.width, 3) * 255).astype(np.uint8)
@@ -232,7 +232,7 @@ def render_depth(R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, i
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-    best_t, _ = _trace(OrbitSpec(width=w, height=h), R, t, None, rays, pictures)
+    best_t, _, _ = _trace(R, t, None, rays, pictures)
     depth = best_t * rays.reshape(-1, 3)[:, 2]
     return np.where(np.isfinite(depth), depth, 0.0).reshape(h, w).astype(np.float32)
 
@@ -364,4 +364,3 @@ def write_tagged_video(path: Path, frames: Iterator[np.ndarray], *, fps: float, 
             for packet in stream.encode(None):
                 out.mux(packet)
     return path
-

@@ -35,9 +35,9 @@ def foliage_pictures(seed: int, count: int = 10, radius: float = 4.6) -> tuple[P
     texture-rich like the vegetation scenes the learned backend is for."""
     rng = np.random.default_rng(seed)
     noise = _Noise(seed + 7)
+    u, v = np.meshgrid(np.linspace(0, 1.6, 512), np.linspace(0, 1.2, 384))  # a 1.6 x 1.2 m panel
     pictures = []
     for k in range(count):
-        u, v = np.meshgrid(np.linspace(0, 1.6, 512), np.linspace(0, 1.2, 384))
         offset = 50.0 * k
         fine = noise(u * 6 + offset, v * 6 + offset, np.array([0.35, 0.75, 0.30], np.float32))
         coarse = noise(u + offset, v + offset, np.array([0.5, 1.0, 0.5], np.float32))

@@ -354,9 +354,9 @@ def undistort(model_dir: Path, image_dir: Path, work_dir: Path, num_threads: int
     """Undistort to PINHOLE; returns (images folder, sparse folder) inside work_dir."""
     pc = _pycolmap()
     recon = pc.Reconstruction(model_dir)
-    in_use = [recon.cameras[cid] for cid in cameras_in_use(recon)]
-    options = undistort_options(in_use[0]) if in_use else pc.UndistortCameraOptions()
-    if len({undistort_options(c).max_image_size for c in in_use}) > 1:
+    each = [undistort_options(recon.cameras[cid]) for cid in cameras_in_use(recon)]
+    options = each[0] if each else pc.UndistortCameraOptions()
+    if len({o.max_image_size for o in each}) > 1:
         raise StageError("fisheye cameras of several sizes cannot share one undistortion: use one shared camera",
                          path=model_dir)
     pc.undistort_images(work_dir, model_dir, image_dir, output_type="COLMAP", undistort_options=options,
