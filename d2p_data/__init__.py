@@ -1,7 +1,7 @@
 """d2p-data: handheld video -> Depth2Pose benchmark scene.
 
 The Python API (docs/api.md): `ingest_source`, `open_scene`, `run_stages`, `validate_path`,
-`build_dataset` (d2p_data/api.py), and `protocol`, the D2P rules every scene meets. The names load
+`build_dataset`, `crosscheck_scene` (d2p_data/api.py), and `protocol`, the D2P rules every scene meets. The names load
 on first use, so `import d2p_data` stays cheap.
 """
 
@@ -11,7 +11,8 @@ on first use, so `import d2p_data` stays cheap.
 import zlib  # noqa: F401
 
 from ._version import __version__  # noqa: E402
-__all__ = ["build_dataset", "ingest_source", "open_scene", "protocol", "run_stages", "validate_path"]
+__all__ = ["build_dataset", "crosscheck_scene", "ingest_source", "open_scene", "protocol", "run_stages",
+           "validate_path"]
 
 
 def __getattr__(name: str):

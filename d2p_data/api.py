@@ -49,12 +49,21 @@ def run_stages(scene: SceneDir, stages: list[str] | None = None, *,
     return run_selected(scene, options_from_meta(scene, options or {}), select=stages, force=force)
 
 
-def validate_path(path: str | Path):
+def validate_path(path: str | Path, *, deep: bool = False):
     """Every rule of `d2p-data validate` on a scene folder, a tarball or a dataset root: one
-    validate.SceneReport per scene and package (`.passed`, `.checks`)."""
+    validate.SceneReport per scene and package (`.passed`, `.checks`); deep: also recompute
+    every pair's error bar from the model (`--deep`)."""
     from .validate import validate_path as validate
 
-    return validate(Path(path))
+    return validate(Path(path), deep=deep)
+
+
+def crosscheck_scene(path: str | Path):
+    """A published scene reconstructed again with the other feature backend and compared, as
+    `d2p-data crosscheck` does: a crosscheck.CrosscheckResult (`.record`, `.flagged`)."""
+    from .crosscheck import run_crosscheck
+
+    return run_crosscheck(open_scene(path))
 
 
 def build_dataset(manifest: str | Path, out: str | Path = "runs", *, jobs: int = 1, **kwargs):

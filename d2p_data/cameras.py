@@ -15,8 +15,9 @@ The rule, on the distorted camera the model was adjusted with:
 - **close to its size when undistorted**: COLMAP's undistorter (the form D2P publishes) keeps
   the pixel count within [MIN_AREA_RATIO, MAX_AREA_RATIO] of the original's.
 
-The gate refits a failing camera with the next simpler model (SIMPLER) and `validate` checks
-the same rule on the cameras recorded in the published scene.json.
+The gate refits a failing camera with the next simpler model (SIMPLER), and rejects the
+scene when the simplest model with distortion fails too; `validate` checks the same rule on
+the cameras recorded in the published scene.json.
 """
 
 from __future__ import annotations
@@ -31,8 +32,11 @@ MAX_AREA_RATIO = 1.25
 MIN_AREA_RATIO = 0.8
 # Refit order: each model keeps the parameters of the next (f, cx, cy, then k1).
 # A fisheye camera is refit within its family: no rectilinear model follows a 120-150 deg lens.
+# Each family ends at its simplest model *with* distortion: when even one distortion parameter
+# folds over or swells the image, the lens bends more than the family can describe, and a
+# camera without distortion would only hide it (a fisheye orbit refit to SIMPLE_PINHOLE passed
+# the error gate at 0.93 px as a 130 deg pinhole, its poses bent by the distortion it ignored).
 SIMPLER = {"FULL_OPENCV": "OPENCV", "OPENCV": "RADIAL", "RADIAL": "SIMPLE_RADIAL",
-           "SIMPLE_RADIAL": "SIMPLE_PINHOLE",
            "THIN_PRISM_FISHEYE": "OPENCV_FISHEYE", "OPENCV_FISHEYE": "RADIAL_FISHEYE",
            "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE"}
 # Directions and radial steps of the invertibility scan; rays up to 80 deg off the axis.

@@ -76,3 +76,24 @@ def compare_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
             Ri_t, Rj_t = true[names[i]][0], true[names[j]][0]
             rel.append(rotation_angle_deg((Ri_t.T @ Rj_t).T @ (Ri_e.T @ Rj_e)))
     return PoseComparison(len(names), np.array(rot_err), np.array(pos_err), np.array(rel), tuple(names))
+
+
+def relative_pose_errors(est: dict[str, tuple[np.ndarray, np.ndarray]],
+                         true: dict[str, tuple[np.ndarray, np.ndarray]],
+                         pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair (name1, name2): the angle (deg) of the relative rotation's error and between the
+    two relative translation directions, as D2P scores a pair (cam2 from cam1); both are
+    independent of the models' gauge, so no alignment is needed."""
+    def relative(poses, a, b):
+        (Ra, ca), (Rb, cb) = poses[a], poses[b]  # world_from_cam rotations, centres
+        R = Rb.T @ Ra
+        t = Rb.T @ (ca - cb)
+        return R, t / (np.linalg.norm(t) or 1.0)
+
+    rot, trans = [], []
+    for a, b in pairs:
+        Re, te = relative(est, a, b)
+        Rt, tt = relative(true, a, b)
+        rot.append(rotation_angle_deg(Rt.T @ Re))
+        trans.append(float(np.degrees(np.arccos(np.clip(te @ tt, -1.0, 1.0)))))
+    return np.array(rot), np.array(trans)

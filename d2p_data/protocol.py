@@ -203,6 +203,15 @@ MIN_COVISIBLE = 20
 MAX_PAIRS = 250
 PAIR_SEED = 100
 
+# Each published pair's reference uncertainty (io/colmap/covariance.py, rules in
+# pose_uncertainty.py): RMS angles (deg) of the relative rotation's and translation direction's
+# errors, at most 180 (unknown); a reference less certain than the first mAA step (1 deg) cannot
+# tell a good estimate from a bad one there. validate --deep recomputes them to SIGMA_RTOL/ATOL.
+PAIR_SIGMA_FIELDS = ("rotation_sigma_deg", "translation_sigma_deg")
+MAX_SIGMA_DEG = 180.0
+UNCERTAIN_REFERENCE_DEG = 1.0
+SIGMA_RTOL, SIGMA_ATOL = 1e-3, 1e-6
+
 
 def check_pair_rule(min_overlap: float, min_covisible: int) -> None:
     """Stricter pair settings are allowed; looser ones publish pairs the protocol does not have."""
@@ -312,7 +321,8 @@ def sample_pairs(i: np.ndarray, j: np.ndarray, num_images: int, max_pairs: int, 
 
 def pairs_record_problems(record) -> list[str]:
     """The shape of pairs.json (the pairs stage writes it): {options, valid_pairs, pairs: [{image1,
-    image2, covisible, overlap}, ...]}, every field of its type."""
+    image2, covisible, overlap, rotation_sigma_deg, translation_sigma_deg}, ...]}, every field
+    of its type, the sigmas finite and non-negative."""
     if not isinstance(record, dict):
         return [f"{PAIRS_RECORD_FILE} is not an object"]
     problems = []
@@ -332,6 +342,13 @@ def pairs_record_problems(record) -> list[str]:
         if not ok:
             # overlap may pass 1: observations outside the cropped undistorted view still count
             problems.append(f"pairs[{k}] is not {{image1, image2, covisible, overlap >= 0}}")
+            break
+        bad = [f for f in PAIR_SIGMA_FIELDS if not (isinstance(row.get(f), (int, float))
+                                                    and not isinstance(row[f], bool) and 0 <= row[f] <= MAX_SIGMA_DEG)]
+        if bad:
+            problems.append(f"pairs[{k}] has no finite, non-negative {' and '.join(bad)} (degrees, at most "
+                            f"{MAX_SIGMA_DEG:g}; a scene built before pairs carried error bars has none: "
+                            "rerun 'd2p-data pairs SCENE')")
             break
     return problems
 
@@ -362,10 +379,16 @@ class Selection:
 
 
 def select_pairs(obs: Observations, *, max_pairs: int = MAX_PAIRS, min_overlap: float = MIN_OVERLAP,
-                 min_covisible: int = MIN_COVISIBLE, seed: int = PAIR_SEED, on_track_length=None) -> Selection:
-    """Valid pairs (co-visible points and overlap), then the weighted draw down to max_pairs."""
+                 min_covisible: int = MIN_COVISIBLE, seed: int = PAIR_SEED, on_track_length=None,
+                 allowed: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Selection:
+    """Valid pairs (co-visible points and overlap), then the weighted draw down to max_pairs.
+    allowed: given the valid pairs' image indices, which of them may be drawn (a stricter
+    scene rule, e.g. a bound on the reference's uncertainty); the draw is over those."""
     cov = covisibility(obs, on_track_length)
     valid = pair_passes(cov.covisible, cov.overlap, min_overlap, min_covisible)
+    if allowed is not None and valid.any():
+        where = np.flatnonzero(valid)
+        valid[where[~np.asarray(allowed(cov.image1[where], cov.image2[where]), dtype=bool)]] = False
     vi, vj, vc, vo = cov.image1[valid], cov.image2[valid], cov.covisible[valid], cov.overlap[valid]
     keep = sample_pairs(vi, vj, len(obs.names), max_pairs, seed)
     return Selection(vi[keep], vj[keep], vc[keep], vo[keep], int(valid.sum()))

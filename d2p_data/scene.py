@@ -11,7 +11,8 @@
         masks/              one PNG per published image (anonymise stage)
         pairs.txt           overlapping pairs (pairs stage)
         logs/<stage>.log    stage and COLMAP logs
-        report/             human-readable reports: index.html (+ assets/), review sheets
+        report/             human-readable reports: index.html (+ assets/), review sheets, crosscheck.json
+        crosscheck/         the second reconstruction of d2p-data crosscheck (a scene folder)
 
 docs/scene-format.md is the long form of this table.
 """
@@ -199,6 +200,17 @@ class SceneDir:
     def report_assets_dir(self) -> Path:
         """Thumbnails and plots of the HTML report, written as a whole."""
         return self.report_dir / "assets"
+
+    @property
+    def crosscheck_dir(self) -> Path:
+        """d2p-data crosscheck: the published images reconstructed again with the other feature
+        backend, a scene folder of its own (crosscheck.py)."""
+        return self.root / "crosscheck"
+
+    @property
+    def crosscheck_path(self) -> Path:
+        """Per image and per pair, how the second reconstruction differs from the published one."""
+        return self.report_dir / "crosscheck.json"
 
     @property
     def anonymise_report_path(self) -> Path:

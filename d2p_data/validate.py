@@ -96,8 +96,9 @@ def _check_masks_applied(report: SceneReport, root: PublishedLayout, record: dic
         report.add("masks_applied", True, f"masks match their images; {what}")
 
 
-def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) -> None:
-    """Every rule on a folder holding scene.json, images/, sparse/, pairs.txt (and a manifest if packaged)."""
+def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool, deep: bool = False) -> None:
+    """Every rule on a folder holding scene.json, images/, sparse/, pairs.txt (and a manifest if
+    packaged). deep: also recompute what is costly to (each pair's error bar, from the model)."""
     root = PublishedLayout(Path(folder))
     if packaged:
         _check_manifest(root, report)
@@ -143,7 +144,7 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool) ->
                else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")
     error = protocol.reprojection_check(colmap.reprojection_errors(recon, undistorted=True))
     report.add("reprojection_error", error.passed, error.describe())
-    _check_pairs(root, recon, report, meta)
+    _check_pairs(root, recon, report, meta, deep)
     _check_anonymisation(report, root, meta, in_model)
     files = [p for folder in (root.images_dir, root.masks_dir) if folder.is_dir() for p in list_images(folder)]
     problems = {p.relative_to(root.root).as_posix(): published_image_problems(p.read_bytes(), p.name) for p in files}
@@ -187,7 +188,7 @@ def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
                if not problems else "; ".join(problems[:3]))
 
 
-def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict) -> None:
+def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict, deep: bool) -> None:
     """Every listed pair, recomputed from the model, meets the pair rule the scene was built
     with (never looser than the protocol's)."""
     if not root.pairs_path.is_file():
@@ -223,17 +224,37 @@ def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict) 
     report.add("pairs_overlap", not failing,
                f"{len(pairs)} pairs, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
                if not failing else f"{len(failing)} pairs below the rule: {failing[:3]}")
-    _check_pairs_record(root, report, measured, len(pairs))
+    rows = _check_pairs_record(root, report, measured, len(pairs))
+    if deep and rows is not None:
+        _check_pair_sigmas(recon, report, rows)
 
 
-def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: dict, listed: int) -> None:
+def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict]) -> None:
+    """validate --deep: every pair's error bar, recomputed from the model, is the one published."""
+    pairs = [(r["image1"], r["image2"]) for r in rows]
+    try:
+        sigmas = colmap.published_pair_sigmas(recon, pairs).pairs
+    except D2PError as exc:
+        report.add("pair_sigmas", False, f"could not be recomputed: {exc.message}")
+        return
+    wrong = []
+    for r, pair in zip(rows, pairs):
+        got = sigmas[pair]
+        for name, value in (("rotation_sigma_deg", got.rotation_deg), ("translation_sigma_deg", got.translation_deg)):
+            if not np.isclose(r[name], value, rtol=protocol.SIGMA_RTOL, atol=protocol.SIGMA_ATOL):
+                wrong.append(f"{pair[0]} {pair[1]} {name} {r[name]:g} (model: {value:.6g})")
+    report.add("pair_sigmas", not wrong, f"{len(rows)} pairs' sigmas recomputed from the model's covariance"
+               if not wrong else f"{len(wrong)} sigmas the model does not give: {wrong[:3]}")
+
+
+def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: dict, listed: int) -> list[dict] | None:
     """pairs.json against pairs.txt (the same pairs in the same order) and the model (each
-    pair's co-visible count and overlap, recomputed)."""
+    pair's co-visible count and overlap, recomputed); its rows when it holds those pairs."""
     try:
         record = read_json_file(root.pairs_json_path, protocol.PAIRS_RECORD_FILE)
     except InputError as exc:
         report.add("pairs_record", False, exc.message)
-        return
+        return None
     problems = protocol.pairs_record_problems(record)
     if not problems:
         rows = record["pairs"]
@@ -250,7 +271,8 @@ def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: di
             if record["valid_pairs"] < len(rows):
                 problems.append(f"valid_pairs {record['valid_pairs']} is fewer than the {len(rows)} pairs listed")
     report.add("pairs_record", not problems, f"{protocol.PAIRS_RECORD_FILE} holds the {listed} pairs with the "
-               "model's counts and overlaps" if not problems else "; ".join(problems[:3]))
+               "model's counts and overlaps and an error bar each" if not problems else "; ".join(problems[:3]))
+    return None if problems else record["pairs"]
 
 
 def _check_members(root: PublishedLayout, report: SceneReport) -> None:
@@ -302,7 +324,7 @@ def _check_manifest(root: PublishedLayout, report: SceneReport) -> None:
                f"changed {changed[:3]}, missing {missing[:3]}, not listed {extra[:3]}")
 
 
-def validate_tarball(path: Path) -> SceneReport:
+def validate_tarball(path: Path, deep: bool = False) -> SceneReport:
     report = SceneReport(str(path), "tarball")
     with private_temp_dir("validate") as work:
         try:
@@ -317,27 +339,28 @@ def validate_tarball(path: Path) -> SceneReport:
             report.add("scene_folder", False, "the package holds no scene folder" if unpacked.tops == 0
                        else f"the package holds {unpacked.tops} top-level folders, not one scene folder")
             return report
-        validate_scene_root(work / unpacked.top, report, packaged=True)
+        validate_scene_root(work / unpacked.top, report, packaged=True, deep=deep)
     return report
 
 
-def validate_path(path: Path) -> list[SceneReport]:
-    """A tarball, a scene folder (and its package if built), or a dataset root of either."""
+def validate_path(path: Path, deep: bool = False) -> list[SceneReport]:
+    """A tarball, a scene folder (and its package if built), or a dataset root of either.
+    deep: also recompute each pair's error bar from the model (seconds a scene)."""
     from .scene import find_scene_dirs, path_kind
 
     path = Path(path)
     kind = path_kind(path)
     if kind == "tarball":
-        return _guarded(lambda p: [validate_tarball(p)], path, "tarball")
+        return _guarded(lambda p: [validate_tarball(p, deep)], path, "tarball")
     if kind == "scene":
-        return _guarded(_validate_scene_folder, path, "scene folder")
+        return _guarded(lambda p: _validate_scene_folder(p, deep), path, "scene folder")
     reports: list[SceneReport] = []
     for scene in find_scene_dirs(path):
-        reports.extend(_guarded(_validate_scene_folder, scene.root, "scene folder"))
+        reports.extend(_guarded(lambda p: _validate_scene_folder(p, deep), scene.root, "scene folder"))
     known = {Path(r.path).resolve() for r in reports}
     for tarball in sorted(path.rglob("*.tar.gz")):
         if tarball.resolve() not in known and is_regular_file(tarball):
-            reports.extend(_guarded(lambda p: [validate_tarball(p)], tarball, "tarball"))
+            reports.extend(_guarded(lambda p: [validate_tarball(p, deep)], tarball, "tarball"))
     if not reports:
         raise InputError("holds no scene folder and no scene tarball", path=path,
                          hint="give a scene folder, a .tar.gz, or a dataset root built by 'd2p-data build'")
@@ -356,13 +379,13 @@ def _guarded(check, path: Path, kind: str) -> list[SceneReport]:
         return [report]
 
 
-def _validate_scene_folder(root: Path) -> list[SceneReport]:
+def _validate_scene_folder(root: Path, deep: bool = False) -> list[SceneReport]:
     from .scene import SceneDir
 
     report = SceneReport(str(root), "scene folder")
-    validate_scene_root(root, report, packaged=False)
+    validate_scene_root(root, report, packaged=False, deep=deep)
     reports = [report]
     package = SceneDir(root).package_path
     if package.is_file():
-        reports.append(validate_tarball(package))
+        reports.append(validate_tarball(package, deep))
     return reports

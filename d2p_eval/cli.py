@@ -44,6 +44,7 @@ def run(
     jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
     executor: Annotated[str, typer.Option(help="local: this machine (--jobs processes); ray: chunks of pairs as tasks on a Ray cluster (pip install -e '.[ray]').")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one].")] = None,
+    max_gt_sigma: Annotated[float, typer.Option(help="Score only pairs whose reference pose is known within this many degrees (both sigmas of pairs.json; 0: every pair).")] = 0.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (mAA per scene, method and estimator; the files written) instead of the tables.")] = False,
 ) -> None:
     """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
@@ -56,6 +57,8 @@ def run(
 
     if iterations < 1 or jobs < 1 or max_pairs < 0 or first < 0 or sampson_px <= 0 or reproj_px <= 0:
         raise InputError("--iterations and --jobs must be >= 1, --max-pairs and --first >= 0, thresholds > 0")
+    if not 0 <= max_gt_sigma < float("inf"):
+        raise InputError("--max-gt-sigma must be a finite number of degrees >= 0 (0: every pair)")
     if final_loss not in ("cauchy", "truncated_cauchy"):
         raise InputError(f"unknown --final-loss {final_loss!r}", hint="cauchy or truncated_cauchy")
     methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else [])
@@ -72,7 +75,7 @@ def run(
         raise InputError(f"unknown --executor {executor!r}", hint="local or ray")
     opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
                       matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first,
-                      executor=executor)
+                      executor=executor, max_gt_sigma=max_gt_sigma)
     from threadpoolctl import threadpool_limits
 
     stats: dict = {}
@@ -95,9 +98,10 @@ def run(
         from .report import scene_metrics
 
         typer.echo(json_text({"rows": scene_metrics(records), "records": len(records), "computed": stats["computed"],
-                              "reused": stats["reused"], "files": paths}))
+                              "reused": stats["reused"], "files": paths, "uncertainty": stats.get("uncertainty", {})}))
         return
     _print_summary(records, paths)
+    _print_uncertainty(stats.get("uncertainty", {}))
     typer.echo(f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
                "(same settings, matches, depths and reference poses)")
 
@@ -113,6 +117,23 @@ def _print_summary(records: list[dict], paths: dict) -> None:
     cdfs = sum(1 for k in paths if k.startswith("cdf_"))
     typer.echo(f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']} (also the IMC-step mAA and "
                f"runtimes), {paths['latex']}, {paths['overview']} and {cdfs} CDF plots beside it")
+
+
+def _print_uncertainty(per_scene: dict) -> None:
+    from d2p_data.protocol import UNCERTAIN_REFERENCE_DEG
+
+    if not per_scene:
+        return
+    typer.echo(f"\nreference poses (pairs.json sigmas of the pairs scored): median rotation / translation sigma, "
+               f"share of pairs less certain than {UNCERTAIN_REFERENCE_DEG:g} deg:\n")
+    typer.echo("| scene | pairs | rotation sigma | translation sigma | uncertain |")
+    typer.echo("|---|---|---|---|---|")
+    for scene, u in per_scene.items():
+        if not u.get("pairs"):
+            typer.echo(f"| {scene} | {u.get('pairs_without_sigma', 0)} | no sigmas | no sigmas | |")
+            continue
+        typer.echo(f"| {scene} | {u['pairs']} | {u['median_rotation_sigma_deg']:.3f} deg | "
+                   f"{u['median_translation_sigma_deg']:.3f} deg | {u['share_uncertain']:.1%} |")
 
 
 @app.command("estimators")

@@ -9,7 +9,7 @@ neither exists — the protocol's pair rule with its defaults (the reference's) 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,7 @@ from d2p_data import protocol
 from d2p_data.errors import InputError
 from d2p_data.io import colmap, pair_lists, reference_layout
 from d2p_data.names import is_safe, safe_stem
+from d2p_data.pose_uncertainty import uncertainty_summary
 
 from .geometry import relative_pose
 
@@ -39,6 +40,15 @@ class EvalScene:
     images: dict[str, EvalImage]
     pairs: list[tuple[str, str]]
     pairs_source: str
+    # (rotation, translation) sigma in deg of each pair's reference pose, from pairs.json
+    # (d2p-data publishes them); empty for a scene without them (the reference's layout).
+    sigmas: dict[tuple[str, str], tuple[float, float]] = field(default_factory=dict)
+
+    def uncertainty(self) -> dict:
+        """The scene's pairs' median sigmas and share less certain than the first threshold."""
+        rows = [{"rotation_sigma_deg": r, "translation_sigma_deg": t}
+                for r, t in (self.sigmas[p] for p in self.pairs if p in self.sigmas)]
+        return {**uncertainty_summary(rows), "pairs_without_sigma": sum(p not in self.sigmas for p in self.pairs)}
 
     @property
     def image_dir(self) -> Path:
@@ -98,6 +108,21 @@ def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[li
     return pairs, source
 
 
+def _read_sigmas(root: Path) -> dict[tuple[str, str], tuple[float, float]]:
+    """Each pair's reference sigmas from pairs.json, when it holds them all in the published
+    shape (an older or foreign record: none, and every pair counts as of unknown certainty)."""
+    from d2p_data.scene import read_json_file
+
+    path = protocol.PublishedLayout(root).pairs_json_path
+    if not path.is_file():
+        return {}
+    record = read_json_file(path, protocol.PAIRS_RECORD_FILE)
+    if protocol.pairs_record_problems(record):
+        return {}
+    return {(r["image1"], r["image2"]): (float(r["rotation_sigma_deg"]), float(r["translation_sigma_deg"]))
+            for r in record["pairs"]}
+
+
 def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
     root = Path(root)
     sparse = protocol.PublishedLayout(root).sparse_dir
@@ -114,7 +139,9 @@ def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
     if source == "sampled":  # the protocol's rule with its defaults, which are the reference's
         obs = colmap.observations(recon)
         pairs = protocol.select_pairs(obs).names(obs)
-    return EvalScene(root.name, _category(root, Path(dataset) if dataset else root.parent), root, images, pairs, source)
+    sigmas = _read_sigmas(root) if source == protocol.PAIRS_FILE else {}
+    return EvalScene(root.name, _category(root, Path(dataset) if dataset else root.parent), root, images, pairs, source,
+                     sigmas)
 
 
 def relative_gt(scene: EvalScene, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:

@@ -37,6 +37,7 @@ class RunOptions:
     max_pairs: int = 0  # a longer list is drawn down to this as the reference does (0: the whole list)
     first: int = 0  # then only the first N pairs of the list (the reference's --first; 0: all)
     executor: str = "local"  # local: this process (jobs > 1: a process pool); ray: chunks of pairs as Ray tasks
+    max_gt_sigma: float = 0.0  # score only pairs whose reference sigmas are both at most this (deg; 0: all)
 
     def cache_key(self) -> str:
         """What every result depends on besides its pair's inputs: settings and code version."""
@@ -182,6 +183,7 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
         progress=None, stats: dict | None = None) -> list[dict]:
     """Evaluate and return every record for the requested scenes, methods and estimators;
     `stats` (when given) receives how many records were computed and how many reused."""
+    from d2p_data.pose_uncertainty import reference_sigma_deg
     from d2p_data.protocol import redraw  # the reference's draw from a fixed list
 
     from .matches import check_matcher
@@ -198,6 +200,17 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
         scene.pairs = redraw(scene.pairs, opts.max_pairs)
         if opts.first:
             scene.pairs = scene.pairs[:opts.first]
+        if opts.max_gt_sigma:
+            kept = [p for p in scene.pairs
+                    if p in scene.sigmas and reference_sigma_deg(*scene.sigmas[p]) <= opts.max_gt_sigma]
+            log.info("%s: %d of %d pairs have a reference known within %g deg", scene.name, len(kept),
+                     len(scene.pairs), opts.max_gt_sigma)
+            if not scene.sigmas:
+                log.warning("%s: its pairs carry no reference sigmas (pairs.json); --max-gt-sigma leaves none",
+                            scene.name)
+            scene.pairs = kept
+        if stats is not None:
+            stats.setdefault("uncertainty", {})[f"{scene.category}/{scene.name}"] = scene.uncertainty()
         if not scene.pairs:
             log.warning("%s: no pairs to evaluate", scene.name)
             continue

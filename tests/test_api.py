@@ -12,12 +12,11 @@ import d2p_data
 import d2p_eval
 from d2p_data.errors import InputError
 from d2p_data.io import pair_lists
-from test_pairs_package import orbit_scene  # noqa: F401  (the module-scoped built scene)
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_open_validate_and_load_a_built_scene(orbit_scene):  # noqa: F811
+def test_open_validate_and_load_a_built_scene(orbit_scene):
     scene = d2p_data.open_scene(orbit_scene.root)
     assert scene.pairs_path == orbit_scene.root / d2p_data.protocol.PAIRS_FILE
     reports = d2p_data.validate_path(scene.root)
@@ -32,7 +31,7 @@ def test_open_validate_and_load_a_built_scene(orbit_scene):  # noqa: F811
     assert [p.name for p in d2p_eval.find_scene_dirs(scene.root)] == [scene.name]
 
 
-def test_run_stages_with_options_on_top(orbit_scene, tmp_path):  # noqa: F811
+def test_run_stages_with_options_on_top(orbit_scene, tmp_path):
     copy = tmp_path / "statues" / "orbit"
     shutil.copytree(orbit_scene.root, copy)
     scene = d2p_data.open_scene(copy)

@@ -50,9 +50,11 @@ def test_simplify_keeps_focal_principal_point_and_leading_distortion():
     camera = recon.cameras[1]
     assert colmap.camera_model_name(camera) == "SIMPLE_RADIAL"
     assert list(camera.params) == pytest.approx([810.0, 498.0, 351.0, -0.04])
-    colmap.simplify_camera(recon, 1, cameras.SIMPLER["SIMPLE_RADIAL"])
+    colmap.simplify_camera(recon, 1, "SIMPLE_PINHOLE")
     assert list(recon.cameras[1].params) == pytest.approx([810.0, 498.0, 351.0])
     assert cameras.check_camera(recon.cameras[1]).plausible
+    # a family ends at its simplest model with distortion: none is refit to a camera without
+    assert "SIMPLE_RADIAL" not in cameras.SIMPLER and "SIMPLE_RADIAL_FISHEYE" not in cameras.SIMPLER
 
 
 def test_per_image_cameras_default_to_one_distortion_parameter():
@@ -108,3 +110,15 @@ def test_mixed_sizes_fail_the_cli_with_one_line(tmp_path, cli):
     assert result.exit_code == 2, result.output
     assert "different sizes" in result.output and "240x320: 1 (c.jpg)" in result.output
     assert "Traceback" not in result.output and "parallax" not in result.output
+
+
+def test_a_camera_without_distortion_is_published_as_pinhole():
+    import pycolmap
+
+    recon = pycolmap.Reconstruction()
+    recon.add_camera(_camera("SIMPLE_PINHOLE", [700.0, 320.0, 240.0]))
+    recon.add_camera(pycolmap.Camera.create_from_model_name(2, "PINHOLE", 500.0, 640, 480))
+    assert colmap.as_pinhole(recon) == [1]
+    assert colmap.camera_model_name(recon.cameras[1]) == "PINHOLE"
+    assert list(recon.cameras[1].params) == pytest.approx([700.0, 700.0, 320.0, 240.0])
+    assert colmap.camera_model_name(recon.cameras[2]) == "PINHOLE" and colmap.as_pinhole(recon) == []

@@ -46,12 +46,11 @@ def test_a_fisheye_orbit_is_reconstructed_and_published_plausibly(fisheye_video,
 
 def test_radial_forced_on_a_fisheye_is_refused_naming_the_lens(fisheye_video, tmp_path, cli):
     video, gt = fisheye_video
-    # Every pair matched, as this scene was made for. With the statue preset's pairs (186 of
-    # 190) the gate refits RADIAL down to SIMPLE_PINHOLE, passes it at 0.93 px with 4 frames
-    # removed, and undistort then fails ("undistorted cameras are not PINHOLE"): a known fault,
-    # in the note of issue 30, not what this test is about.
+    # With the statue preset's pairs the gate refits RADIAL to SIMPLE_RADIAL, which folds over;
+    # it used to go on to SIMPLE_PINHOLE (a 130 deg pinhole that passed at 0.93 px), and now
+    # stops there: the family's last model with distortion.
     result = cli("ingest", video, "--out", tmp_path / "runs", "--no-anonymise", "--camera-model", "RADIAL",
-                 "--ground-truth", gt, "--set", "sfm.matching=exhaustive")
+                 "--ground-truth", gt)
     assert result.exit_code == 4, result.output
     line = next(line for line in result.output.splitlines() if line.startswith("error:"))
     # refused by sfm (too few frames register) or by the gate (over 1 px), naming the lens either way

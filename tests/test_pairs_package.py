@@ -15,8 +15,7 @@ import pytest
 
 from d2p_data.io import colmap
 from d2p_data.io.hashing import sha256_file
-from d2p_data.manifest import SceneSpec
-from d2p_data.ingest import ingest, options_from_meta
+from d2p_data.ingest import options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.io.colmap import observations
@@ -92,17 +91,6 @@ def test_sampling_is_deterministic_and_balanced():
     reference = np.random.choice(len(i), size=250, replace=False, p=w / w.sum())
     assert np.array_equal(first, reference)  # in the order drawn: the reference's --first N
     assert np.array_equal(sample_pairs(i[:10], j[:10], 30, 250, seed=100), np.arange(10))
-
-
-@pytest.fixture(scope="module")
-def orbit_scene(tmp_path_factory):
-    """The bundled orbit, sampled at 0.5 FPS to keep the test short, built to a package."""
-    out = tmp_path_factory.mktemp("orbit")
-    spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                     anonymise=False, licence="MIT", device="synthetic")
-    result = ingest(spec, out, overrides={"frames": {"fps": 0.5}, "sfm": {"num_threads": 2}})
-    assert result.outcomes[-1].stage == "package" and result.outcomes[-1].status == "done", result.outcomes
-    return result.scene
 
 
 def test_pairs_recorded_with_overlap(orbit_scene):

@@ -21,8 +21,6 @@ from d2p_data.io.package import manifest_text, write_tarball
 from d2p_data.protocol import MANIFEST_FILE
 from d2p_data.validate import validate_path, validate_tarball
 
-from test_pairs_package import orbit_scene  # noqa: F401  (the module-scoped built scene)
-
 
 def _failed(report) -> dict:
     return {c.name: c.detail for c in report.checks if not c.passed}
@@ -94,12 +92,12 @@ def _mask_with_text(files: dict) -> None:
     (lambda f: _progressive_with(f, b"\xff\xe2\x00\x10ICC_PROFILE\x00\x01\x01"), "JPEG segment 0xE2"),
     (lambda f: f.update({_first_image(f): f[_first_image(f)] + b"lat=48.85"}), "bytes after the end"),
 ], ids=["tiff", "webp", "png", "exif-between-scans", "comment-between-scans", "icc", "trailing-bytes"])
-def test_published_images_are_what_their_names_say_and_carry_nothing(orbit_scene, tmp_path, edit, needle):  # noqa: F811
+def test_published_images_are_what_their_names_say_and_carry_nothing(orbit_scene, tmp_path, edit, needle):
     report = validate_tarball(_repack(orbit_scene.package_path, tmp_path / "p.tar.gz", edit))
     assert needle in _failed(report).get("image_metadata", ""), report.as_dict()
 
 
-def test_a_mask_with_an_ancillary_chunk_fails(orbit_scene, tmp_path):  # noqa: F811
+def test_a_mask_with_an_ancillary_chunk_fails(orbit_scene, tmp_path):
     report = validate_tarball(_repack(orbit_scene.package_path, tmp_path / "p.tar.gz", _mask_with_text))
     assert "PNG chunk tEXt" in _failed(report)["image_metadata"]
 
@@ -122,7 +120,7 @@ def _pairs_edit(change):
     (lambda r, p: r.update(pairs="all"), "pairs_record", "pairs is not a list"),
     (lambda r, p: r.update(valid_pairs=-1), "pairs_record", "valid_pairs is not a count"),
 ], ids=["duplicate", "reversed-duplicate", "record-shorter", "record-count", "record-schema", "record-valid"])
-def test_pairs_json_and_pairs_txt_are_checked_against_the_model(orbit_scene, tmp_path, change, check, needle):  # noqa: F811
+def test_pairs_json_and_pairs_txt_are_checked_against_the_model(orbit_scene, tmp_path, change, check, needle):
     report = validate_tarball(_repack(orbit_scene.package_path, tmp_path / "p.tar.gz", _pairs_edit(change)))
     assert needle in _failed(report).get(check, ""), report.as_dict()
 
@@ -152,7 +150,7 @@ def _set(**fields):
     (_set(gate={"cameras": "many"}), "gate.cameras is not a list"),
 ], ids=["list", "utf8", "deep", "gate", "options", "options-stage", "anonymisation", "applied", "schema", "name",
         "category", "cameras"])
-def test_scene_json_of_any_other_shape_is_a_fail_line(orbit_scene, tmp_path, cli, edit, needle):  # noqa: F811
+def test_scene_json_of_any_other_shape_is_a_fail_line(orbit_scene, tmp_path, cli, edit, needle):
     package = _repack(orbit_scene.package_path, tmp_path / "p.tar.gz", edit)
     result = cli("validate", package)
     assert result.exit_code == 4, result.output
@@ -160,7 +158,7 @@ def test_scene_json_of_any_other_shape_is_a_fail_line(orbit_scene, tmp_path, cli
     assert needle in next(line for line in result.output.splitlines() if " scene_json " in line), result.output
 
 
-def test_a_crafted_camera_fails_at_once(orbit_scene, tmp_path):  # noqa: F811
+def test_a_crafted_camera_fails_at_once(orbit_scene, tmp_path):
     def huge(meta):
         meta["gate"]["cameras"][0]["width"] = 10**9
         return json.dumps(meta).encode()
@@ -188,7 +186,7 @@ def _huge_png(width: int, height: int) -> bytes:
             + _png_chunk(b"IEND", b""))
 
 
-def test_images_over_the_pixel_limit_fail_validate_and_ingest(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_images_over_the_pixel_limit_fail_validate_and_ingest(orbit_scene, tmp_path, cli):
     def bomb(files):
         name = _first_image(files)
         del files[name]
@@ -207,7 +205,7 @@ def test_images_over_the_pixel_limit_fail_validate_and_ingest(orbit_scene, tmp_p
     assert result.exit_code == 2 and "p2.png" in result.output and "pixel limit" in result.output, result.output
 
 
-def test_one_broken_scene_is_a_fail_row_and_the_others_are_checked(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_one_broken_scene_is_a_fail_row_and_the_others_are_checked(orbit_scene, tmp_path, cli):
     dataset = tmp_path / "ds"
     shutil.copytree(orbit_scene.root, dataset / "statues" / "good", ignore=shutil.ignore_patterns("dist"))
     meta = json.loads((dataset / "statues" / "good" / "scene.json").read_text())
@@ -227,7 +225,7 @@ def test_one_broken_scene_is_a_fail_row_and_the_others_are_checked(orbit_scene, 
     assert "unreadable" in html and "data-scene='statues/bad'" in html and "good" in html
 
 
-def _dataset(orbit_scene, root: Path) -> Path:  # noqa: F811
+def _dataset(orbit_scene, root: Path) -> Path:
     shutil.copytree(orbit_scene.root, root / "statues" / "orbit", ignore=shutil.ignore_patterns("dist"))
     return root
 
@@ -237,7 +235,7 @@ def _dataset(orbit_scene, root: Path) -> Path:  # noqa: F811
     (["--group", "../../x"], "invalid group name"),
     (["--group", "."], "invalid group name"),
 ])
-def test_export_writes_nothing_outside_out(orbit_scene, tmp_path, cli, args, needle):  # noqa: F811
+def test_export_writes_nothing_outside_out(orbit_scene, tmp_path, cli, args, needle):
     dataset = _dataset(orbit_scene, tmp_path / "ds")
     before = sorted(p for p in tmp_path.rglob("*"))
     result = cli("export", dataset, "--out", tmp_path / "ref", *args)
@@ -245,7 +243,7 @@ def test_export_writes_nothing_outside_out(orbit_scene, tmp_path, cli, args, nee
     assert sorted(p for p in tmp_path.rglob("*")) == before
 
 
-def test_export_refuses_out_in_the_dataset_and_unsafe_categories(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_export_refuses_out_in_the_dataset_and_unsafe_categories(orbit_scene, tmp_path, cli):
     dataset = _dataset(orbit_scene, tmp_path / "ds")
     before = {p: p.stat().st_size for p in dataset.rglob("*") if p.is_file()}
     for out in (dataset, dataset / "statues", dataset / "statues" / "orbit" / "x"):
@@ -265,7 +263,7 @@ def test_export_refuses_out_in_the_dataset_and_unsafe_categories(orbit_scene, tm
     assert result.exit_code == 2 and "holds no export of d2p-data" in result.output, result.output
 
 
-def test_export_groups_collisions_and_stale_derived_files(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_export_groups_collisions_and_stale_derived_files(orbit_scene, tmp_path, cli):
     dataset = _dataset(orbit_scene, tmp_path / "ds")
     twin = dataset / "vegetation" / "orbit"  # the same name in another category
     shutil.copytree(dataset / "statues" / "orbit", twin)
@@ -291,7 +289,7 @@ def test_export_groups_collisions_and_stale_derived_files(orbit_scene, tmp_path,
     assert (work / "orbit.h5").is_file()
 
 
-def test_export_writes_the_matches_d2p_eval_computed(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_export_writes_the_matches_d2p_eval_computed(orbit_scene, tmp_path, cli):
     from typer.testing import CliRunner
 
     from d2p_data.io.reference_layout import read_matches_h5
@@ -318,7 +316,7 @@ def test_export_writes_the_matches_d2p_eval_computed(orbit_scene, tmp_path, cli)
     assert bad.exit_code == 2 and "neither a matcher" in bad.output
 
 
-def test_the_matches_cache_is_keyed_by_category_and_content(orbit_scene, tmp_path):  # noqa: F811
+def test_the_matches_cache_is_keyed_by_category_and_content(orbit_scene, tmp_path):
     import h5py
     from typer.testing import CliRunner
 
@@ -346,7 +344,7 @@ def test_the_matches_cache_is_keyed_by_category_and_content(orbit_scene, tmp_pat
     assert digests[0] != digests[1]
 
 
-def test_report_out_is_new_or_its_own(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_report_out_is_new_or_its_own(orbit_scene, tmp_path, cli):
     out = tmp_path / "rep"
     first = cli("report", orbit_scene.package_path, "--out", out)
     assert first.exit_code == 0 and (out / "index.html").is_file(), first.output
@@ -366,7 +364,7 @@ def _start_killed(args: list[str], tmp: Path, marker: str) -> subprocess.Popen:
     return proc
 
 
-def test_sigterm_removes_temp_folders_and_dead_ones_are_cleared(orbit_scene, tmp_path):  # noqa: F811
+def test_sigterm_removes_temp_folders_and_dead_ones_are_cleared(orbit_scene, tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     proc = _start_killed(["validate", str(orbit_scene.package_path)], tmp, "d2p-validate-")

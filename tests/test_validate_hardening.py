@@ -16,8 +16,6 @@ from d2p_data.protocol import MANIFEST_FILE
 from d2p_data.scene import SceneDir
 from d2p_data.validate import validate_path, validate_tarball
 
-from test_pairs_package import orbit_scene  # noqa: F401  (the module-scoped built scene)
-
 
 def _failed(report) -> dict:
     return {c.name: c.detail for c in report.checks if not c.passed}
@@ -44,7 +42,7 @@ def _repack(tarball: Path, out: Path, edit) -> Path:
 
 
 @pytest.fixture()
-def scene_copy(orbit_scene, tmp_path):  # noqa: F811
+def scene_copy(orbit_scene, tmp_path):
     root = tmp_path / "statues" / "orbit"
     shutil.copytree(orbit_scene.root, root)
     return SceneDir(root)
@@ -78,7 +76,7 @@ def test_d2p_eval_refuses_a_crafted_model_with_one_line(scene_copy, tmp_path):
     assert len(result.output.strip().splitlines()) == 1
 
 
-def test_an_empty_tarball_fails_alone_and_inside_a_dataset(tmp_path, orbit_scene):  # noqa: F811
+def test_an_empty_tarball_fails_alone_and_inside_a_dataset(tmp_path, orbit_scene):
     empty = tmp_path / "empty.tar.gz"
     with tarfile.open(empty, "w:gz"):
         pass
@@ -98,7 +96,7 @@ def test_an_empty_tarball_fails_alone_and_inside_a_dataset(tmp_path, orbit_scene
     assert "2 top-level folders" in _failed(validate_tarball(two))["scene_folder"]
 
 
-def test_a_rehashed_manifest_proves_nothing(orbit_scene, tmp_path):  # noqa: F811
+def test_a_rehashed_manifest_proves_nothing(orbit_scene, tmp_path):
     package = orbit_scene.package_path
     missing = _repack(package, tmp_path / "m.tar.gz", lambda f: f.pop("pairs.json"))
     assert "missing ['pairs.json']" in _failed(validate_tarball(missing))["members"]
@@ -124,7 +122,7 @@ def test_a_rehashed_manifest_proves_nothing(orbit_scene, tmp_path):  # noqa: F81
     assert "its camera" in failed["images_decode"]
 
 
-def test_a_duplicate_member_is_refused_whichever_copy_comes_first(orbit_scene, tmp_path):  # noqa: F811
+def test_a_duplicate_member_is_refused_whichever_copy_comes_first(orbit_scene, tmp_path):
     out = tmp_path / "dup.tar.gz"
     with tarfile.open(orbit_scene.package_path) as src, tarfile.open(out, "w:gz") as dst:
         for info in src.getmembers():
@@ -173,7 +171,7 @@ def test_a_decompression_bomb_writes_nothing_big(tmp_path):
     assert any("would take the package past" in p for p in report.problems), report.problems
 
 
-def test_a_name_clash_and_a_non_tarball_fail_with_one_line(orbit_scene, tmp_path, cli):  # noqa: F811
+def test_a_name_clash_and_a_non_tarball_fail_with_one_line(orbit_scene, tmp_path, cli):
     clash = tmp_path / "clash.tar.gz"
     with tarfile.open(orbit_scene.package_path) as src, tarfile.open(clash, "w:gz") as dst:
         for info in src.getmembers():

@@ -91,13 +91,15 @@ def status(
 def validate(
     path: Annotated[Path, typer.Argument(help="A scene folder, a scene tarball (.tar.gz) or a dataset root.")],
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON report instead of a table.")] = False,
+    deep: Annotated[bool, typer.Option("--deep", help="Also recompute every pair's error bar from the model's "
+                                                      "covariance (seconds a scene).")] = False,
 ) -> None:
     """Prove a scene, a tarball or a dataset is intact and meets every rule, from the data itself."""
     import json
 
     from ..validate import validate_path
 
-    reports = validate_path(path)
+    reports = validate_path(path, deep=deep)
     if json_out:
         typer.echo(json.dumps({"passed": all(r.passed for r in reports),
                                "scenes": [r.as_dict() for r in reports]}, indent=2))
@@ -108,6 +110,39 @@ def validate(
                 typer.echo(f"  {'ok  ' if check.passed else 'FAIL'} {check.name:<20} {check.detail}")
     if not all(r.passed for r in reports):
         raise typer.Exit(4)
+
+
+@app.command(epilog=EXIT_CODES)
+@handle_errors
+def crosscheck(
+    scene: Annotated[Path, typer.Argument(help="A published scene folder (through the pairs stage).")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print report/crosscheck.json instead of the summary.")] = False,
+) -> None:
+    """Reconstruct the published images again with the other feature backend and report, per image and pair, where the two references differ (report/crosscheck.json; flagged: beyond 3 sigma and 0.5 deg)."""
+    from ..crosscheck import run_crosscheck
+    from ..scene import SceneDir
+
+    result = run_crosscheck(SceneDir(scene))
+    if json_out:
+        typer.echo(json_text(result.record))
+        return
+    r, s = result.record, result.record["summary"]
+    typer.echo(f"{r['scene']}: second reconstruction with {r['second_backend']} "
+               f"({r['second_stopped_at']} {r['second_status']}{': ' + r['second_reason'] if r['second_reason'] else ''})")
+    if not s.get("pairs_checked"):
+        typer.echo(f"no pair could be compared ({s.get('pairs', 0)} published)")
+        return
+    typer.echo(f"images registered by both: {s['images_registered_by_both']} of {s['images']}; pairs compared: "
+               f"{s['pairs_checked']} of {s['pairs']}")
+    typer.echo(f"rotation difference: median {s['median_rotation_diff_deg']:.3f} deg, max "
+               f"{s['max_rotation_diff_deg']:.3f} deg; translation direction: median "
+               f"{s['median_translation_diff_deg']:.3f} deg, max {s['max_translation_diff_deg']:.3f} deg")
+    typer.echo(f"flagged ({r['rule']}): {s['pairs_flagged']} pairs")
+    for p in result.flagged[:10]:
+        typer.echo(f"  {p['image1']} {p['image2']}: rotation {p['rotation_diff_deg']:.3f} deg (sigma "
+                   f"{p['rotation_sigma_deg']:.3f}), translation {p['translation_diff_deg']:.3f} deg (sigma "
+                   f"{p['translation_sigma_deg']:.3f})")
+    typer.echo(f"wrote {result.scene.crosscheck_path}")
 
 
 @app.command(epilog=EXIT_CODES)

@@ -15,9 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from .. import protocol
 from ..errors import InputError
 from ..io.frames_index import read_frames_index
 from ..log import get_logger
+from ..pose_uncertainty import uncertainty_summary
 from ..scene import SceneDir
 from ..state import SceneState
 
@@ -83,6 +85,7 @@ class SceneFacts:
     pairs: dict[str, Any] | None
     ground_truth: dict[str, Any] | None
     notes: list[str] = field(default_factory=list)  # what could not be read, in words
+    crosscheck: dict[str, Any] | None = None  # report/crosscheck.json (d2p-data crosscheck)
 
 
 def _json(path: Path) -> Any:
@@ -268,8 +271,13 @@ def pairs_facts(scene: SceneDir) -> dict[str, Any] | None:
             return None
         lines = [ln.split() for ln in scene.pairs_path.read_text(encoding="utf-8").splitlines() if ln.strip()]
         return {"pairs": [(a, b) for a, b, *_ in lines], "overlaps": [], "valid_pairs": None, "options": {}}
-    return {"pairs": [(p["image1"], p["image2"]) for p in data.get("pairs", [])],
-            "overlaps": [p["overlap"] for p in data.get("pairs", [])],
+    rows = data.get("pairs", [])
+    with_sigmas = all(isinstance(p.get(f), (int, float)) for p in rows for f in protocol.PAIR_SIGMA_FIELDS)
+    return {"pairs": [(p["image1"], p["image2"]) for p in rows],
+            "overlaps": [p["overlap"] for p in rows],
+            "rotation_sigma": [p["rotation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
+            "translation_sigma": [p["translation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
+            "uncertainty": uncertainty_summary(rows) if rows and with_sigmas else None,
             "valid_pairs": data.get("valid_pairs"), "options": data.get("options", {})}
 
 
@@ -308,4 +316,4 @@ def gather(scene: SceneDir) -> SceneFacts:
         verdict=text, verdict_reason=reason, verdict_class=css, stages=rows, summary=summary(meta, rows, frames), frames=frames,
         model=model, cameras=cameras, published_cameras=meta.get("cameras", []),
         anonymisation=anonymisation_facts(scene), pairs=pairs_facts(scene),
-        ground_truth=ground_truth_facts(scene, model, meta), notes=notes)
+        ground_truth=ground_truth_facts(scene, model, meta), notes=notes, crosscheck=_json(scene.crosscheck_path))

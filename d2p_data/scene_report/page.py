@@ -14,6 +14,7 @@ from urllib.parse import quote
 
 import numpy as np
 
+from .. import protocol
 from ..errors import InputError
 from ..io.fsutil import atomic_dir, atomic_write_text
 from ..io.previews import PREVIEW_WIDTH, read_for_preview, write_preview
@@ -280,7 +281,19 @@ def _pairs(f: SceneFacts, assets: Path) -> str:
     if f.model is not None and len(f.model.names) > 1:
         plots.covisibility(f.model, p["pairs"], assets / "covisibility.svg")
         parts.append(_figure("assets/covisibility.svg", "co-visibility matrix"))
-    parts.append("</div></section>")
+    parts.append("</div>")
+    u = p.get("uncertainty")
+    if u and u.get("pairs") and f.model is not None:
+        limit = protocol.UNCERTAIN_REFERENCE_DEG
+        plots.pair_sigmas(f.model, p["pairs"], p["overlaps"], p["rotation_sigma"], p["translation_sigma"], limit,
+                          assets / "pair-sigmas.svg")
+        parts.append(f"<p>Reference uncertainty (the bundle adjustment's covariance): median sigma "
+                     f"<b data-figure='pairs.rotation_sigma'>{u['median_rotation_sigma_deg']:.3f} deg</b> rotation, "
+                     f"<b data-figure='pairs.translation_sigma'>{u['median_translation_sigma_deg']:.3f} deg</b> "
+                     f"translation direction; <b data-figure='pairs.uncertain'>{u['share_uncertain']:.1%}</b> of the "
+                     f"pairs are known less well than {limit:g} deg.</p>"
+                     + _figure("assets/pair-sigmas.svg", "sigma per pair against overlap and baseline"))
+    parts.append("</section>")
     return "".join(parts)
 
 
@@ -300,6 +313,32 @@ def _ground_truth(f: SceneFacts, assets: Path) -> str:
             + _figure("assets/ground-truth.svg", "ground-truth errors per frame") + "</section>")
 
 
+def _crosscheck(f: SceneFacts) -> str:
+    """d2p-data crosscheck's comparison with a second reconstruction, when it ran."""
+    c = f.crosscheck
+    if not c:
+        return ""
+    s = c.get("summary", {})
+    head = (f"<section id='crosscheck'><h2>Crosscheck</h2><p>The published images reconstructed again with "
+            f"<b>{esc(c.get('second_backend'))}</b> ({esc(c.get('second_stopped_at'))} {esc(c.get('second_status'))}"
+            f"{': ' + esc(c['second_reason']) if c.get('second_reason') else ''}).")
+    if not s.get("pairs_checked"):
+        return head + " No pair could be compared.</p></section>"
+    head += (f" {s['images_registered_by_both']} of {s['images']} images registered by both, {s['pairs_checked']} of "
+             f"{s['pairs']} pairs compared: rotation difference median {fmt(s['median_rotation_diff_deg'])} deg (max "
+             f"{fmt(s['max_rotation_diff_deg'])}), translation direction median "
+             f"{fmt(s['median_translation_diff_deg'])} deg (max {fmt(s['max_translation_diff_deg'])}); "
+             f"<b data-figure='crosscheck.flagged'>{s['pairs_flagged']}</b> pairs flagged ({esc(c.get('rule'))}).</p>")
+    worst = sorted(c.get("pairs", []), key=lambda p: -max(p["rotation_diff_deg"], p["translation_diff_deg"]))[:10]
+    rows = "".join(f"<tr{' class=stage-rejected' if p['flagged'] else ''}><td>{esc(p['image1'])}</td><td>{esc(p['image2'])}</td>"
+                   f"<td>{fmt(p['rotation_diff_deg'])}</td><td>{fmt(p['rotation_sigma_deg'])}</td>"
+                   f"<td>{fmt(p['translation_diff_deg'])}</td><td>{fmt(p['translation_sigma_deg'])}</td>"
+                   f"<td>{'yes' if p['flagged'] else ''}</td></tr>" for p in worst)
+    return (head + "<p>The pairs that differ most (deg; sigma: of the difference):</p><table><tr><th>image 1</th>"
+            "<th>image 2</th><th>rotation</th><th>sigma</th><th>translation</th><th>sigma</th><th>flagged</th></tr>"
+            + rows + "</table></section>")
+
+
 def _cover(f: SceneFacts, scene: SceneDir, assets: Path) -> None:
     """The dataset page's thumbnail: the first published (masked) image, else the first frame."""
     for folder in (scene.images_dir, scene.frames_dir):
@@ -317,12 +356,13 @@ def render_scene(scene: SceneDir, facts: SceneFacts | None = None) -> Path:
     f = facts or gather(scene)
     with atomic_dir(scene.report_assets_dir) as assets:
         sections = [_summary(f), _cameras(f, scene, assets), _frames(f, scene, assets), _errors(f, assets),
-                    _anonymisation(f, scene, assets), _pairs(f, assets), _ground_truth(f, assets)]
+                    _anonymisation(f, scene, assets), _pairs(f, assets), _ground_truth(f, assets), _crosscheck(f)]
         _cover(f, scene, assets)
     nav = "".join(f"<a href='#{k}'>{v}</a>" for k, v in (
         ("summary", "Summary"), ("cameras", "Cameras"), ("frames", "Frames"), ("errors", "Errors"),
         ("anonymisation", "Anonymisation"), ("pairs", "Pairs"))) + (
-        "<a href='#ground-truth'>Ground truth</a>" if f.ground_truth else "")
+        "<a href='#ground-truth'>Ground truth</a>" if f.ground_truth else "") + (
+        "<a href='#crosscheck'>Crosscheck</a>" if f.crosscheck else "")
     tool = f.meta.get("tool", {})
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">

@@ -197,3 +197,26 @@ def ground_truth(names: list[str], rotation_deg: list[float], position_rel: list
             ax.set_xlabel("frame")
             ax.set_ylabel(label)
             ax.set_ylim(bottom=0)
+
+
+def pair_sigmas(model: ModelFacts, pairs: list[tuple[str, str]], overlaps: Sequence[float],
+                rotation: Sequence[float], translation: Sequence[float], limit: float, path: Path) -> None:
+    """Each kept pair's reference sigmas (log scale) against its overlap and its baseline (the
+    distance of the two camera centres over the cameras' median distance to the scene)."""
+    index = {n: k for k, n in enumerate(model.names)}
+    centre = np.median(model.points, axis=0) if len(model.points) else model.centres.mean(axis=0)
+    scale = float(np.median(np.linalg.norm(model.centres - centre, axis=1))) or 1.0
+    baseline = np.array([np.linalg.norm(model.centres[index[a]] - model.centres[index[b]]) / scale
+                         if a in index and b in index else np.nan for a, b in pairs])
+    rot, trans = np.maximum(np.asarray(rotation, float), 1e-6), np.maximum(np.asarray(translation, float), 1e-6)
+    with _figure(path, 9.0, 3.2, ncols=2) as (_fig, axes):
+        for ax, x, label in ((axes[0], np.asarray(overlaps, float), "overlap"),
+                             (axes[1], baseline, "baseline / distance to the scene")):
+            ax.scatter(x, trans, s=10, c=ACCENT, label="translation direction", alpha=0.8)
+            ax.scatter(x, rot, s=10, c=MUTED, marker="^", label="rotation", alpha=0.8)
+            ax.axhline(limit, color=BAD, linewidth=1.0)
+            ax.set_yscale("log")
+            ax.set_xlabel(label)
+            ax.set_ylabel("sigma (deg)")
+        axes[0].legend(fontsize=7, loc="upper right")
+        axes[0].set_title(f"reference uncertainty per pair; red: {limit:g} deg")

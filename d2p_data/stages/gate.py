@@ -9,8 +9,8 @@ validate's error check after undistortion.
 
 A camera that fails d2p_data/cameras.py's rule (a distortion that folds over inside the
 image, or an undistorted image far from the original's size) is refit first with the next
-simpler model (RADIAL -> SIMPLE_RADIAL -> SIMPLE_PINHOLE) and the model re-adjusted; a
-camera whose intrinsics sfm held fixed is not refit, the scene is rejected instead.
+simpler model (RADIAL -> SIMPLE_RADIAL) and the model re-adjusted; when the simplest model
+with distortion fails too, or sfm held the intrinsics fixed, the scene is rejected instead.
 
 While the model fails, one step at a time: images flagged soft by the frames stage are
 removed first, then the image with the highest mean error while it is above
@@ -19,6 +19,13 @@ observations above max_observation_error are filtered (COLMAP's mapper rule) and
 that lose more than half of their observations go with them; if the model still fails, the
 worst image is removed. Every step records what it removed and the error before and after.
 The scene is rejected rather than lose more than max_removed_fraction of its images.
+
+A model that passes also records how well it knows its relative poses (`pose_uncertainty`:
+the bundle adjustment's covariance over every valid pair, io/colmap/covariance.py): the
+share of pairs whose translation direction is less certain than 1 deg. The error gate
+cannot see this (a pair of frames a few centimetres apart has a tiny reprojection error and
+an almost arbitrary translation direction); it is recorded, and the pairs stage can drop
+such pairs (pairs.max_translation_sigma_deg).
 """
 
 from __future__ import annotations
@@ -34,12 +41,13 @@ from ..io.frames_index import relative_sharpness
 from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
 from ..options import check_bounds
+from ..pose_uncertainty import uncertainty_summary
 from ..scene import SceneDir
 from .base import StageResult
 from .sfm import intrinsics_fixed
 
 log = get_logger(__name__)
-VERSION = 3
+VERSION = 4
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -136,6 +144,22 @@ def _refit_cameras(recon, failing: list[cameras.CameraCheck]) -> list[dict]:
     return changes
 
 
+def pose_uncertainty(recon, *, refine_focal: bool, refine_extra: bool) -> dict:
+    """How well the model knows its relative poses, over every pair valid under the protocol's
+    rule (before any sampling): median sigmas and the share less certain than the first
+    scoring threshold. Recorded, not a reason to reject: `pairs.max_translation_sigma_deg`
+    is the option that drops such pairs."""
+    obs = colmap.observations(recon)
+    sel = protocol.select_pairs(obs, max_pairs=0)
+    names = sel.names(obs)
+    if not names:
+        return {"pairs": 0}
+    sigmas = colmap.relative_pose_sigmas(recon, names, refine_focal=refine_focal, refine_extra=refine_extra)
+    rows = [{"rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
+            for s in sigmas.pairs.values()]
+    return {**uncertainty_summary(rows), "residual_sigma_px": round(sigmas.residual_sigma_px, 4)}
+
+
 def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     recon = colmap.read_model(scene.sfm_model_dir)
     fixed = intrinsics_fixed(scene)
@@ -166,6 +190,10 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
                     break
                 before = current
                 changes = _refit_cameras(recon, failing)
+                if not changes:
+                    rejected = ("; ".join(c.reason() for c in failing) + ", and no simpler model with distortion is "
+                                "left to refit it with (one without would hide the lens's distortion in the poses)")
+                    break
                 adjust()
                 current = error_stats(recon)
                 steps.append({"reason": "implausible_camera", "cameras": changes, "removed_images": [],
@@ -223,10 +251,12 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
             log.info("gate: step %d (%s) removed %d images, %d observations; %.3f -> %.3f px", len(steps),
                      why, len(names), step["observations_removed"], before.mean, current.mean)
     passed = rejected is None
+    uncertainty = pose_uncertainty(recon, refine_focal=opts.refine_focal and not fixed,
+                                   refine_extra=opts.refine_distortion and not fixed) if passed else None
     checks = {c.camera_id: c.as_dict() for c in cameras.check_cameras(recon)}
     report = {"passed": passed, "threshold_px": opts.max_mean_error, "error": "undistorted (published) model",
               "initial": initial.as_dict(), "final": current.as_dict(), "removed": removed, "steps": steps,
-              "rejected": rejected, "intrinsics_fixed": fixed,
+              "rejected": rejected, "intrinsics_fixed": fixed, "pose_uncertainty": uncertainty,
               # The distorted cameras the published PINHOLE ones are made from, with the rule's
               # verdict: validate checks the rule again from these parameters.
               "cameras": [{**c, "check": checks[c["camera_id"]]} for c in colmap.camera_summaries(recon)
@@ -241,6 +271,8 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
              "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
              "observations_removed": initial.observations - current.observations}
+    if uncertainty and uncertainty["pairs"]:
+        stats["share_translation_uncertain"] = uncertainty["share_translation_uncertain"]
     if not passed:
         lens = cameras.wide_lens_hint(recon)
         return StageResult("rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""))

@@ -93,7 +93,7 @@ def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
     tmp = temp_sibling(scene.package_path)
     try:
         write_tarball(tmp, scene.name, files)
-        report = validate_tarball(tmp)
+        report = validate_tarball(tmp, deep=True)
         if not report.passed:
             failed = "; ".join(f"{c.name}: {c.detail}" for c in report.checks if not c.passed)
             return StageResult("rejected", {"packaged": False}, f"package fails validation: {failed}")

@@ -1,6 +1,11 @@
 """pairs: image pairs with at least 10% visual overlap, sampled as the D2P reference does.
 
-Reads: sparse_dir. Writes: pairs_path (and pairs_json_path with each pair's overlap).
+Reads: sparse_dir. Writes: pairs_path (and pairs_json_path with each pair's overlap and the
+uncertainty of its reference pose).
+
+Each pair's error bar (rotation_sigma_deg, translation_sigma_deg) comes from the published
+model's bundle-adjustment covariance (io/colmap/covariance.py), with the focal lengths as
+unknowns, so that `validate --deep` can recompute it from the package alone.
 
 The rule and the sampling are the protocol's (d2p_data/protocol.py, from the reference
 code); this stage applies them to the published model with the scene's options, which may be
@@ -19,11 +24,12 @@ from ..io import colmap, pair_lists
 from ..io.fsutil import atomic_write_json
 from ..log import get_logger, progress
 from ..options import check_bounds
+from ..pose_uncertainty import check_sigma_limit, uncertainty_summary
 from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 2
+VERSION = 3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,17 +42,31 @@ class PairsOptions:
     """Least number of 3D points seen in both images (at least the protocol's 20)."""
     seed: int = protocol.PAIR_SEED
     """Seed of the weighted sampling (the reference's default)."""
+    max_translation_sigma_deg: float = 0.0
+    """Drop pairs whose reference translation direction is less certain than this (deg, its
+    standard deviation from the model's covariance) before sampling; 0 keeps them (D2P's sampling)."""
 
     def __post_init__(self) -> None:
         check_bounds(self, {"seed": (0, 2**32 - 1), "max_pairs": (0, 1 << 24)})  # numpy's RandomState seeds
         if self.max_pairs < 0:
             raise ValueError("max_pairs must be >= 0")
         protocol.check_pair_rule(self.min_overlap, self.min_covisible)
+        check_sigma_limit(self.max_translation_sigma_deg, "max_translation_sigma_deg")
 
-    def select(self, obs: protocol.Observations, on_track_length=None) -> protocol.Selection:
+    def select(self, obs: protocol.Observations, on_track_length=None, allowed=None) -> protocol.Selection:
         return protocol.select_pairs(obs, max_pairs=self.max_pairs, min_overlap=self.min_overlap,
                                      min_covisible=self.min_covisible, seed=self.seed,
-                                     on_track_length=on_track_length)
+                                     on_track_length=on_track_length, allowed=allowed)
+
+    def record(self) -> dict:
+        return {"max_pairs": self.max_pairs, "min_overlap": self.min_overlap, "min_covisible": self.min_covisible,
+                "seed": self.seed, "max_translation_sigma_deg": self.max_translation_sigma_deg}
+
+
+def uncertainty_record(sigmas: colmap.PoseSigmas) -> dict:
+    return {"method": "bundle-adjustment covariance of the published model (points eliminated, focal lengths "
+                      "unknown), scaled by its residual variance; RMS angles in degrees",
+            "residual_sigma_px": round(sigmas.residual_sigma_px, 6)}
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -56,16 +76,36 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = colmap.observations(recon)
-    sel = opts.select(obs, lambda lengths: progress(lengths, desc="pairs", unit="track length"))
-    records = [{"image1": obs.names[a], "image2": obs.names[b], "covisible": int(c), "overlap": round(float(o), 6)}
-               for a, b, c, o in zip(sel.image1, sel.image2, sel.covisible, sel.overlap)]
-    pair_lists.write_pairs(scene.pairs_path, [(r["image1"], r["image2"]) for r in records])
-    atomic_write_json(scene.pairs_json_path, {"options": {"max_pairs": opts.max_pairs,
-                      "min_overlap": opts.min_overlap, "min_covisible": opts.min_covisible, "seed": opts.seed},
-                      "valid_pairs": sel.num_valid, "pairs": records})
+    known: dict[tuple[str, str], colmap.PairSigma] = {}
+
+    def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough
+        names = [(obs.names[a], obs.names[b]) for a, b in zip(i, j)]
+        known.update(colmap.published_pair_sigmas(recon, names).pairs)
+        return np.array([known[n].translation_deg <= opts.max_translation_sigma_deg for n in names], dtype=bool)
+
+    sel = opts.select(obs, lambda lengths: progress(lengths, desc="pairs", unit="track length"),
+                      certain_enough if opts.max_translation_sigma_deg > 0 else None)
+    chosen = sel.names(obs)
+    sigmas = colmap.published_pair_sigmas(recon, chosen) if chosen else None
+    records = [{"image1": a, "image2": b, "covisible": int(c), "overlap": round(float(o), 6),
+                "rotation_sigma_deg": round(sigmas.pairs[(a, b)].rotation_deg, 6),
+                "translation_sigma_deg": round(sigmas.pairs[(a, b)].translation_deg, 6)}
+               for (a, b), c, o in zip(chosen, sel.covisible, sel.overlap)]
+    pair_lists.write_pairs(scene.pairs_path, chosen)
+    document = {"options": opts.record(), "valid_pairs": sel.num_valid, "pairs": records}
+    if sigmas is not None:
+        document["uncertainty"] = uncertainty_record(sigmas)
+    atomic_write_json(scene.pairs_json_path, document)
     stats = {"images": len(obs.names), "valid_pairs": sel.num_valid, "pairs": len(records),
-             "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0}
+             "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0,
+             "uncertainty": uncertainty_summary(records)}
+    if opts.max_translation_sigma_deg > 0:
+        stats["dropped_uncertain"] = sum(s.translation_deg > opts.max_translation_sigma_deg for s in known.values())
     log.info("pairs: %d valid pairs, kept %d", stats["valid_pairs"], stats["pairs"])
+    if not records and stats.get("dropped_uncertain"):
+        return StageResult("rejected", stats, f"every pair with {opts.min_overlap:.0%} overlap has a reference "
+                           f"translation direction less certain than {opts.max_translation_sigma_deg:g} deg "
+                           "(pairs.max_translation_sigma_deg; 0 keeps them)")
     if not records:
         return StageResult("rejected", stats, f"no image pair has {opts.min_overlap:.0%} overlap and "
                            f"{opts.min_covisible} co-visible points")

@@ -62,6 +62,7 @@ def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
         with colmap.colmap_log(scene.stage_log_path("undistort")):
             images, sparse = colmap.undistort(scene.gated_model_dir, scene.frames_dir, work, opts.num_threads)
         recon = colmap.read_model(sparse)
+        colmap.as_pinhole(recon)  # a camera chosen without distortion comes out as it went in
         check_consistent(recon, images)
         for path in list_images(images):
             # COLMAP's image writer adds EXIF; published images must carry no metadata.

@@ -5,7 +5,8 @@ names (`from d2p_data.io import colmap; colmap.read_model(...)`), never its modu
 
 _runtime.py: the import, the version, COLMAP's log; database.py: a database from images to
 matches and mapping; model.py: a reconstruction's files, cameras, errors and editing;
-views.py: read-only arrays of a reconstruction for the evaluator, the pair rule and anonymise.
+views.py: read-only arrays of a reconstruction for the evaluator, the pair rule and anonymise;
+covariance.py: the uncertainty of relative poses from the bundle adjustment's covariance.
 """
 
 from ._runtime import (
@@ -22,23 +23,24 @@ from .model import (
     shared_observations, baseline_to_depth, point_cloud, triangulation_angles, cameras_in_use,
     camera_model_name, camera_is_undistorted, project_normalised, undistorted_camera,
     undistorted_size, camera_from_record, radial_displacement, simplify_camera, reprojection_errors,
-    deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
+    as_pinhole, deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
     undistort, FISHEYE_MODELS, is_fisheye, undistort_options, field_of_view_deg,
 )
+from .covariance import PairSigma, PoseSigmas, published_pair_sigmas, relative_pose_sigmas
 from .views import (
     PosedImage, posed_images, ImagePoints, image_points, observations,
 )
 
 __all__ = [
-    "CHUNKS", "FISHEYE_MODELS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
-    "ImagePoints", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
+    "CHUNKS", "as_pinhole", "FISHEYE_MODELS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
+    "ImagePoints", "PairSigma", "PoseSigmas", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
     "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
     "camera_model_name", "camera_summaries", "cameras_in_use", "colmap_log", "create_database",
     "database_image_stats", "database_images", "deregister_images", "field_of_view_deg", "extract_sift",
     "filter_observations", "image_points", "is_fisheye", "import_images", "map_global", "map_incremental",
-    "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images",
+    "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images", "published_pair_sigmas",
     "project_normalised", "radial_displacement", "raw_matches", "read_features", "read_model",
-    "reprojection_errors", "shared_observations", "sift_device", "simplify_camera", "triangulation_angles",
+    "relative_pose_sigmas", "reprojection_errors", "shared_observations", "sift_device", "simplify_camera", "triangulation_angles",
     "two_view_configurations", "undistort", "undistort_options", "undistorted_camera", "undistorted_size", "version",
     "world_from_cam_poses", "write_features", "write_matches_and_verify", "write_model",
 ]

@@ -269,6 +269,22 @@ def simplify_camera(recon, camera_id: int, model: str) -> None:
     camera.params = params.tolist()
 
 
+def as_pinhole(recon) -> list[int]:
+    """Rewrite every SIMPLE_PINHOLE camera as the PINHOLE camera it is (fx = fy): COLMAP's
+    undistorter leaves a camera without distortion in its own model, and D2P publishes PINHOLE.
+    Returns the cameras rewritten."""
+    pc = _pycolmap()
+    changed = []
+    for camera_id, camera in recon.cameras.items():
+        if camera_model_name(camera) != "SIMPLE_PINHOLE":
+            continue
+        f, cx, cy = (float(v) for v in camera.params)
+        camera.model = pc.Camera.create_from_model_name(camera_id, "PINHOLE", f, camera.width, camera.height).model
+        camera.params = [f, f, cx, cy]
+        changed.append(int(camera_id))
+    return changed
+
+
 # ---- model statistics and editing (gate) ----------------------------------------------
 
 def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.ndarray]:

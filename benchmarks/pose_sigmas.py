@@ -1,0 +1,161 @@
+"""Are the pairs' error bars honest? Each published sigma against the true error (issue 31).
+
+    python benchmarks/pose_sigmas.py [--work /tmp/d2p-bench-sigmas] [--only NAME ...] [--data ../shared/data]
+
+Sources with exact poses: pycolmap's synthetic scenes (1 px of pixel noise, bundle-adjusted:
+the case the covariance models exactly), the bundled orbit demo, a fisheye orbit (an action
+camera's wide lens, reconstructed with a fisheye model), and the 80-frame statue and hedges
+videos of benchmarks/dataset.py when they are cached. Each video is built to the pairs stage
+with its category's preset; for every published pair the true rotation error and
+translation-direction error (against the exact poses; both independent of the gauge) are
+divided by the pair's rotation_sigma_deg / translation_sigma_deg. Printed per source: the
+sigma distribution (median, 90th percentile, max), the share of errors within 1, 2 and 3
+sigma next to a Gaussian's (60.8 / 99.3 / 100 % for a rotation, 63.2 / 98.2 / 100 % for a
+direction), and the factor the sigmas would need (1: honest, above 1: optimistic).
+The real scenes of ../shared/data have no exact poses: their sigma distribution is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+CACHE = REPO / "benchmarks" / ".cache"
+
+
+def synthetic_scene(frames: int, points: int, seed: int):
+    """pycolmap's synthetic scene with 1 px noise on every observation, bundle-adjusted: (model, exact)."""
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig = 1, 1
+    options.num_frames_per_rig, options.num_points3D = frames, points
+    pycolmap.set_random_seed(seed)
+    exact = pycolmap.synthesize_dataset(options)
+    model = pycolmap.Reconstruction(exact)
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 1.0
+    pycolmap.synthesize_noise(noise, model)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_principal_point = False
+    ba.print_summary = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in model.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_ceres_bundle_adjuster(ba, config, model).solve()
+    return model, exact
+
+
+def synthetic_rows(frames: int, points: int, seed: int) -> tuple[list[dict], dict]:
+    from d2p_data.io import colmap
+
+    model, exact = synthetic_scene(frames, points, seed)
+    names = sorted(model.image(i).name for i in model.reg_image_ids())
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]]
+    sigmas = colmap.relative_pose_sigmas(model, pairs)
+    rows = [{"image1": a, "image2": b, "rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
+            for (a, b), s in sigmas.pairs.items()]
+    return rows, {"est": colmap.world_from_cam_poses(model), "true": colmap.world_from_cam_poses(exact)}
+
+
+def video_rows(name: str, video: Path, gt: Path, category: str, work: Path,
+               overrides: dict | None = None) -> tuple[list[dict], dict]:
+    from d2p_data.ground_truth import load_ground_truth
+    from d2p_data.ingest import ingest
+    from d2p_data.io import colmap
+    from d2p_data.manifest import SceneSpec
+
+    spec = SceneSpec(name=name, category=category, source=video, anonymise=False, ground_truth=gt)
+    result = ingest(spec, work, overrides=overrides, until="pairs")
+    if result.outcomes[-1].status != "done" or result.outcomes[-1].stage != "pairs":
+        raise SystemExit(f"{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
+    scene = result.scene
+    rows = json.loads(scene.pairs_json_path.read_text())["pairs"]
+    est = colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir))
+    return rows, {"est": est, "true": load_ground_truth(gt, scene)}
+
+
+def fisheye_video(work: Path) -> tuple[Path, Path]:
+    from d2p_data.synthetic import OrbitSpec, make_orbit_video
+
+    video, gt = CACHE / "sigmas_fisheye.mp4", CACHE / "sigmas_fisheye_gt.json"
+    if not video.is_file():
+        CACHE.mkdir(parents=True, exist_ok=True)
+        spec = OrbitSpec(lens="fisheye", focal=300.0, k1=-0.02, duration_s=20.0, fps=3.0, blurred_window=None,
+                         blur_fraction=0.0)
+        make_orbit_video(video, gt, spec)
+    return video, gt
+
+
+def describe(name: str, rows: list[dict], poses: dict | None) -> None:
+    from d2p_data import protocol
+    from d2p_data.compare import relative_pose_errors
+    from d2p_data.pose_uncertainty import sigma_calibration, uncertainty_summary
+
+    rot = np.array([r["rotation_sigma_deg"] for r in rows])
+    trans = np.array([r["translation_sigma_deg"] for r in rows])
+    summary = uncertainty_summary(rows)
+    print(f"\n{name}: {len(rows)} pairs; sigma rotation median {np.median(rot):.4f} p90 {np.percentile(rot, 90):.4f} "
+          f"max {rot.max():.4f} deg; translation median {np.median(trans):.4f} p90 {np.percentile(trans, 90):.4f} "
+          f"max {trans.max():.4f} deg; less certain than {protocol.UNCERTAIN_REFERENCE_DEG:g} deg: "
+          f"{summary['share_uncertain']:.1%}")
+    if poses is None:
+        return
+    pairs = [(r["image1"], r["image2"]) for r in rows]
+    rot_err, trans_err = relative_pose_errors(poses["est"], poses["true"], pairs)
+    print(f"  true error: rotation median {np.median(rot_err):.4f} deg, translation median {np.median(trans_err):.4f} deg")
+    for kind, err, sig in (("rotation", rot_err, rot), ("translation", trans_err, trans)):
+        c = sigma_calibration(err, sig, kind)
+        within = " / ".join(f"{c['within'][k]:.1%}" for k in (1, 2, 3))
+        expected = " / ".join(f"{c['expected'][k]:.1%}" for k in (1, 2, 3))
+        print(f"  {kind:11s} within 1/2/3 sigma: {within}  (Gaussian {expected}); factor {c['factor']:.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-sigmas"))
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
+    parser.add_argument("--only", nargs="*")
+    args = parser.parse_args()
+    from statue_matching import prepare_work, real_scenes
+
+    prepare_work(args.work, "benchmarks/pose_sigmas.py")
+    want = (lambda n: not args.only or n in args.only)
+    for frames, points, seed in ((20, 500, 1), (40, 2000, 2)):
+        name = f"synthetic_{frames}"
+        if want(name):
+            describe(f"{name} (pycolmap, 1 px noise)", *synthetic_rows(frames, points, seed))
+    videos = [("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json",
+               "statues", None)]
+    if want("fisheye"):  # reconstructed with a fisheye model, as docs/stages.md says for such lenses
+        videos.append(("fisheye", *fisheye_video(args.work), "statues", {"sfm": {"camera_model": "RADIAL_FISHEYE"}}))
+    for cached, category in (("statue", "statues"), ("hedges", "vegetation")):
+        video, gt = CACHE / f"dataset_{cached}_80s.mp4", CACHE / f"dataset_{cached}_80s_gt.json"
+        if video.is_file() and gt.is_file():
+            videos.append((cached, video, gt, category, None))
+    for name, video, gt, category, overrides in videos:
+        if want(name):
+            describe(name, *video_rows(name, video, gt, category, args.work, overrides))
+    for name, folder, sfm in real_scenes(args.data):
+        if not want(name):
+            continue
+        from d2p_data.ingest import ingest
+        from d2p_data.manifest import SceneSpec
+
+        spec = SceneSpec(name=name, category="statues", source=folder, anonymise=False)
+        result = ingest(spec, args.work, overrides={"sfm": sfm} if sfm else None, until="pairs")
+        if result.outcomes[-1].stage == "pairs" and result.outcomes[-1].status == "done":
+            describe(f"{name} (real, no exact poses)", json.loads(result.scene.pairs_json_path.read_text())["pairs"], None)
+        else:
+            print(f"\n{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
+
+
+if __name__ == "__main__":
+    main()
