@@ -38,19 +38,9 @@ def synthetic_scene(frames: int, points: int, seed: int):
     options.num_frames_per_rig, options.num_points3D = frames, points
     pycolmap.set_random_seed(seed)
     exact = pycolmap.synthesize_dataset(options)
-    model = pycolmap.Reconstruction(exact)
-    noise = pycolmap.SyntheticNoiseOptions()
-    noise.point2D_stddev = 1.0
-    pycolmap.synthesize_noise(noise, model)
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_principal_point = False
-    ba.print_summary = False
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in model.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_ceres_bundle_adjuster(ba, config, model).solve()
-    return model, exact
+    from d2p_data.io import colmap
+
+    return colmap.noisy_adjusted_copy(exact, seed=seed, pixel_noise=1.0), exact
 
 
 def synthetic_rows(frames: int, points: int, seed: int) -> tuple[list[dict], dict]:

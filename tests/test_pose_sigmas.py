@@ -33,22 +33,7 @@ def _scene(frames: int, points: int, seed: int):
 
 def _noisy_adjusted(exact, seed: int):
     """The exact scene with 1 px noise on every observation, bundle-adjusted (the MLE)."""
-    import pycolmap
-
-    model = pycolmap.Reconstruction(exact)
-    noise = pycolmap.SyntheticNoiseOptions()
-    noise.point2D_stddev = 1.0
-    pycolmap.set_random_seed(seed)
-    pycolmap.synthesize_noise(noise, model)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_principal_point = False
-    options.print_summary = False
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in model.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_ceres_bundle_adjuster(options, config, model).solve()
-    return model
+    return colmap.noisy_adjusted_copy(exact, seed=seed, pixel_noise=1.0)
 
 
 def test_sigmas_predict_the_spread_of_bundle_adjusted_poses():

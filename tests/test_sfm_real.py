@@ -96,6 +96,7 @@ def test_sacre_coeur_with_one_shared_camera_is_refused_naming_the_sizes(shared_d
     assert "parallax" not in result.output and "pans" not in result.output
 
 
+@pytest.mark.slow  # 70 s: after the incremental mapper finds no initial pair, the global mapper tries too
 def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
     out = tmp_path / "runs"
     result = cli("ingest", shared_data / "video" / "sample-5s.mp4", "--out", out,

@@ -26,7 +26,7 @@ from .model import (
     as_pinhole, deregister_images, filter_observations, bundle_adjust, camera_summaries, world_from_cam_poses,
     undistort, FISHEYE_MODELS, is_fisheye, undistort_options, field_of_view_deg,
 )
-from .covariance import PairSigma, PoseSigmas, published_pair_sigmas, relative_pose_sigmas
+from .covariance import PairSigma, PoseSigmas, noisy_adjusted_copy, published_pair_sigmas, relative_pose_sigmas
 from .views import (
     PosedImage, posed_images, ImagePoints, image_points, observations,
 )
@@ -38,7 +38,7 @@ __all__ = [
     "camera_model_name", "camera_summaries", "cameras_in_use", "colmap_log", "create_database",
     "database_image_stats", "database_images", "deregister_images", "field_of_view_deg", "extract_sift",
     "filter_observations", "image_points", "is_fisheye", "import_images", "map_global", "map_incremental",
-    "match_exhaustive", "match_pairs_file", "observations", "point_cloud", "posed_images", "published_pair_sigmas",
+    "match_exhaustive", "match_pairs_file", "noisy_adjusted_copy", "observations", "point_cloud", "posed_images", "published_pair_sigmas",
     "project_normalised", "radial_displacement", "raw_matches", "read_features", "read_model",
     "relative_pose_sigmas", "reprojection_errors", "shared_observations", "sift_device", "simplify_camera", "triangulation_angles",
     "two_view_configurations", "undistort", "undistort_options", "undistorted_camera", "undistorted_size", "version",

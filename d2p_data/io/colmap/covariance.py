@@ -179,3 +179,27 @@ def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]]) -> PoseSigmas
     a little wide), the principal point as known. The pairs stage writes these, `validate
     --deep` recomputes them from a package."""
     return relative_pose_sigmas(recon, pairs, refine_focal=True, refine_extra=False)
+
+
+def noisy_adjusted_copy(exact, *, seed: int, pixel_noise: float = 1.0):
+    """A copy of an exact model (pycolmap.synthesize_dataset's) with Gaussian noise of
+    `pixel_noise` px on every observation, bundle-adjusted: the maximum-likelihood model whose
+    spread the covariance describes (the Monte-Carlo check of tests/test_pose_sigmas.py and the
+    synthetic rows of benchmarks/pose_sigmas.py)."""
+    pc = _pycolmap()
+    model = pc.Reconstruction(exact)
+    noise = pc.SyntheticNoiseOptions()
+    noise.point2D_stddev = pixel_noise
+    pc.set_random_seed(seed)
+    pc.synthesize_noise(noise, model)
+    options = pc.BundleAdjustmentOptions()
+    options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1
+    config = pc.BundleAdjustmentConfig()
+    for image_id in model.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pc.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    with _native_stderr_to_log():
+        pc.create_default_ceres_bundle_adjuster(options, config, model).solve()
+    return model
