@@ -9,6 +9,7 @@ neither exists — the protocol's pair rule with its defaults (the reference's) 
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +22,8 @@ from d2p_data.names import is_safe, safe_stem
 from d2p_data.pose_uncertainty import uncertainty_summary
 
 from .geometry import relative_pose
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -116,7 +119,11 @@ def _read_sigmas(root: Path) -> dict[tuple[str, str], tuple[float, float]]:
     path = protocol.PublishedLayout(root).pairs_json_path
     if not path.is_file():
         return {}
-    record = read_json_file(path, protocol.PAIRS_RECORD_FILE)
+    try:
+        record = read_json_file(path, protocol.PAIRS_RECORD_FILE)
+    except InputError as exc:  # the pairs are pairs.txt's: only their error bars are lost
+        log.warning("%s; its pairs are scored without reference sigmas", exc.one_line())
+        return {}
     if protocol.pairs_record_problems(record):
         return {}
     return {(r["image1"], r["image2"]): (float(r["rotation_sigma_deg"]), float(r["translation_sigma_deg"]))

@@ -215,3 +215,14 @@ def test_d2p_eval_scores_only_pairs_known_better_than_max_gt_sigma(orbit_scene, 
         scored = {(r["image1"], r["image2"]) for r in csv.DictReader(f)}
     assert scored == wanted
     assert doc["uncertainty"]["statues/orbit"]["pairs"] == len(wanted)
+
+
+def test_d2p_eval_reads_a_scene_whose_pairs_json_is_broken_without_sigmas(orbit_scene, tmp_path):
+    from d2p_eval.dataset import load_scene
+
+    scene = SceneDir(tmp_path / "statues" / "orbit")
+    shutil.copytree(orbit_scene.root, scene.root, ignore=shutil.ignore_patterns("dist"))
+    assert load_scene(scene.root).sigmas  # as published: every pair's
+    scene.pairs_json_path.write_text("{not json")
+    loaded = load_scene(scene.root)
+    assert loaded.pairs and not loaded.sigmas and loaded.uncertainty()["pairs_without_sigma"] == len(loaded.pairs)
