@@ -20,9 +20,10 @@ what a phone video costs and the frames stage keeps the posed frame.
 Then `d2p-data build` on a manifest of them (the executor given, all cores, --jobs scenes at a
 time), with each stage's time and peak resident memory from the scenes' state.json
 (`peak_rss_mb`: the kernel's high-water mark, reset when the stage starts); then `d2p-eval run` with the default
-matcher (SIFT) and every estimator and baseline, on the synthetic scenes with one depth method
-(the exact depth rendered at each published camera, 10 % multiplicative noise, at a quarter of
-the image size), then a second method (20 % noise) with the matches reused.
+matcher (SIFT), every estimator and the baselines B and B_f, on the synthetic scenes with one
+depth method (the exact depth rendered at each published camera, 10 % multiplicative noise, at
+a quarter of the image size); then with GT depth added (the oracle d2p-eval runs by default,
+reported on its own line); then a second method (20 % noise), matches and results reused.
 
 The projection: 12 statue scenes of 80 frames cost what the statue scene cost, 12 vegetation
 scenes what the hedges scene cost (both are 80-frame 1080p scenes built with their category's
@@ -314,23 +315,27 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
 
 
 def evaluate(work: Path, out: Path, inputs: dict, seconds: int, data: Path) -> dict:
-    """d2p-eval run with one depth method (matching included), then with a second one added
-    (the matches and the first method's results reused); seconds and pairs of each."""
+    """d2p-eval run with one depth method and the two baselines (matching included: the issue's
+    first evaluation), then GT depth added (the oracle d2p-eval runs by default, a further
+    method's cost), then a second depth method (matches and earlier results reused); seconds
+    and pairs of each."""
     evalset, depth_root, results = work / "evalset", work / "depth", work / "eval"
     pairs = write_depths(out, evalset, depth_root, inputs, seconds, data)
     total = sum(pairs.values())
     if not total:
         sys.exit("no synthetic scene was published: nothing to evaluate")
     base = [str(Path(sys.executable).with_name("d2p-eval")), "run", "--dataset", str(evalset), "--out", str(results), "--jobs", "2"]
-    first = timed_run(base + ["--depth", str(depth_root / "true10")], work / "eval_first.log")
+    first = timed_run(base + ["--no-gt", "--depth", str(depth_root / "true10")], work / "eval_first.log")
+    oracle = timed_run(base + ["--depth", str(depth_root / "true10")], work / "eval_gt.log")
     second = timed_run(base + ["--depth", str(depth_root / "true10"), "--depth", str(depth_root / "true20")],
                        work / "eval_second.log")
     print(f"\nevaluation on {', '.join(f'{k} ({v} pairs)' for k, v in pairs.items())}:")
-    print(f"  first depth method (SIFT matching, every estimator, the baselines and GT depth): {first:.0f} s, "
+    print(f"  first depth method (SIFT matching, every estimator, the baselines B and B_f): {first:.0f} s, "
           f"{first / total:.2f} s a pair")
+    print(f"  GT depth added (d2p-eval's default oracle; the rest reused): {oracle:.0f} s, {oracle / total:.2f} s a pair")
     print(f"  a further depth method (matches and earlier results reused): {second:.0f} s, {second / total:.2f} s a pair")
     print("  " + (work / "eval_second.log").read_text().strip().splitlines()[-1])
-    return {"pairs": total, "first_s": first, "further_s": second}
+    return {"pairs": total, "first_s": first, "gt_s": oracle, "further_s": second}
 
 
 def project(rows: list[dict], evaluation: dict | None, jobs: int = 1) -> None:
@@ -354,8 +359,10 @@ def project(rows: list[dict], evaluation: dict | None, jobs: int = 1) -> None:
     d2p_pairs = (D2P_STATUES + D2P_VEGETATION) * D2P_PAIRS
     first_min = evaluation["first_s"] / evaluation["pairs"] * d2p_pairs / 60
     further_min = evaluation["further_s"] / evaluation["pairs"] * d2p_pairs / 60
+    gt_min = evaluation["gt_s"] / evaluation["pairs"] * d2p_pairs / 60
     print(f"evaluation: {d2p_pairs} pairs x {evaluation['first_s'] / evaluation['pairs']:.2f} s = {first_min:.0f} min "
-          f"(goal 60); each further method {further_min:.0f} min (goal 35)")
+          f"(goal 60); each further method {further_min:.0f} min (goal 35); GT depth (default oracle, once per "
+          f"dataset) {gt_min:.0f} min more")
     print(f"projected D2P size: build {build_h:.1f} h, evaluation {first_min:.0f} min (first depth method), "
           f"{further_min:.0f} min (each further)")
 

@@ -1,6 +1,7 @@
 """Are the pairs' error bars honest? Each published sigma against the true error (issue 31).
 
     python benchmarks/pose_sigmas.py [--work /tmp/d2p-bench-sigmas] [--only NAME ...] [--data ../shared/data]
+                                     [--built SCENE_DIR EXACT_POSES.json ...]
 
 Sources with exact poses: pycolmap's synthetic scenes (1 px of pixel noise, bundle-adjusted:
 the case the covariance models exactly), the bundled orbit demo, a fisheye orbit (an action
@@ -13,6 +14,8 @@ sigma distribution (median, 90th percentile, max), the share of errors within 1,
 sigma next to a Gaussian's (60.8 / 99.3 / 100 % for a rotation, 63.2 / 98.2 / 100 % for a
 direction), and the factor the sigmas would need (1: honest, above 1: optimistic).
 The real scenes of ../shared/data have no exact poses: their sigma distribution is printed.
+`--built` describes scenes already built (e.g. by benchmarks/dataset.py) against their exact
+poses, and nothing else.
 """
 
 from __future__ import annotations
@@ -108,12 +111,28 @@ def describe(name: str, rows: list[dict], poses: dict | None) -> None:
         print(f"  {kind:11s} within 1/2/3 sigma: {within}  (Gaussian {expected}); factor {c['factor']:.2f}")
 
 
+def describe_built(entries: list[list[str]]) -> None:
+    from d2p_data.ground_truth import load_ground_truth
+    from d2p_data.io import colmap
+    from d2p_data.scene import SceneDir
+
+    for folder, gt in entries:
+        scene = SceneDir(Path(folder))
+        rows = json.loads(scene.pairs_json_path.read_text())["pairs"]
+        poses = {"est": colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir)),
+                 "true": load_ground_truth(Path(gt), scene)}
+        describe(f"{scene.name} (built)", rows, poses)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-sigmas"))
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--only", nargs="*")
+    parser.add_argument("--built", nargs=2, action="append", metavar=("SCENE_DIR", "EXACT_POSES"), default=[])
     args = parser.parse_args()
+    if args.built:
+        return describe_built(args.built)
     from statue_matching import prepare_work, real_scenes
 
     prepare_work(args.work, "benchmarks/pose_sigmas.py")
