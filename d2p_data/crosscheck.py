@@ -28,10 +28,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from . import protocol
 from .categories import CATEGORY_DEFAULTS
 from .compare import compare_poses, relative_pose_errors
 from .errors import InputError
@@ -130,7 +130,8 @@ def compare(scene: SceneDir, published, pairs_record: dict, second: SceneDir, ba
     names = _second_names(second)
     other = {names.get(n, n): pose for n, pose in colmap.world_from_cam_poses(model).items()}
     both = [p for p in pairs if p[0] in other and p[1] in other]
-    if len(set(ref) & set(other)) >= 3:
+    common = set(ref) & set(other)
+    if len(common) >= 3:
         comparison = compare_poses(other, ref)
         record["images"] = [{"name": n, "rotation_diff_deg": round(float(r), 6), "position_diff_rel": round(float(d), 6)}
                             for n, r, d in zip(comparison.names, comparison.rotation_error_deg,
@@ -152,13 +153,12 @@ def compare(scene: SceneDir, published, pairs_record: dict, second: SceneDir, ba
     rows = record["pairs"]
     record["summary"] = {
         "pairs": len(pairs), "pairs_checked": len(rows), "pairs_flagged": sum(r["flagged"] for r in rows),
-        "images": len(ref), "images_registered_by_both": len(set(ref) & set(other)),
+        "images": len(ref), "images_registered_by_both": len(common),
         "median_rotation_diff_deg": _median(rows, "rotation_diff_deg"),
         "max_rotation_diff_deg": _max(rows, "rotation_diff_deg"),
         "median_translation_diff_deg": _median(rows, "translation_diff_deg"),
         "max_translation_diff_deg": _max(rows, "translation_diff_deg"),
-        "second_mean_error_px": round(float(np.mean(np.concatenate(
-            [e for e in colmap.reprojection_errors(model).values() if e.size] or [np.zeros(1)]))), 4)}
+        "second_mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(model)).mean, 4)}
     return record
 
 
@@ -168,8 +168,3 @@ def _median(rows: list[dict], key: str) -> float | None:
 
 def _max(rows: list[dict], key: str) -> float | None:
     return round(float(np.max([r[key] for r in rows])), 6) if rows else None
-
-
-def read_crosscheck(path: Path) -> dict | None:
-    """report/crosscheck.json, or None when the scene was never cross-checked."""
-    return read_json_file(path, "crosscheck.json") if path.is_file() else None

@@ -76,17 +76,22 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = colmap.observations(recon)
-    known: dict[tuple[str, str], colmap.PairSigma] = {}
+    of_valid: list[colmap.PoseSigmas] = []  # the filter's sigmas of every valid pair, when it runs
 
     def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough
         names = [(obs.names[a], obs.names[b]) for a, b in zip(i, j)]
-        known.update(colmap.published_pair_sigmas(recon, names).pairs)
-        return np.array([known[n].translation_deg <= opts.max_translation_sigma_deg for n in names], dtype=bool)
+        of_valid.append(colmap.published_pair_sigmas(recon, names))
+        return np.array([of_valid[0].pairs[n].translation_deg <= opts.max_translation_sigma_deg for n in names],
+                        dtype=bool)
 
     sel = opts.select(obs, lambda lengths: progress(lengths, desc="pairs", unit="track length"),
                       certain_enough if opts.max_translation_sigma_deg > 0 else None)
     chosen = sel.names(obs)
-    sigmas = colmap.published_pair_sigmas(recon, chosen) if chosen else None
+    # the drawn pairs are valid ones: the filter's covariance has them (a pair's sigmas do not
+    # depend on which other pairs are asked for), so it is estimated once
+    sigmas = of_valid[0] if of_valid else None
+    if sigmas is None and chosen:
+        sigmas = colmap.published_pair_sigmas(recon, chosen)
     records = [{"image1": a, "image2": b, "covisible": int(c), "overlap": round(float(o), 6),
                 "rotation_sigma_deg": round(sigmas.pairs[(a, b)].rotation_deg, 6),
                 "translation_sigma_deg": round(sigmas.pairs[(a, b)].translation_deg, 6)}
@@ -100,7 +105,8 @@ def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
              "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0,
              "uncertainty": uncertainty_summary(records)}
     if opts.max_translation_sigma_deg > 0:
-        stats["dropped_uncertain"] = sum(s.translation_deg > opts.max_translation_sigma_deg for s in known.values())
+        stats["dropped_uncertain"] = sum(s.translation_deg > opts.max_translation_sigma_deg
+                                         for v in of_valid for s in v.pairs.values())
     log.info("pairs: %d valid pairs, kept %d", stats["valid_pairs"], stats["pairs"])
     if not records and stats.get("dropped_uncertain"):
         return StageResult("rejected", stats, f"every pair with {opts.min_overlap:.0%} overlap has a reference "

@@ -32,9 +32,9 @@ from .views import (
 )
 
 __all__ = [
-    "CHUNKS", "as_pinhole", "FISHEYE_MODELS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
+    "CHUNKS", "FISHEYE_MODELS", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
     "ImagePoints", "PairSigma", "PoseSigmas", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
-    "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
+    "as_pinhole", "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
     "camera_model_name", "camera_summaries", "cameras_in_use", "colmap_log", "create_database",
     "database_image_stats", "database_images", "deregister_images", "field_of_view_deg", "extract_sift",
     "filter_observations", "image_points", "is_fisheye", "import_images", "map_global", "map_incremental",

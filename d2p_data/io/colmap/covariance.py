@@ -146,8 +146,9 @@ def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_foca
     sigma = _residual_sigma(recon, free)
 
     blocks: dict[int, np.ndarray] = {}
+    to_radians = np.kron(np.eye(2), _ROTATION_TO_RADIANS)  # both poses' rotation blocks
 
-    def block(image_id: int) -> np.ndarray | None:
+    def block(image_id: int) -> np.ndarray:
         if image_id not in blocks:
             c = cov.get_cam_cov_from_world(image_id)
             blocks[image_id] = np.zeros((6, 6)) if c is None else np.asarray(c, dtype=np.float64)
@@ -162,9 +163,7 @@ def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_foca
         if c1.shape != (6, 6) or c2.shape != (6, 6):
             raise StageError("a pose's covariance is partly fixed; the covariance needs free poses")
         cross = np.zeros((6, 6)) if anchor in (i1, i2) else np.asarray(cov.get_cam_cross_cov_from_world(i1, i2))
-        joint = np.block([[c1, cross], [cross.T, c2]])
-        scale = np.kron(np.eye(2), _ROTATION_TO_RADIANS)
-        joint = scale @ joint @ scale
+        joint = to_radians @ np.block([[c1, cross], [cross.T, c2]]) @ to_radians
         T1, T2 = recon.image(i1).cam_from_world(), recon.image(i2).cam_from_world()
         R1, t1 = T1.rotation.matrix(), np.asarray(T1.translation, dtype=np.float64)
         R2, t2 = T2.rotation.matrix(), np.asarray(T2.translation, dtype=np.float64)
