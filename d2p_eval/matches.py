@@ -144,7 +144,7 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
             with progress_bar(desc=f"{scene.name}: sift features", total=len(names), unit="image") as bar:
                 colmap.extract_sift(db, scene.image_dir, names, settings, on_progress=bar.update)
             with progress_bar(desc=f"{scene.name}: matching", total=len(scene.pairs), unit="pair") as bar:
-                colmap.match_pairs_file(db, pairs_txt, num_threads, on_progress=bar.update)
+                colmap.match_pairs_file(db, pairs_txt, num_threads, on_progress=bar.update, verify=False)
         matches = colmap.raw_matches(db, scene.pairs)
     reference_layout.write_matches_h5(cached, matches, meta)
     return reference_layout.read_matches_h5(cached, scene.pairs)  # as a rerun reads them (float32 on disk)

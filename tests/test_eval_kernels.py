@@ -1,4 +1,4 @@
-"""The compiled refinement loops (d2p_eval.solvers.kernels) against the numpy residuals of
+"""The compiled refinement loops (d2p_eval.solvers.kernels and .lm) against the numpy residuals of
 solvers.hypotheses: the same cost, the same scores, and normal equations whose analytic Jacobian
 matches central differences of those residuals, for every free-parameter set."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from d2p_eval.solvers.hypotheses import Hypotheses, PairData, reprojection, rodrigues, sampson
+from d2p_eval.solvers.hypotheses import Hypotheses, PairData, fundamental, reprojection, rodrigues, sampson
 from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _Objective, apply_step, score_models
 
 THR = Thresholds(0.004, 0.03)
@@ -117,3 +117,96 @@ def test_reprojection_scores_equal_the_numpy_msac_scores():
     np.testing.assert_allclose(scores, np.minimum(e1, t2).sum(1) + np.minimum(e2, t2).sum(1), rtol=1e-12)
     np.testing.assert_array_equal(counts, ((e1 < t2) & (e2 < t2)).sum(1))
     assert counts[0] >= len(data) // 2 and (~ok2).any()
+
+
+def test_compiled_solve_equals_numpy_and_flags_singular_systems():
+    from d2p_eval.solvers import lm
+
+    rng = np.random.default_rng(11)
+    for n in (7, 8, 9, 10):
+        J = rng.normal(size=(30, n))
+        A = J.T @ J + np.diag(rng.uniform(0, 1, n))
+        b = rng.normal(size=n)
+        x, ok = lm._solve(A, b)
+        assert ok
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+    singular = np.ones((7, 7))
+    assert not lm._solve(singular, np.ones(7))[1]
+    assert not lm._solve(np.full((7, 7), np.nan), np.ones(7))[1]
+
+
+def test_compiled_step_is_the_rodrigues_step_of_the_model():
+    from d2p_eval.solvers import lm
+
+    rng = np.random.default_rng(12)
+    _, model = _pair(rng)
+    for free in (FreeParams(), FreeParams(True, False), FreeParams(False, True), FreeParams(True, True)):
+        delta = rng.normal(size=free.count) * 0.1
+        moved = apply_step(model, delta, free)
+        np.testing.assert_allclose(moved.R[0], rodrigues(delta[None, :3])[0] @ model.R[0], atol=1e-14)
+        np.testing.assert_allclose(moved.t[0], model.t[0] + delta[3:6])
+        cu, cv, cq = free.columns
+        assert moved.s[0] == model.s[0] + delta[6]
+        assert moved.u[0] == (model.u[0] + delta[cu] if cu >= 0 else model.u[0])
+        assert moved.v[0] == (model.v[0] + delta[cv] if cv >= 0 else model.v[0])
+        assert moved.q[0] == (model.q[0] + delta[cq] if cq >= 0 else model.q[0])
+    tiny = apply_step(model, np.r_[1e-14, 0, 0, np.zeros(4)], FreeParams())  # the series branch
+    np.testing.assert_allclose(tiny.R[0], model.R[0], atol=1e-13)
+    F, _ = lm.epipolar(model.R[0], model.t[0], float(model.q[0]), 0, -1)
+    np.testing.assert_allclose(F, fundamental(model)[0], rtol=1e-12, atol=1e-15)
+
+
+def _consistent_pair(rng, free: FreeParams, n=80, noise=0.0):
+    """Points seen by both cameras of a model (s; u, v with free.shift; q with free.focal; the
+    others at rest): x2, d2 follow from x1, d1 exactly, plus Gaussian image noise, so the model
+    is the cost's minimum when there is no noise."""
+    R = rodrigues(np.array([[0.05, -0.2, 0.03]]))[0]
+    t = np.array([0.6, -0.1, 0.2])
+    s = 1.3
+    u, v = (0.4, -0.3) if free.shift else (0.0, 0.0)
+    q = 1.2 if free.focal else 1.0
+    x1 = rng.uniform(-0.5, 0.5, (n, 2))
+    d1 = rng.uniform(4, 8, n)
+    P2 = (np.c_[x1 / q, np.ones(n)] * (d1 + u)[:, None]) @ R.T + t
+    x2 = q * P2[:, :2] / P2[:, 2:] + rng.normal(size=(n, 2)) * noise
+    return PairData(x1, x2, d1, P2[:, 2] / s - v), Hypotheses.one(R, t, s, u, v, q)
+
+
+@pytest.mark.parametrize("free", [FreeParams(), FreeParams(True, False), FreeParams(False, True), FreeParams(True, True)])
+@pytest.mark.parametrize("w_s", [1.0, 0.0])
+def test_refinement_returns_to_the_model_that_made_the_points(free, w_s):
+    from d2p_eval.solvers.ransac import refine
+
+    rng = np.random.default_rng(13)
+    data, truth = _consistent_pair(rng, free)
+    start = apply_step(truth, rng.normal(size=free.count) * 0.01, free)
+    loss = RobustLoss("cauchy", THR.sampson)
+    refined = refine(start, data, THR, free, w_sampson=w_s, loss=loss, max_iterations=100, cost_tol=0.0)
+    objective = _Objective(data, THR, free, w_s, loss)
+    assert objective.cost(start)[0] > 1e-8
+    assert objective.cost(refined)[0] < 1e-16
+    np.testing.assert_allclose(refined.R[0], truth.R[0], atol=1e-7)
+    np.testing.assert_allclose(refined.t[0], truth.t[0], atol=1e-7)
+    np.testing.assert_allclose([refined.s[0], refined.u[0], refined.v[0], refined.q[0]],
+                               [truth.s[0], truth.u[0], truth.v[0], truth.q[0]], atol=1e-6)
+
+
+def test_refinement_never_raises_the_cost_and_stops_on_an_empty_weight():
+    from d2p_eval.solvers.ransac import refine
+
+    rng = np.random.default_rng(14)
+    free = FreeParams(True, True)
+    data, truth = _consistent_pair(rng, free, noise=0.003)
+    start = apply_step(truth, rng.normal(size=free.count) * 0.05, free)
+    loss = RobustLoss("truncated", THR.sampson)
+    objective = _Objective(data, THR, free, 1.0, loss)
+    costs = [objective.cost(refine(start, data, THR, free, w_sampson=1.0, loss=loss, max_iterations=k))[0]
+             for k in (0, 1, 2, 5, 25)]
+    assert costs[0] == objective.cost(start)[0]
+    assert all(b <= a for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]
+    far = Hypotheses.one(rodrigues(np.array([[2.5, 0.0, 0.0]]))[0], np.array([30.0, 30.0, 0.0]), 1.0, 0.0, 0.0, 1.0)
+    _, sq, valid = objective.cost(far)
+    assert not np.where(valid, loss.weight(sq), 0.0).any()  # every block truncated or invalid: no weight
+    kept = refine(far, data, THR, free, w_sampson=1.0, loss=loss, max_iterations=25)
+    np.testing.assert_array_equal(kept.R, far.R)
+    np.testing.assert_array_equal(kept.t, far.t)

@@ -5,7 +5,8 @@ Levenberg–Marquardt evaluates one model on every point about ten times per loc
 and some ten local optimisations run per pair; in numpy each evaluation is some hundred passes
 over the points (one per array operation), so the refinement took most of an estimator's time.
 One numba loop per evaluation visits each point once. No fastmath and no parallel loops: the
-sums run in point order, so a result does not depend on the machine's threads.
+sums run in point order, so a result does not depend on the machine's threads. The loop around
+them (damping, trial steps, the small solve) is compiled too, in solvers.lm.
 
 The model is (R, t, s, u, v, q) as in solvers.hypotheses: a point of image 1 is D (d1 + u) X1 with
 D = diag(1/q, 1/q, 1) and X = [x, 1]; forward Z1 = R P1 + t is projected into image 2, backward

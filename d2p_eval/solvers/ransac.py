@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .hypotheses import Hypotheses, PairData, fundamental, reprojection, rodrigues, sampson_sq, skew
+from .hypotheses import Hypotheses, PairData, reprojection, sampson_sq
 
 # LM stops when a step lowers the cost by less than this fraction: later steps move the pose by
 # far less than the noise (benchmarks/eval.py prints the errors to check a change of it).
@@ -134,72 +134,61 @@ class RobustLoss:
 
 
 def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
-    """Hypotheses (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]."""
-    delta = np.atleast_2d(delta)
-    B = delta.shape[0]
-    R = rodrigues(delta[:, :3]) @ model.R[0]
-    t = model.t[0] + delta[:, 3:6]
-    s = model.s[0] + delta[:, 6]
-    cu, cv, cq = free.columns
-    u = model.u[0] + (delta[:, cu] if cu >= 0 else np.zeros(B))
-    v = model.v[0] + (delta[:, cv] if cv >= 0 else np.zeros(B))
-    q = model.q[0] + (delta[:, cq] if cq >= 0 else np.zeros(B))
+    """Hypotheses (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]
+    (the refinement's own step, solvers.lm.apply_step, once per row)."""
+    from . import lm
+
+    rows = [lm.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
+            for d in np.atleast_2d(delta)]
+    R, t, s, u, v, q = (np.array(column) for column in zip(*rows))
     return Hypotheses(R, t, s, u, v, q)
 
 
 class _Objective:
-    """The robust hybrid cost of one pair's points and its normal equations, for models near
-    one another (a refinement): the compiled loops of solvers.kernels with the arrays they need."""
+    """The robust hybrid cost of one pair's points, its normal equations and its minimisation:
+    the compiled loops of solvers.kernels and solvers.lm with the arrays they need."""
 
     def __init__(self, data: PairData, thr: Thresholds, free: FreeParams, w_sampson: float, loss: RobustLoss):
-        from . import kernels
+        from . import kernels, lm
 
-        self.kernels = kernels
+        self.kernels, self.lm = kernels, lm
         self.x1, self.x2 = np.ascontiguousarray(data.x1, float), np.ascontiguousarray(data.x2, float)
         self.d1, self.d2 = np.ascontiguousarray(data.d1, float), np.ascontiguousarray(data.d2, float)
-        self.lam, self.w_s, self.loss, self.free = thr.lam, w_sampson, loss, free
+        self.lam, self.w_s, self.loss, self.free = thr.lam, max(w_sampson, 0.0), loss, free
         self.invalid_cost = loss.invalid_cost
+
+    def _epipolar(self, model: Hypotheses, derivatives: bool):
+        P = self.free.count if derivatives else 0
+        return self.lm.epipolar(model.R[0], model.t[0], float(model.q[0]), P, self.free.columns[2])
 
     def cost(self, model: Hypotheses):
         """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
         n = len(self.x1)
         sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
-        cost = self.kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), _epipolar(model), self.x1,
-                                        self.x2, self.d1, self.d2, self.lam, self.w_s, self.loss.code,
-                                        self.loss.c2, self.invalid_cost, sq, valid)
+        F, _ = self._epipolar(model, False)
+        cost = self.kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), F, self.x1, self.x2, self.d1,
+                                        self.d2, self.lam, self.w_s, self.loss.code, self.loss.c2,
+                                        self.invalid_cost, sq, valid)
         return cost, sq, valid
 
     def normal_equations(self, model: Hypotheses, weights: np.ndarray):
         """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
-        F, dF = _epipolar(model, self.free)
+        F, dF = self._epipolar(model, True)
         return self.kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, self.x1, self.x2,
-                                             self.d1, self.d2, self.lam, max(self.w_s, 0.0), weights,
-                                             *self.free.columns)
+                                             self.d1, self.d2, self.lam, self.w_s, weights, *self.free.columns)
+
+    def minimise(self, model: Hypotheses, max_iterations: int, gradient_tol: float, step_tol: float,
+                 cost_tol: float) -> Hypotheses:
+        R, t, s, u, v, q = self.lm.refine(
+            np.ascontiguousarray(model.R[0], float), np.ascontiguousarray(model.t[0], float), *_scalars(model),
+            self.x1, self.x2, self.d1, self.d2, self.lam, self.w_s, self.loss.code, self.loss.c2,
+            self.invalid_cost, self.free.count, *self.free.columns, max_iterations, gradient_tol, step_tol,
+            cost_tol)
+        return Hypotheses.one(R, t, s, u, v, q)
 
 
 def _scalars(model: Hypotheses) -> tuple[float, float, float, float]:
     return float(model.s[0]), float(model.u[0]), float(model.v[0]), float(model.q[0])
-
-
-_GEN = skew(np.eye(3))  # _GEN[k] = [e_k]x
-
-
-def _epipolar(model: Hypotheses, free: FreeParams | None = None):
-    """F = D [t]x R D of one model; with `free`, also dF (P, 3, 3), its derivative by each step
-    parameter (R' = exp([w]x) R: dE/dw_k = [t]x [e_k]x R, dE/dt_k = [e_k]x R; s, u, v: none)."""
-    F = fundamental(model)[0]
-    if free is None:
-        return F
-    R, t, q = model.R[0], model.t[0], float(model.q[0])
-    D = np.array([1.0 / q, 1.0 / q, 1.0])
-    E = skew(t) @ R
-    dF = np.zeros((free.count, 3, 3))
-    dF[:3] = D[:, None] * (skew(t) @ _GEN @ R) * D[None, :]
-    dF[3:6] = D[:, None] * (_GEN @ R) * D[None, :]
-    if free.focal:
-        dD = np.array([-1.0 / q**2, -1.0 / q**2, 0.0])
-        dF[free.columns[2]] = dD[:, None] * E * D[None, :] + D[:, None] * E * dD[None, :]
-    return F, dF
 
 
 def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams, *, w_sampson: float,
@@ -207,41 +196,17 @@ def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams,
            cost_tol: float | None = None) -> Hypotheses:
     """Levenberg–Marquardt on the robust hybrid cost (IRLS weights per residual block).
 
-    The Jacobian is analytic, and the cost and the normal equations are each one compiled pass
-    over the points (solvers.kernels); the cost of an accepted step supplies the next step's
-    weights."""
+    The Jacobian is analytic. Each iteration weighs the blocks by the loss's derivative at the
+    current residuals, solves the damped normal equations (damping from 1e-3, x10 after a step
+    that does not lower the cost, /10 after one that does) and stops when a step lowers the cost
+    by less than cost_tol of it, moves by less than step_tol, the gradient falls below
+    gradient_tol, no block carries weight, or no damping below 1e10 lowers the cost. The whole
+    loop is one compiled call (solvers.lm)."""
     if len(data) == 0:
         return model
     cost_tol = COST_TOL if cost_tol is None else cost_tol
-    objective = _Objective(data, thr, free, w_sampson, loss)
-    cost, sq, valid = objective.cost(model)
-    lam = 1e-3
-    for _ in range(max_iterations):
-        weights = np.where(valid, loss.weight(sq), 0.0)  # (N, 3)
-        if not weights.any():
-            break
-        H, g = objective.normal_equations(model, weights)
-        if np.max(np.abs(g)) < gradient_tol:
-            break
-        improved = converged = False
-        while lam < 1e10:
-            A = H + lam * np.diag(np.diag(H) + 1e-12)
-            try:
-                delta = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            trial = apply_step(model, delta, free)
-            new_cost, new_sq, new_valid = objective.cost(trial)
-            if new_cost < cost:
-                converged = cost - new_cost < cost_tol * cost
-                model, cost, sq, valid, improved = trial, new_cost, new_sq, new_valid, True
-                lam = max(lam / 10, 1e-10)
-                break
-            lam *= 10
-        if not improved or converged or np.linalg.norm(delta) < step_tol:
-            break
-    return model
+    return _Objective(data, thr, free, w_sampson, loss).minimise(model, max_iterations, gradient_tol, step_tol,
+                                                                 cost_tol)
 
 
 # ---------------------------------------------------------------- the loop

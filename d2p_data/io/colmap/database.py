@@ -179,10 +179,11 @@ def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.n
     pc.verify_matches(database, pairs_path, options=verification)
 
 
-def _matching_options(num_threads: int):
+def _matching_options(num_threads: int, verify: bool = True):
     pc = _pycolmap()
     matching = pc.FeatureMatchingOptions()
     matching.num_threads = resolve_threads(num_threads)
+    matching.skip_geometric_verification = not verify
     verification = pc.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
     return matching, verification
@@ -196,15 +197,17 @@ def match_exhaustive(database: Path, num_threads: int, on_progress: Callable[[in
 
 
 def match_pairs_file(database: Path, pairs_path: Path, num_threads: int,
-                     on_progress: Callable[[int], None] | None = None) -> None:
-    """Match the image pairs listed (one 'name1 name2' per line) in pairs_path."""
-    _match_pairs(database, read_pairs(Path(pairs_path)), num_threads, on_progress)
+                     on_progress: Callable[[int], None] | None = None, *, verify: bool = True) -> None:
+    """Match the image pairs listed (one 'name1 name2' per line) in pairs_path. verify=False
+    stores the raw matches only (no two-view geometry): for a reader of raw_matches, whose
+    matches are the same either way, verification is a RANSAC per pair spent for nothing."""
+    _match_pairs(database, read_pairs(Path(pairs_path)), num_threads, on_progress, verify)
 
 
 def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: int,
-                 on_progress: Callable[[int], None] | None) -> None:
+                 on_progress: Callable[[int], None] | None, verify: bool = True) -> None:
     pc = _pycolmap()
-    matching, verification = _matching_options(num_threads)
+    matching, verification = _matching_options(num_threads, verify)
     with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
         listed = Path(tmp) / "pairs.txt"
         for chunk in _chunks(pairs, resolve_threads(num_threads), "pairs"):
