@@ -1,4 +1,4 @@
-"""The compiled refinement loops (d2p_eval.solvers.kernels and .lm) against the numpy residuals of
+"""The compiled refinement loops (d2p_eval.solvers.kernels) against the numpy residuals of
 solvers.hypotheses: the same cost, the same scores, and normal equations whose analytic Jacobian
 matches central differences of those residuals, for every free-parameter set."""
 
@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from d2p_eval.solvers import kernels
 from d2p_eval.solvers.hypotheses import Hypotheses, PairData, fundamental, reprojection, rodrigues, sampson
 from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _Objective, apply_step, score_models
 
@@ -120,24 +121,20 @@ def test_reprojection_scores_equal_the_numpy_msac_scores():
 
 
 def test_compiled_solve_equals_numpy_and_flags_singular_systems():
-    from d2p_eval.solvers import lm
-
     rng = np.random.default_rng(11)
     for n in (7, 8, 9, 10):
         J = rng.normal(size=(30, n))
         A = J.T @ J + np.diag(rng.uniform(0, 1, n))
         b = rng.normal(size=n)
-        x, ok = lm._solve(A, b)
+        x, ok = kernels._solve(A, b)
         assert ok
         np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
     singular = np.ones((7, 7))
-    assert not lm._solve(singular, np.ones(7))[1]
-    assert not lm._solve(np.full((7, 7), np.nan), np.ones(7))[1]
+    assert not kernels._solve(singular, np.ones(7))[1]
+    assert not kernels._solve(np.full((7, 7), np.nan), np.ones(7))[1]
 
 
 def test_compiled_step_is_the_rodrigues_step_of_the_model():
-    from d2p_eval.solvers import lm
-
     rng = np.random.default_rng(12)
     _, model = _pair(rng)
     for free in (FreeParams(), FreeParams(True, False), FreeParams(False, True), FreeParams(True, True)):
@@ -152,7 +149,7 @@ def test_compiled_step_is_the_rodrigues_step_of_the_model():
         assert moved.q[0] == (model.q[0] + delta[cq] if cq >= 0 else model.q[0])
     tiny = apply_step(model, np.r_[1e-14, 0, 0, np.zeros(4)], FreeParams())  # the series branch
     np.testing.assert_allclose(tiny.R[0], model.R[0], atol=1e-13)
-    F, _ = lm.epipolar(model.R[0], model.t[0], float(model.q[0]), 0, -1)
+    F, _ = kernels.epipolar(model.R[0], model.t[0], float(model.q[0]), 0, -1)
     np.testing.assert_allclose(F, fundamental(model)[0], rtol=1e-12, atol=1e-15)
 
 

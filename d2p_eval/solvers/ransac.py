@@ -135,10 +135,10 @@ class RobustLoss:
 
 def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
     """Hypotheses (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]
-    (the refinement's own step, solvers.lm.apply_step, once per row)."""
-    from . import lm
+    (the refinement's own step, solvers.kernels.apply_step, once per row)."""
+    from . import kernels
 
-    rows = [lm.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
+    rows = [kernels.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
             for d in np.atleast_2d(delta)]
     R, t, s, u, v, q = (np.array(column) for column in zip(*rows))
     return Hypotheses(R, t, s, u, v, q)
@@ -146,12 +146,12 @@ def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypoth
 
 class _Objective:
     """The robust hybrid cost of one pair's points, its normal equations and its minimisation:
-    the compiled loops of solvers.kernels and solvers.lm with the arrays they need."""
+    the compiled loops of solvers.kernels with the arrays they need."""
 
     def __init__(self, data: PairData, thr: Thresholds, free: FreeParams, w_sampson: float, loss: RobustLoss):
-        from . import kernels, lm
+        from . import kernels
 
-        self.kernels, self.lm = kernels, lm
+        self.kernels = kernels
         self.x1, self.x2 = np.ascontiguousarray(data.x1, float), np.ascontiguousarray(data.x2, float)
         self.d1, self.d2 = np.ascontiguousarray(data.d1, float), np.ascontiguousarray(data.d2, float)
         self.lam, self.w_s, self.loss, self.free = thr.lam, max(w_sampson, 0.0), loss, free
@@ -159,7 +159,7 @@ class _Objective:
 
     def _epipolar(self, model: Hypotheses, derivatives: bool):
         P = self.free.count if derivatives else 0
-        return self.lm.epipolar(model.R[0], model.t[0], float(model.q[0]), P, self.free.columns[2])
+        return self.kernels.epipolar(model.R[0], model.t[0], float(model.q[0]), P, self.free.columns[2])
 
     def cost(self, model: Hypotheses):
         """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
@@ -179,7 +179,7 @@ class _Objective:
 
     def minimise(self, model: Hypotheses, max_iterations: int, gradient_tol: float, step_tol: float,
                  cost_tol: float) -> Hypotheses:
-        R, t, s, u, v, q = self.lm.refine(
+        R, t, s, u, v, q = self.kernels.refine(
             np.ascontiguousarray(model.R[0], float), np.ascontiguousarray(model.t[0], float), *_scalars(model),
             self.x1, self.x2, self.d1, self.d2, self.lam, self.w_s, self.loss.code, self.loss.c2,
             self.invalid_cost, self.free.count, *self.free.columns, max_iterations, gradient_tol, step_tol,
@@ -201,7 +201,7 @@ def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams,
     that does not lower the cost, /10 after one that does) and stops when a step lowers the cost
     by less than cost_tol of it, moves by less than step_tol, the gradient falls below
     gradient_tol, no block carries weight, or no damping below 1e10 lowers the cost. The whole
-    loop is one compiled call (solvers.lm)."""
+    loop is one compiled call (solvers.kernels.refine)."""
     if len(data) == 0:
         return model
     cost_tol = COST_TOL if cost_tol is None else cost_tol
