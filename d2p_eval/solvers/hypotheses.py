@@ -6,6 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# A point at or below this depth in a camera's frame is behind it: its reprojection is invalid.
+# The compiled loops (solvers.kernels, solvers.scoring) read it too, and numba freezes it into
+# their cached code: after changing it, delete those caches (__pycache__/*.nbi, *.nbc).
+Z_MIN = 1e-12
+
 
 @dataclass
 class Hypotheses:
@@ -161,8 +166,8 @@ def reprojection(models: Hypotheses, data: PairData) -> tuple[np.ndarray, np.nda
     Z2 = models.s[:, None, None] * _apply(RtD, data.derived["X2d"]) - Rt_t[:, :, None]
     if np.any(models.v != 0):
         Z2 += (models.s * models.v)[:, None, None] * _apply(RtD, X2)
-    ok1 = Z1[:, 2] > 1e-12
-    ok2 = Z2[:, 2] > 1e-12
+    ok1 = Z1[:, 2] > Z_MIN
+    ok2 = Z2[:, 2] > Z_MIN
     k1 = q[:, None] / np.where(ok1, Z1[:, 2], 1.0)
     k2 = q[:, None] / np.where(ok2, Z2[:, 2], 1.0)
     Z1[:, 0] *= k1

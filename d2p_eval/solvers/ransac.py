@@ -77,9 +77,9 @@ def score_models(models: Hypotheses, data: PairData, thr: Thresholds, reprojecti
     scores = np.empty(len(models))
     counts = np.empty(len(models), np.int64)
     if reprojection_scoring:
-        from . import kernels
+        from . import scoring
 
-        kernels.reprojection_scores(models.R, models.t, models.s, models.u, models.v, models.q,
+        scoring.reprojection_scores(models.R, models.t, models.s, models.u, models.v, models.q,
                                     data.x1, data.x2, data.d1, data.d2, thr.reproj**2, scores, counts)
         return scores, counts
     t2 = np.float32(thr.sampson**2)
