@@ -2,7 +2,7 @@
 
     python benchmarks/dataset.py [--data ../shared/data] [--work /tmp/d2p-bench-dataset]
                                  [--statue-matching exhaustive|retrieval] [--seconds 80]
-                                 [--executor local|ray] [--skip-eval]
+                                 [--executor local|ray] [--skip-eval] [--with-4k]
 
 Inputs, made once from fixed seeds and cached in benchmarks/.cache/ (about 6 min to render):
 * `statue`: an 80 s phone-like video, 1920x1080 at 30 fps, H.264 with a keyframe every second
@@ -12,7 +12,10 @@ Inputs, made once from fixed seeds and cached in benchmarks/.cache/ (about 6 min
 * `hedges`: the same length and size in HEVC, a ring of fine leaf-textured panels around the
   statue (texture-rich, like vegetation), one walker; category vegetation (ALIKED + LightGlue);
 * the real image folders of <data>/sfm: kermit (statues), lund and sacre_coeur (statues; sacre
-  coeur with a camera per image), anonymised as published scenes are.
+  coeur with a camera per image), anonymised as published scenes are;
+* with --with-4k, `statue4k`: a 24 s 3840x2160 HEVC orbit of another statue with one walker
+  (about 10 min to render), built with the others for its peak memory (goal: <= 8 GB a 4K
+  scene); it is not evaluated and not part of the projection.
 Each synthetic video renders one exactly posed view per second, at the middle frame of each
 sampling window; the window's other 29 frames are that view motion-blurred, so decoding costs
 what a phone video costs and the frames stage keeps the posed frame.
@@ -52,8 +55,10 @@ from statue_matching import parse_setting, prepare_work, real_scenes, relative_r
 
 CACHE = Path(__file__).resolve().parent / ".cache"
 D2P_STATUES, D2P_VEGETATION, D2P_FRAMES, D2P_PAIRS = 12, 12, 80, 250
+EVALUATED = ("statue", "hedges")  # the D2P-like scenes: evaluated and projected
 STAGES = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
 SIZE = (1920, 1080)
+FOURK_SIZE, FOURK_SECONDS = (3840, 2160), 24
 
 
 def _people(data: Path, count: int) -> list[np.ndarray]:
@@ -70,39 +75,49 @@ def _people(data: Path, count: int) -> list[np.ndarray]:
 
 
 def scene_specs(data: Path, seconds: int):
-    """{name: (PhoneVideoSpec, static pictures, walkers)} of the two synthetic scenes."""
+    """{name: (PhoneVideoSpec, static pictures, walkers)} of the synthetic scenes (statue and
+    hedges last `seconds`; statue4k, --with-4k's, FOURK_SECONDS)."""
     from d2p_data import synthetic_scenes as s
 
     orbit = dict(width=SIZE[0], height=SIZE[1], focal=1400.0, k1=-0.02, duration_s=float(seconds))
     people = _people(data, 4)
     statue = s.PhoneVideoSpec(s.OrbitSpec(**orbit, seed=11), codec="libx264")
     hedges = s.PhoneVideoSpec(s.OrbitSpec(**orbit, radius=7.5, turns=0.8, seed=12), codec="libx265")
+    statue4k = s.PhoneVideoSpec(s.OrbitSpec(width=FOURK_SIZE[0], height=FOURK_SIZE[1], focal=2800.0, k1=-0.02,
+                                            duration_s=float(FOURK_SECONDS), turns=0.3, seed=21), codec="libx265")
 
     def walkers(spec, spans, along: float, width: float):
         """People crossing the line of sight from the camera to the statue, `along` of the way
         to the statue, 5 m across it, at the middle of their span of the video, on a board
         `width` m wide."""
         found = []
+        length = spec.orbit.duration_s
         for k, (a, b) in enumerate(spans):
-            R, t = s.orbit_pose(spec.orbit, (a + b) / 2 * seconds)
+            R, t = s.orbit_pose(spec.orbit, (a + b) / 2 * length)
             centre = -R.T @ t
             middle, across = (1 - along) * centre[:2], np.array([-centre[1], centre[0]]) / np.linalg.norm(centre[:2])
             start, stop = middle - 2.5 * across, middle + 2.5 * across
-            found.append(s.Walker(people[k % len(people)], tuple(start), tuple(stop), a * seconds, b * seconds, width))
+            found.append(s.Walker(people[k % len(people)], tuple(start), tuple(stop), a * length, b * length, width))
         return tuple(found) if people else ()
 
     # Statue: people near it, boards of 1 m (about a sixth of the frame's width). A first version
     # carried 1.8 m boards halfway to the statue (half the frame): the model folded by up to 25 deg
     # at the frames they crossed and still passed the gate at 0.84 px (the note of issue 30).
     return {"statue": (statue, (), walkers(statue, [(0.10, 0.22), (0.40, 0.55), (0.70, 0.80)], 0.7, 1.0)),
-            "hedges": (hedges, s.foliage_pictures(12), walkers(hedges, [(0.45, 0.60)], 0.5, 1.8))}
+            "hedges": (hedges, s.foliage_pictures(12), walkers(hedges, [(0.45, 0.60)], 0.5, 1.8)),
+            "statue4k": (statue4k, (), walkers(statue4k, [(0.30, 0.60)], 0.7, 1.0))}
 
 
-def make_inputs(data: Path, seconds: int) -> dict[str, tuple[Path, Path]]:
+def _input_paths(name: str, spec) -> tuple[Path, Path]:
+    length = round(spec.orbit.duration_s)
+    return CACHE / f"dataset_{name}_{length}s.mp4", CACHE / f"dataset_{name}_{length}s_gt.json"
+
+
+def make_inputs(data: Path, seconds: int, with_4k: bool = False) -> dict[str, tuple[Path, Path]]:
     """The cached videos and ground-truth files, rendered side by side when missing."""
     CACHE.mkdir(exist_ok=True)
-    wanted = {name: (CACHE / f"dataset_{name}_{seconds}s.mp4", CACHE / f"dataset_{name}_{seconds}s_gt.json")
-              for name in scene_specs(data, seconds)}
+    wanted = {name: _input_paths(name, spec) for name, (spec, _, _) in scene_specs(data, seconds).items()
+              if with_4k or name != "statue4k"}
     missing = [name for name, (video, gt) in wanted.items() if not (video.is_file() and gt.is_file())]
     children = [subprocess.Popen([sys.executable, __file__, "--render", name, "--data", str(data),
                                   "--seconds", str(seconds)]) for name in missing]
@@ -116,8 +131,7 @@ def _render(name: str, data: Path, seconds: int) -> None:
     from d2p_data import synthetic_scenes as s
 
     spec, static, walkers = scene_specs(data, seconds)[name]
-    video = CACHE / f"dataset_{name}_{seconds}s.mp4"
-    gt = CACHE / f"dataset_{name}_{seconds}s_gt.json"
+    video, gt = _input_paths(name, spec)
     print(f"rendering {video.name} ...", file=sys.stderr)
     tmp_video, tmp_gt = video.with_suffix(".tmp.mp4"), gt.with_suffix(".tmp.json")
     s.make_phone_video(tmp_video, tmp_gt, spec, static, walkers)
@@ -147,10 +161,12 @@ def main() -> None:
                         help="an earlier run's --work: per scene, are the same frames registered, and how far apart "
                              "are the relative rotations of the two published models (e.g. exhaustive vs retrieval)")
     parser.add_argument("--inputs-only", action="store_true", help="render the inputs and stop")
+    parser.add_argument("--with-4k", action="store_true",
+                        help="also build a 24 s 4K HEVC statue scene, for its peak memory (not evaluated)")
     args = parser.parse_args()
     if not args.inputs_only:  # refused before any rendering, when it is a folder of yours
         prepare_work(args.work, "benchmarks/dataset.py --work")
-    inputs = make_inputs(args.data, args.seconds)
+    inputs = make_inputs(args.data, args.seconds, args.with_4k)
     if args.inputs_only:
         return
     manifest = write_manifest(args.work, inputs, args.data, args.statue_matching)
@@ -174,12 +190,17 @@ def write_manifest(work: Path, inputs: dict, data: Path, statue_matching: str | 
         sfm = ", ".join(f"{k}: {v}" for k, v in parse_setting(statue_matching).items())
         lines += ["categories:", "  statues:", f"    sfm: {{{sfm}}}"]
     lines.append("scenes:")
-    for name, category in (("statue", "statues"), ("hedges", "vegetation")):
+    def synthetic(name: str, category: str) -> None:
         video, gt = inputs[name]
         lines.append(f"  - {{name: {name}, category: {category}, source: {video}, ground_truth: {gt}}}")
+
+    synthetic("statue", "statues")
+    synthetic("hedges", "vegetation")
     for name, folder, sfm in real_scenes(data):
         extra = f", options: {{sfm: {{{', '.join(f'{k}: {v}' for k, v in sfm.items())}}}}}" if sfm else ""
         lines.append(f"  - {{name: {name}, category: statues, source: {folder}{extra}}}")
+    if "statue4k" in inputs:  # last: the projected scenes' times are those of the first two
+        synthetic("statue4k", "statues")
     path = work / "scene_manifest.yaml"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -285,7 +306,7 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
     specs = scene_specs(data, seconds)
     pairs = {}
     for scene in find_scene_dirs(out):
-        if scene.name not in inputs or not scene.package_path.is_file():
+        if scene.name not in EVALUATED or not scene.package_path.is_file():
             continue
         _, static, walkers = specs[scene.name]
         truth = load_ground_truth(inputs[scene.name][1], scene)  # name -> (R_world_from_cam, centre)
@@ -353,6 +374,10 @@ def project(rows: list[dict], evaluation: dict | None, jobs: int = 1) -> None:
     print(f"\nprojection: ({D2P_STATUES} statue scenes x {per_scene['statue'] / 60:.1f} min + {D2P_VEGETATION} "
           f"vegetation scenes x {per_scene['hedges'] / 60:.1f} min) / {jobs} at a time = {build_h:.2f} h (goal 3 h); peak memory per "
           f"1080p scene {max(peaks.values()):.2f} GB (goal 4 GB)")
+    if "statue4k" in by_name:
+        peak_4k = max((c.peak_rss_mb or 0) for c in by_name["statue4k"]["costs"].values()) / 1024
+        print(f"peak memory of the 4K scene (statue4k, {FOURK_SECONDS} s of {FOURK_SIZE[0]}x{FOURK_SIZE[1]} HEVC): "
+              f"{peak_4k:.2f} GB (goal 8 GB)")
     if evaluation is None:
         print(f"projected D2P size: build {build_h:.1f} h (evaluation not run)")
         return
