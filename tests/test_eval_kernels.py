@@ -9,9 +9,45 @@ import pytest
 
 from d2p_eval.solvers import kernels
 from d2p_eval.solvers.hypotheses import Hypotheses, PairData, fundamental, reprojection, rodrigues, sampson
-from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _Objective, apply_step, score_models
+from d2p_eval.solvers.ransac import FreeParams, RobustLoss, Thresholds, _scalars, score_models
 
 THR = Thresholds(0.004, 0.03)
+
+
+def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
+    """Hypotheses (B) from one model and B steps [w (3), t (3), s, (u, v), (q)], each through the
+    refinement's own compiled step."""
+    rows = [kernels.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
+            for d in np.atleast_2d(delta)]
+    return Hypotheses(*(np.array(column) for column in zip(*rows)))
+
+
+class _Objective:
+    """The compiled cost and normal equations of one pair's points, called as ransac.refine's
+    compiled loop calls them."""
+
+    def __init__(self, data: PairData, thr: Thresholds, free: FreeParams, w_sampson: float, loss: RobustLoss):
+        self.points = tuple(np.ascontiguousarray(a, float) for a in (data.x1, data.x2, data.d1, data.d2))
+        self.lam, self.w_s, self.loss, self.free = thr.lam, max(w_sampson, 0.0), loss, free
+
+    def _epipolar(self, model: Hypotheses, derivatives: bool):
+        P = self.free.count if derivatives else 0
+        return kernels.epipolar(model.R[0], model.t[0], float(model.q[0]), P, self.free.columns[2])
+
+    def cost(self, model: Hypotheses):
+        """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
+        n = len(self.points[0])
+        sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
+        F, _ = self._epipolar(model, False)
+        cost = kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), F, *self.points, self.lam, self.w_s,
+                                   self.loss.code, self.loss.c2, self.loss.invalid_cost, sq, valid)
+        return cost, sq, valid
+
+    def normal_equations(self, model: Hypotheses, weights: np.ndarray):
+        """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
+        F, dF = self._epipolar(model, True)
+        return kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, *self.points, self.lam,
+                                        self.w_s, weights, *self.free.columns)
 
 
 def _pair(rng, n=60):
@@ -207,3 +243,17 @@ def test_refinement_never_raises_the_cost_and_stops_on_an_empty_weight():
     kept = refine(far, data, THR, free, w_sampson=1.0, loss=loss, max_iterations=25)
     np.testing.assert_array_equal(kept.R, far.R)
     np.testing.assert_array_equal(kept.t, far.t)
+
+
+@pytest.mark.parametrize("kind", RobustLoss.KINDS)
+def test_compiled_irls_weights_are_the_loss_derivative(kind):
+    rng = np.random.default_rng(15)
+    loss = RobustLoss(kind, 0.5)
+    sq = np.r_[rng.uniform(0, 3 * loss.c2, 200), loss.c2, 0.0].reshape(-1, 2)
+    sq = np.c_[sq, sq[:, :1]]
+    valid = rng.uniform(size=sq.shape) > 0.2
+    weights = np.empty_like(sq)
+    assert kernels._irls_weights(sq, valid, loss.code, loss.c2, weights)
+    np.testing.assert_array_equal(weights, np.where(valid, loss.weight(sq), 0.0))
+    assert not kernels._irls_weights(sq, np.zeros_like(valid), loss.code, loss.c2, weights)
+    assert not weights.any()

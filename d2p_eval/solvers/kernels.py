@@ -12,7 +12,7 @@ them (damping, trial steps, the small solve) is compiled too: refine, at the end
 The model is (R, t, s, u, v, q) as in solvers.hypotheses: a point of image 1 is D (d1 + u) X1 with
 D = diag(1/q, 1/q, 1) and X = [x, 1]; forward Z1 = R P1 + t is projected into image 2, backward
 Z2 = R^T (s D (d2 + v) X2 - t) into image 1, and the Sampson error is that of F = D [t]x R D.
-Parameters of a step (ransac.apply_step): [w (3), t (3), s, (u, v), (q)], R' = exp([w]x) R.
+Parameters of a step (apply_step, below): [w (3), t (3), s, (u, v), (q)], R' = exp([w]x) R.
 Residual blocks: 0 Sampson (weight w_s), 1 forward, 2 backward (weight lam each).
 """
 

@@ -133,60 +133,6 @@ class RobustLoss:
         return float(self.rho(np.array(100.0 * self.c2)))
 
 
-def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
-    """Hypotheses (B) from one model and B parameter steps [w(3), t(3), s, (u, v), (q)]
-    (the refinement's own step, solvers.kernels.apply_step, once per row)."""
-    from . import kernels
-
-    rows = [kernels.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
-            for d in np.atleast_2d(delta)]
-    R, t, s, u, v, q = (np.array(column) for column in zip(*rows))
-    return Hypotheses(R, t, s, u, v, q)
-
-
-class _Objective:
-    """The robust hybrid cost of one pair's points, its normal equations and its minimisation:
-    the compiled loops of solvers.kernels with the arrays they need."""
-
-    def __init__(self, data: PairData, thr: Thresholds, free: FreeParams, w_sampson: float, loss: RobustLoss):
-        from . import kernels
-
-        self.kernels = kernels
-        self.x1, self.x2 = np.ascontiguousarray(data.x1, float), np.ascontiguousarray(data.x2, float)
-        self.d1, self.d2 = np.ascontiguousarray(data.d1, float), np.ascontiguousarray(data.d2, float)
-        self.lam, self.w_s, self.loss, self.free = thr.lam, max(w_sampson, 0.0), loss, free
-        self.invalid_cost = loss.invalid_cost
-
-    def _epipolar(self, model: Hypotheses, derivatives: bool):
-        P = self.free.count if derivatives else 0
-        return self.kernels.epipolar(model.R[0], model.t[0], float(model.q[0]), P, self.free.columns[2])
-
-    def cost(self, model: Hypotheses):
-        """Robust cost, squared block norms (N, 3) and their validity (N, 3)."""
-        n = len(self.x1)
-        sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
-        F, _ = self._epipolar(model, False)
-        cost = self.kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), F, self.x1, self.x2, self.d1,
-                                        self.d2, self.lam, self.w_s, self.loss.code, self.loss.c2,
-                                        self.invalid_cost, sq, valid)
-        return cost, sq, valid
-
-    def normal_equations(self, model: Hypotheses, weights: np.ndarray):
-        """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
-        F, dF = self._epipolar(model, True)
-        return self.kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, self.x1, self.x2,
-                                             self.d1, self.d2, self.lam, self.w_s, weights, *self.free.columns)
-
-    def minimise(self, model: Hypotheses, max_iterations: int, gradient_tol: float, step_tol: float,
-                 cost_tol: float) -> Hypotheses:
-        R, t, s, u, v, q = self.kernels.refine(
-            np.ascontiguousarray(model.R[0], float), np.ascontiguousarray(model.t[0], float), *_scalars(model),
-            self.x1, self.x2, self.d1, self.d2, self.lam, self.w_s, self.loss.code, self.loss.c2,
-            self.invalid_cost, self.free.count, *self.free.columns, max_iterations, gradient_tol, step_tol,
-            cost_tol)
-        return Hypotheses.one(R, t, s, u, v, q)
-
-
 def _scalars(model: Hypotheses) -> tuple[float, float, float, float]:
     return float(model.s[0]), float(model.u[0]), float(model.v[0]), float(model.q[0])
 
@@ -204,9 +150,15 @@ def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams,
     loop is one compiled call (solvers.kernels.refine)."""
     if len(data) == 0:
         return model
+    from . import kernels
+
     cost_tol = COST_TOL if cost_tol is None else cost_tol
-    return _Objective(data, thr, free, w_sampson, loss).minimise(model, max_iterations, gradient_tol, step_tol,
-                                                                 cost_tol)
+    points = (np.ascontiguousarray(a, float) for a in (data.x1, data.x2, data.d1, data.d2))
+    R, t, s, u, v, q = kernels.refine(
+        np.ascontiguousarray(model.R[0], float), np.ascontiguousarray(model.t[0], float), *_scalars(model), *points,
+        thr.lam, max(w_sampson, 0.0), loss.code, loss.c2, loss.invalid_cost, free.count, *free.columns,
+        max_iterations, gradient_tol, step_tol, cost_tol)
+    return Hypotheses.one(R, t, s, u, v, q)
 
 
 # ---------------------------------------------------------------- the loop
