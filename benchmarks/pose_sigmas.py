@@ -13,7 +13,11 @@ divided by the pair's rotation_sigma_deg / translation_sigma_deg. Printed per so
 sigma distribution (median, 90th percentile, max), the share of errors within 1, 2 and 3
 sigma next to a Gaussian's (60.8 / 99.3 / 100 % for a rotation, 63.2 / 98.2 / 100 % for a
 direction), and the factor the sigmas would need (1: honest, above 1: optimistic).
-The real scenes of ../shared/data have no exact poses: their sigma distribution is printed.
+The calibrated real scenes of ../shared/data (fountain_p11, herzjesu_p8: poses measured without
+SfM, `gt_poses.json`) are built with both backends' presets (statues: SIFT, vegetation: ALIKED +
+LightGlue) and scored like the rendered ones, with the frames registered and the median
+relative rotation and direction errors; so is the rendered long-lens ring of benchmarks/sfm.py.
+The other real scenes have no exact poses: their sigma distribution is printed.
 `--built` describes scenes already built (e.g. by benchmarks/dataset.py) against their exact
 poses, and nothing else.
 """
@@ -87,6 +91,27 @@ def fisheye_video(work: Path) -> tuple[Path, Path]:
     return video, gt
 
 
+def calibrated_rows(name: str, folder: Path, category: str, work: Path) -> tuple[list[dict], dict]:
+    from d2p_data.ground_truth import load_ground_truth
+    from d2p_data.ingest import ingest
+    from d2p_data.io import colmap
+    from d2p_data.manifest import SceneSpec
+
+    gt = folder / "gt_poses.json"
+    spec = SceneSpec(name=name, category=category, source=folder / "images" if (folder / "images").is_dir() else folder,
+                     anonymise=False, ground_truth=gt)
+    result = ingest(spec, work, until="pairs")
+    sfm = result.outcomes[1].stats if len(result.outcomes) > 1 else {}
+    print(f"\n{name} ({category}): registered {sfm.get('registered')}/{sfm.get('total')}, published "
+          f"{(result.outcomes[2].stats if len(result.outcomes) > 2 else {}).get('images_after')}")
+    if result.outcomes[-1].status != "done" or result.outcomes[-1].stage != "pairs":
+        raise SystemExit(f"{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
+    scene = result.scene
+    rows = json.loads(scene.pairs_json_path.read_text())["pairs"]
+    return rows, {"est": colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir)),
+                  "true": load_ground_truth(gt, scene)}
+
+
 def describe(name: str, rows: list[dict], poses: dict | None) -> None:
     from d2p_data import protocol
     from d2p_data.compare import relative_pose_errors
@@ -152,8 +177,19 @@ def main() -> None:
     for name, video, gt, category, overrides in videos:
         if want(name):
             describe(name, *video_rows(name, video, gt, category, args.work, overrides))
+    from sfm import long_lens_ring
+
+    calibrated = [(n, args.data / "sfm" / n) for n in ("fountain_p11", "herzjesu_p8") if (args.data / "sfm" / n).is_dir()]
+    ring = CACHE / "long_lens_ring"
+    if want("long_lens_ring"):
+        long_lens_ring(ring)
+        calibrated.append(("long_lens_ring", ring))
+    for name, folder in calibrated:
+        for category in ("statues", "vegetation") if name != "long_lens_ring" else ("statues",):
+            if want(name) or want(f"{name}/{category}"):
+                describe(f"{name} {category} (calibrated)", *calibrated_rows(name, folder, category, args.work))
     for name, folder, sfm in real_scenes(args.data):
-        if not want(name):
+        if not want(name) or name in ("fountain_p11", "herzjesu_p8"):
             continue
         from d2p_data.ingest import ingest
         from d2p_data.manifest import SceneSpec

@@ -10,6 +10,11 @@
 2. On a 72-frame video scene (the bundled orbit at 2.4 FPS): exhaustive against sequential
    matching (overlap 10, loop closure every 10th frame): sfm wall time, registered frames and
    mean reprojection error of each.
+3. `--registration`: registered frames of the statue preset (sfm, then what the gate keeps)
+   against plain pycolmap with its defaults (SIFT, exhaustive matching, incremental mapper,
+   a SIMPLE_RADIAL camera per image as its AUTO camera mode gives photos without EXIF) on
+   every real scene of ../shared/data and a rendered long-lens ring (47 views, f = 2.4 x the
+   width, shuffled file order, every other view rolled 180 deg; issue 38). Goal: never fewer.
 """
 
 from __future__ import annotations
@@ -58,6 +63,74 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int) -
     return time.perf_counter() - start
 
 
+def plain_pycolmap(image_dir: Path, work: Path) -> tuple[int, int, float]:
+    """pycolmap with every default: (registered, images, seconds)."""
+    import pycolmap
+
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    names = sorted(p.name for p in image_dir.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    start = time.perf_counter()
+    pycolmap.extract_features(work / "database.db", image_dir, image_names=names)
+    pycolmap.match_exhaustive(work / "database.db")
+    (work / "models").mkdir()
+    models = pycolmap.incremental_mapping(work / "database.db", image_dir, work / "models")
+    registered = max((m.num_reg_images() for m in models.values()), default=0)
+    return registered, len(names), time.perf_counter() - start
+
+
+def long_lens_ring(folder: Path, views: int = 47, focal_ratio: float = 2.4) -> Path:
+    """The rendered ring of section 3 (cached in `folder`); returns its image folder."""
+    import numpy as np
+    from PIL import Image
+
+    from d2p_data.synthetic import OrbitSpec, render_orbit
+
+    images = folder / "images"
+    if images.is_dir() and len(list(images.iterdir())) == views and (folder / "gt_poses.json").is_file():
+        return images
+    images.mkdir(parents=True, exist_ok=True)
+    spec = OrbitSpec(focal=640 * focal_ratio, k1=0.0, duration_s=views, fps=1.0, blur_fraction=0.0,
+                     blurred_window=None)
+    order = np.random.default_rng(5).permutation(views)
+    poses = []
+    for k, frame in enumerate(render_orbit(spec)):
+        image, R, t = frame.image, np.asarray(frame.R), np.asarray(frame.t)
+        if k % 2:  # rolled 180 deg about the optical axis: the image turned, the camera with it
+            roll = np.diag([-1.0, -1.0, 1.0])
+            image, R, t = image[::-1, ::-1], roll @ R, roll @ t
+        name = f"{order[k]:03d}.jpg"
+        Image.fromarray(np.ascontiguousarray(image)).save(images / name, quality=92)
+        poses.append({"name": name, "R": R.tolist(), "t": t.tolist()})
+    import json
+
+    (folder / "gt_poses.json").write_text(json.dumps({"convention": "cam_from_world, x = R X + t", "frames": poses}))
+    return images
+
+
+def registration(data: Path, work: Path) -> None:
+    from d2p_data.ingest import ingest
+    from d2p_data.manifest import SceneSpec
+    from statue_matching import real_scenes
+
+    sources = [(name, folder, sfm) for name, folder, sfm in real_scenes(data)]
+    sources.append(("long_lens_ring", long_lens_ring(REPO / "benchmarks" / ".cache" / "long_lens_ring"), None))
+    worse = 0
+    for name, folder, sfm in sources:
+        plain, total, plain_s = plain_pycolmap(folder, work / "plain" / name)
+        start = time.perf_counter()
+        result = ingest(SceneSpec(name=name, category="statues", source=folder, anonymise=False), work / "ours",
+                        overrides={"sfm": sfm} if sfm else None, until="gate")
+        seconds = time.perf_counter() - start
+        stats = {o.stage: o.stats for o in result.outcomes}
+        ours = stats.get("sfm", {}).get("registered", 0)
+        kept = stats.get("gate", {}).get("images_after", 0)
+        worse += ours < plain
+        print(f"3. {name:<15} plain pycolmap {plain:>3}/{total} ({plain_s:5.1f} s); statue preset sfm {ours:>3}/{total}, "
+              f"gate keeps {kept:>3} ({seconds:5.1f} s, frames stage included){'  FEWER' if ours < plain else ''}")
+    print(f"registration: {len(sources) - worse} of {len(sources)} scenes register at least as many frames as plain pycolmap")
+
+
 def prepare_scene(source: Path, root: Path, **overrides):
     from d2p_data.manifest import SceneSpec
     from d2p_data.ingest import ingest
@@ -81,7 +154,16 @@ def main() -> None:
     parser.add_argument("--images", type=Path, default=REPO.parent / "shared" / "data" / "sfm" / "kermit")
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--threads", type=int, default=-1)
+    parser.add_argument("--registration", action="store_true", help="section 3 only")
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     args = parser.parse_args()
+    if args.registration:
+        sys.path.insert(0, str(REPO / "benchmarks"))
+        work = Path(tempfile.mkdtemp())
+        try:
+            return registration(args.data, work)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     if not args.images.is_dir():
         sys.exit(f"no image folder at {args.images}")
     import json

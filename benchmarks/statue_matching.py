@@ -81,7 +81,9 @@ def real_scenes(data: Path) -> list[tuple[str, Path, dict | None]]:
     """The real image folders of <data>/sfm there are: (name, folder, the scene's sfm options;
     sacre_coeur's photos come from 10 cameras)."""
     listed = (("kermit", data / "sfm" / "kermit", None), ("lund", data / "sfm" / "lund", None),
-              ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"}))
+              ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"}),
+              ("fountain_p11", data / "sfm" / "fountain_p11" / "images", None),
+              ("herzjesu_p8", data / "sfm" / "herzjesu_p8" / "images", None))
     return [entry for entry in listed if entry[1].is_dir()]
 
 

@@ -20,6 +20,14 @@ added in quadrature; the published one from pairs.json, the second from its own 
 and is at least FLAG_FLOOR_DEG: below that, two good references differ by their features'
 noise alone and a flag would say nothing.
 
+Two pipelines that share an assumption cannot reveal it: on fountain-P11 SIFT and ALIKED +
+LightGlue agreed to 0.037 deg while both were 0.23 deg from the calibration, the principal point
+held at the centre by both. So the published model is also re-adjusted under what it assumed
+(ASSUMPTIONS: the principal point the other way round from the gate's decision, and a radial
+distortion left in the undistorted images), and each variant's move of the published pairs is
+reported beside the agreement: a sensitivity, not a verdict (a variant the data do not
+constrain moves the poses too).
+
 Reads: the published images, sparse model and pairs.json. Writes: crosscheck_dir (the second
 scene), crosscheck_path (report/crosscheck.json).
 """
@@ -71,6 +79,30 @@ def flag(difference_deg: float, sigma_deg: float) -> bool:
     return difference_deg > max(FLAG_SIGMAS * sigma_deg, FLAG_FLOOR_DEG)
 
 
+def assumptions(meta: dict) -> list[tuple[str, dict]]:
+    """(what the variant assumes, assumption_variant's arguments) for this scene."""
+    refined = ((meta.get("gate") or {}).get("principal_point") or {}).get("refined", False)
+    point = (("principal point held at the image centre", {"principal_point": "centre"}) if refined else
+             ("principal point free", {"principal_point": "free"}))
+    return [point, ("radial distortion left in the images (RADIAL refined)", {"camera_model": "RADIAL"})]
+
+
+def sensitivity(published, pairs: list[tuple[str, str]], meta: dict) -> list[dict]:
+    """Per assumption: how far the published pairs move when the model is re-adjusted under it."""
+    ref = colmap.world_from_cam_poses(published)
+    rows = []
+    for label, change in assumptions(meta):
+        variant = colmap.assumption_variant(published, **change)
+        rot, trans = relative_pose_errors(colmap.world_from_cam_poses(variant), ref, pairs)
+        rows.append({"assumption": label, "pairs": len(pairs),
+                     "median_rotation_diff_deg": round(float(np.median(rot)), 6) if len(rot) else None,
+                     "max_rotation_diff_deg": round(float(np.max(rot)), 6) if len(rot) else None,
+                     "median_translation_diff_deg": round(float(np.median(trans)), 6) if len(trans) else None,
+                     "max_translation_diff_deg": round(float(np.max(trans)), 6) if len(trans) else None,
+                     "mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(variant)).mean, 4)})
+    return rows
+
+
 def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResult:
     from .ingest import ingest
     from .manifest import SceneSpec
@@ -101,6 +133,8 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
         last = result.outcomes[-1]
         status = last.previous if last.status == "skipped" else last.status  # resumed: as it ended before
         record = compare(scene, published, pairs_record, second, backend, last.stage, status, last.reason)
+        record["assumptions"] = sensitivity(published, [(r["image1"], r["image2"]) for r in pairs_record.get("pairs", [])],
+                                            meta)
         atomic_write_json(scene.crosscheck_path, record)
     from .ingest import write_report
 

@@ -118,10 +118,9 @@ class SceneDir:
         """Raw mapper output, one numbered folder per model."""
         return self.colmap_dir / "models"
 
-    @property
-    def sfm_fallback_models_dir(self) -> Path:
-        """Models of the global mapper when it ran as a fallback for the incremental one."""
-        return self.colmap_dir / "models_global"
+    def sfm_attempt_models_dir(self, attempt: int) -> Path:
+        """Raw output of a further mapping attempt (stages/sfm/mapping.py), one folder per attempt."""
+        return self.colmap_dir / f"models_attempt{attempt}"
 
     @property
     def sfm_model_dir(self) -> Path:

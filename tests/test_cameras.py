@@ -46,11 +46,11 @@ def test_simplify_keeps_focal_principal_point_and_leading_distortion():
 
     recon = pycolmap.Reconstruction()
     recon.add_camera(_camera("RADIAL", [810.0, 498.0, 351.0, -0.04, -90.0]))
-    colmap.simplify_camera(recon, 1, "SIMPLE_RADIAL")
+    colmap.change_camera_model(recon, 1, "SIMPLE_RADIAL")
     camera = recon.cameras[1]
     assert colmap.camera_model_name(camera) == "SIMPLE_RADIAL"
     assert list(camera.params) == pytest.approx([810.0, 498.0, 351.0, -0.04])
-    colmap.simplify_camera(recon, 1, "SIMPLE_PINHOLE")
+    colmap.change_camera_model(recon, 1, "SIMPLE_PINHOLE")
     assert list(recon.cameras[1].params) == pytest.approx([810.0, 498.0, 351.0])
     assert cameras.check_camera(recon.cameras[1]).plausible
     # a family ends at its simplest model with distortion: none is refit to a camera without

@@ -58,6 +58,28 @@ def test_two_agreeing_models_flag_nothing_and_a_turned_frame_is_flagged(tmp_path
     assert worst["name"] == names[5] and worst["rotation_diff_deg"] > 1.0
 
 
+def test_what_both_assumed_is_varied_on_the_published_model():
+    """Issue 38 item 7: a principal point held at the centre by the reference shows in the variant
+    that frees it, which no agreement between two pipelines that both held it could show."""
+    from test_principal_point import _offset_scene
+
+    exact, model = _offset_scene(16, 600, 8, offset=(12.0, -9.0))
+    names = sorted(model.image(i).name for i in model.reg_image_ids())
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]][:40]
+    held = {"gate": {"principal_point": {"refined": False}}}
+    rows = crosscheck.sensitivity(model, pairs, held)
+    assert [r["assumption"] for r in rows][0] == "principal point free"
+    moved = rows[0]["median_rotation_diff_deg"]
+    from d2p_data.compare import relative_pose_errors
+
+    error, _ = relative_pose_errors(colmap.world_from_cam_poses(model), colmap.world_from_cam_poses(exact), pairs)
+    print(f"principal point 15 px off: the free variant moves the pairs by {moved:.3f} deg, the reference's error "
+          f"{np.median(error):.3f} deg")
+    assert moved > 0.5 * np.median(error)  # the sensitivity sees the bias the reference carries
+    refined = {"gate": {"principal_point": {"refined": True}}}
+    assert crosscheck.sensitivity(model, pairs, refined)[0]["assumption"] == "principal point held at the image centre"
+
+
 def test_the_flag_needs_both_three_sigma_and_half_a_degree():
     assert crosscheck.flag(0.6, 0.1) and not crosscheck.flag(0.4, 0.01) and not crosscheck.flag(0.9, 0.35)
     assert crosscheck.other_backend({"feature_backend": "sift"}) == "aliked_lightglue"
@@ -100,6 +122,9 @@ def test_crosscheck_of_the_orbit_with_aliked_lightglue(orbit_scene, tmp_path, cl
     assert record["second_backend"] == "aliked_lightglue" and record["second_status"] == "done"
     assert s["pairs_checked"] >= 0.9 * s["pairs"] and s["median_rotation_diff_deg"] < 0.3
     assert json.loads(scene.crosscheck_path.read_text())["summary"] == s
-    assert "id='crosscheck'" in scene.report_index_path.read_text()
+    assert [a["assumption"].split(" (")[0] for a in record["assumptions"]][1] == "radial distortion left in the images"
+    assert all(a["pairs"] == s["pairs"] and a["median_rotation_diff_deg"] >= 0 for a in record["assumptions"])
+    page = scene.report_index_path.read_text()
+    assert "id='crosscheck'" in page and "What both reconstructions assumed" in page
     again = cli("crosscheck", scene.root, "--json")  # resumed: the second scene's stages are skipped
     assert again.exit_code == 0 and json.loads(again.output[again.output.index("{"):])["summary"] == s

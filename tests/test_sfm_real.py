@@ -138,10 +138,14 @@ def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data
     assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     sfm = result.outcomes[1].stats
     assert sfm["mapper"] == "global"
-    assert sfm["mappers"].startswith("incremental ") and "global 2" in sfm["mappers"] and sfm["mappers"].endswith(", kept)")
+    assert sfm["mappers"].startswith("incremental SIMPLE_RADIAL ") and "global SIMPLE_RADIAL 2" in sfm["mappers"]
     record = json.loads(result.scene.sfm_summary_path.read_text())["mappers"]
-    assert [(m["mapper"], m["kept"]) for m in record] == [("incremental", False), ("global", True)]
-    assert record[0]["registered"] < record[1]["registered"] == sfm["registered"]
+    # every attempt until one registers all 29 (the third maps with RADIAL itself), each gated on a copy
+    assert [(m["mapper"], m["camera_model"]) for m in record][:2] == [("incremental", "SIMPLE_RADIAL"),
+                                                                      ("global", "SIMPLE_RADIAL")]
+    (kept,) = [m for m in record if m["kept"]]
+    assert kept["mapper"] == "global" and kept["registered"] == sfm["registered"] > record[0]["registered"]
+    assert kept["published"] == max(m["published"] for m in record) == result.outcomes[2].stats["images_after"]
     assert sfm["registered"] >= 27 and sfm["total"] == 29
     assert result.outcomes[2].stats["error_after"] < 1.0
     assert sfm["median_triangulation_angle_deg"] > 3.0

@@ -262,17 +262,20 @@ def test_a_fully_registered_scene_runs_one_mapper(synthetic_scene):
     _, result = synthetic_scene
     summary = json.loads(result.scene.sfm_summary_path.read_text())
     assert summary["registered"] == summary["total"]
-    assert summary["mappers"] == [{"mapper": "incremental", "registered": summary["total"], "total": summary["total"],
+    # one attempt: mapped with the family's one-parameter model, no gate trial (nothing to compare)
+    assert summary["mappers"] == [{"mapper": "incremental", "camera_model": "SIMPLE_RADIAL", "focal_prior": "default",
+                                   "registered": summary["total"], "total": summary["total"],
                                    "mean_reprojection_error": summary["mean_reprojection_error"], "kept": True}]
     assert "mappers" not in result.outcomes[1].stats
 
 
 def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
     """Two frames of noise no mapper can register: the global mapper runs after the incremental
-    one, both are recorded, and the model with more frames (then the lower error) is kept."""
+    one, both are recorded with what the gate would publish of each, and the model the gate
+    publishes more of (then the lower error) is kept."""
     import cv2
 
-    from d2p_data.stages.sfm import better_model
+    from d2p_data.stages.sfm import mapping
 
     _, result = synthetic_scene
     source = tmp_path / "images"
@@ -287,19 +290,55 @@ def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
     tried = summary["mappers"]
     assert [m["mapper"] for m in tried] == ["incremental", "global"]
     assert all(m["total"] == summary["total"] == 12 and m["registered"] <= 10 for m in tried)
+    assert all(m["gate_passed"] and 0 < m["published"] <= m["registered"] for m in tried), tried
     kept = [m for m in tried if m["kept"]]
     assert len(kept) == 1 and kept[0]["mapper"] == summary["mapper"]
-    assert not better_model(*[m for m in tried if not m["kept"]], kept[0])
-    assert run.outcomes[1].stats["mappers"].count("/12 (") == 2
+    assert kept[0]["published"] == max(m["published"] for m in tried)
+    assert run.outcomes[1].stats["mappers"].count("/12 (") == 2 and "gate " in run.outcomes[1].stats["mappers"]
 
 
-def test_more_frames_win_then_the_lower_error():
-    from d2p_data.stages.sfm import better_model
+def _mapped(registered: int, error: float | None, *, published: int | None = None, gate_error: float = 0.5,
+            rejected: str | None = None):
+    from d2p_data.stages.sfm import mapping
 
-    def summary(registered, error):
-        return {"registered": registered, "mean_reprojection_error": error}
+    gate = {} if published is None else {"published": published, "gate_passed": published > 0,
+                                         "gate_error": gate_error}
+    return mapping.Mapped(mapping.Attempt("incremental", "SIMPLE_RADIAL", "default"), [],
+                          {"registered": registered, "mean_reprojection_error": error, "rejected": rejected}, gate)
 
-    assert better_model(summary(16, 0.9), summary(13, 0.5))
-    assert better_model(summary(16, 0.5), summary(16, 0.6))
-    assert not better_model(summary(16, 0.6), summary(16, 0.6))  # a tie keeps the first mapper's
-    assert better_model(summary(3, 2.0), summary(0, None))
+
+def test_the_model_kept_is_the_one_the_gate_publishes_more_of():
+    """Issue 38 item 4: a second model that registers more frames, of which the gate would
+    remove several, does not replace one the gate publishes whole."""
+    from d2p_data.stages.sfm import mapping
+
+    whole, more_but_removed = _mapped(11, 0.6, published=11), _mapped(12, 0.5, published=9)
+    assert mapping.choose([whole, more_but_removed]) == 0
+    assert mapping.choose([more_but_removed, whole]) == 1
+    # the gate's count first, then registered frames, then the gate's error, then sfm's
+    assert mapping.choose([_mapped(12, 0.5, published=11, gate_error=0.7), _mapped(12, 0.6, published=11,
+                                                                               gate_error=0.6)]) == 1
+    assert mapping.choose([_mapped(12, 0.6, published=11), _mapped(12, 0.6, published=11)]) == 0  # a tie: the first
+    assert mapping.choose([_mapped(12, 0.6, published=0), _mapped(6, 0.9, published=6)]) == 1  # one passes
+    assert mapping.choose([_mapped(12, 0.4, published=12, rejected="no parallax"), _mapped(9, 0.9, published=9)]) == 1
+    # without gate trials (one attempt): more frames registered, then the lower error
+    assert mapping.choose([_mapped(13, 0.5), _mapped(16, 0.9)]) == 1
+    assert mapping.choose([_mapped(16, 0.6), _mapped(16, 0.5)]) == 1
+    assert mapping.choose([_mapped(0, None), _mapped(3, 2.0)]) == 1
+
+
+def test_a_lens_is_blamed_only_by_a_model_with_frames_enough_to_judge_it(synthetic_scene):
+    """Issue 38 item 6: a model of two frames fits almost any distortion; its rejection says what
+    failed (pairs verified of those matched, features per image), and names a lens only when
+    the model has MIN_FRAMES_FOR_LENS_CAUSE frames."""
+    from d2p_data.stages.sfm import summary
+
+    _, result = synthetic_scene
+    model = colmap.read_model(result.scene.sfm_model_dir)
+    camera = model.cameras[1]
+    camera.params = [200.0, *list(camera.params)[1:]]  # a 137 deg field of view: a rectilinear model on a fisheye
+    few = summary.rejection_evidence(result.scene.database_path, model, 2)
+    assert "matched pairs verified" in few and "features per image" in few and "too few to judge the lens" in few
+    assert "fisheye" not in few
+    enough = summary.rejection_evidence(result.scene.database_path, model, summary.MIN_FRAMES_FOR_LENS_CAUSE)
+    assert "fisheye" in enough and "verified" not in enough

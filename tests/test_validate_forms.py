@@ -5,6 +5,8 @@ they are read, and every FAIL names its cause in words. One test per class, thro
 
 from __future__ import annotations
 
+import json
+
 import bz2
 import gzip
 import lzma
@@ -89,14 +91,14 @@ def test_a_dataset_of_every_form(orbit_scene, tmp_path, cli):
 def test_a_stale_package_fails_and_status_agrees(orbit_scene, tmp_path, cli):
     scene = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_scene.root, scene.root)
-    assert cli("pairs", scene.root, "--max-pairs", "20").exit_code == 0
+    valid = json.loads(scene.pairs_json_path.read_text())["valid_pairs"]
+    assert cli("pairs", scene.root, "--max-pairs", str(valid // 2)).exit_code == 0  # fewer pairs than published
     result = cli("validate", scene.root)
     assert result.exit_code == 4, result.output
     line = _lines(result)["package_current"]
     assert "package out of date (pairs.json, pairs.txt, scene.json differ): run d2p-data package" in line, line
     assert f"PASS  tarball: {scene.package_path}" in result.output  # intact, only out of date
     text = cli("status", scene.root).output
-    import json
 
     document = json.loads(cli("status", scene.root, "--json").output)
     shown = {row["stage"]: row["status"] for row in document["stages"]}

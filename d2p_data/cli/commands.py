@@ -143,7 +143,19 @@ def crosscheck(
         typer.echo(f"  {p['image1']} {p['image2']}: rotation {p['rotation_diff_deg']:.3f} deg (sigma "
                    f"{p['rotation_sigma_deg']:.3f}), translation {p['translation_diff_deg']:.3f} deg (sigma "
                    f"{p['translation_sigma_deg']:.3f})")
+    _echo_assumptions(r.get("assumptions", []))
     typer.echo(f"wrote {result.scene.crosscheck_path}")
+
+
+def _echo_assumptions(rows: list[dict]) -> None:
+    """The published model's sensitivity to what both reconstructions assumed."""
+    for row in rows:
+        if row["median_rotation_diff_deg"] is None:
+            continue
+        typer.echo(f"if {row['assumption']}: the pairs move by rotation median {row['median_rotation_diff_deg']:.3f} "
+                   f"deg (max {row['max_rotation_diff_deg']:.3f}), translation direction median "
+                   f"{row['median_translation_diff_deg']:.3f} deg (max {row['max_translation_diff_deg']:.3f}); "
+                   f"{row['mean_error_px']:.3f} px")
 
 
 @app.command(epilog=exit_codes(0, 2), short_help="Write the HTML report of a scene, a dataset or a tarball.")

@@ -331,9 +331,17 @@ def _crosscheck(f: SceneFacts) -> str:
                    f"<td>{fmt(p['rotation_diff_deg'])}</td><td>{fmt(p['rotation_sigma_deg'])}</td>"
                    f"<td>{fmt(p['translation_diff_deg'])}</td><td>{fmt(p['translation_sigma_deg'])}</td>"
                    f"<td>{'yes' if p['flagged'] else ''}</td></tr>" for p in worst)
+    varied = "".join(f"<tr><td>{esc(a['assumption'])}</td><td>{fmt(a['median_rotation_diff_deg'])}</td>"
+                     f"<td>{fmt(a['max_rotation_diff_deg'])}</td><td>{fmt(a['median_translation_diff_deg'])}</td>"
+                     f"<td>{fmt(a['max_translation_diff_deg'])}</td><td>{fmt(a['mean_error_px'])}</td></tr>"
+                     for a in c.get("assumptions", []) if a.get("median_rotation_diff_deg") is not None)
+    if varied:
+        varied = ("<p>What both reconstructions assumed, varied on the published model (how far the pairs move, deg; "
+                  "agreement above cannot show these):</p><table><tr><th>assumption</th><th>rotation median</th>"
+                  "<th>max</th><th>translation median</th><th>max</th><th>error px</th></tr>" + varied + "</table>")
     return (head + "<p>The pairs that differ most (deg; sigma: of the difference):</p><table><tr><th>image 1</th>"
             "<th>image 2</th><th>rotation</th><th>sigma</th><th>translation</th><th>sigma</th><th>flagged</th></tr>"
-            + rows + "</table></section>")
+            + rows + "</table>" + varied + "</section>")
 
 
 def _cover(f: SceneFacts, scene: SceneDir, assets: Path) -> None:

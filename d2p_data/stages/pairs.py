@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import protocol
+from .. import error_bars, protocol
 from ..io import colmap, pair_lists
 from ..io.fsutil import atomic_write_json
 from ..log import get_logger, progress
@@ -29,7 +29,7 @@ from ..scene import SceneDir
 from .base import StageResult
 
 log = get_logger(__name__)
-VERSION = 3
+VERSION = 4  # 4: error bars carry the principal point's standard deviation and a systematic floor
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,10 +63,12 @@ class PairsOptions:
                 "seed": self.seed, "max_translation_sigma_deg": self.max_translation_sigma_deg}
 
 
-def uncertainty_record(sigmas: colmap.PoseSigmas) -> dict:
+def uncertainty_record(sigmas: colmap.PoseSigmas, inputs: error_bars.ErrorBarInputs) -> dict:
     return {"method": "bundle-adjustment covariance of the published model (points eliminated, focal lengths "
-                      "unknown), scaled by its residual variance; RMS angles in degrees",
-            "residual_sigma_px": round(sigmas.residual_sigma_px, 6)}
+                      "unknown), scaled by its residual variance; in quadrature the pair's move when the "
+                      "principal point moves by its standard deviation, and sqrt(2) systematic_px / f for "
+                      "keypoints displaced together (d2p_data/error_bars.py); RMS angles in degrees",
+            "residual_sigma_px": round(sigmas.residual_sigma_px, 6), **inputs.record()}
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -76,11 +78,14 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = colmap.observations(recon)
+    camera = next(iter(recon.cameras.values()))
+    bar_inputs = error_bars.inputs(scene.read_meta(), (camera.width, camera.height))
+    bar_args = (bar_inputs.principal_point_sigma_px, bar_inputs.systematic_px)
     of_valid: list[colmap.PoseSigmas] = []  # the filter's sigmas of every valid pair, when it runs
 
     def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough
         names = [(obs.names[a], obs.names[b]) for a, b in zip(i, j)]
-        of_valid.append(colmap.published_pair_sigmas(recon, names))
+        of_valid.append(colmap.published_pair_sigmas(recon, names, *bar_args))
         return np.array([of_valid[0].pairs[n].translation_deg <= opts.max_translation_sigma_deg for n in names],
                         dtype=bool)
 
@@ -91,7 +96,7 @@ def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     # depend on which other pairs are asked for), so it is estimated once
     sigmas = of_valid[0] if of_valid else None
     if sigmas is None and chosen:
-        sigmas = colmap.published_pair_sigmas(recon, chosen)
+        sigmas = colmap.published_pair_sigmas(recon, chosen, *bar_args)
     records = [{"image1": a, "image2": b, "covisible": int(c), "overlap": round(float(o), 6),
                 "rotation_sigma_deg": round(sigmas.pairs[(a, b)].rotation_deg, 6),
                 "translation_sigma_deg": round(sigmas.pairs[(a, b)].translation_deg, 6)}
@@ -99,7 +104,7 @@ def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     pair_lists.write_pairs(scene.pairs_path, chosen)
     document = {"options": opts.record(), "valid_pairs": sel.num_valid, "pairs": records}
     if sigmas is not None:
-        document["uncertainty"] = uncertainty_record(sigmas)
+        document["uncertainty"] = uncertainty_record(sigmas, bar_inputs)
     atomic_write_json(scene.pairs_json_path, document)
     stats = {"images": len(obs.names), "valid_pairs": sel.num_valid, "pairs": len(records),
              "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0,

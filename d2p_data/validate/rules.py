@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import cameras as camera_rule, protocol
+from .. import cameras as camera_rule, error_bars, protocol
 from ..errors import D2PError, InputError
 from ..io import colmap, pair_lists
 from ..io.images import decoded_size, list_images, published_image_problems
@@ -213,14 +213,22 @@ def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict, 
                if not failing else f"{plural(len(failing), 'pair')} below the rule: {failing[:3]}")
     rows = _check_pairs_record(root, report, measured, len(pairs))
     if deep and rows is not None:
-        _check_pair_sigmas(recon, report, rows)
+        _check_pair_sigmas(recon, report, rows, meta)
 
 
-def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict]) -> None:
-    """validate --deep: every pair's error bar, recomputed from the model, is the one published."""
+def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict], meta: dict) -> None:
+    """validate --deep: every pair's error bar, recomputed from the model and the principal
+    point's standard deviation and the systematic floor scene.json's record gives, is the one published."""
     pairs = [(r["image1"], r["image2"]) for r in rows]
+    camera = next(iter(recon.cameras.values()))
     try:
-        sigmas = colmap.published_pair_sigmas(recon, pairs).pairs
+        inputs = error_bars.inputs(meta, (camera.width, camera.height))
+    except ValueError as exc:
+        report.add("pair_sigmas", False, f"could not be recomputed: {exc}")
+        return
+    try:
+        sigmas = colmap.published_pair_sigmas(recon, pairs, inputs.principal_point_sigma_px,
+                                              inputs.systematic_px).pairs
     except D2PError as exc:
         report.add("pair_sigmas", False, f"could not be recomputed: {exc.message}")
         return

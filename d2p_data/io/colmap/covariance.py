@@ -98,6 +98,21 @@ def _residual_sigma(recon, num_free_params: int) -> float:
     return float(np.sqrt(np.sum(errors ** 2) / dof))
 
 
+def covariance_copy(recon):
+    """A copy of `recon` COLMAP's covariance estimator accepts. The estimator reads every frame's
+    pose, registered or not; an unregistered frame (the gate removed it, or the mapper never
+    placed it) has no observations and is not in the problem: a placeholder pose changes
+    nothing. A copy, so the placeholders never reach a model that is written (the adjuster
+    also normalises quaternions in place)."""
+    pc = _pycolmap()
+    recon = pc.Reconstruction(recon)
+    for frame_id in recon.frames:
+        frame = recon.frame(frame_id)
+        if not frame.has_pose():
+            frame.rig_from_world = pc.Rigid3d()
+    return recon
+
+
 def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_focal: bool = True,
                          refine_extra: bool = True, anchor: str | None = None) -> PoseSigmas:
     """Per pair (image names), the standard deviations of its relative pose in `recon`,
@@ -105,15 +120,8 @@ def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_foca
     (as the model's last bundle adjustment had them). anchor: the image whose frame fixes the
     gauge (default the first name; any gives the same sigmas)."""
     pc = _pycolmap()
-    recon = pc.Reconstruction(recon)  # the adjuster normalises quaternions in place
+    recon = covariance_copy(recon)
     ids = {recon.image(i).name: i for i in recon.reg_image_ids()}
-    for frame_id in recon.frames:
-        # The estimator reads every frame's pose, registered or not; an unregistered frame
-        # (the gate removed it, or the mapper never placed it) has no observations and is
-        # not in the problem: a placeholder pose changes nothing.
-        frame = recon.frame(frame_id)
-        if not frame.has_pose():
-            frame.rig_from_world = pc.Rigid3d()
     if len(ids) < 2:
         raise StageError("a relative pose needs at least two registered images")
     options = pc.BundleAdjustmentOptions()
@@ -170,14 +178,6 @@ def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_foca
         rel = relative_pose_covariance(R1, t1, R2, t2, joint) * sigma ** 2
         out[(name1, name2)] = angular_sigmas(rel, t2 - (R2 @ R1.T) @ t1)
     return PoseSigmas(out, sigma)
-
-
-def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]]) -> PoseSigmas:
-    """The published rule for a pair's error bar, from the published (PINHOLE) model alone: its
-    focal lengths count as unknowns (even where sfm held given intrinsics fixed: the bar is then
-    a little wide), the principal point as known. The pairs stage writes these, `validate
-    --deep` recomputes them from a package."""
-    return relative_pose_sigmas(recon, pairs, refine_focal=True, refine_extra=False)
 
 
 def noisy_adjusted_copy(exact, *, seed: int, pixel_noise: float = 1.0):

@@ -130,15 +130,47 @@ def _fisheye_focal_prior(database: Path) -> None:
     with contextlib.closing(pc.Database.open(database)) as db:
         for camera in db.read_all_cameras():
             if is_fisheye(camera) and not camera.has_prior_focal_length:
-                focal = max(camera.width, camera.height) / 2 / np.radians(FISHEYE_PRIOR_FOV_DEG / 2)
-                params = np.array(camera.params, dtype=np.float64)
-                params[list(camera.focal_length_idxs())] = focal
-                camera.params = params.tolist()
-                # COLMAP verifies pairs of cameras without a prior with a fundamental matrix,
-                # which no fisheye image follows; with one, through the camera model (the
-                # focal length is still refined by mapping and the gate)
-                camera.has_prior_focal_length = True
+                _set_focal_prior(camera, fisheye_focal_prior(camera.width, camera.height))
                 db.update_camera(camera)
+
+
+def fisheye_focal_prior(width: int, height: int) -> float:
+    """The focal length of an equidistant 120 deg lens over the image's long side."""
+    return max(width, height) / 2 / np.radians(FISHEYE_PRIOR_FOV_DEG / 2)
+
+
+def _set_focal_prior(camera, focal: float) -> None:
+    params = np.array(camera.params, dtype=np.float64)
+    params[list(camera.focal_length_idxs())] = focal
+    camera.params = params.tolist()
+    # COLMAP verifies pairs of cameras without a prior with a fundamental matrix, which no
+    # fisheye image follows; with one, through the camera model (the focal length is still
+    # refined by mapping and the gate)
+    camera.has_prior_focal_length = True
+
+
+# The focal priors a mapping attempt may start from (stages/sfm/mapping.py): COLMAP's (1.2 x the
+# long side, a 45 deg rectilinear lens; a fisheye model at a 120 deg lens's, as imported), or
+# the rectilinear one for any model (a fisheye model fitted to an ordinary lens).
+FOCAL_PRIORS = ("default", "rectilinear")
+
+
+def set_mapping_cameras(database: Path, model: str, focal_prior: str) -> None:
+    """Restart every camera of the database as `model` at the image centre, no distortion, at
+    `focal_prior` (FOCAL_PRIORS); only for cameras without given intrinsics (the caller's rule).
+    The two-view geometries verified at matching stay as they are."""
+    from .model import is_fisheye
+
+    pc = _pycolmap()
+    if focal_prior not in FOCAL_PRIORS:
+        raise ValueError(f"focal_prior {focal_prior!r} is not one of {FOCAL_PRIORS}")
+    with contextlib.closing(pc.Database.open(database)) as db:
+        for old in db.read_all_cameras():
+            camera = pc.Camera.create_from_model_name(old.camera_id, model, 1.2 * max(old.width, old.height),
+                                                      old.width, old.height)
+            if is_fisheye(camera) and focal_prior == "default":
+                _set_focal_prior(camera, fisheye_focal_prior(camera.width, camera.height))
+            db.update_camera(camera)
 
 
 def database_images(database: Path) -> dict[str, tuple[int, int, int]]:
@@ -312,6 +344,14 @@ def two_view_configurations(database: Path) -> dict[str, int]:
             name = pc.TwoViewGeometryConfiguration(g.config).name
             counts[name] = counts.get(name, 0) + 1
     return dict(sorted(counts.items()))
+
+
+def pair_verification(database: Path) -> tuple[int, int]:
+    """(matched, verified): the image pairs matched and those geometric verification kept."""
+    pc = _pycolmap()
+    with contextlib.closing(pc.Database.open(database)) as db:
+        _, geometries = db.read_two_view_geometries()
+    return len(geometries), sum(1 for g in geometries if len(g.inlier_matches) > 0)
 
 
 def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[str, str], np.ndarray]:

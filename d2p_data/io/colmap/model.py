@@ -207,6 +207,15 @@ def is_fisheye(camera) -> bool:
     return camera.model.name in FISHEYE_MODELS
 
 
+def is_fisheye_model(name: str) -> bool:
+    return name in FISHEYE_MODELS
+
+
+def copy_model(recon):
+    """An independent copy of a reconstruction (to try an edit on)."""
+    return _pycolmap().Reconstruction(recon)
+
+
 def undistort_options(camera):
     """COLMAP's undistorter options for `camera`, the published view's policy. Rectilinear
     models: COLMAP's defaults (the focal length kept, the valid region's inscribed rectangle).
@@ -272,9 +281,11 @@ def radial_displacement(record: dict, samples: int = 64) -> tuple[np.ndarray, np
     return radius, np.hypot(pixels[:, 0] - cx, pixels[:, 1] - cy) - radius
 
 
-def simplify_camera(recon, camera_id: int, model: str) -> None:
-    """Give camera `camera_id` the simpler COLMAP model `model`, keeping the focal length,
-    the principal point and the leading distortion parameters it shares with the old one."""
+def change_camera_model(recon, camera_id: int, model: str) -> None:
+    """Give camera `camera_id` the COLMAP model `model`, keeping the focal length, the principal
+    point and the leading distortion parameters it shares with the old one; a richer model's
+    further parameters start at zero (the gate's refit to a simpler model, sfm's step from the
+    model it mapped with to the one asked for)."""
     pc = _pycolmap()
     camera = recon.cameras[camera_id]
     target = pc.Camera.create_from_model_name(camera_id, model, camera.mean_focal_length(),

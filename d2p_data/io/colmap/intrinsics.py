@@ -1,0 +1,170 @@
+"""Intrinsics as measured quantities: the principal point fitted where the images constrain it,
+and how much each pair's relative pose moves with an intrinsic parameter that stays assumed.
+
+COLMAP holds the principal point at the image centre (refining it in incremental mapping is
+unstable). A real lens's centre is off by up to about a percent of the image: on Strecha's
+fountain-P11 (calibrated, 1536 px) by 8 px, a 0.33 deg tilt of every camera that no residual
+shows, since the poses absorb it. Two tools here:
+
+- `principal_point_fit`: a copy of the model adjusted with the shared camera's principal point
+  free, and that point's standard deviation from the adjustment's covariance (intrinsics block,
+  scaled by the residual variance as the pose sigmas are);
+- `pose_sensitivity`: each pair's relative rotation and translation direction after moving an
+  assumed parameter by its standard deviation and re-adjusting; the change is that parameter's
+  share of the pair's error bar (linear, one parameter at a time: their shares add in quadrature).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...errors import StageError
+from ._runtime import _BA_THREADS, _native_stderr_to_log, _pycolmap
+from .covariance import _residual_sigma, covariance_copy
+
+
+@dataclass(frozen=True)
+class PrincipalPointFit:
+    model: object  # the adjusted copy
+    shift_px: tuple[float, float]  # fitted minus the model's principal point
+    sigma_px: tuple[float, float]  # standard deviation of the fitted principal point
+
+
+def _options(*, refine_focal: bool, refine_extra: bool, refine_principal_point: bool):
+    pc = _pycolmap()
+    options = pc.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_extra_params = refine_extra
+    options.refine_principal_point = refine_principal_point
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = _BA_THREADS
+    return options
+
+
+def _gauge_config(recon):
+    """Every registered image, one frame held (the first by name: never depends on ids)."""
+    pc = _pycolmap()
+    config = pc.BundleAdjustmentConfig()
+    ids = sorted(recon.reg_image_ids())
+    for image_id in ids:
+        config.add_image(image_id)
+    anchor = min(ids, key=lambda i: recon.image(i).name)
+    config.set_constant_rig_from_world_pose(recon.image(anchor).frame_id)
+    return config
+
+
+def principal_point_fit(recon, *, refine_focal: bool, refine_extra: bool) -> PrincipalPointFit:
+    """The model's one camera adjusted with its principal point free (see the module docstring)."""
+    pc = _pycolmap()
+    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
+    if len(used) != 1:
+        raise StageError(f"a principal point is fitted for one shared camera; this model uses {len(used)}")
+    camera_id = used.pop()
+    model = pc.Reconstruction(recon)
+    before_pp = np.array([model.cameras[camera_id].principal_point_x, model.cameras[camera_id].principal_point_y])
+    options = _options(refine_focal=refine_focal, refine_extra=refine_extra, refine_principal_point=True)
+    with _native_stderr_to_log():
+        pc.create_default_ceres_bundle_adjuster(options, _gauge_config(model), model).solve()
+        probe = covariance_copy(model)
+        adjuster = pc.create_default_ceres_bundle_adjuster(options, _gauge_config(probe), probe)
+        cov_options = pc.BACovarianceOptions()
+        cov_options.params = pc.BACovarianceOptionsParams.ALL
+        covariance = pc.estimate_ba_covariance(cov_options, probe, adjuster)
+    camera = probe.cameras[camera_id]
+    block = covariance.get_other_params_cov(camera.params) if covariance is not None else None
+    if block is None:
+        raise StageError("COLMAP could not estimate the covariance of the camera's intrinsics")
+    free = [i for i in range(len(camera.params))
+            if (refine_focal or i not in camera.focal_length_idxs())
+            and (refine_extra or i not in camera.extra_params_idxs())]
+    count = len(free)
+    num_free = 6 * (model.num_reg_images() - 1) - 1 + 3 * model.num_points3D() + count
+    scale = _residual_sigma(model, num_free) ** 2
+    variances = np.diag(np.asarray(block, dtype=np.float64)) * scale
+    sigma = tuple(float(np.sqrt(max(variances[free.index(i)], 0.0))) for i in camera.principal_point_idxs())
+    after_pp = np.array([camera.principal_point_x, camera.principal_point_y])
+    shift = after_pp - before_pp
+    return PrincipalPointFit(model, (float(shift[0]), float(shift[1])), sigma)
+
+
+def _relative(T1, T2) -> tuple[np.ndarray, np.ndarray]:
+    R1, t1 = T1.rotation.matrix(), np.asarray(T1.translation, dtype=np.float64)
+    R2, t2 = T2.rotation.matrix(), np.asarray(T2.translation, dtype=np.float64)
+    R = R2 @ R1.T
+    t = t2 - R @ t1
+    return R, t / (np.linalg.norm(t) or 1.0)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _relative_poses(recon, pairs: Sequence[tuple[str, str]]) -> list[tuple[np.ndarray, np.ndarray]]:
+    ids = {recon.image(i).name: i for i in recon.reg_image_ids()}
+    return [_relative(recon.image(ids[a]).cam_from_world(), recon.image(ids[b]).cam_from_world()) for a, b in pairs]
+
+
+def pose_sensitivity(recon, pairs: Sequence[tuple[str, str]], perturbations: Sequence[Callable], *,
+                     refine_focal: bool) -> np.ndarray:
+    """Per pair [rotation, direction] (deg): the root sum of squares, over `perturbations`
+    (each edits a copy's cameras in place by one standard deviation of a parameter held
+    assumed), of how far the pair's relative pose moves when the copy is re-adjusted with that
+    parameter held at its new value. Both copies are adjusted alike, so the difference is the
+    parameter's alone, not the adjuster's convergence."""
+    pc = _pycolmap()
+    options = _options(refine_focal=refine_focal, refine_extra=False, refine_principal_point=False)
+
+    def adjusted(edit: Callable | None):
+        model = pc.Reconstruction(recon)
+        if edit is not None:
+            for camera in model.cameras.values():
+                edit(camera)
+        with _native_stderr_to_log():
+            pc.create_default_ceres_bundle_adjuster(options, _gauge_config(model), model).solve()
+        return _relative_poses(model, pairs)
+
+    base = adjusted(None)
+    total = np.zeros((len(pairs), 2))
+    for edit in perturbations:
+        moved = adjusted(edit)
+        for k, ((R0, d0), (R1, d1)) in enumerate(zip(base, moved)):
+            total[k, 0] += _angle_deg(R1 @ R0.T) ** 2
+            total[k, 1] += float(np.degrees(np.arccos(np.clip(d0 @ d1, -1.0, 1.0)))) ** 2
+    return np.sqrt(total)
+
+
+def shift_principal_point(dx: float, dy: float) -> Callable:
+    """A perturbation for pose_sensitivity: every camera's principal point moved by (dx, dy) px."""
+    def edit(camera) -> None:
+        camera.principal_point_x = camera.principal_point_x + dx
+        camera.principal_point_y = camera.principal_point_y + dy
+    return edit
+
+
+PRINCIPAL_POINT_CHOICES = ("keep", "centre", "free")
+
+
+def assumption_variant(recon, *, camera_model: str | None = None, principal_point: str = "keep"):
+    """A copy of `recon` re-adjusted under another assumption: every camera given `camera_model`
+    (its further parameters starting at zero and refined), and its principal point kept where it
+    is, moved to the image centre, or refined ("free"). Its focal lengths are refined too."""
+    from .model import change_camera_model
+
+    pc = _pycolmap()
+    if principal_point not in PRINCIPAL_POINT_CHOICES:
+        raise ValueError(f"principal_point {principal_point!r} is not one of {PRINCIPAL_POINT_CHOICES}")
+    model = pc.Reconstruction(recon)
+    for camera_id, camera in model.cameras.items():
+        if camera_model is not None:
+            change_camera_model(model, camera_id, camera_model)
+            camera = model.cameras[camera_id]
+        if principal_point == "centre":
+            camera.principal_point_x, camera.principal_point_y = camera.width / 2.0, camera.height / 2.0
+    options = _options(refine_focal=True, refine_extra=camera_model is not None,
+                       refine_principal_point=principal_point == "free")
+    with _native_stderr_to_log():
+        pc.create_default_ceres_bundle_adjuster(options, _gauge_config(model), model).solve()
+    return model

@@ -1,0 +1,111 @@
+"""The principal point as a measured quantity and the error bars' extra terms (issue 38 items 2
+and 3), on pycolmap's synthetic scenes whose true principal point is known: refined where the
+views constrain it, held (with its prior) where they do not, the bars widened by both terms and
+recomputed the same way from the record."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from d2p_data import error_bars, principal_point
+from d2p_data.compare import relative_pose_errors
+from d2p_data.io import colmap
+
+
+def _offset_scene(frames: int, points: int, seed: int, offset=(9.0, -7.0)):
+    """(exact model whose camera's principal point is `offset` px off the centre, the same model
+    with 0.5 px noise adjusted with its principal point held at the centre)."""
+    import pycolmap
+
+    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames,
+                                               num_points3D=points)
+    pycolmap.set_random_seed(seed)
+    exact = pycolmap.synthesize_dataset(options)
+    camera = exact.cameras[1]
+    camera.principal_point_x = camera.width / 2 + offset[0]
+    camera.principal_point_y = camera.height / 2 + offset[1]
+    for image_id in exact.reg_image_ids():  # observations that follow the moved principal point
+        image = exact.image(image_id)
+        for p in image.points2D:
+            if p.has_point3D():
+                p.xy = camera.img_from_cam(image.cam_from_world() * exact.points3D[p.point3D_id].xyz)
+    model = colmap.copy_model(exact)
+    noise = pycolmap.SyntheticNoiseOptions()
+    noise.point2D_stddev = 0.5
+    pycolmap.set_random_seed(seed + 1)
+    pycolmap.synthesize_noise(noise, model)
+    centred = model.cameras[1]
+    centred.principal_point_x, centred.principal_point_y = centred.width / 2, centred.height / 2
+    colmap.bundle_adjust(model, refine_focal=True, refine_extra=True)
+    return exact, model
+
+
+def _median_rotation_error(model, exact) -> float:
+    names = sorted(model.image(i).name for i in model.reg_image_ids())
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]]
+    rot, _ = relative_pose_errors(colmap.world_from_cam_poses(model), colmap.world_from_cam_poses(exact), pairs)
+    return float(np.median(rot))
+
+
+def test_a_constrained_principal_point_is_refined_to_the_true_one():
+    exact, model = _offset_scene(20, 800, 3)
+    before = _median_rotation_error(model, exact)
+    refined, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True)
+    assert record["refined"], record
+    shift = np.array(record["shift_px"])
+    assert np.linalg.norm(shift - [9.0, -7.0]) < 3 * max(record["sigma_px"]) + 0.5, record
+    after = _median_rotation_error(refined, exact)
+    print(f"principal point 11.4 px off: rotation error {before:.4f} -> {after:.4f} deg, record {record}")
+    assert after < 0.5 * before
+    # the model it was given is left as it was
+    assert model.cameras[1].principal_point_x == model.cameras[1].width / 2
+
+
+def test_a_systematic_displacement_holds_a_point_the_covariance_alone_would_refine():
+    _, model = _offset_scene(20, 800, 3)
+    prior = principal_point.prior_sigma_px(model.cameras[1].width, model.cameras[1].height)
+    held, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True,
+                                          systematic_px=prior)
+    assert not record["refined"] and held is model and "no better than" in record["reason"]
+    assert record["sigma_px"] == [round(prior, 4)] * 2  # the bars carry the prior
+
+
+def test_given_intrinsics_and_per_image_cameras_are_not_refined():
+    _, model = _offset_scene(8, 300, 4)
+    same, record = principal_point.decide(model, fixed=True, refine_focal=False, refine_extra=False)
+    assert same is model and not record["refined"] and record["sigma_px"] == [0.0, 0.0]
+
+
+def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
+    _, model = _offset_scene(12, 400, 6)
+    names = sorted(model.image(i).name for i in model.reg_image_ids())
+    pairs = [(names[0], names[5]), (names[2], names[9])]
+    own = colmap.published_pair_sigmas(model, pairs)
+    with_point = colmap.published_pair_sigmas(model, pairs, (5.0, 5.0))
+    with_both = colmap.published_pair_sigmas(model, pairs, (5.0, 5.0), 1.0)
+    focal = model.cameras[1].mean_focal_length()
+    for pair in pairs:
+        a, b, c = own.pairs[pair], with_point.pairs[pair], with_both.pairs[pair]
+        assert b.rotation_deg > a.rotation_deg and b.translation_deg > a.translation_deg
+        floor = error_bars.floor_deg(1.0, focal)
+        assert math.isclose(c.rotation_deg ** 2, b.rotation_deg ** 2 + floor ** 2, rel_tol=1e-6)
+        assert math.isclose(c.translation_deg ** 2, b.translation_deg ** 2 + floor ** 2, rel_tol=1e-6)
+    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 5.0]}},
+            "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
+    inputs = error_bars.inputs(meta, (model.cameras[1].width, model.cameras[1].height))
+    assert inputs.principal_point_sigma_px == (5.0, 5.0) and inputs.systematic_px == error_bars.SYSTEMATIC_PX["sift"]
+    # a learned backend at 1024 px on a 2048 px image: twice the displacement in published pixels
+    learned = {**meta, "options": {"sfm": {"feature_backend": "aliked_lightglue",
+                                           "aliked_lightglue": {"max_image_size": 1024}}}}
+    assert error_bars.inputs(learned, (2048, 1536)).systematic_px == 2 * error_bars.SYSTEMATIC_PX["aliked_lightglue"]
+    # a scene gated before the rule: neither term
+    assert error_bars.inputs({"gate": {}, "options": {}}, (640, 480)) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0)
+
+
+@pytest.mark.parametrize("value", [[-1.0, 1.0], [float("nan"), 1.0], [1.0], "2", [True, 1.0], [1e9, 1.0]])
+def test_a_recorded_sigma_that_cannot_be_used_is_refused(value):
+    with pytest.raises(ValueError):
+        principal_point.recorded_sigma({"gate": {"principal_point": {"sigma_px": value}}})
