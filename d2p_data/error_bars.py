@@ -1,17 +1,23 @@
 """The inputs of a published pair's error bar besides the model itself, from the scene's record:
 one home for the pairs stage that writes the bars and `validate --deep` that recomputes them.
 
-A pair's bar (io/colmap/covariance.py, published_pair_sigmas) adds in quadrature:
+A pair's bar (io/colmap/published_sigmas.py) adds in quadrature:
 
 1. the bundle adjustment's covariance (independent pixel noise, scaled by the residuals);
-2. the principal point's share: the pair's move when the point moves by its standard
-   deviation, measured or assumed (d2p_data/principal_point.py);
+2. the principal point's share: its standard deviation, measured or assumed
+   (d2p_data/principal_point.py), is a tilt of every camera by sigma / f (f of the camera the
+   model was adjusted with, where the point lives: a fisheye's, not its undistorted view's),
+   and the pair moves as its two cameras turn together (R -> D R D^T, t -> D t). Checked
+   against re-adjusting the model with the point moved, on Herz-Jesu-P8: the same size;
 3. a floor for what no residual shows: keypoints displaced together, per image (a lens model
    that is nearly right, the detector's bias on a downscaled image, rolling shutter). A shared
    displacement of s px tilts a camera by s / f; two cameras give a pair sqrt(2) s / f, for its
    rotation and for its direction alike. s is SYSTEMATIC_PX of the feature backend, in pixels of
    the image the keypoints were found on (a learned detector at 1024 px on a 1536 px image
-   displaces by 1.5x as many published pixels).
+   displaces by 1.5x as many pixels of the image).
+
+Both extra terms are angles computed from scene.json alone (the gate's principal point record and
+its distorted cameras, the sfm options), so `validate --deep` recomputes every bar from a package.
 
 SYSTEMATIC_PX was calibrated on real scenes whose poses were measured without SfM, and checked
 on others (cross-validated: fitted on one, scored on the rest; docs/stages.md, "Error bars",
@@ -32,12 +38,12 @@ MAX_SYSTEMATIC_PX = 1000.0
 
 @dataclass(frozen=True)
 class ErrorBarInputs:
-    principal_point_sigma_px: tuple[float, float]
-    systematic_px: float  # in pixels of the published image
+    principal_point_tilt_deg: tuple[float, float]  # the point's sigma (x, y) as a tilt of every camera
+    floor_deg: float  # sqrt(2) s / f
 
     def record(self) -> dict:
-        return {"principal_point_sigma_px": list(self.principal_point_sigma_px),
-                "systematic_px": round(self.systematic_px, 6)}
+        return {"principal_point_tilt_deg": [round(v, 8) for v in self.principal_point_tilt_deg],
+                "floor_deg": round(self.floor_deg, 8)}
 
 
 def keypoint_image_side(sfm_options: dict) -> int | None:
@@ -68,12 +74,32 @@ def floor_deg(systematic: float, focal_px: float) -> float:
     return math.degrees(math.sqrt(2.0) * systematic / focal_px)
 
 
-def inputs(meta: dict, image_size: tuple[int, int]) -> ErrorBarInputs:
-    """The scene's error-bar inputs for published images of `image_size` (width, height); a scene
-    gated before these terms existed (no principal point record) gets neither. Raises ValueError
-    on a record that cannot be used (validate reports it)."""
-    pp = tuple(principal_point.recorded_sigma(meta))
+def _adjusted_camera(meta: dict):
+    """The camera the gate adjusted (scene.json gate.cameras; the median focal length where
+    there are several), as (focal px, width, height)."""
+    from .io import colmap
+
+    records = (meta.get("gate") or {}).get("cameras") or []
+    if not records or not isinstance(records, list):
+        raise ValueError("scene.json's gate section records no camera")
+    try:
+        cameras = [colmap.camera_from_record(r) for r in records]
+    except Exception as exc:  # a record pycolmap will not build: validate reports it
+        raise ValueError(f"scene.json's gate cameras cannot be read ({exc})") from None
+    focal = sorted(float(c.mean_focal_length()) for c in cameras)[len(cameras) // 2]
+    if not (math.isfinite(focal) and focal > 0):
+        raise ValueError(f"scene.json's gate camera has a focal length of {focal!r}")
+    return focal, int(cameras[0].width), int(cameras[0].height)
+
+
+def inputs(meta: dict) -> ErrorBarInputs:
+    """The scene's error-bar inputs, from scene.json alone; a scene gated before these terms
+    existed (no principal point record) gets neither. Raises ValueError on a record that cannot
+    be used (validate reports it)."""
     gate = meta.get("gate") if isinstance(meta, dict) else None
     if not isinstance(gate, dict) or "principal_point" not in gate:
-        return ErrorBarInputs(pp, 0.0)
-    return ErrorBarInputs(pp, systematic_px((meta.get("options") or {}).get("sfm") or {}, image_size))
+        return ErrorBarInputs((0.0, 0.0), 0.0)
+    sigma = principal_point.recorded_sigma(meta)
+    focal, width, height = _adjusted_camera(meta)
+    systematic = systematic_px((meta.get("options") or {}).get("sfm") or {}, (width, height))
+    return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), floor_deg(systematic, focal))

@@ -84,25 +84,42 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     names = sorted(model.image(i).name for i in model.reg_image_ids())
     pairs = [(names[0], names[5]), (names[2], names[9])]
     own = colmap.published_pair_sigmas(model, pairs)
-    with_point = colmap.published_pair_sigmas(model, pairs, (5.0, 5.0))
-    with_both = colmap.published_pair_sigmas(model, pairs, (5.0, 5.0), 1.0)
-    focal = model.cameras[1].mean_focal_length()
+    with_point = colmap.published_pair_sigmas(model, pairs, (0.3, 0.3))
+    with_both = colmap.published_pair_sigmas(model, pairs, (0.3, 0.3), 0.05)
     for pair in pairs:
         a, b, c = own.pairs[pair], with_point.pairs[pair], with_both.pairs[pair]
         assert b.rotation_deg > a.rotation_deg and b.translation_deg > a.translation_deg
-        floor = error_bars.floor_deg(1.0, focal)
-        assert math.isclose(c.rotation_deg ** 2, b.rotation_deg ** 2 + floor ** 2, rel_tol=1e-6)
-        assert math.isclose(c.translation_deg ** 2, b.translation_deg ** 2 + floor ** 2, rel_tol=1e-6)
-    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 5.0]}},
+        assert math.isclose(c.rotation_deg ** 2, b.rotation_deg ** 2 + 0.05 ** 2, rel_tol=1e-6)
+        assert math.isclose(c.translation_deg ** 2, b.translation_deg ** 2 + 0.05 ** 2, rel_tol=1e-6)
+    camera = model.cameras[1]
+    record = {"camera_id": 1, "model": "SIMPLE_RADIAL", "width": camera.width, "height": camera.height,
+              "params": [1000.0, camera.width / 2, camera.height / 2, 0.0]}
+    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 2.5]}, "cameras": [record]},
             "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
-    inputs = error_bars.inputs(meta, (model.cameras[1].width, model.cameras[1].height))
-    assert inputs.principal_point_sigma_px == (5.0, 5.0) and inputs.systematic_px == error_bars.SYSTEMATIC_PX["sift"]
-    # a learned backend at 1024 px on a 2048 px image: twice the displacement in published pixels
+    inputs = error_bars.inputs(meta)
+    assert inputs.principal_point_tilt_deg == pytest.approx((math.degrees(5e-3), math.degrees(2.5e-3)))
+    assert inputs.floor_deg == pytest.approx(error_bars.floor_deg(error_bars.SYSTEMATIC_PX["sift"], 1000.0))
+    # a learned backend at 1024 px on a 2048 px image: twice the displacement in the image's pixels
     learned = {**meta, "options": {"sfm": {"feature_backend": "aliked_lightglue",
                                            "aliked_lightglue": {"max_image_size": 1024}}}}
-    assert error_bars.inputs(learned, (2048, 1536)).systematic_px == 2 * error_bars.SYSTEMATIC_PX["aliked_lightglue"]
+    wide = {**learned, "gate": {**meta["gate"], "cameras": [{**record, "width": 2048, "height": 1536}]}}
+    assert error_bars.inputs(wide).floor_deg == pytest.approx(
+        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_PX["aliked_lightglue"], 1000.0))
     # a scene gated before the rule: neither term
-    assert error_bars.inputs({"gate": {}, "options": {}}, (640, 480)) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0)
+    assert error_bars.inputs({"gate": {}, "options": {}}) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0)
+
+
+def test_a_common_tilt_moves_a_pair_as_its_geometry_says():
+    """The principal point's share: turned together by a small tilt d about the y axis, a pair
+    turned about that same axis keeps its rotation, one turned about x moves by about 2 sin(a/2) d,
+    and a translation along x moves by d."""
+    from d2p_data.io.colmap.published_sigmas import _rotation, tilt_shares
+
+    about_y, about_x = _rotation(1, 30.0), _rotation(0, 30.0)
+    rot, direction = tilt_shares(about_y, np.array([1.0, 0.0, 0.0]), (0.1, 0.0))
+    assert rot < 1e-6 and direction == pytest.approx(0.1, rel=1e-3)
+    rot, direction = tilt_shares(about_x, np.array([0.0, 1.0, 0.0]), (0.1, 0.0))
+    assert rot == pytest.approx(2 * math.sin(math.radians(15.0)) * 0.1, rel=0.02) and direction < 1e-6
 
 
 @pytest.mark.parametrize("value", [[-1.0, 1.0], [float("nan"), 1.0], [1.0], "2", [True, 1.0], [1e9, 1.0]])

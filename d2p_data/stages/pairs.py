@@ -65,9 +65,9 @@ class PairsOptions:
 
 def uncertainty_record(sigmas: colmap.PoseSigmas, inputs: error_bars.ErrorBarInputs) -> dict:
     return {"method": "bundle-adjustment covariance of the published model (points eliminated, focal lengths "
-                      "unknown), scaled by its residual variance; in quadrature the pair's move when the "
-                      "principal point moves by its standard deviation, and sqrt(2) systematic_px / f for "
-                      "keypoints displaced together (d2p_data/error_bars.py); RMS angles in degrees",
+                      "unknown), scaled by its residual variance; in quadrature the pair's move when every "
+                      "camera tilts by the principal point's standard deviation, and a floor for keypoints "
+                      "displaced together (d2p_data/error_bars.py); RMS angles in degrees",
             "residual_sigma_px": round(sigmas.residual_sigma_px, 6), **inputs.record()}
 
 
@@ -78,9 +78,8 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = colmap.observations(recon)
-    camera = next(iter(recon.cameras.values()))
-    bar_inputs = error_bars.inputs(scene.read_meta(), (camera.width, camera.height))
-    bar_args = (bar_inputs.principal_point_sigma_px, bar_inputs.systematic_px)
+    bar_inputs = error_bars.inputs(scene.read_meta())
+    bar_args = (bar_inputs.principal_point_tilt_deg, bar_inputs.floor_deg)
     of_valid: list[colmap.PoseSigmas] = []  # the filter's sigmas of every valid pair, when it runs
 
     def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough

@@ -220,15 +220,14 @@ def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict], meta: dict)
     """validate --deep: every pair's error bar, recomputed from the model and the principal
     point's standard deviation and the systematic floor scene.json's record gives, is the one published."""
     pairs = [(r["image1"], r["image2"]) for r in rows]
-    camera = next(iter(recon.cameras.values()))
     try:
-        inputs = error_bars.inputs(meta, (camera.width, camera.height))
+        inputs = error_bars.inputs(meta)
     except ValueError as exc:
         report.add("pair_sigmas", False, f"could not be recomputed: {exc}")
         return
     try:
-        sigmas = colmap.published_pair_sigmas(recon, pairs, inputs.principal_point_sigma_px,
-                                              inputs.systematic_px).pairs
+        sigmas = colmap.published_pair_sigmas(recon, pairs, inputs.principal_point_tilt_deg,
+                                              inputs.floor_deg).pairs
     except D2PError as exc:
         report.add("pair_sigmas", False, f"could not be recomputed: {exc.message}")
         return

@@ -8,8 +8,8 @@ matches and mapping; model.py: a reconstruction's files, cameras, errors and edi
 undistortion.py: PINHOLE images and model; _isolated.py: COLMAP's threaded writers in a child process;
 views.py: read-only arrays of a reconstruction for the evaluator, the pair rule and anonymise;
 covariance.py: the uncertainty of relative poses from the bundle adjustment's covariance;
-intrinsics.py: the principal point fitted where the images constrain it, and poses' sensitivity to assumed intrinsics;
-published_sigmas.py: the published error bar of a pair, those two combined.
+intrinsics.py: the principal point fitted where the images constrain it, the model under other assumptions;
+published_sigmas.py: the published error bar of a pair.
 """
 
 from ._runtime import (
@@ -31,7 +31,7 @@ from .model import (
 )
 from .undistortion import undistort
 from .intrinsics import (
-    PrincipalPointFit, principal_point_fit, pose_sensitivity, shift_principal_point, assumption_variant,
+    PrincipalPointFit, principal_point_fit, assumption_variant,
 )
 from .covariance import PairSigma, PoseSigmas, noisy_adjusted_copy, relative_pose_sigmas
 from .published_sigmas import published_pair_sigmas
@@ -41,7 +41,7 @@ from .views import (
 
 __all__ = [
     "CHUNKS", "FISHEYE_MODELS", "FOCAL_PRIORS", "set_mapping_cameras", "CameraModelInfo", "CameraSettings", "DatabaseImageStats", "ITEMS_PER_THREAD",
-    "ImagePoints", "PairSigma", "PrincipalPointFit", "assumption_variant", "principal_point_fit", "pose_sensitivity", "shift_principal_point", "PoseSigmas", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
+    "ImagePoints", "PairSigma", "PrincipalPointFit", "assumption_variant", "principal_point_fit", "PoseSigmas", "PosedImage", "SharedObservations", "SiftSettings", "baseline_to_depth",
     "as_pinhole", "bundle_adjust", "camera_from_record", "camera_is_undistorted", "camera_model_info",
     "camera_model_name", "camera_summaries", "change_camera_model", "copy_model", "is_fisheye_model", "cameras_in_use", "colmap_log", "create_database",
     "database_image_stats", "database_images", "deregister_images", "field_of_view_deg", "extract_sift",

@@ -1,5 +1,5 @@
 """Intrinsics as measured quantities: the principal point fitted where the images constrain it,
-and how much each pair's relative pose moves with an intrinsic parameter that stays assumed.
+and the model re-adjusted under another assumption about them.
 
 COLMAP holds the principal point at the image centre (refining it in incremental mapping is
 unstable). A real lens's centre is off by up to about a percent of the image: on Strecha's
@@ -9,14 +9,12 @@ shows, since the poses absorb it. Two tools here:
 - `principal_point_fit`: a copy of the model adjusted with the shared camera's principal point
   free, and that point's standard deviation from the adjustment's covariance (intrinsics block,
   scaled by the residual variance as the pose sigmas are);
-- `pose_sensitivity`: each pair's relative rotation and translation direction after moving an
-  assumed parameter by its standard deviation and re-adjusting; the change is that parameter's
-  share of the pair's error bar (linear, one parameter at a time: their shares add in quadrature).
+- `assumption_variant`: a copy re-adjusted under another assumption (the principal point free or
+  at the centre, another camera model), for crosscheck's sensitivity.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,60 +86,6 @@ def principal_point_fit(recon, *, refine_focal: bool, refine_extra: bool) -> Pri
     after_pp = np.array([camera.principal_point_x, camera.principal_point_y])
     shift = after_pp - before_pp
     return PrincipalPointFit(model, (float(shift[0]), float(shift[1])), sigma)
-
-
-def _relative(T1, T2) -> tuple[np.ndarray, np.ndarray]:
-    R1, t1 = T1.rotation.matrix(), np.asarray(T1.translation, dtype=np.float64)
-    R2, t2 = T2.rotation.matrix(), np.asarray(T2.translation, dtype=np.float64)
-    R = R2 @ R1.T
-    t = t2 - R @ t1
-    return R, t / (np.linalg.norm(t) or 1.0)
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _relative_poses(recon, pairs: Sequence[tuple[str, str]]) -> list[tuple[np.ndarray, np.ndarray]]:
-    ids = {recon.image(i).name: i for i in recon.reg_image_ids()}
-    return [_relative(recon.image(ids[a]).cam_from_world(), recon.image(ids[b]).cam_from_world()) for a, b in pairs]
-
-
-def pose_sensitivity(recon, pairs: Sequence[tuple[str, str]], perturbations: Sequence[Callable], *,
-                     refine_focal: bool) -> np.ndarray:
-    """Per pair [rotation, direction] (deg): the root sum of squares, over `perturbations`
-    (each edits a copy's cameras in place by one standard deviation of a parameter held
-    assumed), of how far the pair's relative pose moves when the copy is re-adjusted with that
-    parameter held at its new value. Both copies are adjusted alike, so the difference is the
-    parameter's alone, not the adjuster's convergence."""
-    pc = _pycolmap()
-    options = _options(refine_focal=refine_focal, refine_extra=False, refine_principal_point=False)
-
-    def adjusted(edit: Callable | None):
-        model = pc.Reconstruction(recon)
-        if edit is not None:
-            for camera in model.cameras.values():
-                edit(camera)
-        with _native_stderr_to_log():
-            pc.create_default_ceres_bundle_adjuster(options, _gauge_config(model), model).solve()
-        return _relative_poses(model, pairs)
-
-    base = adjusted(None)
-    total = np.zeros((len(pairs), 2))
-    for edit in perturbations:
-        moved = adjusted(edit)
-        for k, ((R0, d0), (R1, d1)) in enumerate(zip(base, moved)):
-            total[k, 0] += _angle_deg(R1 @ R0.T) ** 2
-            total[k, 1] += float(np.degrees(np.arccos(np.clip(d0 @ d1, -1.0, 1.0)))) ** 2
-    return np.sqrt(total)
-
-
-def shift_principal_point(dx: float, dy: float) -> Callable:
-    """A perturbation for pose_sensitivity: every camera's principal point moved by (dx, dy) px."""
-    def edit(camera) -> None:
-        camera.principal_point_x = camera.principal_point_x + dx
-        camera.principal_point_y = camera.principal_point_y + dy
-    return edit
 
 
 PRINCIPAL_POINT_CHOICES = ("keep", "centre", "free")

@@ -1,5 +1,5 @@
-"""The published rule for a pair's error bar: the covariance (covariance.py) and the
-intrinsics' shares (intrinsics.py) combined (d2p_data/error_bars.py says why each term)."""
+"""The published rule for a pair's error bar: the covariance (covariance.py) and two angles
+of the scene's record, combined (d2p_data/error_bars.py says why each term)."""
 
 from __future__ import annotations
 
@@ -9,30 +9,55 @@ import numpy as np
 
 from ...protocol import MAX_SIGMA_DEG
 from .covariance import PairSigma, PoseSigmas, relative_pose_sigmas
-from .intrinsics import pose_sensitivity, shift_principal_point
 
 
-def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]],
-                          principal_point_sigma_px: Sequence[float] = (0.0, 0.0),
-                          systematic_px: float = 0.0) -> PoseSigmas:
+def _rotation(axis: int, angle_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    i, j = [k for k in range(3) if k != axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def tilt_shares(R: np.ndarray, t: np.ndarray, tilt_deg: Sequence[float]) -> tuple[float, float]:
+    """(rotation, direction) deg: how far the relative pose (R, unit t; cam2 from cam1) moves when
+    every camera turns by the same small tilt in its own frame, tilt_deg[0] about its y axis (a
+    principal point off in x) and tilt_deg[1] about its x axis (off in y), the two in quadrature.
+    Turned together, R becomes D R D^T and t becomes D t."""
+    rotation = direction = 0.0
+    for axis, angle in ((1, float(tilt_deg[0])), (0, float(tilt_deg[1]))):
+        if angle <= 0:
+            continue
+        D = _rotation(axis, angle)
+        rotation += _angle_deg(D @ R @ D.T @ R.T) ** 2
+        direction += float(np.degrees(np.arccos(np.clip((D @ t) @ t, -1.0, 1.0)))) ** 2
+    return float(np.sqrt(rotation)), float(np.sqrt(direction))
+
+
+def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]], principal_point_tilt_deg: Sequence[float] = (0.0, 0.0),
+                          floor_deg: float = 0.0) -> PoseSigmas:
     """The published rule for a pair's error bar (d2p_data/error_bars.py), from the published
-    (PINHOLE) model and two numbers of the scene's record: its focal lengths count as unknowns
-    (even where sfm held given intrinsics fixed: the bar is then a little wide); the principal
-    point as known to `principal_point_sigma_px` (x, y), each axis's share being the pair's move
-    when the point moves by that much (intrinsics.pose_sensitivity); and a floor of
-    sqrt(2) x systematic_px / f for keypoints displaced together in each image. The three add
-    in quadrature. The pairs stage writes these, `validate --deep` recomputes them."""
+    (PINHOLE) model and two angles of the scene's record, in quadrature: the covariance (focal
+    lengths unknown, even where sfm held given intrinsics fixed: the bar is then a little wide;
+    the principal point known); the principal point's share, its standard deviation as a tilt
+    of every camera (tilt_shares); and `floor_deg` for keypoints displaced together in each
+    image. The pairs stage writes these, `validate --deep` recomputes them."""
     sigmas = relative_pose_sigmas(recon, pairs, refine_focal=True, refine_extra=False)
-    sx, sy = (float(v) for v in principal_point_sigma_px)
-    shifts = [shift_principal_point(sx, 0.0)] * (sx > 0) + [shift_principal_point(0.0, sy)] * (sy > 0)
-    if not pairs or (not shifts and systematic_px <= 0):
+    if not pairs or (max(principal_point_tilt_deg) <= 0 and floor_deg <= 0):
         return sigmas
-    moved = pose_sensitivity(recon, list(pairs), shifts, refine_focal=True) if shifts else np.zeros((len(pairs), 2))
-    focal = {recon.image(i).name: float(recon.image(i).camera.mean_focal_length()) for i in recon.reg_image_ids()}
+    ids = {recon.image(i).name: i for i in recon.reg_image_ids()}
     out = {}
-    for pair, (rot, trans) in zip(pairs, moved):
-        own = sigmas.pairs[pair]
-        floor = float(np.degrees(np.sqrt(2.0) * systematic_px / (0.5 * (focal[pair[0]] + focal[pair[1]]))))
-        out[pair] = PairSigma(min(float(np.sqrt(own.rotation_deg ** 2 + rot ** 2 + floor ** 2)), MAX_SIGMA_DEG),
-                              min(float(np.sqrt(own.translation_deg ** 2 + trans ** 2 + floor ** 2)), MAX_SIGMA_DEG))
+    for a, b in pairs:
+        T1, T2 = recon.image(ids[a]).cam_from_world(), recon.image(ids[b]).cam_from_world()
+        R1, R2 = T1.rotation.matrix(), T2.rotation.matrix()
+        R = R2 @ R1.T
+        t = np.asarray(T2.translation, dtype=np.float64) - R @ np.asarray(T1.translation, dtype=np.float64)
+        rot, trans = tilt_shares(R, t / (np.linalg.norm(t) or 1.0), principal_point_tilt_deg)
+        own = sigmas.pairs[(a, b)]
+        out[(a, b)] = PairSigma(min(float(np.sqrt(own.rotation_deg ** 2 + rot ** 2 + floor_deg ** 2)), MAX_SIGMA_DEG),
+                                min(float(np.sqrt(own.translation_deg ** 2 + trans ** 2 + floor_deg ** 2)), MAX_SIGMA_DEG))
     return PoseSigmas(out, sigmas.residual_sigma_px)
