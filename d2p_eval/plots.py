@@ -3,7 +3,9 @@
 Read at a glance: one colour per estimator family in every panel (H blue, H_a orange, H_f
 green, H_a,f purple; the R variant of each dashed in its colour; the depth-free baselines B
 and B_f black and grey), the depth methods of a per-estimator plot in another palette, panels
-in a grid of two columns, and each legend (with its mAA@10) beside its panel, never over a curve.
+in a grid of two columns, and each legend beside its panel, never over a curve. A curve is the
+CDF of every pair of every scene; the number beside it is the paper's mAA@10, the mean over
+scenes of each scene's AUC (the tables' number), and the legend says so.
 """
 
 from __future__ import annotations
@@ -40,11 +42,13 @@ def method_style(name: str, methods: list[str]) -> dict:
     return {"color": _METHOD_COLOURS[rest.index(name) % len(_METHOD_COLOURS)], "linestyle": "-"}
 
 
-def _cdf(ax, errors: list[float], label: str, style: dict) -> None:
-    """The fraction of pairs below each pose error, labelled with its mAA@10 AUC."""
-    e = np.sort(np.asarray(errors, float))
+def _cdf(ax, errors: dict[str, list[float]], label: str, style: dict) -> None:
+    """The fraction of pairs (of every scene: `errors` by scene) below each pose error, labelled
+    with the mean over scenes of each scene's mAA@10 AUC."""
+    e = np.sort(np.concatenate([np.asarray(v, float) for v in errors.values()]))
+    value = float(np.mean([pose_auc(np.asarray(v, float)) for v in errors.values()]))
     ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post", lw=1.4,
-            label=f"{label}  {pose_auc(e):.1f}", **style)
+            label=f"{label}  {value:.1f}", **style)
 
 
 def _cdf_axes(ax, title: str, max_deg: float, legend_title: str) -> None:
@@ -52,7 +56,7 @@ def _cdf_axes(ax, title: str, max_deg: float, legend_title: str) -> None:
     ax.set_xlim(0, max_deg)
     ax.set_ylim(0, 1)
     ax.set_xlabel("pose error max(R, t) [deg]")
-    ax.set_ylabel("fraction of pairs")
+    ax.set_ylabel("fraction of pairs (every scene)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), title=legend_title, title_fontsize=8,
@@ -70,10 +74,11 @@ def _save_png(fig, path: Path) -> Path:
     return path
 
 
-def _errors_by(records: list[dict], outer: str, inner: str) -> dict[str, dict[str, list[float]]]:
-    grouped: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+def _errors_by(records: list[dict], outer: str, inner: str) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """outer -> inner -> scene -> pose errors."""
+    grouped: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     for rec in records:
-        grouped[rec[outer]][rec[inner]].append(float(rec["pose_err_deg"]))
+        grouped[rec[outer]][rec[inner]][rec["scene"]].append(float(rec["pose_err_deg"]))
     return grouped
 
 
@@ -93,7 +98,7 @@ def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Pat
     for ax, method in zip(axes.flat, methods):
         for estimator in sorted(by_method[method], key=estimator_order()):
             _cdf(ax, by_method[method][estimator], estimator, estimator_style(estimator, others))
-        _cdf_axes(ax, f"depth: {method}", max_deg, "estimator  mAA@10")
+        _cdf_axes(ax, f"depth: {method}", max_deg, "estimator  mAA@10, mean over scenes")
     for ax in list(axes.flat)[len(methods):]:
         ax.set_visible(False)
     fig.tight_layout()
@@ -112,7 +117,7 @@ def cdf_plots(records: list[dict], folder: Path, max_deg: float = 30.0) -> list[
         names = sorted(methods, key=method_order)
         for method in names:
             _cdf(ax, methods[method], method, method_style(method, names))
-        _cdf_axes(ax, f"estimator {estimator}", max_deg, "depth  mAA@10")
+        _cdf_axes(ax, f"estimator {estimator}", max_deg, "depth  mAA@10, mean over scenes")
         fig.tight_layout()
         written.append(_save_png(fig, folder / f"cdf_{estimator}.png"))
     return written

@@ -54,3 +54,22 @@ def test_cli_prints_both_definitions(tmp_path):
     assert "53.33" in result.output and "IMC" in result.output
     bad = CliRunner().invoke(app, ["maa", str(tmp_path / "none.csv")])
     assert bad.exit_code == 2 and "no such file" in bad.output
+
+
+def test_a_curves_number_is_the_tables_mean_over_scenes_not_the_pooled_pairs():
+    """Issue 40 item 4: the figure's legend gives the paper's mAA (the mean of each scene's AUC),
+    the number of the tables; the curve itself pools every scene's pairs."""
+    from d2p_eval.metrics import pose_auc
+    from d2p_eval.plots import _cdf
+
+    class Axes:
+        def step(self, x, y, **kwargs):
+            self.x, self.label = x, kwargs["label"]
+
+    errors = {"a": [0.5] * 30, "b": [8.0, 40.0]}  # 30 good pairs in one scene, 2 poor ones in another
+    ax = Axes()
+    _cdf(ax, errors, "H", {})
+    mean_over_scenes = (pose_auc(errors["a"]) + pose_auc(errors["b"])) / 2
+    pooled = pose_auc(errors["a"] + errors["b"])
+    assert ax.label == f"H  {mean_over_scenes:.1f}" and abs(mean_over_scenes - pooled) > 5
+    assert len(ax.x) == 33  # every pair of both scenes on the curve
