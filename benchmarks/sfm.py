@@ -126,9 +126,11 @@ def registration(data: Path, work: Path) -> None:
         ours = stats.get("sfm", {}).get("registered", 0)
         kept = stats.get("gate", {}).get("images_after", 0)
         worse += ours < plain
-        print(f"3. {name:<15} plain pycolmap {plain:>3}/{total} ({plain_s:5.1f} s); statue preset sfm {ours:>3}/{total}, "
+        print(f"3. {name:<15} plain pycolmap {plain:>3}/{total} ({plain_s:5.1f} s); "
+              f"statue preset sfm {ours:>3}/{total}, "
               f"gate keeps {kept:>3} ({seconds:5.1f} s, frames stage included){'  FEWER' if ours < plain else ''}")
-    print(f"registration: {len(sources) - worse} of {len(sources)} scenes register at least as many frames as plain pycolmap")
+    print(f"registration: {len(sources) - worse} of {len(sources)} scenes register at least as many frames "
+          "as plain pycolmap")
 
 
 def prepare_scene(source: Path, root: Path, **overrides):

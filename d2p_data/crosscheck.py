@@ -133,8 +133,8 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
         last = result.outcomes[-1]
         status = last.previous if last.status == "skipped" else last.status  # resumed: as it ended before
         record = compare(scene, published, pairs_record, second, backend, last.stage, status, last.reason)
-        record["assumptions"] = sensitivity(published, [(r["image1"], r["image2"]) for r in pairs_record.get("pairs", [])],
-                                            meta)
+        published_pairs = [(r["image1"], r["image2"]) for r in pairs_record.get("pairs", [])]
+        record["assumptions"] = sensitivity(published, published_pairs, meta)
         atomic_write_json(scene.crosscheck_path, record)
     from .ingest import write_report
 

@@ -16,6 +16,11 @@ A pair's bar (io/colmap/published_sigmas.py) adds in quadrature:
    the image the keypoints were found on (a learned detector at 1024 px on a 1536 px image
    displaces by 1.5x as many pixels of the image).
 
+The covariance counts one focal length per camera whose fx and fy agree (io/colmap/published_sigmas.py,
+SQUARE_PIXEL_TOLERANCE), as the cameras the gate adjusted have one. Scenes gated before these
+rules (no principal point record) get none of the three changes, so their bars recompute as they
+were published.
+
 Both extra terms are angles computed from scene.json alone (the gate's principal point record and
 its distorted cameras, the sfm options), so `validate --deep` recomputes every bar from a package.
 
@@ -40,10 +45,15 @@ MAX_SYSTEMATIC_PX = 1000.0
 class ErrorBarInputs:
     principal_point_tilt_deg: tuple[float, float]  # the point's sigma (x, y) as a tilt of every camera
     floor_deg: float  # sqrt(2) s / f
+    square_pixels: bool = True  # one focal length per square-pixel camera in the covariance
 
     def record(self) -> dict:
         return {"principal_point_tilt_deg": [round(v, 8) for v in self.principal_point_tilt_deg],
-                "floor_deg": round(self.floor_deg, 8)}
+                "floor_deg": round(self.floor_deg, 8), "square_pixels": self.square_pixels}
+
+    def arguments(self) -> tuple:
+        """published_pair_sigmas's arguments after the model and the pairs."""
+        return self.principal_point_tilt_deg, self.floor_deg, self.square_pixels
 
 
 def keypoint_image_side(sfm_options: dict) -> int | None:
@@ -98,7 +108,7 @@ def inputs(meta: dict) -> ErrorBarInputs:
     be used (validate reports it)."""
     gate = meta.get("gate") if isinstance(meta, dict) else None
     if not isinstance(gate, dict) or "principal_point" not in gate:
-        return ErrorBarInputs((0.0, 0.0), 0.0)
+        return ErrorBarInputs((0.0, 0.0), 0.0, square_pixels=False)
     sigma = principal_point.recorded_sigma(meta)
     focal, width, height = _adjusted_camera(meta)
     systematic = systematic_px((meta.get("options") or {}).get("sfm") or {}, (width, height))

@@ -60,7 +60,8 @@ def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, system
     widened = [math.hypot(v, SYSTEMATIC_FACTOR * systematic_px) for v in fit.sigma_px]
     sigma, shift = max(widened), math.hypot(*fit.shift_px)
     measured = {"fitted_shift_px": [round(v, 3) for v in fit.shift_px],
-                "fitted_sigma_px": [round(v, 4) for v in widened], "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
+                "fitted_sigma_px": [round(v, 4) for v in widened],
+                "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
                 "systematic_px": round(systematic_px, 4)}
     if not all(math.isfinite(v) for v in (*widened, *fit.shift_px)) or sigma > MEASURED_FRACTION * prior:
         return recon, {**record, **measured,
@@ -86,7 +87,8 @@ def recorded_sigma(meta: dict) -> list[float]:
     if not (isinstance(values, list) and len(values) == 2
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                     and 0 <= v <= MAX_RECORDED_SIGMA_PX for v in values)):
-        raise ValueError(f"gate.principal_point.sigma_px is {values!r}, not two numbers in [0, {MAX_RECORDED_SIGMA_PX:g}] px")
+        raise ValueError(f"gate.principal_point.sigma_px is {values!r}, not two numbers in "
+                         f"[0, {MAX_RECORDED_SIGMA_PX:g}] px")
     return [float(v) for v in values]
 
 

@@ -26,7 +26,10 @@ CASES = {("fountain_p11", "statues"): (0.12, 0.9), ("herzjesu_p8", "statues"): (
 
 
 @pytest.mark.parametrize("name,category", sorted(CASES))
-def test_a_calibrated_scene_registers_every_image_within_its_error_bars(shared_data, tmp_path, name, category):
+def test_a_calibrated_scene_registers_every_image_within_its_error_bars(shared_data, tmp_path, name, category,
+                                                                     request):
+    if category == "vegetation":  # ALIKED + LightGlue with their real weights, exported once a session
+        request.getfixturevalue("learned_models")
     folder = shared_data / "sfm" / name
     spec = SceneSpec(name=name, category=category, source=folder / "images", anonymise=False,
                      ground_truth=folder / "gt_poses.json")
@@ -45,7 +48,8 @@ def test_a_calibrated_scene_registers_every_image_within_its_error_bars(shared_d
                    for kind, err in (("rotation", rot), ("translation", trans))}
     point = json.loads(scene.gate_report_path.read_text())["principal_point"]
     print(f"{name} {category}: rotation {np.median(rot):.3f} deg, direction {np.median(trans):.3f} deg; "
-          + "; ".join(f"{k} within 3 sigma {c['within'][3]:.0%}, factor {c['factor']:.2f}" for k, c in calibration.items())
+          + "; ".join(f"{k} within 3 sigma {c['within'][3]:.0%}, factor {c['factor']:.2f}"
+                      for k, c in calibration.items())
           + f"; principal point {point['reason']}")
     assert np.median(rot) < bound
     for kind, c in calibration.items():

@@ -106,7 +106,26 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     assert error_bars.inputs(wide).floor_deg == pytest.approx(
         error_bars.floor_deg(2 * error_bars.SYSTEMATIC_PX["aliked_lightglue"], 1000.0))
     # a scene gated before the rule: neither term
-    assert error_bars.inputs({"gate": {}, "options": {}}) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0)
+    assert error_bars.inputs({"gate": {}, "options": {}}) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0, False)
+    assert inputs.square_pixels
+
+
+def test_a_square_pixel_camera_counts_one_focal_length():
+    """fx and fy of a published PINHOLE camera that agree count as one unknown: counted apart, the
+    aspect ratio trades against the cameras' pitch and widens the bar (the orbit demo: 2x)."""
+    _, model = _offset_scene(12, 400, 6)
+    pinhole = colmap.copy_model(model)
+    colmap.change_camera_model(pinhole, 1, "PINHOLE")
+    names = sorted(model.image(i).name for i in model.reg_image_ids())
+    pairs = [(names[0], names[5]), (names[2], names[9]), (names[1], names[11])]
+    apart = colmap.published_pair_sigmas(pinhole, pairs)
+    one = colmap.published_pair_sigmas(pinhole, pairs, square_pixels=True)
+    simple = colmap.copy_model(model)
+    colmap.change_camera_model(simple, 1, "SIMPLE_PINHOLE")
+    reference = colmap.relative_pose_sigmas(simple, pairs, refine_focal=True, refine_extra=False)
+    for pair in pairs:
+        assert one.pairs[pair].rotation_deg == pytest.approx(reference.pairs[pair].rotation_deg, rel=1e-6)
+        assert one.pairs[pair].rotation_deg <= apart.pairs[pair].rotation_deg * (1 + 1e-9)
 
 
 def test_a_common_tilt_moves_a_pair_as_its_geometry_says():

@@ -79,7 +79,7 @@ def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     recon = colmap.read_model(scene.sparse_dir)
     obs = colmap.observations(recon)
     bar_inputs = error_bars.inputs(scene.read_meta())
-    bar_args = (bar_inputs.principal_point_tilt_deg, bar_inputs.floor_deg)
+    bar_args = bar_inputs.arguments()
     of_valid: list[colmap.PoseSigmas] = []  # the filter's sigmas of every valid pair, when it runs
 
     def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough

@@ -226,8 +226,7 @@ def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict], meta: dict)
         report.add("pair_sigmas", False, f"could not be recomputed: {exc}")
         return
     try:
-        sigmas = colmap.published_pair_sigmas(recon, pairs, inputs.principal_point_tilt_deg,
-                                              inputs.floor_deg).pairs
+        sigmas = colmap.published_pair_sigmas(recon, pairs, *inputs.arguments()).pairs
     except D2PError as exc:
         report.add("pair_sigmas", False, f"could not be recomputed: {exc.message}")
         return

@@ -60,7 +60,7 @@ class SfmOptions:
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP incremental mapper, or the global mapper (GLOMAP)."""
     global_fallback: bool = True
-    """When the mapper leaves frames unregistered, also run the other one (global for incremental, incremental for global) and keep the model with more frames registered, then the lower reprojection error."""
+    """When the mapper leaves frames unregistered, also run the other one (global for incremental, incremental for global) as a further mapping attempt; of the attempts made, the model the gate would publish most frames of is kept."""
     min_triangulation_angle: float = 3.0
     """Reject a model whose median triangulation angle (deg) is smaller: too little parallax for reliable poses."""
     motion_check: bool = True
