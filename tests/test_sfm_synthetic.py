@@ -275,8 +275,6 @@ def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
     publishes more of (then the lower error) is kept."""
     import cv2
 
-    from d2p_data.stages.sfm import mapping
-
     _, result = synthetic_scene
     source = tmp_path / "images"
     shutil.copytree(result.scene.frames_dir, source)
