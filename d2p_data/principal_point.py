@@ -16,8 +16,8 @@ residuals (the poses absorb it). The rule, applied to the model the gate passes:
   image (two standard deviations) of the sensor's centre.
 
 Either way the point's standard deviation (measured or prior) goes into every pair's error bar
-as a sensitivity term (io/colmap/intrinsics.py, pose_sensitivity), recorded in the gate's report
-and in pairs.json so `validate --deep` recomputes the same bars.
+as a tilt of every camera (d2p_data/error_bars.py); it is recorded in the gate's report and in
+scene.json, from which `validate --deep` recomputes the same bars.
 """
 
 from __future__ import annotations
