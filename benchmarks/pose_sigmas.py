@@ -63,7 +63,9 @@ def synthetic_rows(frames: int, points: int, seed: int) -> tuple[list[dict], dic
 
 
 def video_rows(name: str, video: Path, gt: Path, category: str, work: Path,
-               overrides: dict | None = None) -> tuple[list[dict], dict]:
+               overrides: dict | None = None, *, report: bool = False) -> tuple[list[dict], dict]:
+    """Build a source (a video or an image folder) to the pairs stage: its published pairs and
+    {est, true} poses. report: print the frames registered and published first."""
     from d2p_data.ground_truth import load_ground_truth
     from d2p_data.ingest import ingest
     from d2p_data.io import colmap
@@ -71,6 +73,11 @@ def video_rows(name: str, video: Path, gt: Path, category: str, work: Path,
 
     spec = SceneSpec(name=name, category=category, source=video, anonymise=False, ground_truth=gt)
     result = ingest(spec, work, overrides=overrides, until="pairs")
+    if report:
+        stats = [o.stats for o in result.outcomes]
+        sfm, gate = (stats[1] if len(stats) > 1 else {}), (stats[2] if len(stats) > 2 else {})
+        print(f"\n{name} ({category}): registered {sfm.get('registered')}/{sfm.get('total')}, published "
+              f"{gate.get('images_after')}")
     if result.outcomes[-1].status != "done" or result.outcomes[-1].stage != "pairs":
         raise SystemExit(f"{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
     scene = result.scene
@@ -92,24 +99,9 @@ def fisheye_video(work: Path) -> tuple[Path, Path]:
 
 
 def calibrated_rows(name: str, folder: Path, category: str, work: Path) -> tuple[list[dict], dict]:
-    from d2p_data.ground_truth import load_ground_truth
-    from d2p_data.ingest import ingest
-    from d2p_data.io import colmap
-    from d2p_data.manifest import SceneSpec
-
-    gt = folder / "gt_poses.json"
-    spec = SceneSpec(name=name, category=category, source=folder / "images" if (folder / "images").is_dir() else folder,
-                     anonymise=False, ground_truth=gt)
-    result = ingest(spec, work, until="pairs")
-    sfm = result.outcomes[1].stats if len(result.outcomes) > 1 else {}
-    print(f"\n{name} ({category}): registered {sfm.get('registered')}/{sfm.get('total')}, published "
-          f"{(result.outcomes[2].stats if len(result.outcomes) > 2 else {}).get('images_after')}")
-    if result.outcomes[-1].status != "done" or result.outcomes[-1].stage != "pairs":
-        raise SystemExit(f"{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
-    scene = result.scene
-    rows = json.loads(scene.pairs_json_path.read_text())["pairs"]
-    return rows, {"est": colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir)),
-                  "true": load_ground_truth(gt, scene)}
+    """A calibrated scene folder (images/ or the images themselves, and gt_poses.json)."""
+    source = folder / "images" if (folder / "images").is_dir() else folder
+    return video_rows(name, source, folder / "gt_poses.json", category, work, report=True)
 
 
 def describe(name: str, rows: list[dict], poses: dict | None) -> None:

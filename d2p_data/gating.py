@@ -110,8 +110,6 @@ def _refit_cameras(recon, failing: list[cameras.CameraCheck]) -> list[dict]:
     return changes
 
 
-
-
 @dataclass
 class GateOutcome:
     """What the procedure did to the model (edited in place, or replaced: `model`)."""
@@ -143,10 +141,10 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
     filtered_once = False
     budget = int(np.floor(opts.max_removed_fraction * initial.images))
     rejected = None
+    refine_focal, refine_extra = opts.refine_focal and not fixed, opts.refine_distortion and not fixed
 
     def adjust() -> None:
-        colmap.bundle_adjust(recon, refine_focal=opts.refine_focal and not fixed,
-                             refine_extra=opts.refine_distortion and not fixed)
+        colmap.bundle_adjust(recon, refine_focal=refine_focal, refine_extra=refine_extra)
 
     failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
     while failing or current.mean >= opts.max_mean_error or weak_images(current, opts):
@@ -222,7 +220,6 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
                  why, len(names), step["observations_removed"], before.mean, current.mean)
     outcome = GateOutcome(recon, initial, current, removed, steps, rejected)
     if outcome.passed and decide_principal_point:
-        refine_focal, refine_extra = opts.refine_focal and not fixed, opts.refine_distortion and not fixed
         model, record = principal_point.decide(recon, fixed=fixed, refine_focal=refine_focal,
                                                refine_extra=refine_extra, systematic_px=systematic_px)
         if record["refined"]:

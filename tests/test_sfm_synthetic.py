@@ -335,8 +335,9 @@ def test_a_lens_is_blamed_only_by_a_model_with_frames_enough_to_judge_it(synthet
     model = colmap.read_model(result.scene.sfm_model_dir)
     camera = model.cameras[1]
     camera.params = [200.0, *list(camera.params)[1:]]  # a 137 deg field of view: a rectilinear model on a fisheye
-    few = summary.rejection_evidence(result.scene.database_path, model, 2)
+    stats = colmap.database_image_stats(result.scene.database_path)
+    few = summary.rejection_evidence(result.scene.database_path, model, 2, stats)
     assert "matched pairs verified" in few and "features per image" in few and "too few to judge the lens" in few
     assert "fisheye" not in few
-    enough = summary.rejection_evidence(result.scene.database_path, model, summary.MIN_FRAMES_FOR_LENS_CAUSE)
+    enough = summary.rejection_evidence(result.scene.database_path, model, summary.MIN_FRAMES_FOR_LENS_CAUSE, stats)
     assert "fisheye" in enough and "verified" not in enough

@@ -134,6 +134,7 @@ def _map_until_registered(scene: SceneDir, work: Path, database: Path, names: li
     """Mapping attempts until one registers every frame; the kept one's summary (with every
     attempt in `mappers`) and models (stages/sfm/mapping.py)."""
     tried: list[mapping.Mapped] = []
+    image_stats = colmap.database_image_stats(database)
     for k, attempt in enumerate(mapping.attempts(opts)):
         if tried:
             last = tried[-1].summary
@@ -141,7 +142,8 @@ def _map_until_registered(scene: SceneDir, work: Path, database: Path, names: li
                      last["registered"], last["total"], attempt.describe())
         out = work / (scene.sfm_models_dir.name if k == 0 else scene.sfm_attempt_models_dir(k).name)
         models = mapping.map_attempt(attempt, database, scene.frames_dir, out, len(names), opts)
-        tried.append(mapping.Mapped(attempt, models, summarise(database, models, names, mode, attempt.mapper, opts)))
+        summary = summarise(database, models, names, mode, attempt.mapper, opts, image_stats)
+        tried.append(mapping.Mapped(attempt, models, summary))
         if tried[-1].summary["registered"] == len(names):
             break
     if len(tried) > 1:  # the model the gate would publish more of (a second attempt never lowers it)

@@ -44,19 +44,23 @@ def intrinsics_fixed(scene: SceneDir) -> bool:
 MIN_FRAMES_FOR_LENS_CAUSE = 5
 
 
-def rejection_evidence(database: Path, best, registered: int) -> str:
+def rejection_evidence(database: Path, best, registered: int, image_stats: list) -> str:
     """What a rejection adds: the lens, where the model has frames enough to judge it; else what
-    failed before mapping could (pairs verified of pairs matched, features per image)."""
+    failed before mapping could (pairs verified of pairs matched, features per image; image_stats:
+    colmap.database_image_stats of the database)."""
     if registered >= MIN_FRAMES_FOR_LENS_CAUSE and (lens := cameras.wide_lens_hint(best)):
         return lens
     matched, verified = colmap.pair_verification(database)
-    keypoints = sorted(s.num_keypoints for s in colmap.database_image_stats(database))
+    keypoints = sorted(s.num_keypoints for s in image_stats)
     median = keypoints[len(keypoints) // 2] if keypoints else 0
     return (f"{verified} of {matched} matched pairs verified, {median} features per image (fewest "
             f"{keypoints[0] if keypoints else 0}); {registered} registered frames are too few to judge the lens by")
 
 
-def summarise(database: Path, models: list, names: list[str], mode: str, mapper: str, opts: SfmOptions) -> dict:
+def summarise(database: Path, models: list, names: list[str], mode: str, mapper: str, opts: SfmOptions,
+              image_stats: list) -> dict:
+    """sfm.json's record of one mapping attempt. image_stats: colmap.database_image_stats of the
+    database, read once for every attempt (mapping changes its cameras, not its features or pairs)."""
     total = len(names)
     best = models[0] if models else None
     registered = {best.image(i).name for i in best.reg_image_ids()} if best else set()
@@ -65,7 +69,7 @@ def summarise(database: Path, models: list, names: list[str], mode: str, mapper:
         for i in model.reg_image_ids():
             in_other.setdefault(model.image(i).name, k)
     reasons = {}
-    for stat in colmap.database_image_stats(database):
+    for stat in image_stats:
         if stat.name in registered:
             continue
         if stat.name in in_other:
@@ -96,7 +100,7 @@ def summarise(database: Path, models: list, names: list[str], mode: str, mapper:
     if rejected is None:
         rejected = parallax.rejection(evidence, opts.min_triangulation_angle)
     if rejected is not None and best is not None:
-        rejected += "; " + rejection_evidence(database, best, count)
+        rejected += "; " + rejection_evidence(database, best, count, image_stats)
     return {
         **header(mode, mapper, opts),
         "total": total, "registered": count, "num_models": len(models),
