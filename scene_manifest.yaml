@@ -18,3 +18,4 @@ scenes:
     anonymise: false  # rendered scene: there are no people in it
     options:
       frames: {fps: 1.0}
+      sfm: {rendered: true}  # an ideal camera: its principal point is the image centre

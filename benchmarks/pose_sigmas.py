@@ -146,6 +146,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-sigmas"))
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--only", nargs="*")
+    parser.add_argument("--as-real", action="store_true",
+                        help="build the rendered videos without sfm.rendered, with the error-bar terms for real lenses")
     parser.add_argument("--built", nargs=2, action="append", metavar=("SCENE_DIR", "EXACT_POSES"), default=[])
     args = parser.parse_args()
     if args.built:
@@ -158,14 +160,18 @@ def main() -> None:
         name = f"synthetic_{frames}"
         if want(name):
             describe(f"{name} (pycolmap, 1 px noise)", *synthetic_rows(frames, points, seed))
+    # The rendered videos say so (sfm.rendered: an ideal camera), as the demo's manifest entry does;
+    # --as-real builds them as if they were real footage, with the terms for real lenses.
+    rendered = {} if args.as_real else {"rendered": True}
     videos = [("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json",
-               "statues", None)]
+               "statues", {"sfm": rendered})]
     if want("fisheye"):  # reconstructed with a fisheye model, as docs/stages.md says for such lenses
-        videos.append(("fisheye", *fisheye_video(args.work), "statues", {"sfm": {"camera_model": "RADIAL_FISHEYE"}}))
+        videos.append(("fisheye", *fisheye_video(args.work), "statues",
+                       {"sfm": {"camera_model": "RADIAL_FISHEYE", **rendered}}))
     for cached, category in (("statue", "statues"), ("hedges", "vegetation")):
         video, gt = CACHE / f"dataset_{cached}_80s.mp4", CACHE / f"dataset_{cached}_80s_gt.json"
         if video.is_file() and gt.is_file():
-            videos.append((cached, video, gt, category, None))
+            videos.append((cached, video, gt, category, {"sfm": rendered}))
     for name, video, gt, category, overrides in videos:
         if want(name):
             describe(name, *video_rows(name, video, gt, category, args.work, overrides))

@@ -10,24 +10,32 @@ A pair's bar (io/colmap/published_sigmas.py) adds in quadrature:
    and the pair moves as its two cameras turn together (R -> D R D^T, t -> D t). Checked
    against re-adjusting the model with the point moved, on Herz-Jesu-P8: the same size;
 3. a floor for what no residual shows: keypoints displaced together, per image (a lens model
-   that is nearly right, the detector's bias on a downscaled image, rolling shutter). A shared
-   displacement of s px tilts a camera by s / f; two cameras give a pair sqrt(2) s / f, for its
-   rotation and for its direction alike. s is SYSTEMATIC_PX of the feature backend, in pixels of
-   the image the keypoints were found on (a learned detector at 1024 px on a 1536 px image
-   displaces by 1.5x as many pixels of the image).
+   that is nearly right, the detector's bias, rolling shutter, the camera turning while the
+   shutter is open). A shared displacement turns a camera by an angle s; two cameras give a pair
+   sqrt(2) s, for its rotation and for its direction alike. s is SYSTEMATIC_DEG of the feature
+   backend, an angle whatever the lens: measured, the angle is what holds across focal lengths
+   (a calibrated 1379 px camera, rendered 560 px and 300 px fisheye lenses, docs/stages.md), where
+   a fixed count of pixels made a wide lens's bars five times too wide. A learned detector run on
+   a downscaled image (1024 px of a 1536 px image) displaces by the downscale as many more.
 
 The covariance counts one focal length per camera whose fx and fy agree (io/colmap/published_sigmas.py,
 SQUARE_PIXEL_TOLERANCE), as the cameras the gate adjusted have one. Scenes gated before these
 rules (no principal point record) get none of the three changes, so their bars recompute as they
-were published.
+were published; scenes gated before the floor was an angle (no gate.systematic_deg record) get
+the floor of pixels they were published with (LEGACY_SYSTEMATIC_PX).
 
 Both extra terms are angles computed from scene.json alone (the gate's principal point record and
 its distorted cameras, the sfm options), so `validate --deep` recomputes every bar from a package.
 
-SYSTEMATIC_PX was calibrated on real scenes whose poses were measured without SfM, and checked
+Images that declare they were rendered by an ideal camera (`sfm.rendered`, a synthetic scene)
+have their principal point at the centre exactly, so no principal point term; the floor stays,
+as a rendered video still displaces keypoints (compression, blur, the detector).
+
+SYSTEMATIC_DEG was calibrated on real scenes whose poses were measured without SfM, and checked
 on others (cross-validated: fitted on one, scored on the rest; docs/stages.md, "Error bars",
-holds the table): SIFT on Herz-Jesu-P8, checked on fountain-P11 and the rendered scenes;
-ALIKED + LightGlue on Herz-Jesu-P8, checked on fountain-P11 and the rendered hedges.
+holds the table): SIFT on Herz-Jesu-P8 (1.0 px at its 1379 px focal length, 0.04 deg), checked
+on fountain-P11 and the rendered scenes; ALIKED + LightGlue on Herz-Jesu-P8 (1.5 px, 0.06 deg),
+checked on fountain-P11.
 """
 
 from __future__ import annotations
@@ -37,14 +45,16 @@ from dataclasses import dataclass
 
 from . import principal_point
 
-SYSTEMATIC_PX = {"sift": 1.0, "aliked_lightglue": 1.5}
-MAX_SYSTEMATIC_PX = 1000.0
+SYSTEMATIC_DEG = {"sift": 0.04, "aliked_lightglue": 0.06}
+MAX_SYSTEMATIC_DEG = 10.0
+# The floor as it was first published: pixels of the keypoint image, whatever the focal length.
+LEGACY_SYSTEMATIC_PX = {"sift": 1.0, "aliked_lightglue": 1.5}
 
 
 @dataclass(frozen=True)
 class ErrorBarInputs:
     principal_point_tilt_deg: tuple[float, float]  # the point's sigma (x, y) as a tilt of every camera
-    floor_deg: float  # sqrt(2) s / f
+    floor_deg: float  # sqrt(2) s
     square_pixels: bool = True  # one focal length per square-pixel camera in the covariance
 
     def record(self) -> dict:
@@ -64,24 +74,40 @@ def keypoint_image_side(sfm_options: dict) -> int | None:
     return (sfm_options.get("aliked_lightglue") or {}).get("max_image_size")
 
 
-def systematic_px(sfm_options: dict, image_size: tuple[int, int]) -> float:
-    """The floor's shared displacement s in pixels of a published image of `image_size`, for the
-    feature backend and image size the recorded sfm options name. ValueError where they name none."""
-    per_keypoint = SYSTEMATIC_PX.get(sfm_options.get("feature_backend"))
+def rendered(sfm_options: dict) -> bool:
+    """Whether the recorded sfm options declare the images rendered by an ideal camera (sfm.rendered)."""
+    return sfm_options.get("rendered") is True
+
+
+def _per_backend(table: dict, sfm_options: dict, image_size: tuple[int, int]) -> float:
+    """table's value for the recorded backend, times the downscale of the image its keypoints
+    were found on. ValueError where the options name no known backend and image size."""
+    per_keypoint = table.get(sfm_options.get("feature_backend"))
     side = keypoint_image_side(sfm_options)
     if per_keypoint is None or not isinstance(side, int) or isinstance(side, bool) or side <= 0:
         raise ValueError(f"scene.json's options.sfm name no known feature backend and image size "
                          f"({sfm_options.get('feature_backend')!r}, {side!r})")
     long_side = max(image_size)
-    value = per_keypoint * long_side / min(long_side, side)
-    if not (math.isfinite(value) and 0 <= value <= MAX_SYSTEMATIC_PX):
-        raise ValueError(f"a systematic keypoint error of {value!r} px")
+    return per_keypoint * long_side / min(long_side, side)
+
+
+def systematic_deg(sfm_options: dict, image_size: tuple[int, int]) -> float:
+    """The floor's shared displacement s (deg) of a published image of `image_size`, for the
+    feature backend and keypoint image size the recorded sfm options name."""
+    value = _per_backend(SYSTEMATIC_DEG, sfm_options, image_size)
+    if not (math.isfinite(value) and 0 <= value <= MAX_SYSTEMATIC_DEG):
+        raise ValueError(f"a systematic keypoint error of {value!r} deg")
     return value
 
 
-def floor_deg(systematic: float, focal_px: float) -> float:
-    """The floor of a pair's rotation and direction sigma (deg): sqrt(2) s / f."""
-    return math.degrees(math.sqrt(2.0) * systematic / focal_px)
+def systematic_px(systematic: float, focal_px: float) -> float:
+    """The angle s as pixels of a camera of focal length focal_px (the principal point's decision)."""
+    return math.tan(math.radians(systematic)) * focal_px
+
+
+def floor_deg(systematic: float) -> float:
+    """The floor of a pair's rotation and direction sigma (deg): sqrt(2) s."""
+    return math.sqrt(2.0) * systematic
 
 
 def _adjusted_camera(meta: dict):
@@ -111,5 +137,13 @@ def inputs(meta: dict) -> ErrorBarInputs:
         return ErrorBarInputs((0.0, 0.0), 0.0, square_pixels=False)
     sigma = principal_point.recorded_sigma(meta)
     focal, width, height = _adjusted_camera(meta)
-    systematic = systematic_px((meta.get("options") or {}).get("sfm") or {}, (width, height))
-    return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), floor_deg(systematic, focal))
+    sfm_options = (meta.get("options") or {}).get("sfm") or {}
+    if "systematic_deg" not in gate:  # gated when the floor was pixels
+        legacy = _per_backend(LEGACY_SYSTEMATIC_PX, sfm_options, (width, height))
+        return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), math.degrees(math.sqrt(2.0) * legacy / focal))
+    systematic = systematic_deg(sfm_options, (width, height))
+    recorded = gate["systematic_deg"]
+    if not (isinstance(recorded, (int, float)) and not isinstance(recorded, bool)
+            and math.isclose(recorded, systematic, rel_tol=1e-6, abs_tol=1e-9)):
+        raise ValueError(f"gate.systematic_deg is {recorded!r}, not the {systematic:g} deg the sfm options give")
+    return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), floor_deg(systematic))

@@ -128,11 +128,13 @@ class GateOutcome:
 
 
 def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str, float],
-               decide_principal_point: bool = True, systematic_px: float = 0.0) -> GateOutcome:
+               decide_principal_point: bool = True, systematic_px: float = 0.0,
+               rendered: bool = False) -> GateOutcome:
     """The gate's procedure (the module docstring) on `recon`, which it edits; `fixed`: sfm held
     the intrinsics fixed; sharpness_rel: each frame's sharpness relative to the scene median;
     decide_principal_point: decide the principal point of a model that passes (not needed to compare
-    models); systematic_px: the error bars' floor (d2p_data/error_bars.py) the decision allows for."""
+    models); systematic_px: the error bars' floor (d2p_data/error_bars.py) the decision allows for;
+    rendered: the images declare an ideal camera (sfm.rendered), whose principal point is the centre."""
     soft = {n: v for n, v in sharpness_rel.items() if v < opts.soft_sharpness}
     initial = error_stats(recon)
     removed: list[dict] = []
@@ -221,7 +223,8 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
     outcome = GateOutcome(recon, initial, current, removed, steps, rejected)
     if outcome.passed and decide_principal_point:
         model, record = principal_point.decide(recon, fixed=fixed, refine_focal=refine_focal,
-                                               refine_extra=refine_extra, systematic_px=systematic_px)
+                                               refine_extra=refine_extra, systematic_px=systematic_px,
+                                               rendered=rendered)
         if record["refined"]:
             stats = error_stats(model)
             if stats.mean < opts.max_mean_error:

@@ -11,6 +11,8 @@ residuals (the poses absorb it). The rule, applied to the model the gate passes:
   prior's (the images know it better than the assumption does) and lies within
   MAX_SHIFT_PRIORS priors of the centre (a larger move trades the point against the poses, as
   on a long lens, rather than measuring it);
+- **held at the centre, exactly**, for images that declare they were rendered by an ideal camera
+  (`sfm.rendered`, a synthetic scene): a renderer puts it there;
 - **held at the centre otherwise**, with PRIOR_SIGMA_FRACTION of the image's long side as its
   standard deviation: a camera module's optical centre is typically within about 1 % of the
   image (two standard deviations) of the sensor's centre.
@@ -40,12 +42,14 @@ def prior_sigma_px(width: int, height: int) -> float:
     return PRIOR_SIGMA_FRACTION * max(width, height)
 
 
-def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, systematic_px: float = 0.0):
+def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, systematic_px: float = 0.0,
+           rendered: bool = False):
     """(model, record): the model with its principal point refined when the rule allows (else the
     model itself) and the record of the decision: refined, reason, shift_px, sigma_px (the
     standard deviation the error bars carry), prior_sigma_px. systematic_px: the error bars'
     shared keypoint displacement (d2p_data/error_bars.py), which the covariance cannot see: the
-    fitted point's standard deviation adds SYSTEMATIC_FACTOR x it in quadrature."""
+    fitted point's standard deviation adds SYSTEMATIC_FACTOR x it in quadrature. rendered: the
+    images declare an ideal camera (sfm.rendered), whose point is the image centre exactly."""
     used = sorted({recon.image(i).camera_id for i in recon.reg_image_ids()})
     camera = recon.cameras[used[0]]
     prior = prior_sigma_px(camera.width, camera.height)
@@ -54,6 +58,9 @@ def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, system
     if fixed:
         return recon, {**record, "sigma_px": [0.0, 0.0],
                        "reason": "the given intrinsics are held fixed (a calibrated camera)"}
+    if rendered:  # held where the mapper holds it, which is where a renderer puts it
+        return recon, {**record, "sigma_px": [0.0, 0.0],
+                       "reason": "the images were rendered by an ideal camera (sfm.rendered): the image centre"}
     if len(used) != 1:
         return recon, {**record, "reason": f"{len(used)} cameras: a principal point is refined for one shared camera"}
     fit = colmap.principal_point_fit(recon, refine_focal=refine_focal, refine_extra=refine_extra)

@@ -79,6 +79,26 @@ def test_given_intrinsics_and_per_image_cameras_are_not_refined():
     assert same is model and not record["refined"] and record["sigma_px"] == [0.0, 0.0]
 
 
+def test_a_rendered_scene_holds_the_point_at_the_centre_and_its_bars_are_the_covariance():
+    _, model = _offset_scene(20, 800, 3)
+    held, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True,
+                                          systematic_px=1.0, rendered=True)
+    assert held is model and not record["refined"] and record["sigma_px"] == [0.0, 0.0]
+    assert "rendered" in record["reason"]
+    camera = {"camera_id": 1, "model": "SIMPLE_RADIAL", "width": 640, "height": 480, "params": [300.0, 320, 240, 0.0]}
+    real = {"gate": {"principal_point": {"sigma_px": [3.2, 3.2]}, "cameras": [camera]},
+            "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
+    rendered = {"gate": {"principal_point": record, "cameras": [camera]},
+                "options": {"sfm": {**real["options"]["sfm"], "rendered": True}}}
+    real["gate"]["systematic_deg"] = rendered["gate"]["systematic_deg"] = error_bars.SYSTEMATIC_DEG["sift"]
+    floor = error_bars.floor_deg(error_bars.SYSTEMATIC_DEG["sift"])
+    assert error_bars.inputs(real).principal_point_tilt_deg[0] == pytest.approx(math.degrees(3.2 / 300))
+    # a renderer's principal point is exact; its video still displaces keypoints: the floor stays
+    assert error_bars.inputs(rendered) == error_bars.ErrorBarInputs((0.0, 0.0), floor, True)
+    # only a declared true counts: a string or a number is not a declaration
+    assert not error_bars.rendered({"rendered": "yes"}) and not error_bars.rendered({"rendered": 1})
+
+
 def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     _, model = _offset_scene(12, 400, 6)
     names = sorted(model.image(i).name for i in model.reg_image_ids())
@@ -94,17 +114,27 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     camera = model.cameras[1]
     record = {"camera_id": 1, "model": "SIMPLE_RADIAL", "width": camera.width, "height": camera.height,
               "params": [1000.0, camera.width / 2, camera.height / 2, 0.0]}
-    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 2.5]}, "cameras": [record]},
+    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 2.5]}, "cameras": [record], "systematic_deg": 0.04},
             "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
     inputs = error_bars.inputs(meta)
     assert inputs.principal_point_tilt_deg == pytest.approx((math.degrees(5e-3), math.degrees(2.5e-3)))
-    assert inputs.floor_deg == pytest.approx(error_bars.floor_deg(error_bars.SYSTEMATIC_PX["sift"], 1000.0))
-    # a learned backend at 1024 px on a 2048 px image: twice the displacement in the image's pixels
+    assert inputs.floor_deg == pytest.approx(math.sqrt(2) * error_bars.SYSTEMATIC_DEG["sift"])
+    # the floor is an angle: a shorter lens does not widen it
+    short = {**meta, "gate": {**meta["gate"], "cameras": [{**record, "params": [300.0, *record["params"][1:]]}]}}
+    assert error_bars.inputs(short).floor_deg == inputs.floor_deg
+    # a learned backend at 1024 px on a 2048 px image: displaced twice as much
     learned = {**meta, "options": {"sfm": {"feature_backend": "aliked_lightglue",
                                            "aliked_lightglue": {"max_image_size": 1024}}}}
-    wide = {**learned, "gate": {**meta["gate"], "cameras": [{**record, "width": 2048, "height": 1536}]}}
+    wide = {"options": learned["options"], "gate": {**meta["gate"], "systematic_deg": 0.12,
+                                                    "cameras": [{**record, "width": 2048, "height": 1536}]}}
     assert error_bars.inputs(wide).floor_deg == pytest.approx(
-        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_PX["aliked_lightglue"], 1000.0))
+        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_DEG["aliked_lightglue"]))
+    # a record that disagrees with the rule is refused (validate reports it)
+    with pytest.raises(ValueError, match="systematic_deg"):
+        error_bars.inputs({**meta, "gate": {**meta["gate"], "systematic_deg": 0.001}})
+    # a scene gated when the floor was pixels recomputes as published: 1 px at f = 1000 px
+    legacy = {**meta, "gate": {k: v for k, v in meta["gate"].items() if k != "systematic_deg"}}
+    assert error_bars.inputs(legacy).floor_deg == pytest.approx(math.degrees(math.sqrt(2) * 1.0 / 1000.0))
     # a scene gated before the rule: neither term
     assert error_bars.inputs({"gate": {}, "options": {}}) == error_bars.ErrorBarInputs((0.0, 0.0), 0.0, False)
     assert inputs.square_pixels

@@ -78,10 +78,12 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     fixed = intrinsics_fixed(scene)
     meta = scene.read_meta()
     camera = next(iter(recon.cameras.values()))
-    systematic = error_bars.systematic_px((meta.get("options") or {}).get("sfm") or {}, (camera.width, camera.height))
+    sfm_options = (meta.get("options") or {}).get("sfm") or {}
+    systematic = error_bars.systematic_deg(sfm_options, (camera.width, camera.height))
+    systematic_px = error_bars.systematic_px(systematic, float(camera.mean_focal_length()))
     with colmap.colmap_log(scene.stage_log_path("gate")):
         outcome = gate_model(recon, opts=opts, fixed=fixed, sharpness_rel=frame_sharpness(scene),
-                             systematic_px=systematic)
+                             systematic_px=systematic_px, rendered=error_bars.rendered(sfm_options))
     recon, initial, current, removed, rejected = (outcome.model, outcome.initial, outcome.final, outcome.removed,
                                                    outcome.rejected)
     passed = rejected is None
@@ -91,6 +93,7 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     report = {"passed": passed, "threshold_px": opts.max_mean_error, "error": "undistorted (published) model",
               "initial": initial.as_dict(), "final": current.as_dict(), "removed": removed, "steps": outcome.steps,
               "rejected": rejected, "intrinsics_fixed": fixed, "principal_point": outcome.principal_point,
+              "systematic_deg": round(systematic, 8),
               "pose_uncertainty": uncertainty,
               # The distorted cameras the published PINHOLE ones are made from, with the rule's
               # verdict: validate checks the rule again from these parameters.
@@ -102,7 +105,8 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
             colmap.write_model(recon, tmp)
     atomic_write_json(scene.gate_report_path, report)
     scene.update_meta(gate={k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
-                                                   "rejected", "cameras", "principal_point")})
+                                                   "rejected", "cameras", "principal_point",
+                                                   "systematic_deg")})
     stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
              "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
              "observations_removed": initial.observations - current.observations}

@@ -36,6 +36,8 @@ class SfmOptions:
     """Known intrinsics, comma-separated in COLMAP's order for camera_model (PINHOLE: fx,fy,cx,cy; RADIAL: f,cx,cy,k1,k2); empty: estimated."""
     refine_intrinsics: bool = True
     """false holds the given camera_params fixed through mapping, gate and undistortion (a calibrated camera)."""
+    rendered: bool = False
+    """true: the images were rendered by an ideal camera of camera_model (a synthetic scene): the gate holds the principal point at the image centre exactly, where a renderer puts it, and the error bars carry no principal point term (docs/stages.md, "Error bars")."""
     max_image_size: int = 1600
     """Longest image side used for feature extraction."""
     max_num_features: int = 8192
