@@ -25,6 +25,7 @@ from .manifest import SceneSpec, load_manifest
 from .protocol import SCENE_SCHEMA
 from .options import merge_layers, options_from_dict, result_options
 from .runner import StageOutcome, run_stages
+from . import scene_record
 from .scene import SceneDir
 from .stages import STAGE_NAMES, STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
@@ -148,10 +149,9 @@ def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any
     ensure_writable_dir(scene.root)
     meta = new_meta(spec, record, options)
     if scene.exists():
-        old = scene.read_meta()
-        meta["created"] = old.get("created", meta["created"])
-        meta.update({k: old[k] for k in ("stats", "gate", "cameras") if k in old})
-    scene.write_meta(meta)
+        meta["created"] = scene.read_meta().get("created", meta["created"])
+    # the stages' records come from their state entries: a re-ingest keeps every one
+    scene_record.write(scene, SceneState.load(scene), meta)
     return scene
 
 

@@ -21,7 +21,7 @@ from .errors import D2PError, InputError, MissingDependencyError
 from .io.fsutil import exclusive_lock, is_disk_full, no_space_error, remove_stale_temps
 from .io.hashing import sha256_file, sha256_json
 from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
-from . import resources
+from . import resources, scene_record
 from .options import options_to_dict, result_options
 from .scene import SceneDir
 from .stages import STAGE_NAMES, STAGES, Stage, stage_by_name
@@ -78,6 +78,17 @@ def outputs_fingerprint(scene: SceneDir, paths: list) -> dict[str, Any]:
     return out
 
 
+def outputs_content(scene: SceneDir, paths: list) -> str:
+    """sha256 of what a stage's outputs hold (every file's name and bytes, no times): whether a
+    forced rerun wrote what was there before. Read only on a forced rerun of an unchanged stage."""
+    doc = []
+    for path in paths:
+        files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
+        doc.append([str(path.relative_to(scene.root)) if path.is_relative_to(scene.root) else str(path),
+                    [[p.relative_to(path).as_posix() if p != path else "", sha256_file(p)] for p in files]])
+    return sha256_json(doc)
+
+
 def run_stages(
     scene: SceneDir,
     options: dict[str, Any],
@@ -108,6 +119,7 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
                 force: bool, from_stage: str | None) -> list[StageOutcome]:
     first = names.index(selected[0])
     state = SceneState.load(scene)
+    scene_record.write(scene, state)  # what state.json says, should a run have stopped between the two
     remove_stale_temps(scene.root)
     for stage in STAGES:
         for out in stage.outputs(scene):
@@ -156,9 +168,15 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
                 StageOutcome(stage.name, "skipped", entry.get("stats", {}), entry.get("reason"), entry["status"])
             )
         else:
-            # Whatever ran downstream was computed from the old output of this stage.
-            _forget(scene, state, names[names.index(stage.name) :])
+            # Whatever ran downstream was computed from the old output of this stage; a forced
+            # rerun that writes the same bytes again leaves it standing (downstream kept).
+            later = names[names.index(stage.name) + 1 :]
+            kept = {n: state.get(n) for n in later if state.get(n)} if unchanged else {}
+            before = outputs_content(scene, stage.result_paths(scene)) if kept else None
+            _forget(scene, state, [stage.name, *later])
             result, seconds = _run_one(scene, state, stage, opts, ohash, inputs_hash)
+            if before is not None and outputs_content(scene, stage.result_paths(scene)) == before:
+                _keep_standing(scene, state, stage.name, kept)
             entry = state.get(stage.name) or {}
             outcomes.append(StageOutcome(stage.name, result.status, result.stats, result.reason, seconds=seconds))
             forcing = True  # everything after a rerun stage reruns too
@@ -206,8 +224,9 @@ def _run_one(
     start = time.perf_counter()
     try:
         result = stage.run(scene, opts)
-        # scene.json's record first: a state that says done always has its stats beside it
-        _record_stats(scene, stage.name, result)
+        unowned = sorted(set(result.record) - set(stage.record_sections))
+        if unowned:
+            raise RuntimeError(f"stage {stage.name} returned scene.json sections it does not own: {unowned}")
     except BaseException as exc:
         error = no_space_error(exc, scene.root) if is_disk_full(exc) else exc
         reason = error.one_line() if isinstance(error, D2PError) else f"{type(exc).__name__}: {exc}"
@@ -222,10 +241,13 @@ def _run_one(
     seconds = time.perf_counter() - start
     peak = resources.peak_rss_mb() if measured else None
     state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
-                           "finished": now_iso(), "seconds": round(seconds, 3),
+                           "record": result.record, "finished": now_iso(), "seconds": round(seconds, 6),
                            **({"peak_rss_mb": round(peak, 1)} if peak is not None else {}),
                            "outputs": outputs_fingerprint(scene, stage.outputs(scene))})
     _refresh_rewritten_outputs(scene, state, stage)
+    # a crash before this line leaves scene.json one stage behind state.json; the next run's
+    # first write (run_stages) composes it again
+    scene_record.write(scene, state)
     return result, seconds
 
 
@@ -241,20 +263,26 @@ def _refresh_rewritten_outputs(scene: SceneDir, state: SceneState, stage: Stage)
             state.set(earlier.name, entry)
 
 
+def _keep_standing(scene: SceneDir, state: SceneState, rerun: str, kept: dict[str, dict]) -> None:
+    """A forced rerun wrote what was there: the later stages' entries hold again, in order, as
+    long as their own outputs are still the ones they recorded (an output they share with the
+    rerun stage, anonymise's masked images, was just found to hold the same bytes)."""
+    rewritten = set(stage_by_name(rerun).outputs(scene))
+    for stage in STAGES[STAGE_NAMES.index(rerun) + 1 :]:
+        entry = kept.get(stage.name)
+        if entry is None or "outputs" not in entry:
+            break
+        shared = [p for p in stage.outputs(scene) if p in rewritten]
+        entry = {**entry, "outputs": {**entry["outputs"], **outputs_fingerprint(scene, shared)}}
+        if entry["outputs"] != outputs_fingerprint(scene, stage.outputs(scene)):
+            break
+        state.set(stage.name, entry)
+    log.info("%s: rerun wrote the same outputs; what ran after it still holds", rerun)
+    scene_record.write(scene, state)
+
+
 def _forget(scene: SceneDir, state: SceneState, stages: list[str]) -> None:
-    """These stages' results no longer hold (one of them reruns): their state entries and the
-    stats scene.json records for them go together, so no view shows a stale one as done."""
+    """These stages' results no longer hold (one of them reruns): their state entries go, and
+    with them what scene.json records for them, so no view shows a stale one as done."""
     state.drop(stages)
-    meta = scene.read_meta()
-    stats = meta.get("stats") or {}
-    if any(name in stats for name in stages):
-        meta["stats"] = {k: v for k, v in stats.items() if k not in stages}
-        scene.write_meta(meta)
-
-
-def _record_stats(scene: SceneDir, stage: str, result: StageResult) -> None:
-    meta = scene.read_meta()
-    meta.setdefault("stats", {})[stage] = {"status": result.status, **result.stats}
-    if result.reason:
-        meta["stats"][stage]["reason"] = result.reason
-    scene.write_meta(meta)
+    scene_record.write(scene, state)

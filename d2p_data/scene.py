@@ -5,7 +5,8 @@
         state.json          per-stage status and hashes (SceneDir.state_path)
         frames/             sampled, metadata-free frames (frames stage)
         frames.json         timestamps and sharpness of every kept/dropped frame
-        colmap/             COLMAP workspace: database.db, models/<k>/, gated/
+        colmap/             COLMAP workspace of the sfm stage: database.db, models/<k>/, model/
+        gated/, gate.json   the model that passed the gate and the gate's report (gate stage)
         images/             undistorted PINHOLE images (undistort stage)
         sparse/             undistorted PINHOLE model, COLMAP binary (undistort stage)
         masks/              one PNG per published image (anonymise stage)
@@ -133,11 +134,13 @@ class SceneDir:
 
     @property
     def gated_model_dir(self) -> Path:
-        return self.colmap_dir / "gated"
+        # beside colmap/, not in it: sfm replaces colmap/ whole, and a later stage's output in
+        # it would go with every sfm rerun
+        return self.root / "gated"
 
     @property
     def gate_report_path(self) -> Path:
-        return self.colmap_dir / "gate.json"
+        return self.root / "gate.json"  # beside colmap/, as gated/ is
 
     @property
     def images_dir(self) -> Path:
@@ -253,13 +256,8 @@ class SceneDir:
         return meta
 
     def write_meta(self, meta: dict[str, Any]) -> None:
+        """Only d2p_data/scene_record.py calls this: scene.json is composed in one place."""
         atomic_write_json(self.scene_json_path, meta)
-
-    def update_meta(self, **sections: Any) -> dict[str, Any]:
-        meta = self.read_meta()
-        meta.update(sections)
-        self.write_meta(meta)
-        return meta
 
     @property
     def source_path(self) -> Path:

@@ -234,7 +234,7 @@ def test_a_file_size_limit_in_each_writing_stage_is_one_line_and_a_failed_stage(
     scene = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_built.root, scene.root)
     limit = _biggest_output(scene, stage) // 2
-    assert limit > 4 * scene.state_path.stat().st_size  # the failure itself can be recorded
+    assert limit > 2 * scene.state_path.stat().st_size  # the failure itself can be recorded
 
     def limited():
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))

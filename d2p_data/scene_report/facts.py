@@ -164,7 +164,7 @@ def model_facts(scene: SceneDir) -> ModelFacts | None:
     from ..io import colmap
 
     for label, path in (("published model (sparse/, undistorted)", scene.sparse_dir),
-                        ("gated model (colmap/gated)", scene.gated_model_dir),
+                        ("gated model (gated/)", scene.gated_model_dir),
                         ("SfM model before the gate (colmap/model)", scene.sfm_model_dir)):
         # a rejected scene keeps its model folders, empty
         if path.is_dir() and any((path / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):

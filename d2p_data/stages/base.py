@@ -17,6 +17,9 @@ class StageResult:
     status: Literal["done", "rejected"]
     stats: dict[str, Any] = field(default_factory=dict)
     reason: str | None = None
+    # The scene.json sections this stage owns (Stage.record_sections), as they are now: the
+    # runner keeps them with the stage's state and composes scene.json (d2p_data/scene_record.py).
+    record: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -34,3 +37,11 @@ class Stage:
     # calls it for every stage it may run before the first one starts, so a vegetation scene
     # without its models fails in seconds, not after frames and sfm.
     check_models: Callable[[Any], None] | None = None
+    # The scene.json sections this stage's results own (StageResult.record); no other writes them.
+    record_sections: tuple[str, ...] = ()
+    # The outputs later stages read, when not all of them (sfm's COLMAP database is its own
+    # workspace): a forced rerun that writes these again byte for byte leaves later stages standing.
+    results: Callable[[SceneDir], list[Path]] | None = None
+
+    def result_paths(self, scene: SceneDir) -> list[Path]:
+        return self.results(scene) if self.results else self.outputs(scene)

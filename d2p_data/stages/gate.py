@@ -104,9 +104,8 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
         if passed:
             colmap.write_model(recon, tmp)
     atomic_write_json(scene.gate_report_path, report)
-    scene.update_meta(gate={k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
-                                                   "rejected", "cameras", "principal_point",
-                                                   "systematic_deg")})
+    record = {"gate": {k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
+                                              "rejected", "cameras", "principal_point", "systematic_deg")}}
     stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
              "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
              "observations_removed": initial.observations - current.observations}
@@ -117,6 +116,7 @@ def run(scene: SceneDir, opts: GateOptions) -> StageResult:
         stats["share_translation_uncertain"] = uncertainty["share_translation_uncertain"]
     if not passed:
         lens = cameras.wide_lens_hint(recon)
-        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""))
-    return StageResult("done", stats)
+        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""),
+                           record)
+    return StageResult("done", stats, record=record)
 

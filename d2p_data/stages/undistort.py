@@ -77,6 +77,5 @@ def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
     # These are the new unmasked originals: the anonymise stage's saved copy is stale now.
     shutil.rmtree(scene.unmasked_images_dir, ignore_errors=True)
     cameras = colmap.camera_summaries(recon)
-    scene.update_meta(cameras=cameras)
     log.info("undistort: %d PINHOLE images", recon.num_reg_images())
-    return StageResult("done", {"images": recon.num_reg_images(), "cameras": len(cameras)})
+    return StageResult("done", {"images": recon.num_reg_images(), "cameras": len(cameras)}, record={"cameras": cameras})

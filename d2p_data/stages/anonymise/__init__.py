@@ -96,8 +96,7 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
     if not opts.enabled:
         record = {"applied": False, "requested": False,
                   "reason": "anonymise: false recorded for this scene (no people in it)"}
-        scene.update_meta(anonymisation=record)
-        return StageResult("done", {"applied": False})
+        return StageResult("done", {"applied": False}, record={"anonymisation": record})
     from ...io import colmap
     from ...review import write_contact_sheet
 
@@ -152,10 +151,9 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
     record = {"applied": True, "requested": True, "backends": opts.backend_list, "models": detectors.models,
               "fill": opts.fill, "fill_color": list(opts.fill_color), "images": len(per_image), "images_masked": with_people,
               "kept_for_review": len(kept_for_review), "mask_polarity": "0 = masked, 255 = kept"}
-    scene.update_meta(anonymisation=record)
     stats = {"images": len(per_image), "images_masked": with_people,
              "regions": sum(len(e["regions"]) for e in per_image), "kept_for_review": len(kept_for_review),
              "mean_masked_fraction": round(float(np.mean(masked_fraction)) if masked_fraction else 0.0, 5)}
     log.info("anonymise: %d/%d images masked, %d detections kept as static structure (review %s)",
              with_people, len(per_image), len(kept_for_review), scene.contact_sheet_path)
-    return StageResult("done", stats)
+    return StageResult("done", stats, record={"anonymisation": record})

@@ -49,6 +49,11 @@ def outputs(scene: SceneDir) -> list[Path]:
     return [scene.sfm_model_dir, scene.sfm_summary_path, scene.database_path]
 
 
+def results(scene: SceneDir) -> list[Path]:
+    """What later stages read: the model and its summary (the database is sfm's own workspace)."""
+    return [scene.sfm_model_dir, scene.sfm_summary_path]
+
+
 def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, frames_dir: Path) -> None:
     """One shared camera (or one calibration) needs one image size: refuse at once, naming
     the sizes, rather than let COLMAP drop the odd images silently."""
