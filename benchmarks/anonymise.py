@@ -37,7 +37,6 @@ from d2p_data.io.video import sample_frames  # noqa: E402
 from d2p_data.stages.anonymise import AnonymiseOptions
 from d2p_data.stages.anonymise.detection import Detectors, anonymise_image  # noqa: E402
 
-
 NO_ZOOM = "no zoom pass (persons 640 only)"  # what fits the 2x goal: the config and its row
 
 
@@ -53,12 +52,17 @@ def main() -> None:
         raise SystemExit(f"no photos in {args.data / 'people'}")
     frames = {video: sample_frames(args.data / "video" / video, 2) for video in ("sample-5s.mp4", "vtest.avi")}
     sets = {"people photos": photos, "video frames": [f for v in frames.values() for f in v]}
-    names = {"people photos": [p.name for p in sorted((args.data / "people").glob("*.jpg"))],
-             "video frames": [f"{v} #{k}" for v, fs in frames.items() for k in range(len(fs))]}
+    names = {
+        "people photos": [p.name for p in sorted((args.data / "people").glob("*.jpg"))],
+        "video frames": [f"{v} #{k}" for v, fs in frames.items() for k in range(len(fs))],
+    }
     opts = AnonymiseOptions()
-    configs = {"default": opts, "faces at full resolution": replace(opts, face_max_size=0),
-               NO_ZOOM: replace(opts, person_sizes=(640,)),
-               "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0)}
+    configs = {
+        "default": opts,
+        "faces at full resolution": replace(opts, face_max_size=0),
+        NO_ZOOM: replace(opts, person_sizes=(640,)),
+        "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0),
+    }
     detectors = {name: Detectors(o) for name, o in configs.items()}
     faces, persons = detectors["default"].faces, detectors["default"].persons
 
@@ -67,13 +71,15 @@ def main() -> None:
 
     cases = {
         "faces (CenterFace, full res)": lambda bgr: faces.detect(rgb_of(bgr), opts.face_threshold),
-        "faces (CenterFace, 640)": lambda bgr: faces.detect(rgb_of(bgr), opts.face_threshold,
-                                                            scale=640 / max(bgr.shape[:2])),
+        "faces (CenterFace, 640)": lambda bgr: faces.detect(
+            rgb_of(bgr), opts.face_threshold, scale=640 / max(bgr.shape[:2])
+        ),
         "persons (YOLOv5s-seg @640)": lambda bgr: persons.detect(rgb_of(bgr), 640),
         "persons (YOLOv5s-seg @1280)": lambda bgr: persons.detect(rgb_of(bgr), 1280),
     }
-    cases.update({name: (lambda bgr, d=detectors[name], o=o: anonymise_image(bgr, d, o))
-                  for name, o in configs.items()})
+    cases.update(
+        {name: (lambda bgr, d=detectors[name], o=o: anonymise_image(bgr, d, o)) for name, o in configs.items()}
+    )
     judged: dict[str, float] = {}
     for label, images in sets.items():
         results = {}
@@ -98,23 +104,32 @@ def main() -> None:
         without_zoom = []
         for k, bgr in enumerate(images):
             mask, _ = anonymise_image(bgr, detectors["default"], opts)
-            reference, regions = anonymise_image(bgr, detectors["reference (every pass whole)"],
-                                                 configs["reference (every pass whole)"])
-            print(f"{names[label][k][:24]:24s} {mask.mean():7.3f} {reference.mean():7.3f} "
-                  + " ".join(f"{v:>7s}" for v in recall(mask, reference, regions)))
+            reference, regions = anonymise_image(
+                bgr, detectors["reference (every pass whole)"], configs["reference (every pass whole)"]
+            )
+            print(
+                f"{names[label][k][:24]:24s} {mask.mean():7.3f} {reference.mean():7.3f} "
+                + " ".join(f"{v:>7s}" for v in recall(mask, reference, regions))
+            )
             small_only, _ = anonymise_image(bgr, detectors[NO_ZOOM], configs[NO_ZOOM])
             if reference.any():
                 without_zoom.append((small_only & reference).sum() / reference.sum())
-        print(f"without the zoom pass ({results[NO_ZOOM] / base:.2f}x): reference pixels "
-              f"masked {min(without_zoom):.3f} worst, {np.mean(without_zoom):.3f} mean")
+        print(
+            f"without the zoom pass ({results[NO_ZOOM] / base:.2f}x): reference pixels "
+            f"masked {min(without_zoom):.3f} worst, {np.mean(without_zoom):.3f} mean"
+        )
     quidditch = args.data / "people" / "quidditch_vancouver.jpg"
-    reference = cv2.imread(str(args.data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
+    reference = (
+        cv2.imread(str(args.data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
+    )
     bgr = cv2.imread(str(quidditch))
     for name, o in configs.items():
         mask, _ = anonymise_image(bgr, detectors[name], o)
         print(f"quidditch IoU with easy-anon, {name}: {(mask & reference).sum() / (mask | reference).sum():.3f}")
-    print("default / one YOLOv5s-seg pass at 640 (goal <= 2): "
-          + ", ".join(f"{label} {ratio:.2f}x" for label, ratio in judged.items()))
+    print(
+        "default / one YOLOv5s-seg pass at 640 (goal <= 2): "
+        + ", ".join(f"{label} {ratio:.2f}x" for label, ratio in judged.items())
+    )
 
 
 def recall(mask: np.ndarray, reference: np.ndarray, regions) -> list[str]:
@@ -128,7 +143,7 @@ def recall(mask: np.ndarray, reference: np.ndarray, regions) -> list[str]:
         shares.append(mask[y1:y2, x1:x2][r.mask].mean())
     out.append(f"{min(shares):.3f}" if shares else "-")
     faces = [r for r in regions if r.kind == "face" and r.model == "centerface"]
-    covered = sum(mask[r.box[1]:r.box[3], r.box[0]:r.box[2]][r.mask].mean() >= 0.9 for r in faces)
+    covered = sum(mask[r.box[1] : r.box[3], r.box[0] : r.box[2]][r.mask].mean() >= 0.9 for r in faces)
     out.append(f"{covered}/{len(faces)}" if faces else "-")
     return out
 

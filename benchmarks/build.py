@@ -26,11 +26,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 def manifest(folder: Path, data: Path) -> Path:
     shutil.copy(REPO / "examples" / "orbit" / "orbit.mp4", folder / "orbit.mp4")
-    text = ("version: 1\nscenes:\n"
-            "  - {name: orbit, category: statues, source: orbit.mp4, anonymise: false, options: {frames: {fps: 0.5}}}\n"
-            f"  - {{name: kermit, category: statues, source: {data / 'sfm' / 'kermit'}, anonymise: false}}\n"
-            f"  - {{name: sacre_coeur, category: statues, source: {data / 'sfm' / 'sacre_coeur' / 'images'}, anonymise: false,\n"
-            "     options: {sfm: {camera_mode: per_image}}}\n")
+    text = (
+        "version: 1\nscenes:\n"
+        "  - {name: orbit, category: statues, source: orbit.mp4, anonymise: false, options: {frames: {fps: 0.5}}}\n"
+        f"  - {{name: kermit, category: statues, source: {data / 'sfm' / 'kermit'}, anonymise: false}}\n"
+        f"  - "
+        f"{{name: sacre_coeur, category: statues, source: {data / 'sfm' / 'sacre_coeur' / 'images'}, "
+        "anonymise: false,\n"
+        "     options: {sfm: {camera_mode: per_image}}}\n"
+    )
     path = folder / "scene_manifest.yaml"
     path.write_text(text)
     return path
@@ -74,13 +78,20 @@ def main() -> None:
         stages_order = ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package")
         print(f"{'scene':<14} {'status':<9} " + " ".join(f"{s:>9}" for s in stages_order + ("total",)))
         for name, stages in stage_times(work / "local").items():
-            print(f"{name:<14} {status[name].status:<9} " + " ".join(f"{stages.get(s, 0):8.1f}s" for s in stages_order)
-                  + f" {sum(stages.values()):8.1f}s")
+            print(
+                f"{name:<14} {status[name].status:<9} "
+                + " ".join(f"{stages.get(s, 0):8.1f}s" for s in stages_order)
+                + f" {sum(stages.values()):8.1f}s"
+            )
         print(f"\nsame outcome (package sha256 or reason) on both executors: {same}")
-        print(f"local executor: {local_s:.1f} s; ray ({args.cpus} CPUs): {ray_s:.1f} s, "
-              f"and {started:.1f} s to start the cluster")
-        print(f"ray / local: {ray_s / local_s:.2f}x without the cluster start, "
-              f"{(ray_s + started) / local_s:.2f}x with it (goal <= 1.1x)")
+        print(
+            f"local executor: {local_s:.1f} s; ray ({args.cpus} CPUs): {ray_s:.1f} s, "
+            f"and {started:.1f} s to start the cluster"
+        )
+        print(
+            f"ray / local: {ray_s / local_s:.2f}x without the cluster start, "
+            f"{(ray_s + started) / local_s:.2f}x with it (goal <= 1.1x)"
+        )
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -43,9 +43,9 @@ def adjust(model_dir: Path, out: Path, threads: int) -> tuple[float, str]:
 
 
 def main() -> None:
+    from d2p_data.ingest import ingest
     from d2p_data.manifest import SceneSpec
     from d2p_data.parallel import available_cores
-    from d2p_data.ingest import ingest
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--fps", type=float, default=2.4)
@@ -53,8 +53,9 @@ def main() -> None:
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp())
     try:
-        spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                         anonymise=False)
+        spec = SceneSpec(
+            name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4", anonymise=False
+        )
         scene = ingest(spec, work / "runs", until="sfm", overrides={"frames": {"fps": args.fps}}).scene
         import pycolmap
 
@@ -69,8 +70,10 @@ def main() -> None:
                 times[threads].append(seconds)
                 digests[threads].add(digest)
         one, many = statistics.median(times[1]), statistics.median(times[cores])
-        print(f"orbit at {args.fps:g} FPS: {recon.num_reg_images()} images, {observations} observations "
-              f"({2 * observations} residuals)")
+        print(
+            f"orbit at {args.fps:g} FPS: {recon.num_reg_images()} images, {observations} observations "
+            f"({2 * observations} residuals)"
+        )
         print(f"  1 thread : {one:6.2f} s, {len(digests[1])} distinct model(s) in {args.repeat} runs")
         print(f"  {cores} threads: {many:6.2f} s, {len(digests[cores])} distinct model(s) in {args.repeat} runs")
         print(f"  ratio 1 thread / {cores} threads: {one / many:.2f}")

@@ -69,8 +69,9 @@ def _people(data: Path, count: int) -> list[np.ndarray]:
     images = []
     for path in found:
         image = cv2.imread(str(path))
-        images.append(cv2.resize(image, (640, round(640 * image.shape[0] / image.shape[1])),
-                                 interpolation=cv2.INTER_AREA))
+        images.append(
+            cv2.resize(image, (640, round(640 * image.shape[0] / image.shape[1])), interpolation=cv2.INTER_AREA)
+        )
     return images
 
 
@@ -83,8 +84,18 @@ def scene_specs(data: Path, seconds: int):
     people = _people(data, 4)
     statue = s.PhoneVideoSpec(s.OrbitSpec(**orbit, seed=11), codec="libx264")
     hedges = s.PhoneVideoSpec(s.OrbitSpec(**orbit, radius=7.5, turns=0.8, seed=12), codec="libx265")
-    statue4k = s.PhoneVideoSpec(s.OrbitSpec(width=FOURK_SIZE[0], height=FOURK_SIZE[1], focal=2800.0, k1=-0.02,
-                                            duration_s=float(FOURK_SECONDS), turns=0.3, seed=21), codec="libx265")
+    statue4k = s.PhoneVideoSpec(
+        s.OrbitSpec(
+            width=FOURK_SIZE[0],
+            height=FOURK_SIZE[1],
+            focal=2800.0,
+            k1=-0.02,
+            duration_s=float(FOURK_SECONDS),
+            turns=0.3,
+            seed=21,
+        ),
+        codec="libx265",
+    )
 
     def walkers(spec, spans, along: float, width: float):
         """People crossing the line of sight from the camera to the statue, `along` of the way
@@ -103,9 +114,11 @@ def scene_specs(data: Path, seconds: int):
     # Statue: people near it, boards of 1 m (about a sixth of the frame's width). A first version
     # carried 1.8 m boards halfway to the statue (half the frame): the model folded by up to 25 deg
     # at the frames they crossed and still passed the gate at 0.84 px (the note of issue 30).
-    return {"statue": (statue, (), walkers(statue, [(0.10, 0.22), (0.40, 0.55), (0.70, 0.80)], 0.7, 1.0)),
-            "hedges": (hedges, s.foliage_pictures(12), walkers(hedges, [(0.45, 0.60)], 0.5, 1.8)),
-            "statue4k": (statue4k, (), walkers(statue4k, [(0.30, 0.60)], 0.7, 1.0))}
+    return {
+        "statue": (statue, (), walkers(statue, [(0.10, 0.22), (0.40, 0.55), (0.70, 0.80)], 0.7, 1.0)),
+        "hedges": (hedges, s.foliage_pictures(12), walkers(hedges, [(0.45, 0.60)], 0.5, 1.8)),
+        "statue4k": (statue4k, (), walkers(statue4k, [(0.30, 0.60)], 0.7, 1.0)),
+    }
 
 
 def _input_paths(name: str, spec) -> tuple[Path, Path]:
@@ -116,11 +129,16 @@ def _input_paths(name: str, spec) -> tuple[Path, Path]:
 def make_inputs(data: Path, seconds: int, with_4k: bool = False) -> dict[str, tuple[Path, Path]]:
     """The cached videos and ground-truth files, rendered side by side when missing."""
     CACHE.mkdir(exist_ok=True)
-    wanted = {name: _input_paths(name, spec) for name, (spec, _, _) in scene_specs(data, seconds).items()
-              if with_4k or name != "statue4k"}
+    wanted = {
+        name: _input_paths(name, spec)
+        for name, (spec, _, _) in scene_specs(data, seconds).items()
+        if with_4k or name != "statue4k"
+    }
     missing = [name for name, (video, gt) in wanted.items() if not (video.is_file() and gt.is_file())]
-    children = [subprocess.Popen([sys.executable, __file__, "--render", name, "--data", str(data),
-                                  "--seconds", str(seconds)]) for name in missing]
+    children = [
+        subprocess.Popen([sys.executable, __file__, "--render", name, "--data", str(data), "--seconds", str(seconds)])
+        for name in missing
+    ]
     for child in children:
         if child.wait():
             sys.exit("rendering an input failed")
@@ -151,18 +169,27 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-dataset"))
     parser.add_argument("--seconds", type=int, default=D2P_FRAMES)
-    parser.add_argument("--statue-matching", default=None,
-                        help="the statue scenes' matching: exhaustive, retrieval:N:C or sequential:N:K "
-                             "(benchmarks/statue_matching.py; default: the statue preset's)")
+    parser.add_argument(
+        "--statue-matching",
+        default=None,
+        help="the statue scenes' matching: exhaustive, retrieval:N:C or sequential:N:K "
+        "(benchmarks/statue_matching.py; default: the statue preset's)",
+    )
     parser.add_argument("--executor", default="local", choices=("local", "ray"))
     parser.add_argument("--jobs", type=int, default=1, help="scenes built side by side (build --jobs; local executor)")
     parser.add_argument("--skip-eval", action="store_true")
-    parser.add_argument("--compare-with", type=Path,
-                        help="an earlier run's --work: per scene, are the same frames registered, and how far apart "
-                             "are the relative rotations of the two published models (e.g. exhaustive vs retrieval)")
+    parser.add_argument(
+        "--compare-with",
+        type=Path,
+        help="an earlier run's --work: per scene, are the same frames registered, and how far apart "
+        "are the relative rotations of the two published models (e.g. exhaustive vs retrieval)",
+    )
     parser.add_argument("--inputs-only", action="store_true", help="render the inputs and stop")
-    parser.add_argument("--with-4k", action="store_true",
-                        help="also build a 24 s 4K HEVC statue scene, for its peak memory (not evaluated)")
+    parser.add_argument(
+        "--with-4k",
+        action="store_true",
+        help="also build a 24 s 4K HEVC statue scene, for its peak memory (not evaluated)",
+    )
     args = parser.parse_args()
     if not args.inputs_only:  # refused before any rendering, when it is a folder of yours
         prepare_work(args.work, "benchmarks/dataset.py --work")
@@ -171,8 +198,22 @@ def main() -> None:
         return
     manifest = write_manifest(args.work, inputs, args.data, args.statue_matching)
     out = args.work / "dataset"
-    build_s = timed_run([sys.executable, "-m", "d2p_data", "build", str(manifest), "--out", str(out),
-                         "--executor", args.executor, "--jobs", str(args.jobs)], args.work / "build.log")
+    build_s = timed_run(
+        [
+            sys.executable,
+            "-m",
+            "d2p_data",
+            "build",
+            str(manifest),
+            "--out",
+            str(out),
+            "--executor",
+            args.executor,
+            "--jobs",
+            str(args.jobs),
+        ],
+        args.work / "build.log",
+    )
     rows = scene_rows(out, inputs)
     print_build_table(rows, build_s)
     if args.compare_with:
@@ -190,6 +231,7 @@ def write_manifest(work: Path, inputs: dict, data: Path, statue_matching: str | 
         sfm = ", ".join(f"{k}: {v}" for k, v in parse_setting(statue_matching).items())
         lines += ["categories:", "  statues:", f"    sfm: {{{sfm}}}"]
     lines.append("scenes:")
+
     def synthetic(name: str, category: str) -> None:
         video, gt = inputs[name]
         lines.append(f"  - {{name: {name}, category: {category}, source: {video}, ground_truth: {gt}}}")
@@ -230,7 +272,7 @@ def scene_rows(out: Path, inputs: dict) -> list[dict]:
         state = SceneState.load(scene)
         costs = stage_costs(state)
 
-        def stat(stage: str, key: str):
+        def stat(stage: str, key: str, state=state):
             return ((state.get(stage) or {}).get("stats") or {}).get(key)
 
         selection = {}
@@ -238,14 +280,23 @@ def scene_rows(out: Path, inputs: dict) -> list[dict]:
             selection = json.loads(scene.sfm_summary_path.read_text()).get("pair_selection") or {}
         gt = inputs.get(scene.name, (None, None))[1]
         truth = ground_truth_summary(scene, gt) if gt else None
-        rows.append({"scene": scene.name, "category": scene.root.parent.name, "costs": costs,
-                     "status": "done" if scene.package_path.is_file() else "not published",
-                     "frames": stat("frames", "kept"), "registered": stat("sfm", "registered"),
-                     "error_px": stat("gate", "error_after"), "pairs": stat("pairs", "pairs"),
-                     "matched_pairs": selection.get("pairs"), "matching": stat("sfm", "matching"),
-                     "people": stat("anonymise", "images_masked"),
-                     "rotation_deg": (truth or {}).get("rotation_median_deg"),
-                     "relative_rotation_deg": (truth or {}).get("relative_rotation_median_deg")})
+        rows.append(
+            {
+                "scene": scene.name,
+                "category": scene.root.parent.name,
+                "costs": costs,
+                "status": "done" if scene.package_path.is_file() else "not published",
+                "frames": stat("frames", "kept"),
+                "registered": stat("sfm", "registered"),
+                "error_px": stat("gate", "error_after"),
+                "pairs": stat("pairs", "pairs"),
+                "matched_pairs": selection.get("pairs"),
+                "matching": stat("sfm", "matching"),
+                "people": stat("anonymise", "images_masked"),
+                "rotation_deg": (truth or {}).get("rotation_median_deg"),
+                "relative_rotation_deg": (truth or {}).get("relative_rotation_median_deg"),
+            }
+        )
     return rows
 
 
@@ -254,18 +305,23 @@ def _fmt(value, spec: str = "") -> str:
 
 
 def print_build_table(rows: list[dict], build_s: float) -> None:
-    print(f"\n{'scene':<12} {'category':<10} " + " ".join(f"{s:>9}" for s in STAGES)
-          + f" {'total':>8} {'peak':>7} {'frames':>6} {'reg':>4} {'err px':>6} {'pairs':>5} {'matched':>7}"
-          f" {'people':>6} {'rot deg':>7} {'relrot':>7}")
+    print(
+        f"\n{'scene':<12} {'category':<10} "
+        + " ".join(f"{s:>9}" for s in STAGES)
+        + f" {'total':>8} {'peak':>7} {'frames':>6} {'reg':>4} {'err px':>6} {'pairs':>5} {'matched':>7}"
+        f" {'people':>6} {'rot deg':>7} {'relrot':>7}"
+    )
     for r in rows:
         costs = r["costs"]
         peaks = [c.peak_rss_mb for c in costs.values() if c.peak_rss_mb is not None]
-        print(f"{r['scene']:<12} {r['category']:<10} "
-              + " ".join(f"{costs[s].seconds:8.1f}s" if s in costs else f"{'-':>9}" for s in STAGES)
-              + f" {sum(c.seconds for c in costs.values()):7.0f}s {max(peaks, default=0) / 1024:6.2f}G"
-              f" {_fmt(r['frames']):>6} {_fmt(r['registered']):>4} {_fmt(r['error_px'], '.3f'):>6}"
-              f" {_fmt(r['pairs']):>5} {_fmt(r['matched_pairs']):>7} {_fmt(r['people']):>6}"
-              f" {_fmt(r['rotation_deg'], '.3f'):>7} {_fmt(r['relative_rotation_deg'], '.3f'):>7}  {r['status']}")
+        print(
+            f"{r['scene']:<12} {r['category']:<10} "
+            + " ".join(f"{costs[s].seconds:8.1f}s" if s in costs else f"{'-':>9}" for s in STAGES)
+            + f" {sum(c.seconds for c in costs.values()):7.0f}s {max(peaks, default=0) / 1024:6.2f}G"
+            f" {_fmt(r['frames']):>6} {_fmt(r['registered']):>4} {_fmt(r['error_px'], '.3f'):>6}"
+            f" {_fmt(r['pairs']):>5} {_fmt(r['matched_pairs']):>7} {_fmt(r['people']):>6}"
+            f" {_fmt(r['rotation_deg'], '.3f'):>7} {_fmt(r['relative_rotation_deg'], '.3f'):>7}  {r['status']}"
+        )
     print(f"build wall time: {build_s:.0f} s ({build_s / 60:.1f} min) for {len(rows)} scenes")
 
 
@@ -285,8 +341,10 @@ def compare_models(before: Path, after: Path) -> None:
         pa = colmap.world_from_cam_poses(colmap.read_model(a))
         pb = colmap.world_from_cam_poses(colmap.read_model(b))
         diffs = relative_rotation_differences(pa, pb)
-        print(f"{'':>{len(str(before)) + 9}}{scene.name:<12} {'yes' if set(pa) == set(pb) else 'NO':>11} "
-              f"{np.median(diffs):13.4f} {np.max(diffs):10.4f}")
+        print(
+            f"{'':>{len(str(before)) + 9}}{scene.name:<12} {'yes' if set(pa) == set(pb) else 'NO':>11} "
+            f"{np.median(diffs):13.4f} {np.max(diffs):10.4f}"
+        )
 
 
 def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, seconds: int, data: Path) -> dict[str, int]:
@@ -296,11 +354,11 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
     such scene into evalset/<category>/ and returns its pair count."""
     from d2p_data import synthetic_scenes as s
     from d2p_data.compare import umeyama
-    from d2p_data.synthetic import render_depth
     from d2p_data.ground_truth import load_ground_truth
     from d2p_data.io import colmap
     from d2p_data.io.frames_index import frames_by_time
     from d2p_data.scene import find_scene_dirs
+    from d2p_data.synthetic import render_depth
     from d2p_eval.dataset import load_scene
 
     specs = scene_specs(data, seconds)
@@ -324,7 +382,9 @@ def write_depths(out: Path, evalset: Path, depth_root: Path, inputs: dict, secon
             K = np.diag([w / image.size[0], h / image.size[1], 1.0]) @ image.K
             depth = render_depth(R, -R @ centre, K, (w, h), s.pictures_at(static, walkers, times[name])) * scale
             for noise, label in ((0.10, "true10"), (0.20, "true20")):
-                noisy = np.where(depth > 0, depth * np.clip(1 + noise * rng.standard_normal(depth.shape), 0.05, None), 0)
+                noisy = np.where(
+                    depth > 0, depth * np.clip(1 + noise * rng.standard_normal(depth.shape), 0.05, None), 0
+                )
                 folder = depth_root / label / scene.name
                 folder.mkdir(parents=True, exist_ok=True)
                 np.save(folder / f"{Path(name).stem}.npy", noisy.astype(np.float32))
@@ -345,16 +405,32 @@ def evaluate(work: Path, out: Path, inputs: dict, seconds: int, data: Path) -> d
     total = sum(pairs.values())
     if not total:
         sys.exit("no synthetic scene was published: nothing to evaluate")
-    base = [str(Path(sys.executable).with_name("d2p-eval")), "run", "--dataset", str(evalset), "--out", str(results), "--jobs", "2"]
+    base = [
+        str(Path(sys.executable).with_name("d2p-eval")),
+        "run",
+        "--dataset",
+        str(evalset),
+        "--out",
+        str(results),
+        "--jobs",
+        "2",
+    ]
     first = timed_run(base + ["--no-gt", "--depth", str(depth_root / "true10")], work / "eval_first.log")
     oracle = timed_run(base + ["--depth", str(depth_root / "true10")], work / "eval_gt.log")
-    second = timed_run(base + ["--depth", str(depth_root / "true10"), "--depth", str(depth_root / "true20")],
-                       work / "eval_second.log")
+    second = timed_run(
+        base + ["--depth", str(depth_root / "true10"), "--depth", str(depth_root / "true20")], work / "eval_second.log"
+    )
     print(f"\nevaluation on {', '.join(f'{k} ({v} pairs)' for k, v in pairs.items())}:")
-    print(f"  first depth method (SIFT matching, every estimator, the baselines B and B_f): {first:.0f} s, "
-          f"{first / total:.2f} s a pair")
-    print(f"  GT depth added (d2p-eval's default oracle; the rest reused): {oracle:.0f} s, {oracle / total:.2f} s a pair")
-    print(f"  a further depth method (matches and earlier results reused): {second:.0f} s, {second / total:.2f} s a pair")
+    print(
+        f"  first depth method (SIFT matching, every estimator, the baselines B and B_f): {first:.0f} s, "
+        f"{first / total:.2f} s a pair"
+    )
+    print(
+        f"  GT depth added (d2p-eval's default oracle; the rest reused): {oracle:.0f} s, {oracle / total:.2f} s a pair"
+    )
+    print(
+        f"  a further depth method (matches and earlier results reused): {second:.0f} s, {second / total:.2f} s a pair"
+    )
     print("  " + (work / "eval_second.log").read_text().strip().splitlines()[-1])
     return {"pairs": total, "first_s": first, "gt_s": oracle, "further_s": second}
 
@@ -365,19 +441,27 @@ def project(rows: list[dict], evaluation: dict | None, jobs: int = 1) -> None:
     scenes run at a time (the two synthetic scenes are first in the manifest, so they start
     side by side)."""
     by_name = {r["scene"]: r for r in rows}
-    per_scene = {name: sum(c.seconds for c in by_name[name]["costs"].values()) for name in ("statue", "hedges")
-                 if name in by_name}
+    per_scene = {
+        name: sum(c.seconds for c in by_name[name]["costs"].values())
+        for name in ("statue", "hedges")
+        if name in by_name
+    }
     if len(per_scene) < 2:
         sys.exit("both synthetic scenes are needed for the projection")
     build_h = (D2P_STATUES * per_scene["statue"] + D2P_VEGETATION * per_scene["hedges"]) / 3600 / jobs
     peaks = {name: max((c.peak_rss_mb or 0) for c in by_name[name]["costs"].values()) / 1024 for name in per_scene}
-    print(f"\nprojection: ({D2P_STATUES} statue scenes x {per_scene['statue'] / 60:.1f} min + {D2P_VEGETATION} "
-          f"vegetation scenes x {per_scene['hedges'] / 60:.1f} min) / {jobs} at a time = {build_h:.2f} h (goal 3 h); peak memory per "
-          f"1080p scene {max(peaks.values()):.2f} GB (goal 4 GB)")
+    print(
+        f"\nprojection: ({D2P_STATUES} statue scenes x {per_scene['statue'] / 60:.1f} min + {D2P_VEGETATION} "
+        f"vegetation scenes x {per_scene['hedges'] / 60:.1f} min) / {jobs} at a time = {build_h:.2f} h (goal 3 h); "
+        f"peak memory per "
+        f"1080p scene {max(peaks.values()):.2f} GB (goal 4 GB)"
+    )
     if "statue4k" in by_name:
         peak_4k = max((c.peak_rss_mb or 0) for c in by_name["statue4k"]["costs"].values()) / 1024
-        print(f"peak memory of the 4K scene (statue4k, {FOURK_SECONDS} s of {FOURK_SIZE[0]}x{FOURK_SIZE[1]} HEVC): "
-              f"{peak_4k:.2f} GB (goal 8 GB)")
+        print(
+            f"peak memory of the 4K scene (statue4k, {FOURK_SECONDS} s of {FOURK_SIZE[0]}x{FOURK_SIZE[1]} HEVC): "
+            f"{peak_4k:.2f} GB (goal 8 GB)"
+        )
     if evaluation is None:
         print(f"projected D2P size: build {build_h:.1f} h (evaluation not run)")
         return
@@ -385,11 +469,15 @@ def project(rows: list[dict], evaluation: dict | None, jobs: int = 1) -> None:
     first_min = evaluation["first_s"] / evaluation["pairs"] * d2p_pairs / 60
     further_min = evaluation["further_s"] / evaluation["pairs"] * d2p_pairs / 60
     gt_min = evaluation["gt_s"] / evaluation["pairs"] * d2p_pairs / 60
-    print(f"evaluation: {d2p_pairs} pairs x {evaluation['first_s'] / evaluation['pairs']:.2f} s = {first_min:.0f} min "
-          f"(goal 60); each further method {further_min:.0f} min (goal 35); GT depth (default oracle, once per "
-          f"dataset) {gt_min:.0f} min more")
-    print(f"projected D2P size: build {build_h:.1f} h, evaluation {first_min:.0f} min (first depth method), "
-          f"{further_min:.0f} min (each further)")
+    print(
+        f"evaluation: {d2p_pairs} pairs x {evaluation['first_s'] / evaluation['pairs']:.2f} s = {first_min:.0f} min "
+        f"(goal 60); each further method {further_min:.0f} min (goal 35); GT depth (default oracle, once per "
+        f"dataset) {gt_min:.0f} min more"
+    )
+    print(
+        f"projected D2P size: build {build_h:.1f} h, evaluation {first_min:.0f} min (first depth method), "
+        f"{further_min:.0f} min (each further)"
+    )
 
 
 if __name__ == "__main__":

@@ -44,8 +44,9 @@ PAIR_SETS = {  # name: (seed, image noise px, outlier share, multiplicative dept
 def make_pairs(name: str, count: int, matches: int):
     seed, noise, outliers, depth_noise = PAIR_SETS[name]
     rng = np.random.default_rng(seed)
-    return [synthetic_pair(rng, n=matches, noise_px=noise, outliers=outliers, depth_noise=depth_noise)
-            for _ in range(count)]
+    return [
+        synthetic_pair(rng, n=matches, noise_px=noise, outliers=outliers, depth_noise=depth_noise) for _ in range(count)
+    ]
 
 
 def run_set(pairs, estimators: dict):

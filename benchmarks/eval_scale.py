@@ -43,9 +43,15 @@ def write_scene(root: Path, name: str, seed: int, num_pairs: int, num_matches: i
     from d2p_data.io.reference_layout import write_matches_h5
 
     options = pycolmap.SyntheticDatasetOptions(
-        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=23, num_points3D=12000,
-        camera_width=SIZE[0], camera_height=SIZE[1], camera_model_id=pycolmap.CameraModelId.PINHOLE,
-        camera_params=[900.0, 900.0, SIZE[0] / 2, SIZE[1] / 2])
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=23,
+        num_points3D=12000,
+        camera_width=SIZE[0],
+        camera_height=SIZE[1],
+        camera_model_id=pycolmap.CameraModelId.PINHOLE,
+        camera_params=[900.0, 900.0, SIZE[0] / 2, SIZE[1] / 2],
+    )
     pycolmap.set_random_seed(seed)
     recon = pycolmap.synthesize_dataset(options)
     scene = root / "statues" / name
@@ -67,11 +73,11 @@ def write_scene(root: Path, name: str, seed: int, num_pairs: int, num_matches: i
             z = (pose * recon.point3D(p.point3D_id).xyz)[2] * np.exp(rng.normal(scale=0.10))
             points[p.point3D_id] = np.asarray(p.xy, float)
             x, y = int(p.xy[0]), int(p.xy[1])
-            depth[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = z
+            depth[max(y - 1, 0) : y + 2, max(x - 1, 0) : x + 2] = z
         observed[image.name] = points
         np.save(depth_dir / f"{Path(image.name).stem}.npy", depth)
     names = sorted(observed)
-    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]][:num_pairs]
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]][:num_pairs]
     (scene / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
     matches = {}
     for a, b in pairs:
@@ -99,12 +105,29 @@ def main() -> None:
     start = time.perf_counter()
     for k in range(args.scenes):
         write_scene(data, f"synth{k:02d}", seed=k, num_pairs=args.pairs, num_matches=args.matches)
-    print(f"wrote {args.scenes} scenes x {args.pairs} pairs x {args.matches} matches in "
-          f"{time.perf_counter() - start:.0f} s")
+    print(
+        f"wrote {args.scenes} scenes x {args.pairs} pairs x {args.matches} matches in "
+        f"{time.perf_counter() - start:.0f} s"
+    )
 
-    command = [sys.executable, "-c", "from d2p_eval.cli import main; main()", "run", "--dataset", str(data / "statues"),
-               "--out", str(args.work / "res"), "--depth", str(data / "depth" / "noisy"),
-               "--matches", str(data / "matches"), "--no-gt", "--jobs", str(args.jobs), "--json"]
+    command = [
+        sys.executable,
+        "-c",
+        "from d2p_eval.cli import main; main()",
+        "run",
+        "--dataset",
+        str(data / "statues"),
+        "--out",
+        str(args.work / "res"),
+        "--depth",
+        str(data / "depth" / "noisy"),
+        "--matches",
+        str(data / "matches"),
+        "--no-gt",
+        "--jobs",
+        str(args.jobs),
+        "--json",
+    ]
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - start
@@ -119,12 +142,18 @@ def main() -> None:
     runtimes: dict[str, list[float]] = {}
     for r in records:
         runtimes.setdefault(f"{r['depth']}/{r['estimator']}", []).append(float(r["runtime_s"]))
-    print(f"d2p-eval run --jobs {args.jobs}: {pairs} pairs, {len(records)} pose estimates in {wall:.0f} s "
-          f"= {per_pair:.3f} s per pair ({summary['computed']} computed)")
-    print("median seconds per pair and estimator: " + ", ".join(
-        f"{name} {np.median(v):.3f}" for name, v in sorted(runtimes.items())))
-    print(f"projected D2P size ({D2P_SCENES} x {D2P_PAIRS} pairs): {projected / 60:.1f} min, "
-          f"{projected / 3600:.2f} of the hour")
+    print(
+        f"d2p-eval run --jobs {args.jobs}: {pairs} pairs, {len(records)} pose estimates in {wall:.0f} s "
+        f"= {per_pair:.3f} s per pair ({summary['computed']} computed)"
+    )
+    print(
+        "median seconds per pair and estimator: "
+        + ", ".join(f"{name} {np.median(v):.3f}" for name, v in sorted(runtimes.items()))
+    )
+    print(
+        f"projected D2P size ({D2P_SCENES} x {D2P_PAIRS} pairs): {projected / 60:.1f} min, "
+        f"{projected / 3600:.2f} of the hour"
+    )
 
 
 if __name__ == "__main__":

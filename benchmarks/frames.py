@@ -42,10 +42,15 @@ HERE = Path(__file__).resolve().parent
 CACHE = HERE / ".cache"
 
 
-PROFILES = {"1080p-h264": (1920, 1080, "libx264", None), "4k-hevc-sdr": (3840, 2160, "libx265", "sdr"),
-            "4k-hevc-hlg": (3840, 2160, "libx265", "hlg")}
-HLG_TO_SDR = ("zscale=t=linear:npl=203,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0:"
-              "peak=4.926,zscale=t=bt709:m=bt709:r=tv,format=yuv420p")
+PROFILES = {
+    "1080p-h264": (1920, 1080, "libx264", None),
+    "4k-hevc-sdr": (3840, 2160, "libx265", "sdr"),
+    "4k-hevc-hlg": (3840, 2160, "libx265", "hlg"),
+}
+HLG_TO_SDR = (
+    "zscale=t=linear:npl=203,format=gbrpf32le,zscale=p=bt709,tonemap=mobius:param=0.9:desat=0:"
+    "peak=4.926,zscale=t=bt709:m=bt709:r=tv,format=yuv420p"
+)
 
 
 def make_hevc_video(path: Path, seconds: int, width: int, height: int, kind: str) -> Path:
@@ -59,8 +64,10 @@ def make_hevc_video(path: Path, seconds: int, width: int, height: int, kind: str
     if kind == "hlg":  # converted once; the frames pan and blur over the HLG signal itself
         big = _hlg_signal(big[..., ::-1])
     print(f"generating {path.name} ({seconds} s of {width}x{height} HEVC {kind}) ...", file=sys.stderr)
-    frames = (image if kind == "hlg" else np.ascontiguousarray(image[..., ::-1])
-              for _, image in _panning(big, seconds, width, height))
+    frames = (
+        image if kind == "hlg" else np.ascontiguousarray(image[..., ::-1])
+        for _, image in _panning(big, seconds, width, height)
+    )
     # closed GOPs, an IDR picture every 30 frames, as phone encoders write them
     options = {"preset": "ultrafast", "x265-params": "log-level=error:keyint=30:min-keyint=30:open-gop=0"}
     return write_tagged_video(path, frames, fps=30, kind=kind, encoder_options=options)
@@ -98,7 +105,7 @@ def _panning(big: np.ndarray, seconds: int, width: int, height: int):
     for i in range(seconds * 30):
         x = int(i * span / (seconds * 30))
         y = int(rise + 0.75 * rise * np.sin(i / 40))
-        image = np.ascontiguousarray(big[y:y + height, x:x + width])
+        image = np.ascontiguousarray(big[y : y + height, x : x + width])
         if i % 3:
             image = cv2.blur(image, (9 * width // 1920, 1))
         yield i, image
@@ -122,7 +129,7 @@ def make_video(path: Path, seconds: int, gop: int | None = None) -> Path:
         for i in range(seconds * 30):
             x = int(i * 2400 / (seconds * 30))
             y = int(200 + 150 * np.sin(i / 40))
-            image = np.ascontiguousarray(big[y:y + 1080, x:x + 1920])
+            image = np.ascontiguousarray(big[y : y + 1080, x : x + 1920])
             if i % 3:
                 image = cv2.blur(image, (9, 1))
             yield i / 30, image
@@ -214,18 +221,39 @@ def main() -> None:
         chosen = [k["source_frame"] for k in index["kept"]]
         digest = hashlib.sha256(json.dumps(chosen).encode()).hexdigest()[:12]
         best = {k: min(v) for k, v in results.items()}
-        print(f"video: {video.name}, {len(chosen)} frames kept by d2p-data (source frames sha256 {digest}), "
-              f"{len(list((work / 'ffmpeg').iterdir()))} written by ffmpeg")
+        print(
+            f"video: {video.name}, {len(chosen)} frames kept by d2p-data (source frames sha256 {digest}), "
+            f"{len(list((work / 'ffmpeg').iterdir()))} written by ffmpeg"
+        )
         print(f"ffmpeg -vf fps=1 : {best['ffmpeg'][0]:6.2f} s  peak {best['ffmpeg'][1]:6.0f} MB")
-        print(f"d2p-data frames  : {best['ours'][0]:6.2f} s  peak {best['ours'][1]:6.0f} MB "
-              "(includes Python start-up, sharpness of every frame)")
+        print(
+            f"d2p-data frames  : {best['ours'][0]:6.2f} s  peak {best['ours'][1]:6.0f} MB "
+            "(includes Python start-up, sharpness of every frame)"
+        )
         if half is not None:
             _, half_peak = ours(half, work / "half")
-            print(f"peak memory at {args.seconds // 2} s: {half_peak:.0f} MB, at {args.seconds} s: "
-                  f"{best['ours'][1]:.0f} MB (ratio {best['ours'][1] / half_peak:.2f})")
+            print(
+                f"peak memory at {args.seconds // 2} s: {half_peak:.0f} MB, at {args.seconds} s: "
+                f"{best['ours'][1]:.0f} MB (ratio {best['ours'][1] / half_peak:.2f})"
+            )
         if shutil.which("taskset"):
-            subprocess.run(["taskset", "-c", "0", sys.executable, "-m", "d2p_data", "-q", "frames", str(video),
-                            "--out", str(work / "one_core")], check=True, capture_output=True)
+            subprocess.run(
+                [
+                    "taskset",
+                    "-c",
+                    "0",
+                    sys.executable,
+                    "-m",
+                    "d2p_data",
+                    "-q",
+                    "frames",
+                    str(video),
+                    "--out",
+                    str(work / "one_core"),
+                ],
+                check=True,
+                capture_output=True,
+            )
             same = _written(work / "one_core") == _written(work / "ours")
             print(f"same frames and bytes on one core (one decoder): {'yes' if same else 'NO'}")
         print(f"wall-time ratio d2p-data / ffmpeg: {best['ours'][0] / best['ffmpeg'][0]:.2f}")

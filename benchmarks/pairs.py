@@ -4,7 +4,8 @@
 
 The model is pycolmap's synthetic scene (every point seen by every image), with observations
 dropped as a video would see them: each point stays visible in a run of consecutive images
-(2 to 2 * --half-track + 1 long), so neighbours in time share many points and far images none. The loop is the reference rule written plainly
+(2 to 2 * --half-track + 1 long), so neighbours in time share many points and far images none.
+The loop is the reference rule written plainly
 (dicts of point ids, set intersections, one pair at a time); both give the same pairs.
 """
 
@@ -47,8 +48,14 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=20000)
     parser.add_argument("--half-track", type=int, default=8)
     args = parser.parse_args()
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=args.images,
-                                               num_points3D=args.points, camera_width=1024, camera_height=768)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=args.images,
+        num_points3D=args.points,
+        camera_width=1024,
+        camera_height=768,
+    )
     pycolmap.set_random_seed(0)
     recon = pycolmap.synthesize_dataset(options)
     rng = np.random.default_rng(0)
@@ -61,8 +68,10 @@ def main() -> None:
             pid = image.points2D[k].point3D_id
             if abs(n - centre[pid]) > half[pid]:
                 recon.delete_observation(image_id, k)
-    print(f"model: {recon.num_reg_images()} images, {recon.num_points3D()} points, "
-          f"{recon.compute_num_observations()} observations")
+    print(
+        f"model: {recon.num_reg_images()} images, {recon.num_points3D()} points, "
+        f"{recon.compute_num_observations()} observations"
+    )
     start = time.perf_counter()
     i, j, count, overlap = covisibility(observations(recon))
     ours = time.perf_counter() - start
@@ -70,8 +79,10 @@ def main() -> None:
     start = time.perf_counter()
     loop = per_pair_loop(recon)
     baseline = time.perf_counter() - start
-    print(f"pairs stage (vectorised): {ours:.2f} s, per-pair loop: {baseline:.2f} s, "
-          f"speed-up {baseline / ours:.1f}x; same valid pairs: {mine == loop} ({len(mine)})")
+    print(
+        f"pairs stage (vectorised): {ours:.2f} s, per-pair loop: {baseline:.2f} s, "
+        f"speed-up {baseline / ours:.1f}x; same valid pairs: {mine == loop} ({len(mine)})"
+    )
 
 
 if __name__ == "__main__":

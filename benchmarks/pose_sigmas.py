@@ -55,15 +55,18 @@ def synthetic_rows(frames: int, points: int, seed: int) -> tuple[list[dict], dic
 
     model, exact = synthetic_scene(frames, points, seed)
     names = sorted(model.image(i).name for i in model.reg_image_ids())
-    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]]
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1 :]]
     sigmas = colmap.relative_pose_sigmas(model, pairs)
-    rows = [{"image1": a, "image2": b, "rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
-            for (a, b), s in sigmas.pairs.items()]
+    rows = [
+        {"image1": a, "image2": b, "rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
+        for (a, b), s in sigmas.pairs.items()
+    ]
     return rows, {"est": colmap.world_from_cam_poses(model), "true": colmap.world_from_cam_poses(exact)}
 
 
-def video_rows(name: str, video: Path, gt: Path, category: str, work: Path,
-               overrides: dict | None = None, *, report: bool = False) -> tuple[list[dict], dict]:
+def video_rows(
+    name: str, video: Path, gt: Path, category: str, work: Path, overrides: dict | None = None, *, report: bool = False
+) -> tuple[list[dict], dict]:
     """Build a source (a video or an image folder) to the pairs stage: its published pairs and
     {est, true} poses. report: print the frames registered and published first."""
     from d2p_data.ground_truth import load_ground_truth
@@ -76,8 +79,10 @@ def video_rows(name: str, video: Path, gt: Path, category: str, work: Path,
     if report:
         stats = [o.stats for o in result.outcomes]
         sfm, gate = (stats[1] if len(stats) > 1 else {}), (stats[2] if len(stats) > 2 else {})
-        print(f"\n{name} ({category}): registered {sfm.get('registered')}/{sfm.get('total')}, published "
-              f"{gate.get('images_after')}")
+        print(
+            f"\n{name} ({category}): registered {sfm.get('registered')}/{sfm.get('total')}, published "
+            f"{gate.get('images_after')}"
+        )
     if result.outcomes[-1].status != "done" or result.outcomes[-1].stage != "pairs":
         raise SystemExit(f"{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
     scene = result.scene
@@ -92,8 +97,9 @@ def fisheye_video(work: Path) -> tuple[Path, Path]:
     video, gt = CACHE / "sigmas_fisheye.mp4", CACHE / "sigmas_fisheye_gt.json"
     if not video.is_file():
         CACHE.mkdir(parents=True, exist_ok=True)
-        spec = OrbitSpec(lens="fisheye", focal=300.0, k1=-0.02, duration_s=20.0, fps=3.0, blurred_window=None,
-                         blur_fraction=0.0)
+        spec = OrbitSpec(
+            lens="fisheye", focal=300.0, k1=-0.02, duration_s=20.0, fps=3.0, blurred_window=None, blur_fraction=0.0
+        )
         make_orbit_video(video, gt, spec)
     return video, gt
 
@@ -112,15 +118,19 @@ def describe(name: str, rows: list[dict], poses: dict | None) -> None:
     rot = np.array([r["rotation_sigma_deg"] for r in rows])
     trans = np.array([r["translation_sigma_deg"] for r in rows])
     summary = uncertainty_summary(rows)
-    print(f"\n{name}: {len(rows)} pairs; sigma rotation median {np.median(rot):.4f} p90 {np.percentile(rot, 90):.4f} "
-          f"max {rot.max():.4f} deg; translation median {np.median(trans):.4f} p90 {np.percentile(trans, 90):.4f} "
-          f"max {trans.max():.4f} deg; less certain than {protocol.UNCERTAIN_REFERENCE_DEG:g} deg: "
-          f"{summary['share_uncertain']:.1%}")
+    print(
+        f"\n{name}: {len(rows)} pairs; sigma rotation median {np.median(rot):.4f} p90 {np.percentile(rot, 90):.4f} "
+        f"max {rot.max():.4f} deg; translation median {np.median(trans):.4f} p90 {np.percentile(trans, 90):.4f} "
+        f"max {trans.max():.4f} deg; less certain than {protocol.UNCERTAIN_REFERENCE_DEG:g} deg: "
+        f"{summary['share_uncertain']:.1%}"
+    )
     if poses is None:
         return
     pairs = [(r["image1"], r["image2"]) for r in rows]
     rot_err, trans_err = relative_pose_errors(poses["est"], poses["true"], pairs)
-    print(f"  true error: rotation median {np.median(rot_err):.4f} deg, translation median {np.median(trans_err):.4f} deg")
+    print(
+        f"  true error: rotation median {np.median(rot_err):.4f} deg, translation median {np.median(trans_err):.4f} deg"
+    )
     for kind, err, sig in (("rotation", rot_err, rot), ("translation", trans_err, trans)):
         c = sigma_calibration(err, sig, kind)
         within = " / ".join(f"{c['within'][k]:.1%}" for k in (1, 2, 3))
@@ -136,8 +146,10 @@ def describe_built(entries: list[list[str]]) -> None:
     for folder, gt in entries:
         scene = SceneDir(Path(folder))
         rows = json.loads(scene.pairs_json_path.read_text())["pairs"]
-        poses = {"est": colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir)),
-                 "true": load_ground_truth(Path(gt), scene)}
+        poses = {
+            "est": colmap.world_from_cam_poses(colmap.read_model(scene.sparse_dir)),
+            "true": load_ground_truth(Path(gt), scene),
+        }
         describe(f"{scene.name} (built)", rows, poses)
 
 
@@ -146,8 +158,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-sigmas"))
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     parser.add_argument("--only", nargs="*")
-    parser.add_argument("--as-real", action="store_true",
-                        help="build the rendered videos without sfm.rendered, with the error-bar terms for real lenses")
+    parser.add_argument(
+        "--as-real",
+        action="store_true",
+        help="build the rendered videos without sfm.rendered, with the error-bar terms for real lenses",
+    )
     parser.add_argument("--built", nargs=2, action="append", metavar=("SCENE_DIR", "EXACT_POSES"), default=[])
     args = parser.parse_args()
     if args.built:
@@ -155,7 +170,10 @@ def main() -> None:
     from statue_matching import prepare_work, real_scenes
 
     prepare_work(args.work, "benchmarks/pose_sigmas.py")
-    want = (lambda n: not args.only or n in args.only)
+
+    def want(name: str) -> bool:
+        return not args.only or name in args.only
+
     for frames, points, seed in ((20, 500, 1), (40, 2000, 2)):
         name = f"synthetic_{frames}"
         if want(name):
@@ -163,11 +181,19 @@ def main() -> None:
     # The rendered videos say so (sfm.rendered: an ideal camera), as the demo's manifest entry does;
     # --as-real builds them as if they were real footage, with the terms for real lenses.
     rendered = {} if args.as_real else {"rendered": True}
-    videos = [("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json",
-               "statues", {"sfm": rendered})]
+    videos = [
+        (
+            "orbit",
+            REPO / "examples" / "orbit" / "orbit.mp4",
+            REPO / "examples" / "orbit" / "orbit_gt.json",
+            "statues",
+            {"sfm": rendered},
+        )
+    ]
     if want("fisheye"):  # reconstructed with a fisheye model, as docs/stages.md says for such lenses
-        videos.append(("fisheye", *fisheye_video(args.work), "statues",
-                       {"sfm": {"camera_model": "RADIAL_FISHEYE", **rendered}}))
+        videos.append(
+            ("fisheye", *fisheye_video(args.work), "statues", {"sfm": {"camera_model": "RADIAL_FISHEYE", **rendered}})
+        )
     for cached, category in (("statue", "statues"), ("hedges", "vegetation")):
         video, gt = CACHE / f"dataset_{cached}_80s.mp4", CACHE / f"dataset_{cached}_80s_gt.json"
         if video.is_file() and gt.is_file():
@@ -177,7 +203,9 @@ def main() -> None:
             describe(name, *video_rows(name, video, gt, category, args.work, overrides))
     from sfm import long_lens_ring
 
-    calibrated = [(n, args.data / "sfm" / n) for n in ("fountain_p11", "herzjesu_p8") if (args.data / "sfm" / n).is_dir()]
+    calibrated = [
+        (n, args.data / "sfm" / n) for n in ("fountain_p11", "herzjesu_p8") if (args.data / "sfm" / n).is_dir()
+    ]
     ring = CACHE / "long_lens_ring"
     if want("long_lens_ring"):
         long_lens_ring(ring)
@@ -195,7 +223,9 @@ def main() -> None:
         spec = SceneSpec(name=name, category="statues", source=folder, anonymise=False)
         result = ingest(spec, args.work, overrides={"sfm": sfm} if sfm else None, until="pairs")
         if result.outcomes[-1].stage == "pairs" and result.outcomes[-1].status == "done":
-            describe(f"{name} (real, no exact poses)", json.loads(result.scene.pairs_json_path.read_text())["pairs"], None)
+            describe(
+                f"{name} (real, no exact poses)", json.loads(result.scene.pairs_json_path.read_text())["pairs"], None
+            )
         else:
             print(f"\n{name}: stopped at {result.outcomes[-1].stage} ({result.outcomes[-1].status})")
 

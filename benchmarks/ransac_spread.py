@@ -53,8 +53,10 @@ def main() -> None:
     print(f"{'estimator':<10} {'mean':>7} {'std':>6} {'min':>7} {'max':>7}  per seed")
     for estimator, values in maa.items():
         v = np.array(values)
-        print(f"{estimator:<10} {v.mean():7.2f} {v.std():6.2f} {v.min():7.2f} {v.max():7.2f}  "
-              + " ".join(f"{x:.2f}" for x in v))
+        print(
+            f"{estimator:<10} {v.mean():7.2f} {v.std():6.2f} {v.min():7.2f} {v.max():7.2f}  "
+            + " ".join(f"{x:.2f}" for x in v)
+        )
     widest = sorted(errors.items(), key=lambda kv: np.ptp(kv[1]), reverse=True)[:5]
     print("widest pose-error spread over the seeds (estimator, pair, matches, min..max deg):")
     for (estimator, a, b), values in widest:

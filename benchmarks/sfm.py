@@ -43,15 +43,22 @@ def bare_pycolmap(image_dir: Path, names: list[str], work: Path, threads: int) -
     extraction.sift.max_num_features = 8192
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "RADIAL"
-    pycolmap.extract_features(work / "database.db", image_dir, image_names=names,
-                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        work / "database.db",
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0
-    pycolmap.match_exhaustive(work / "database.db", matching_options=matching,
-                              verification_options=verification, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(
+        work / "database.db", matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+    )
     pycolmap.set_random_seed(0)
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = 1  # the stage maps on one thread (deterministic bundle adjustment)
@@ -90,8 +97,7 @@ def long_lens_ring(folder: Path, views: int = 47, focal_ratio: float = 2.4) -> P
     if images.is_dir() and len(list(images.iterdir())) == views and (folder / "gt_poses.json").is_file():
         return images
     images.mkdir(parents=True, exist_ok=True)
-    spec = OrbitSpec(focal=640 * focal_ratio, k1=0.0, duration_s=views, fps=1.0, blur_fraction=0.0,
-                     blurred_window=None)
+    spec = OrbitSpec(focal=640 * focal_ratio, k1=0.0, duration_s=views, fps=1.0, blur_fraction=0.0, blurred_window=None)
     order = np.random.default_rng(5).permutation(views)
     poses = []
     for k, frame in enumerate(render_orbit(spec)):
@@ -109,9 +115,10 @@ def long_lens_ring(folder: Path, views: int = 47, focal_ratio: float = 2.4) -> P
 
 
 def registration(data: Path, work: Path) -> None:
+    from statue_matching import real_scenes
+
     from d2p_data.ingest import ingest
     from d2p_data.manifest import SceneSpec
-    from statue_matching import real_scenes
 
     sources = [(name, folder, sfm) for name, folder, sfm in real_scenes(data)]
     sources.append(("long_lens_ring", long_lens_ring(REPO / "benchmarks" / ".cache" / "long_lens_ring"), None))
@@ -119,23 +126,31 @@ def registration(data: Path, work: Path) -> None:
     for name, folder, sfm in sources:
         plain, total, plain_s = plain_pycolmap(folder, work / "plain" / name)
         start = time.perf_counter()
-        result = ingest(SceneSpec(name=name, category="statues", source=folder, anonymise=False), work / "ours",
-                        overrides={"sfm": sfm} if sfm else None, until="gate")
+        result = ingest(
+            SceneSpec(name=name, category="statues", source=folder, anonymise=False),
+            work / "ours",
+            overrides={"sfm": sfm} if sfm else None,
+            until="gate",
+        )
         seconds = time.perf_counter() - start
         stats = {o.stage: o.stats for o in result.outcomes}
         ours = stats.get("sfm", {}).get("registered", 0)
         kept = stats.get("gate", {}).get("images_after", 0)
         worse += ours < plain
-        print(f"3. {name:<15} plain pycolmap {plain:>3}/{total} ({plain_s:5.1f} s); "
-              f"statue preset sfm {ours:>3}/{total}, "
-              f"gate keeps {kept:>3} ({seconds:5.1f} s, frames stage included){'  FEWER' if ours < plain else ''}")
-    print(f"registration: {len(sources) - worse} of {len(sources)} scenes register at least as many frames "
-          "as plain pycolmap")
+        print(
+            f"3. {name:<15} plain pycolmap {plain:>3}/{total} ({plain_s:5.1f} s); "
+            f"statue preset sfm {ours:>3}/{total}, "
+            f"gate keeps {kept:>3} ({seconds:5.1f} s, frames stage included){'  FEWER' if ours < plain else ''}"
+        )
+    print(
+        f"registration: {len(sources) - worse} of {len(sources)} scenes register at least as many frames "
+        "as plain pycolmap"
+    )
 
 
 def prepare_scene(source: Path, root: Path, **overrides):
-    from d2p_data.manifest import SceneSpec
     from d2p_data.ingest import ingest
+    from d2p_data.manifest import SceneSpec
 
     spec = SceneSpec(name="bench", category="statues", source=source)
     return ingest(spec, root, until="frames", overrides=overrides).scene
@@ -179,18 +194,23 @@ def main() -> None:
             bare.append(bare_pycolmap(scene.frames_dir, names, work / "bare", args.threads))
             stage.append(stage_time(scene, args.threads, matching="exhaustive")[0])
         overhead = min(stage) / min(bare)
-        print(f"1. {args.images.name} ({len(names)} images): bare pycolmap {min(bare):.2f} s, "
-              f"sfm stage {min(stage):.2f} s, overhead ratio {overhead:.3f}")
+        print(
+            f"1. {args.images.name} ({len(names)} images): bare pycolmap {min(bare):.2f} s, "
+            f"sfm stage {min(stage):.2f} s, overhead ratio {overhead:.3f}"
+        )
 
         orbit = prepare_scene(REPO / "examples" / "orbit" / "orbit.mp4", work / "orbit", frames={"fps": 2.4})
         frames = len(json.loads(orbit.frames_index_path.read_text())["kept"])
         print(f"2. orbit video at 2.4 FPS: {frames} frames")
-        for label, sfm in (("exhaustive", {"matching": "exhaustive"}),
-                           ("sequential", {"matching": "sequential", "sequential_overlap": 10,
-                                           "loop_closure_stride": 10})):
+        for label, sfm in (
+            ("exhaustive", {"matching": "exhaustive"}),
+            ("sequential", {"matching": "sequential", "sequential_overlap": 10, "loop_closure_stride": 10}),
+        ):
             seconds, stats = stage_time(orbit, args.threads, **sfm)
-            print(f"   {label:<10}: {seconds:6.1f} s, registered {stats['registered']}/{stats['total']}, "
-                  f"mean reprojection error {stats['mean_reprojection_error']} px")
+            print(
+                f"   {label:<10}: {seconds:6.1f} s, registered {stats['registered']}/{stats['total']}, "
+                f"mean reprojection error {stats['mean_reprojection_error']} px"
+            )
         print(f"sfm stage / bare pycolmap: {overhead:.3f} (goal <= 1.10)")
     finally:
         shutil.rmtree(work, ignore_errors=True)

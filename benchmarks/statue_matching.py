@@ -38,7 +38,11 @@ def parse_setting(text: str) -> dict:
     if mode == "exhaustive":
         return {"matching": "exhaustive"}
     if mode == "retrieval" and len(numbers) == 2:
-        return {"matching": "retrieval", "retrieval_neighbours": int(numbers[0]), "retrieval_candidates": int(numbers[1])}
+        return {
+            "matching": "retrieval",
+            "retrieval_neighbours": int(numbers[0]),
+            "retrieval_candidates": int(numbers[1]),
+        }
     if mode == "sequential" and len(numbers) == 2:
         return {"matching": "sequential", "sequential_overlap": int(numbers[0]), "loop_closure_stride": int(numbers[1])}
     raise SystemExit(f"not a setting: {text} (exhaustive, retrieval:N:C or sequential:N:K)")
@@ -60,10 +64,17 @@ def build(source: Path, name: str, setting: str, work: Path, gt: Path | None, sf
     poses = colmap.world_from_cam_poses(colmap.read_model(folder)) if folder else {}
     truth = ground_truth_summary(result.scene, gt) if gt else None
     selection = json.loads(result.scene.sfm_summary_path.read_text()).get("pair_selection", {})
-    return {"setting": setting, "seconds": seconds, "sfm_s": sfm.seconds if sfm else 0.0,
-            "pairs": selection.get("pairs"), "registered": set(poses), "poses": poses,
-            "total": (sfm.stats if sfm else {}).get("total"),
-            "status": result.outcomes[-1].status, "truth": truth}
+    return {
+        "setting": setting,
+        "seconds": seconds,
+        "sfm_s": sfm.seconds if sfm else 0.0,
+        "pairs": selection.get("pairs"),
+        "registered": set(poses),
+        "poses": poses,
+        "total": (sfm.stats if sfm else {}).get("total"),
+        "status": result.outcomes[-1].status,
+        "truth": truth,
+    }
 
 
 def relative_rotation_differences(a: dict, b: dict) -> np.ndarray:
@@ -80,17 +91,22 @@ def relative_rotation_differences(a: dict, b: dict) -> np.ndarray:
 def real_scenes(data: Path) -> list[tuple[str, Path, dict | None]]:
     """The real image folders of <data>/sfm there are: (name, folder, the scene's sfm options;
     sacre_coeur's photos come from 10 cameras)."""
-    listed = (("kermit", data / "sfm" / "kermit", None), ("lund", data / "sfm" / "lund", None),
-              ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"}),
-              ("fountain_p11", data / "sfm" / "fountain_p11" / "images", None),
-              ("herzjesu_p8", data / "sfm" / "herzjesu_p8" / "images", None))
+    listed = (
+        ("kermit", data / "sfm" / "kermit", None),
+        ("lund", data / "sfm" / "lund", None),
+        ("sacre_coeur", data / "sfm" / "sacre_coeur" / "images", {"camera_mode": "per_image"}),
+        ("fountain_p11", data / "sfm" / "fountain_p11" / "images", None),
+        ("herzjesu_p8", data / "sfm" / "herzjesu_p8" / "images", None),
+    )
     return [entry for entry in listed if entry[1].is_dir()]
 
 
 def default_sources(data: Path, video: bool) -> list[tuple[str, Path, Path | None, dict | None]]:
     """(name, source, exact poses or None, sfm options of the scene)."""
     found = [(name, folder, None, sfm) for name, folder, sfm in real_scenes(data)]
-    found.append(("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json", None))
+    found.append(
+        ("orbit", REPO / "examples" / "orbit" / "orbit.mp4", REPO / "examples" / "orbit" / "orbit_gt.json", None)
+    )
     statue = CACHE / "dataset_statue_80s.mp4"
     if video and statue.is_file():
         found.append(("statue80", statue, CACHE / "dataset_statue_80s_gt.json", None))
@@ -119,14 +135,21 @@ def main() -> None:
     parser.add_argument("--setting", nargs="+", default=["retrieval:5:5"])
     parser.add_argument("--work", type=Path, default=Path("/tmp/d2p-bench-matching"))
     parser.add_argument("--only", nargs="*", help="names of the default sources to run")
-    parser.add_argument("--no-video", action="store_true",
-                        help="leave out the 80-frame statue video (benchmarks/dataset.py --compare-with compares it)")
+    parser.add_argument(
+        "--no-video",
+        action="store_true",
+        help="leave out the 80-frame statue video (benchmarks/dataset.py --compare-with compares it)",
+    )
     args = parser.parse_args()
-    sources = ([(p.stem, p, None, None) for p in args.source] if args.source else default_sources(args.data, not args.no_video))
+    sources = (
+        [(p.stem, p, None, None) for p in args.source] if args.source else default_sources(args.data, not args.no_video)
+    )
     if args.only:
         sources = [s for s in sources if s[0] in args.only]
-    print(f"{'source':<12} {'setting':<16} {'pairs':>6} {'sfm s':>7} {'registered':>10} {'same':>5} "
-          f"{'relrot med':>10} {'relrot max':>10} {'rot vs exact':>12}")
+    print(
+        f"{'source':<12} {'setting':<16} {'pairs':>6} {'sfm s':>7} {'registered':>10} {'same':>5} "
+        f"{'relrot med':>10} {'relrot max':>10} {'rot vs exact':>12}"
+    )
     prepare_work(args.work, "benchmarks/statue_matching.py --work")
     verdicts = {}
     for name, source, gt, sfm in sources:
@@ -141,15 +164,20 @@ def main() -> None:
             worst = float(np.max(diffs)) if len(diffs) else float("nan")
             truth = run["truth"] or {}
             exact = f"{truth['rotation_median_deg']:.3f}" if "rotation_median_deg" in truth else "-"
-            print(f"{name:<12} {setting:<16} {run['pairs'] or 0:6d} {run['sfm_s']:7.1f} "
-                  f"{len(run['registered']):>4}/{run['total'] or 0:<5} {'yes' if same else 'NO':>5} "
-                  f"{med:10.4f} {worst:10.4f} {exact:>12}", flush=True)
+            print(
+                f"{name:<12} {setting:<16} {run['pairs'] or 0:6d} {run['sfm_s']:7.1f} "
+                f"{len(run['registered']):>4}/{run['total'] or 0:<5} {'yes' if same else 'NO':>5} "
+                f"{med:10.4f} {worst:10.4f} {exact:>12}",
+                flush=True,
+            )
             if setting != "exhaustive":
                 verdicts.setdefault(setting, []).append(same and med <= 0.05 and worst <= 0.2)
         shutil.rmtree(work, ignore_errors=True)
     for setting, ok in verdicts.items():
-        print(f"{setting}: {'meets' if all(ok) else 'does NOT meet'} the rule on {sum(ok)}/{len(ok)} sources "
-              "(same frames, relative rotations within 0.05 deg median, 0.2 deg max of exhaustive)")
+        print(
+            f"{setting}: {'meets' if all(ok) else 'does NOT meet'} the rule on {sum(ok)}/{len(ok)} sources "
+            "(same frames, relative rotations within 0.05 deg median, 0.2 deg max of exhaustive)"
+        )
 
 
 if __name__ == "__main__":

@@ -10,9 +10,17 @@ on first use, so `import d2p_data` stays cheap.
 # Loading the system zlib first makes every later library bind to it.
 import zlib  # noqa: F401
 
-from ._version import __version__  # noqa: E402
-__all__ = ["build_dataset", "crosscheck_scene", "ingest_source", "open_scene", "protocol", "run_stages",
-           "validate_path"]
+from ._version import __version__ as __version__  # noqa: E402
+
+__all__ = [
+    "build_dataset",
+    "crosscheck_scene",
+    "ingest_source",
+    "open_scene",
+    "protocol",
+    "run_stages",
+    "validate_path",
+]
 
 
 def __getattr__(name: str):

@@ -36,9 +36,14 @@ MIN_AREA_RATIO = 0.8
 # folds over or swells the image, the lens bends more than the family can describe, and a
 # camera without distortion would only hide it (a fisheye orbit refit to SIMPLE_PINHOLE passed
 # the error gate at 0.93 px as a 130 deg pinhole, its poses bent by the distortion it ignored).
-SIMPLER = {"FULL_OPENCV": "OPENCV", "OPENCV": "RADIAL", "RADIAL": "SIMPLE_RADIAL",
-           "THIN_PRISM_FISHEYE": "OPENCV_FISHEYE", "OPENCV_FISHEYE": "RADIAL_FISHEYE",
-           "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE"}
+SIMPLER = {
+    "FULL_OPENCV": "OPENCV",
+    "OPENCV": "RADIAL",
+    "RADIAL": "SIMPLE_RADIAL",
+    "THIN_PRISM_FISHEYE": "OPENCV_FISHEYE",
+    "OPENCV_FISHEYE": "RADIAL_FISHEYE",
+    "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE",
+}
 # Directions and radial steps of the invertibility scan; rays up to 80 deg off the axis.
 _DIRECTIONS = 72
 _STEPS = 2000
@@ -62,12 +67,19 @@ class CameraCheck:
     def reason(self) -> str:
         if not self.invertible:
             return f"camera {self.camera_id} ({self.model}): the distortion folds over inside the image"
-        return (f"camera {self.camera_id} ({self.model}): undistorted it has {self.area_ratio:.2f}x the pixels "
-                f"of the original (allowed {MIN_AREA_RATIO:g}-{MAX_AREA_RATIO:g}x)")
+        return (
+            f"camera {self.camera_id} ({self.model}): undistorted it has {self.area_ratio:.2f}x the pixels "
+            f"of the original (allowed {MIN_AREA_RATIO:g}-{MAX_AREA_RATIO:g}x)"
+        )
 
     def as_dict(self) -> dict:
-        return {"camera_id": self.camera_id, "model": self.model, "invertible": self.invertible,
-                "undistorted_area_ratio": round(self.area_ratio, 4), "plausible": self.plausible}
+        return {
+            "camera_id": self.camera_id,
+            "model": self.model,
+            "invertible": self.invertible,
+            "undistorted_area_ratio": round(self.area_ratio, 4),
+            "plausible": self.plausible,
+        }
 
 
 def invertible(camera) -> bool:
@@ -99,8 +111,13 @@ def invertible(camera) -> bool:
 
 def check_camera(camera) -> CameraCheck:
     width, height = colmap.undistorted_size(camera)
-    return CameraCheck(int(camera.camera_id), colmap.camera_model_name(camera), invertible(camera),
-                       width * height / float(camera.width * camera.height), (width, height))
+    return CameraCheck(
+        int(camera.camera_id),
+        colmap.camera_model_name(camera),
+        invertible(camera),
+        width * height / float(camera.width * camera.height),
+        (width, height),
+    )
 
 
 def check_cameras(recon) -> list[CameraCheck]:
@@ -129,12 +146,12 @@ def record_problem(record: dict, published_size: tuple[int, int]) -> str | None:
 
     cid = record.get("camera_id")
     width, height, params = record.get("width"), record.get("height"), record.get("params")
-    sizes_ok = all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_IMAGE_SIDE
-                   for v in (width, height))
+    sizes_ok = all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_IMAGE_SIDE for v in (width, height))
     if not sizes_ok:
         return f"camera {cid}: size {width!r} x {height!r} is not two whole numbers in 1..{MAX_IMAGE_SIDE}"
-    if not isinstance(params, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                               and math.isfinite(v) for v in params):
+    if not isinstance(params, list) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in params
+    ):
         return f"camera {cid}: params are not a list of finite numbers"
     try:
         info = colmap.camera_model_info(str(record.get("model")))
@@ -153,8 +170,10 @@ def record_problem(record: dict, published_size: tuple[int, int]) -> str | None:
         return f"camera {cid}: a distortion parameter beyond +-{MAX_DISTORTION_PARAM:g}"
     ratio = published_size[0] * published_size[1] / float(width * height)
     if not (MIN_AREA_RATIO * 0.5 <= ratio <= MAX_AREA_RATIO * 2):
-        return (f"camera {cid}: {width}x{height} cannot have become the published {published_size[0]}x"
-                f"{published_size[1]} camera by undistortion")
+        return (
+            f"camera {cid}: {width}x{height} cannot have become the published {published_size[0]}x"
+            f"{published_size[1]} camera by undistortion"
+        )
     return None
 
 
@@ -179,10 +198,14 @@ def wide_lens_hint(recon) -> str | None:
         name = colmap.camera_model_name(camera)
         horizontal, vertical = colmap.field_of_view_deg(camera)
         if max(horizontal, vertical) > WIDE_LENS_FOV_DEG:
-            return (f"camera {cid} ({name}) spans {horizontal:.0f} x {vertical:.0f} deg: a wide (fisheye) lens that "
-                    f"a rectilinear model cannot follow; {_FISHEYE_FIX}")
+            return (
+                f"camera {cid} ({name}) spans {horizontal:.0f} x {vertical:.0f} deg: a wide (fisheye) lens that "
+                f"a rectilinear model cannot follow; {_FISHEYE_FIX}"
+            )
         check = check_camera(camera)
         if not check.plausible:
-            return (f"{check.reason()}: a rectilinear model fits such a distortion to a wide (fisheye) lens; if the "
-                    f"footage is from one, {_FISHEYE_FIX}")
+            return (
+                f"{check.reason()}: a rectilinear model fits such a distortion to a wide (fisheye) lens; if the "
+                f"footage is from one, {_FISHEYE_FIX}"
+            )
     return None

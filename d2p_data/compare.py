@@ -54,8 +54,9 @@ class PoseComparison:
         }
 
 
-def compare_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
-                  true: dict[str, tuple[np.ndarray, np.ndarray]]) -> PoseComparison:
+def compare_poses(
+    est: dict[str, tuple[np.ndarray, np.ndarray]], true: dict[str, tuple[np.ndarray, np.ndarray]]
+) -> PoseComparison:
     """Both dicts: name -> (R_world_from_cam (3,3), camera centre (3,)). Compares common names."""
     names = sorted(set(est) & set(true))
     if len(names) < 3:
@@ -78,12 +79,15 @@ def compare_poses(est: dict[str, tuple[np.ndarray, np.ndarray]],
     return PoseComparison(len(names), np.array(rot_err), np.array(pos_err), np.array(rel), tuple(names))
 
 
-def relative_pose_errors(est: dict[str, tuple[np.ndarray, np.ndarray]],
-                         true: dict[str, tuple[np.ndarray, np.ndarray]],
-                         pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+def relative_pose_errors(
+    est: dict[str, tuple[np.ndarray, np.ndarray]],
+    true: dict[str, tuple[np.ndarray, np.ndarray]],
+    pairs: list[tuple[str, str]],
+) -> tuple[np.ndarray, np.ndarray]:
     """Per pair (name1, name2): the angle (deg) of the relative rotation's error and between the
     two relative translation directions, as D2P scores a pair (cam2 from cam1); both are
     independent of the models' gauge, so no alignment is needed."""
+
     def relative(poses, a, b):
         (Ra, ca), (Rb, cb) = poses[a], poses[b]  # world_from_cam rotations, centres
         R = Rb.T @ Ra

@@ -43,9 +43,11 @@ from . import protocol
 from .categories import CATEGORY_DEFAULTS
 from .compare import compare_poses, relative_pose_errors
 from .errors import InputError
+from .ingest import ingest, write_report
 from .io import colmap
 from .io.fsutil import atomic_write_json, check_replaceable_dir, exclusive_lock, mark_owned
 from .log import get_logger
+from .manifest import SceneSpec
 from .scene import SceneDir, read_json_file
 
 log = get_logger(__name__)
@@ -71,8 +73,9 @@ def other_backend(sfm_options: dict) -> str:
 
 def preset_for(backend: str) -> str:
     """The built-in category whose preset uses `backend` (statues: SIFT, vegetation: ALIKED + LightGlue)."""
-    return next(name for name, preset in CATEGORY_DEFAULTS.items()
-                if preset.get("sfm", {}).get("feature_backend") == backend)
+    return next(
+        name for name, preset in CATEGORY_DEFAULTS.items() if preset.get("sfm", {}).get("feature_backend") == backend
+    )
 
 
 def flag(difference_deg: float, sigma_deg: float) -> bool:
@@ -82,8 +85,11 @@ def flag(difference_deg: float, sigma_deg: float) -> bool:
 def assumptions(meta: dict) -> list[tuple[str, dict]]:
     """(what the variant assumes, assumption_variant's arguments) for this scene."""
     refined = ((meta.get("gate") or {}).get("principal_point") or {}).get("refined", False)
-    point = (("principal point held at the image centre", {"principal_point": "centre"}) if refined else
-             ("principal point free", {"principal_point": "free"}))
+    point = (
+        ("principal point held at the image centre", {"principal_point": "centre"})
+        if refined
+        else ("principal point free", {"principal_point": "free"})
+    )
     return [point, ("radial distortion left in the images (RADIAL refined)", {"camera_model": "RADIAL"})]
 
 
@@ -94,23 +100,33 @@ def sensitivity(published, pairs: list[tuple[str, str]], meta: dict) -> list[dic
     for label, change in assumptions(meta):
         variant = colmap.assumption_variant(published, **change)
         rot, trans = relative_pose_errors(colmap.world_from_cam_poses(variant), ref, pairs)
-        rows.append({"assumption": label, "pairs": len(pairs),
-                     "median_rotation_diff_deg": round(float(np.median(rot)), 6) if len(rot) else None,
-                     "max_rotation_diff_deg": round(float(np.max(rot)), 6) if len(rot) else None,
-                     "median_translation_diff_deg": round(float(np.median(trans)), 6) if len(trans) else None,
-                     "max_translation_diff_deg": round(float(np.max(trans)), 6) if len(trans) else None,
-                     "mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(variant)).mean, 4)})
+        rows.append(
+            {
+                "assumption": label,
+                "pairs": len(pairs),
+                "median_rotation_diff_deg": round(float(np.median(rot)), 6) if len(rot) else None,
+                "max_rotation_diff_deg": round(float(np.max(rot)), 6) if len(rot) else None,
+                "median_translation_diff_deg": round(float(np.median(trans)), 6) if len(trans) else None,
+                "max_translation_diff_deg": round(float(np.max(trans)), 6) if len(trans) else None,
+                "mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(variant)).mean, 4),
+            }
+        )
     return rows
 
 
 def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResult:
-    from .ingest import ingest
-    from .manifest import SceneSpec
 
-    if not scene.exists() or not scene.sparse_dir.is_dir() or not scene.images_dir.is_dir() \
-            or not scene.pairs_json_path.is_file():
-        raise InputError("not a published scene (no images/, sparse/ and pairs.json)", path=scene.root,
-                         hint="run 'd2p-data ingest' on its source first, through the pairs stage")
+    if (
+        not scene.exists()
+        or not scene.sparse_dir.is_dir()
+        or not scene.images_dir.is_dir()
+        or not scene.pairs_json_path.is_file()
+    ):
+        raise InputError(
+            "not a published scene (no images/, sparse/ and pairs.json)",
+            path=scene.root,
+            hint="run 'd2p-data ingest' on its source first, through the pairs stage",
+        )
     meta = scene.read_meta()
     sfm = (meta.get("options") or {}).get("sfm") or {}
     backend = other_backend(sfm)
@@ -124,10 +140,18 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
             second.root.mkdir(parents=True)
             mark_owned(second.root, OWNER)
         largest = max(max(c["width"], c["height"]) for c in colmap.camera_summaries(published))
-        overrides = {"frames": {"max_size": largest, "blur_threshold": 0.0},
-                     "sfm": {"camera_mode": sfm.get("camera_mode", "single"), "num_threads": num_threads}}
-        spec = SceneSpec(name=scene.name, category=category, source=scene.images_dir, anonymise=False,
-                         licence="(crosscheck)", device="(crosscheck)")
+        overrides = {
+            "frames": {"max_size": largest, "blur_threshold": 0.0},
+            "sfm": {"camera_mode": sfm.get("camera_mode", "single"), "num_threads": num_threads},
+        }
+        spec = SceneSpec(
+            name=scene.name,
+            category=category,
+            source=scene.images_dir,
+            anonymise=False,
+            licence="(crosscheck)",
+            device="(crosscheck)",
+        )
         log.info("crosscheck: %s reconstructed again with %s (the %s preset)", scene.name, backend, category)
         result = ingest(spec, second.root, overrides=overrides, until="gate", scene_root=second.root)
         last = result.outcomes[-1]
@@ -136,7 +160,6 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
         published_pairs = [(r["image1"], r["image2"]) for r in pairs_record.get("pairs", [])]
         record["assumptions"] = sensitivity(published, published_pairs, meta)
         atomic_write_json(scene.crosscheck_path, record)
-    from .ingest import write_report
 
     write_report(scene)  # with its Crosscheck section
     return CrosscheckResult(scene, record)
@@ -148,15 +171,33 @@ def _second_names(second: SceneDir) -> dict[str, str]:
     return {r["name"]: r["source_name"] for r in index.get("kept", [])}
 
 
-def compare(scene: SceneDir, published, pairs_record: dict, second: SceneDir, backend: str,
-            stage: str, status: str, reason: str | None) -> dict:
+def compare(
+    scene: SceneDir,
+    published,
+    pairs_record: dict,
+    second: SceneDir,
+    backend: str,
+    stage: str,
+    status: str,
+    reason: str | None,
+) -> dict:
     pairs = [(r["image1"], r["image2"]) for r in pairs_record.get("pairs", [])]
-    sigma = {(r["image1"], r["image2"]): (r.get("rotation_sigma_deg"), r.get("translation_sigma_deg"))
-             for r in pairs_record.get("pairs", [])}
+    sigma = {
+        (r["image1"], r["image2"]): (r.get("rotation_sigma_deg"), r.get("translation_sigma_deg"))
+        for r in pairs_record.get("pairs", [])
+    }
     ref = colmap.world_from_cam_poses(published)
-    record = {"scene": scene.name, "second_backend": backend, "second_stopped_at": stage, "second_status": status,
-              "second_reason": reason, "rule": f"flagged when a difference exceeds {FLAG_SIGMAS:g} sigma of the "
-              f"difference and {FLAG_FLOOR_DEG:g} deg", "images": [], "pairs": [], "summary": {}}
+    record = {
+        "scene": scene.name,
+        "second_backend": backend,
+        "second_stopped_at": stage,
+        "second_status": status,
+        "second_reason": reason,
+        "rule": f"flagged when a difference exceeds {FLAG_SIGMAS:g} sigma of the difference and {FLAG_FLOOR_DEG:g} deg",
+        "images": [],
+        "pairs": [],
+        "summary": {},
+    }
     if stage != "gate" or status != "done" or not second.gated_model_dir.is_dir():
         record["summary"] = {"pairs": len(pairs), "pairs_checked": 0, "pairs_flagged": 0}
         return record
@@ -167,9 +208,10 @@ def compare(scene: SceneDir, published, pairs_record: dict, second: SceneDir, ba
     common = set(ref) & set(other)
     if len(common) >= 3:
         comparison = compare_poses(other, ref)
-        record["images"] = [{"name": n, "rotation_diff_deg": round(float(r), 6), "position_diff_rel": round(float(d), 6)}
-                            for n, r, d in zip(comparison.names, comparison.rotation_error_deg,
-                                               comparison.position_error)]
+        record["images"] = [
+            {"name": n, "rotation_diff_deg": round(float(r), 6), "position_diff_rel": round(float(d), 6)}
+            for n, r, d in zip(comparison.names, comparison.rotation_error_deg, comparison.position_error)
+        ]
     second_sigmas = {}
     if both:
         inverse = {v: k for k, v in names.items()}
@@ -180,19 +222,30 @@ def compare(scene: SceneDir, published, pairs_record: dict, second: SceneDir, ba
         s2 = second_sigmas[(a, b)]
         s_rot = float(np.hypot(sigma[(a, b)][0] or 0.0, s2.rotation_deg))
         s_trans = float(np.hypot(sigma[(a, b)][1] or 0.0, s2.translation_deg))
-        record["pairs"].append({"image1": a, "image2": b, "rotation_diff_deg": round(float(dr), 6),
-                                "translation_diff_deg": round(float(dt), 6), "rotation_sigma_deg": round(s_rot, 6),
-                                "translation_sigma_deg": round(s_trans, 6),
-                                "flagged": bool(flag(dr, s_rot) or flag(dt, s_trans))})
+        record["pairs"].append(
+            {
+                "image1": a,
+                "image2": b,
+                "rotation_diff_deg": round(float(dr), 6),
+                "translation_diff_deg": round(float(dt), 6),
+                "rotation_sigma_deg": round(s_rot, 6),
+                "translation_sigma_deg": round(s_trans, 6),
+                "flagged": bool(flag(dr, s_rot) or flag(dt, s_trans)),
+            }
+        )
     rows = record["pairs"]
     record["summary"] = {
-        "pairs": len(pairs), "pairs_checked": len(rows), "pairs_flagged": sum(r["flagged"] for r in rows),
-        "images": len(ref), "images_registered_by_both": len(common),
+        "pairs": len(pairs),
+        "pairs_checked": len(rows),
+        "pairs_flagged": sum(r["flagged"] for r in rows),
+        "images": len(ref),
+        "images_registered_by_both": len(common),
         "median_rotation_diff_deg": _median(rows, "rotation_diff_deg"),
         "max_rotation_diff_deg": _max(rows, "rotation_diff_deg"),
         "median_translation_diff_deg": _median(rows, "translation_diff_deg"),
         "max_translation_diff_deg": _max(rows, "translation_diff_deg"),
-        "second_mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(model)).mean, 4)}
+        "second_mean_error_px": round(protocol.reprojection_check(colmap.reprojection_errors(model)).mean, 4),
+    }
     return record
 
 

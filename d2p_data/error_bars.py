@@ -44,6 +44,7 @@ import math
 from dataclasses import dataclass
 
 from . import principal_point
+from .io import colmap
 
 SYSTEMATIC_DEG = {"sift": 0.04, "aliked_lightglue": 0.06}
 MAX_SYSTEMATIC_DEG = 10.0
@@ -58,8 +59,11 @@ class ErrorBarInputs:
     square_pixels: bool = True  # one focal length per square-pixel camera in the covariance
 
     def record(self) -> dict:
-        return {"principal_point_tilt_deg": [round(v, 8) for v in self.principal_point_tilt_deg],
-                "floor_deg": round(self.floor_deg, 8), "square_pixels": self.square_pixels}
+        return {
+            "principal_point_tilt_deg": [round(v, 8) for v in self.principal_point_tilt_deg],
+            "floor_deg": round(self.floor_deg, 8),
+            "square_pixels": self.square_pixels,
+        }
 
     def arguments(self) -> tuple:
         """published_pair_sigmas's arguments after the model and the pairs."""
@@ -85,8 +89,10 @@ def _per_backend(table: dict, sfm_options: dict, image_size: tuple[int, int]) ->
     per_keypoint = table.get(sfm_options.get("feature_backend"))
     side = keypoint_image_side(sfm_options)
     if per_keypoint is None or not isinstance(side, int) or isinstance(side, bool) or side <= 0:
-        raise ValueError(f"scene.json's options.sfm name no known feature backend and image size "
-                         f"({sfm_options.get('feature_backend')!r}, {side!r})")
+        raise ValueError(
+            f"scene.json's options.sfm name no known feature backend and image size "
+            f"({sfm_options.get('feature_backend')!r}, {side!r})"
+        )
     long_side = max(image_size)
     return per_keypoint * long_side / min(long_side, side)
 
@@ -113,7 +119,6 @@ def floor_deg(systematic: float) -> float:
 def _adjusted_camera(meta: dict):
     """The camera the gate adjusted (scene.json gate.cameras; the median focal length where
     there are several), as (focal px, width, height)."""
-    from .io import colmap
 
     records = (meta.get("gate") or {}).get("cameras") or []
     if not records or not isinstance(records, list):
@@ -140,10 +145,15 @@ def inputs(meta: dict) -> ErrorBarInputs:
     sfm_options = (meta.get("options") or {}).get("sfm") or {}
     if "systematic_deg" not in gate:  # gated when the floor was pixels
         legacy = _per_backend(LEGACY_SYSTEMATIC_PX, sfm_options, (width, height))
-        return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), math.degrees(math.sqrt(2.0) * legacy / focal))
+        return ErrorBarInputs(
+            tuple(math.degrees(v / focal) for v in sigma), math.degrees(math.sqrt(2.0) * legacy / focal)
+        )
     systematic = systematic_deg(sfm_options, (width, height))
     recorded = gate["systematic_deg"]
-    if not (isinstance(recorded, (int, float)) and not isinstance(recorded, bool)
-            and math.isclose(recorded, systematic, rel_tol=1e-6, abs_tol=1e-9)):
+    if not (
+        isinstance(recorded, (int, float))
+        and not isinstance(recorded, bool)
+        and math.isclose(recorded, systematic, rel_tol=1e-6, abs_tol=1e-9)
+    ):
         raise ValueError(f"gate.systematic_deg is {recorded!r}, not the {systematic:g} deg the sfm options give")
     return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), floor_deg(systematic))

@@ -28,7 +28,8 @@ log = get_logger(__name__)
 @dataclass(frozen=True, kw_only=True)
 class GateOptions:
     max_mean_error: float = protocol.MAX_MEAN_REPROJECTION_ERROR_PX
-    """The model passes when its mean reprojection error (px, over all observations) is below this (at most the protocol's 1 px)."""
+    """The model passes when its mean reprojection error (px, over all observations) is below this (at most the
+    protocol's 1 px)."""
     max_image_error: float = 2.0
     """An image whose own mean error (px) exceeds this is removed, worst first."""
     soft_sharpness: float = 0.7
@@ -49,8 +50,16 @@ class GateOptions:
 
     def __post_init__(self) -> None:
         protocol.check_error_limit(self.max_mean_error, "max_mean_error")
-        check_bounds(self, {"soft_sharpness": (0, 1), "min_image_observations": (0, 1 << 20),
-                            "max_steps": (1, 10_000), "max_image_error": (0, 1e4), "max_observation_error": (0, 1e4)})
+        check_bounds(
+            self,
+            {
+                "soft_sharpness": (0, 1),
+                "min_image_observations": (0, 1 << 20),
+                "max_steps": (1, 10_000),
+                "max_image_error": (0, 1e4),
+                "max_observation_error": (0, 1e4),
+            },
+        )
         if self.max_image_error <= 0 or self.max_observation_error <= 0:
             raise ValueError("error thresholds must be > 0")
         if not 0 <= self.max_removed_fraction < 1:
@@ -74,8 +83,9 @@ def error_stats(recon) -> ErrorStats:
     errors = colmap.reprojection_errors(recon, undistorted=True)
     check = protocol.reprojection_check(errors)
     per_image = {name: float(e.mean()) if e.size else 0.0 for name, e in errors.items()}
-    return ErrorStats(check.mean, len(errors), check.observations, per_image,
-                      {n: int(e.size) for n, e in errors.items()})
+    return ErrorStats(
+        check.mean, len(errors), check.observations, per_image, {n: int(e.size) for n, e in errors.items()}
+    )
 
 
 def weak_images(stats: ErrorStats, opts: GateOptions) -> list[str]:
@@ -127,9 +137,16 @@ class GateOutcome:
         return self.rejected is None
 
 
-def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str, float],
-               decide_principal_point: bool = True, systematic_px: float = 0.0,
-               rendered: bool = False) -> GateOutcome:
+def gate_model(
+    recon,
+    *,
+    opts: GateOptions,
+    fixed: bool,
+    sharpness_rel: dict[str, float],
+    decide_principal_point: bool = True,
+    systematic_px: float = 0.0,
+    rendered: bool = False,
+) -> GateOutcome:
     """The gate's procedure (the module docstring) on `recon`, which it edits; `fixed`: sfm held
     the intrinsics fixed; sharpness_rel: each frame's sharpness relative to the scene median;
     decide_principal_point: decide the principal point of a model that passes (not needed to compare
@@ -155,23 +172,39 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
             break
         if failing:
             if fixed:
-                rejected = ("the given intrinsics (held fixed) are implausible: "
-                            + "; ".join(c.reason() for c in failing))
+                rejected = "the given intrinsics (held fixed) are implausible: " + "; ".join(
+                    c.reason() for c in failing
+                )
                 break
             before = current
             changes = _refit_cameras(recon, failing)
             if not changes:
-                rejected = ("; ".join(c.reason() for c in failing) + ", and no simpler model with distortion is "
-                            "left to refit it with (one without would hide the lens's distortion in the poses)")
+                rejected = (
+                    "; ".join(c.reason() for c in failing) + ", and no simpler model with distortion is "
+                    "left to refit it with (one without would hide the lens's distortion in the poses)"
+                )
                 break
             adjust()
             current = error_stats(recon)
-            steps.append({"reason": "implausible_camera", "cameras": changes, "removed_images": [],
-                          "images_removed": 0, "observations_removed": before.observations - current.observations,
-                          "observations_filtered": 0, "before": before.as_dict(), "after": current.as_dict()})
-            log.info("gate: step %d refit %s; %.3f -> %.3f px", len(steps),
-                     ", ".join(f"camera {c['camera_id']} {c['model']} -> {c['refit_model']}" for c in changes),
-                     before.mean, current.mean)
+            steps.append(
+                {
+                    "reason": "implausible_camera",
+                    "cameras": changes,
+                    "removed_images": [],
+                    "images_removed": 0,
+                    "observations_removed": before.observations - current.observations,
+                    "observations_filtered": 0,
+                    "before": before.as_dict(),
+                    "after": current.as_dict(),
+                }
+            )
+            log.info(
+                "gate: step %d refit %s; %.3f -> %.3f px",
+                len(steps),
+                ", ".join(f"camera {c['camera_id']} {c['model']} -> {c['refit_model']}" for c in changes),
+                before.mean,
+                current.mean,
+            )
             failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
             continue
         if weak := weak_images(current, opts):
@@ -183,11 +216,15 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
             # Observations were filtered already and no image stands out: give up the worst image.
             names, why = [max(current.per_image, key=current.per_image.get)], "highest_error"
         if len(removed) + len(names) > budget:
-            problem = (f"{len(names)} images have fewer than {opts.min_image_observations} observations"
-                       if why == "few_observations" else
-                       f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px")
-            rejected = (f"{problem} and passing would remove more than {opts.max_removed_fraction:.0%} "
-                        f"of {initial.images} images")
+            problem = (
+                f"{len(names)} images have fewer than {opts.min_image_observations} observations"
+                if why == "few_observations"
+                else f"mean reprojection error {current.mean:.3f} px >= {opts.max_mean_error:g} px"
+            )
+            rejected = (
+                f"{problem} and passing would remove more than {opts.max_removed_fraction:.0%} "
+                f"of {initial.images} images"
+            )
             break
         before = current
         if names:
@@ -202,36 +239,67 @@ def gate_model(recon, *, opts: GateOptions, fixed: bool, sharpness_rel: dict[str
             names = sorted(n for n, c in counts.items() if after.get(n, 0) < 0.5 * c)
             why = "lost_observations" if names else "filter_observations"
             if len(removed) + len(names) > budget:
-                rejected = (f"filtering observations above {opts.max_observation_error:g} px leaves "
-                            f"{len(names)} images with under half their observations")
+                rejected = (
+                    f"filtering observations above {opts.max_observation_error:g} px leaves "
+                    f"{len(names)} images with under half their observations"
+                )
                 break
             colmap.deregister_images(recon, names)
             adjust()
             filtered_once = True
         for name in names:
             soft.pop(name, None)
-            removed.append({"name": name, "reason": why, "image_error": round(before.per_image[name], 4),
-                            "sharpness_rel": sharpness_rel.get(name)})
+            removed.append(
+                {
+                    "name": name,
+                    "reason": why,
+                    "image_error": round(before.per_image[name], 4),
+                    "sharpness_rel": sharpness_rel.get(name),
+                }
+            )
         current = error_stats(recon)
         failing = [c for c in cameras.check_cameras(recon) if not c.plausible]
-        step = {"reason": why, "removed_images": names, "images_removed": len(names),
-                "observations_removed": before.observations - current.observations,
-                "observations_filtered": filtered, "before": before.as_dict(), "after": current.as_dict()}
+        step = {
+            "reason": why,
+            "removed_images": names,
+            "images_removed": len(names),
+            "observations_removed": before.observations - current.observations,
+            "observations_filtered": filtered,
+            "before": before.as_dict(),
+            "after": current.as_dict(),
+        }
         steps.append(step)
-        log.info("gate: step %d (%s) removed %d images, %d observations; %.3f -> %.3f px", len(steps),
-                 why, len(names), step["observations_removed"], before.mean, current.mean)
+        log.info(
+            "gate: step %d (%s) removed %d images, %d observations; %.3f -> %.3f px",
+            len(steps),
+            why,
+            len(names),
+            step["observations_removed"],
+            before.mean,
+            current.mean,
+        )
     outcome = GateOutcome(recon, initial, current, removed, steps, rejected)
     if outcome.passed and decide_principal_point:
-        model, record = principal_point.decide(recon, fixed=fixed, refine_focal=refine_focal,
-                                               refine_extra=refine_extra, systematic_px=systematic_px,
-                                               rendered=rendered)
+        model, record = principal_point.decide(
+            recon,
+            fixed=fixed,
+            refine_focal=refine_focal,
+            refine_extra=refine_extra,
+            systematic_px=systematic_px,
+            rendered=rendered,
+        )
         if record["refined"]:
             stats = error_stats(model)
             if stats.mean < opts.max_mean_error:
                 outcome.model, outcome.final = model, stats
             else:  # cannot pass less well than the model it refines; kept fixed if it ever did
-                record = {**record, "refined": False, "sigma_px": [record["prior_sigma_px"]] * 2,
-                          "shift_px": [0.0, 0.0], "reason": f"refined, the model failed the gate ({stats.mean:.3f} px)"}
+                record = {
+                    **record,
+                    "refined": False,
+                    "sigma_px": [record["prior_sigma_px"]] * 2,
+                    "shift_px": [0.0, 0.0],
+                    "reason": f"refined, the model failed the gate ({stats.mean:.3f} px)",
+                }
         outcome.principal_point = record
         log.info("gate: principal point %s (%s)", "refined" if record["refined"] else "held", record["reason"])
     return outcome

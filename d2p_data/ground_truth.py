@@ -14,7 +14,9 @@ import numpy as np
 
 from .compare import compare_poses
 from .errors import InputError
+from .io import colmap
 from .io.frames_index import frames_by_time
+from .io.model_files import has_binary_model
 from .scene import SceneDir
 
 
@@ -43,7 +45,6 @@ def load_ground_truth(path: Path, scene: SceneDir) -> dict[str, tuple[np.ndarray
 def latest_model_dir(scene: SceneDir) -> Path | None:
     """The most finished model a scene has: published, gated, or sfm's (a rejected gate leaves
     its folder empty)."""
-    from .io.model_files import has_binary_model
 
     for folder in (scene.sparse_dir, scene.gated_model_dir, scene.sfm_model_dir):
         if folder.is_dir() and has_binary_model(folder):
@@ -54,7 +55,6 @@ def latest_model_dir(scene: SceneDir) -> Path | None:
 def ground_truth_summary(scene: SceneDir, gt_path: Path) -> dict | None:
     """The poses of the published (else gated, else sfm's) model against a ground-truth file,
     aligned; None without a model, {"error": ...} when they cannot be compared."""
-    from .io import colmap
 
     model_dir = latest_model_dir(scene)
     if model_dir is None:

@@ -14,19 +14,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import scene_record
 from ._version import __version__
 from .categories import CATEGORY_DEFAULTS
 from .errors import InputError
+from .io import colmap
 from .io.fsutil import CreatedPaths, ensure_writable_dir, exclusive_lock, is_inside, require_regular_file
 from .io.hashing import sha256_file, sha256_tree
 from .io.images import check_no_unread_photos, list_images
+from .io.video import probe_video
 from .log import get_logger
 from .manifest import SceneSpec, load_manifest
-from .protocol import SCENE_SCHEMA
 from .options import merge_layers, options_from_dict, result_options
+from .protocol import SCENE_SCHEMA
 from .runner import StageOutcome, run_stages
-from . import scene_record
 from .scene import SceneDir
+from .scene_report import render_scene
 from .stages import STAGE_NAMES, STAGES, stage_by_name
 from .stages.frames import FramesOptions, check_video_length
 from .state import SceneState, now_iso
@@ -47,29 +50,47 @@ def describe_source(source: Path, frames_opts: FramesOptions) -> dict[str, Any]:
         check_no_unread_photos(source)
         images = list_images(source)
         if not images:
-            raise InputError("folder holds no images (jpg, png, tif, bmp, webp, heic)", path=source,
-                             hint="give a video file or a folder of images")
-        return {"path": str(source), "kind": "images", "images": len(images),
-                "sha256": sha256_tree(images, source)}
-    from .io.video import probe_video
+            raise InputError(
+                "folder holds no images (jpg, png, tif, bmp, webp, heic)",
+                path=source,
+                hint="give a video file or a folder of images",
+            )
+        return {"path": str(source), "kind": "images", "images": len(images), "sha256": sha256_tree(images, source)}
 
     info = probe_video(source)
     check_video_length(info, frames_opts)
-    return {"path": str(source), "kind": "video", "sha256": sha256_file(source),
-            "bytes": source.stat().st_size, "container": info.container, "codec": info.codec,
-            "size": [info.width, info.height], "rotation": info.rotation,
-            "duration_s": info.duration_s, "average_fps": info.average_fps,
-            "colour": info.colour.record() if info.colour else None}
+    return {
+        "path": str(source),
+        "kind": "video",
+        "sha256": sha256_file(source),
+        "bytes": source.stat().st_size,
+        "container": info.container,
+        "codec": info.codec,
+        "size": [info.width, info.height],
+        "rotation": info.rotation,
+        "duration_s": info.duration_s,
+        "average_fps": info.average_fps,
+        "colour": info.colour.record() if info.colour else None,
+    }
 
 
-def resolve_options(category: str, *, manifest_categories: dict | None = None,
-                    scene_options: dict | None = None, overrides: dict | None = None) -> dict[str, Any]:
+def resolve_options(
+    category: str,
+    *,
+    manifest_categories: dict | None = None,
+    scene_options: dict | None = None,
+    overrides: dict | None = None,
+) -> dict[str, Any]:
     """stage name -> frozen options for every implemented stage."""
     if category not in CATEGORY_DEFAULTS and category not in (manifest_categories or {}):
         known = sorted(set(CATEGORY_DEFAULTS) | set(manifest_categories or {}))
         raise InputError(f"unknown category {category!r}", hint="known categories: " + ", ".join(known))
-    layers = [CATEGORY_DEFAULTS.get(category, {}), (manifest_categories or {}).get(category, {}),
-              scene_options or {}, overrides or {}]
+    layers = [
+        CATEGORY_DEFAULTS.get(category, {}),
+        (manifest_categories or {}).get(category, {}),
+        scene_options or {},
+        overrides or {},
+    ]
     resolved = {}
     for stage in STAGES:
         values = merge_layers(stage.options_type, [layer.get(stage.name, {}) for layer in layers])
@@ -86,18 +107,26 @@ def with_anonymise_flag(options: dict[str, Any], anonymise: bool) -> dict[str, A
 def options_from_meta(scene: SceneDir, overrides: dict | None = None) -> dict[str, Any]:
     """Options a scene was created with (scene.json), with command-line overrides on top."""
     meta = scene.read_meta()
-    options = resolve_options(meta["category"], manifest_categories={meta["category"]: {}},
-                              scene_options=meta.get("options", {}), overrides=overrides)
+    options = resolve_options(
+        meta["category"],
+        manifest_categories={meta["category"]: {}},
+        scene_options=meta.get("options", {}),
+        overrides=overrides,
+    )
     return with_anonymise_flag(options, meta.get("anonymise", True))
 
 
 def new_meta(spec: SceneSpec, source_record: dict, options: dict[str, Any]) -> dict[str, Any]:
-    from .io import colmap
 
     return {
-        "schema": META_SCHEMA, "name": spec.name, "category": spec.category,
+        "schema": META_SCHEMA,
+        "name": spec.name,
+        "category": spec.category,
         "tool": {"name": "d2p-data", "version": __version__, "pycolmap": colmap.version()},
-        "created": now_iso(), "source": source_record, "device": spec.device, "licence": spec.licence,
+        "created": now_iso(),
+        "source": source_record,
+        "device": spec.device,
+        "licence": spec.licence,
         "anonymise": spec.anonymise,
         "ground_truth": str(spec.ground_truth) if spec.ground_truth else None,
         # What the result depends on: thread counts are not recorded (nor published).
@@ -118,9 +147,15 @@ class IngestResult:
         return None
 
 
-def scene_spec(source: Path, *, name: str | None = None, category: str = "statues",
-               manifest: Path | None = None, ground_truth: Path | None = None,
-               anonymise: bool | None = None) -> tuple[SceneSpec, dict]:
+def scene_spec(
+    source: Path,
+    *,
+    name: str | None = None,
+    category: str = "statues",
+    manifest: Path | None = None,
+    ground_truth: Path | None = None,
+    anonymise: bool | None = None,
+) -> tuple[SceneSpec, dict]:
     """The scene to ingest and the manifest's category presets: the manifest's entry of that
     name when there is one (its options, licence, anonymise switch), else a bare spec; the
     source, the ground truth and the anonymise switch given here win."""
@@ -140,8 +175,9 @@ def scene_spec(source: Path, *, name: str | None = None, category: str = "statue
     return spec, categories
 
 
-def open_or_create_scene(spec: SceneSpec, out_root: Path, options: dict[str, Any],
-                         scene_root: Path | None = None, record: dict | None = None) -> SceneDir:
+def open_or_create_scene(
+    spec: SceneSpec, out_root: Path, options: dict[str, Any], scene_root: Path | None = None, record: dict | None = None
+) -> SceneDir:
     """The scene folder for spec (OUT/CATEGORY/SCENE unless scene_root is given), (re)writing
     scene.json. `record` is describe_source's, when the caller already checked the source."""
     record = record or describe_source(spec.source, options["frames"])
@@ -164,26 +200,40 @@ def check_output_place(record: dict, scene: SceneDir, out_root: Path | None) -> 
     if record["kind"] == "images":
         for place, what in ((scene.root, "scene folder"), (out_root, "--out folder")):
             if place is not None and is_inside(place, source):
-                raise InputError(f"the {what} {place} is the source folder or lies inside it", path=source,
-                                 hint="give an --out outside the folder of source images")
+                raise InputError(
+                    f"the {what} {place} is the source folder or lies inside it",
+                    path=source,
+                    hint="give an --out outside the folder of source images",
+                )
     if scene.root.exists() and not scene.root.is_dir():
         raise InputError("the scene folder exists and is not a folder", path=scene.root, hint="choose another --out")
     if scene.root.is_dir() and not scene.exists():
         taken = sorted({p.name for p in scene.root.iterdir()} & (scene.layout_names() - {scene.lock_path.name}))
         if taken:
-            raise InputError(f"the folder is not a d2p-data scene but holds {', '.join(taken)}, names a scene "
-                             "writes", path=scene.root,
-                             hint="give a new or empty folder with --out; nothing was changed")
+            raise InputError(
+                f"the folder is not a d2p-data scene but holds {', '.join(taken)}, names a scene writes",
+                path=scene.root,
+                hint="give a new or empty folder with --out; nothing was changed",
+            )
 
 
-def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None = None,
-           overrides: dict | None = None, force: bool = False, from_stage: str | None = None,
-           until: str | None = None, scene_root: Path | None = None) -> IngestResult:
+def ingest(
+    spec: SceneSpec,
+    out_root: Path,
+    *,
+    manifest_categories: dict | None = None,
+    overrides: dict | None = None,
+    force: bool = False,
+    from_stage: str | None = None,
+    until: str | None = None,
+    scene_root: Path | None = None,
+) -> IngestResult:
     """Run every available stage on one scene. The source, the options and the output place
     are checked before anything is written; a run that fails before any stage is done
     removes what it created, and nothing else."""
-    options = resolve_options(spec.category, manifest_categories=manifest_categories,
-                              scene_options=spec.options, overrides=overrides)
+    options = resolve_options(
+        spec.category, manifest_categories=manifest_categories, scene_options=spec.options, overrides=overrides
+    )
     options = with_anonymise_flag(options, spec.anonymise)
     if until:
         stage_by_name(until)  # an unknown stage is an input error
@@ -218,7 +268,6 @@ def ingest(spec: SceneSpec, out_root: Path, *, manifest_categories: dict | None 
 def write_report(scene: SceneDir) -> Path | None:
     """The scene's HTML report; a report that cannot be written is a warning, never the
     reason a scene fails."""
-    from .scene_report import render_scene
 
     try:
         path = render_scene(scene)

@@ -72,8 +72,11 @@ class LineProgress:
         rate = self.n / elapsed
         units = self.unit if self.unit.endswith("s") or self.n == 1 else f"{self.unit}s"
         done = f"{self.n}/{self.total} {units}" if self.total else f"{self.n} {units}"
-        eta = (f", about {format_duration((self.total - self.n) / rate)} left"
-               if self.total and rate > 0 and self.n < self.total else "")
+        eta = (
+            f", about {format_duration((self.total - self.n) / rate)} left"
+            if self.total and rate > 0 and self.n < self.total
+            else ""
+        )
         return f"{self.desc}: {done}, {rate:.2f}/s{eta}" + (f" ({self.postfix})" if self.postfix else "")
 
     def set_postfix_str(self, text: str) -> None:

@@ -10,9 +10,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .categories import CATEGORY_DEFAULTS
 from .errors import InputError, ManifestError
 from .io.fsutil import require_regular_file
+from .options import options_from_dict
 from .scene import check_name
+from .stages import STAGE_NAMES, stage_by_name
 
 SCENE_KEYS = {"name", "category", "source", "device", "licence", "ground_truth", "anonymise", "options", "notes"}
 TOP_KEYS = {"version", "categories", "scenes"}
@@ -41,8 +44,9 @@ class Manifest:
         for spec in self.scenes:
             if spec.name == name:
                 return spec
-        raise InputError(f"no scene named {name!r}", path=self.path,
-                         hint="scenes: " + ", ".join(s.name for s in self.scenes))
+        raise InputError(
+            f"no scene named {name!r}", path=self.path, hint="scenes: " + ", ".join(s.name for s in self.scenes)
+        )
 
 
 class _Reader:
@@ -86,8 +90,6 @@ class _Reader:
         return yaml.safe_load(yaml.serialize(node))
 
     def stage_options(self, node, where: str) -> dict[str, dict[str, Any]]:
-        from .options import options_from_dict
-        from .stages import STAGE_NAMES, stage_by_name
 
         out: dict[str, dict[str, Any]] = {}
         for stage, opt_node in self.mapping(node, where, set(STAGE_NAMES)).items():
@@ -117,17 +119,20 @@ def _compose(text: str):
         def compose_node(self, parent, index):
             if self.check_event(yaml.AliasEvent):
                 event = self.peek_event()
-                raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a manifest: "
-                                                  "write the value out", event.start_mark)
+                raise yaml.composer.ComposerError(
+                    None, None, "aliases (*name) are not allowed in a manifest: write the value out", event.start_mark
+                )
             event = self.peek_event()
             tag = getattr(event, "tag", None)
             if tag is not None and tag != "!":  # an explicit tag; '!' is the plain non-specific one
-                raise yaml.composer.ComposerError(None, None, f"tags ({tag}) are not allowed in a manifest",
-                                                  event.start_mark)
+                raise yaml.composer.ComposerError(
+                    None, None, f"tags ({tag}) are not allowed in a manifest", event.start_mark
+                )
             self.depth += 1
             if self.depth > MAX_DEPTH:
-                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_DEPTH} levels",
-                                                  event.start_mark)
+                raise yaml.composer.ComposerError(
+                    None, None, f"nested deeper than {MAX_DEPTH} levels", event.start_mark
+                )
             try:
                 return super().compose_node(parent, index)
             finally:
@@ -151,9 +156,8 @@ def load_manifest(path: Path) -> Manifest:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        line = raw[:exc.start].count(b"\n") + 1
-        raise ManifestError("not UTF-8 text", path=f"{path}:{line}",
-                            hint="save the manifest as UTF-8") from None
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ManifestError("not UTF-8 text", path=f"{path}:{line}", hint="save the manifest as UTF-8") from None
     try:
         root = _compose(text)
     except yaml.YAMLError as exc:
@@ -178,7 +182,6 @@ def load_manifest(path: Path) -> Manifest:
     scenes_node = top["scenes"]
     if not isinstance(scenes_node, yaml.SequenceNode):
         raise reader.fail(scenes_node, "scenes: expected a list")
-    from .categories import CATEGORY_DEFAULTS
 
     known_categories = set(CATEGORY_DEFAULTS) | set(categories)
     specs: list[SceneSpec] = []
@@ -199,8 +202,10 @@ def load_manifest(path: Path) -> Manifest:
         names.add(name)
         category = reader.scalar(fields["category"], f"{where}.category", str)
         if category not in known_categories:
-            raise reader.fail(fields["category"], f"{where}.category: unknown category {category!r} "
-                              f"(known: {', '.join(sorted(known_categories))})")
+            raise reader.fail(
+                fields["category"],
+                f"{where}.category: unknown category {category!r} (known: {', '.join(sorted(known_categories))})",
+            )
         source = (path.parent / reader.scalar(fields["source"], f"{where}.source", str)).resolve()
         if not source.exists():
             raise reader.fail(fields["source"], f"{where}.source: file not found: {source}")
@@ -209,13 +214,19 @@ def load_manifest(path: Path) -> Manifest:
             gt = (path.parent / reader.scalar(fields["ground_truth"], f"{where}.ground_truth", str)).resolve()
             if not gt.is_file():
                 raise reader.fail(fields["ground_truth"], f"{where}.ground_truth: file not found: {gt}")
-        specs.append(SceneSpec(
-            name=name, category=category, source=source,
-            device=reader.scalar(fields["device"], f"{where}.device", str) if "device" in fields else "unknown",
-            licence=reader.scalar(fields["licence"], f"{where}.licence", str) if "licence" in fields else "unknown",
-            ground_truth=gt,
-            anonymise=reader.scalar(fields["anonymise"], f"{where}.anonymise", bool) if "anonymise" in fields else True,
-            options=reader.stage_options(fields["options"], f"{where}.options") if "options" in fields else {},
-            notes=reader.scalar(fields["notes"], f"{where}.notes", str) if "notes" in fields else "",
-        ))
+        specs.append(
+            SceneSpec(
+                name=name,
+                category=category,
+                source=source,
+                device=reader.scalar(fields["device"], f"{where}.device", str) if "device" in fields else "unknown",
+                licence=reader.scalar(fields["licence"], f"{where}.licence", str) if "licence" in fields else "unknown",
+                ground_truth=gt,
+                anonymise=reader.scalar(fields["anonymise"], f"{where}.anonymise", bool)
+                if "anonymise" in fields
+                else True,
+                options=reader.stage_options(fields["options"], f"{where}.options") if "options" in fields else {},
+                notes=reader.scalar(fields["notes"], f"{where}.notes", str) if "notes" in fields else "",
+            )
+        )
     return Manifest(path=path, categories=categories, scenes=specs)

@@ -17,7 +17,7 @@ from typing import Any, Literal, TypeVar, get_args, get_origin
 
 from .errors import InputError
 
-O = TypeVar("O")
+OptionsT = TypeVar("OptionsT")
 
 
 def options_to_dict(opts: Any) -> dict[str, Any]:
@@ -54,8 +54,11 @@ def runtime_option(default: Any) -> Any:
 
 def result_options(opts: Any) -> dict[str, Any]:
     """The options a stage's result depends on: every field but the runtime ones."""
-    return {f.name: _nested(getattr(opts, f.name), result_options) for f in dataclasses.fields(opts)
-            if not f.metadata.get("runtime")}
+    return {
+        f.name: _nested(getattr(opts, f.name), result_options)
+        for f in dataclasses.fields(opts)
+        if not f.metadata.get("runtime")
+    }
 
 
 @functools.cache
@@ -173,7 +176,9 @@ def coerce_value(tp: Any, value: Any, where: str) -> Any:
     raise InputError(f"{where}: unsupported option type {tp!r}")
 
 
-def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "options", base: O | None = None) -> O:
+def options_from_dict(
+    cls: type[OptionsT], data: dict[str, Any], *, where: str = "options", base: OptionsT | None = None
+) -> OptionsT:
     """Build options from a mapping, rejecting unknown keys and wrong types.
 
     `base` supplies the values of keys that `data` does not set (category defaults). A field
@@ -186,7 +191,7 @@ def options_from_dict(cls: type[O], data: dict[str, Any], *, where: str = "optio
         renamed = getattr(cls, "RENAMED", {}).get(unknown[0])
         raise InputError(
             f"{where}: unknown option {unknown[0]!r}" + (f" (it is {renamed!r} now)" if renamed else ""),
-            hint="known options: " + ", ".join(sorted(fields))
+            hint="known options: " + ", ".join(sorted(fields)),
         )
     values = {name: getattr(base, name) for name in fields} if base is not None else {}
     nested = nested_options(cls)

@@ -28,17 +28,22 @@ def uncertainty_summary(rows: list[dict]) -> dict:
         return {"pairs": 0}
     rot = np.array([float(r["rotation_sigma_deg"]) for r in rows])
     trans = np.array([float(r["translation_sigma_deg"]) for r in rows])
-    return {"pairs": len(rows), "median_rotation_sigma_deg": round(float(np.median(rot)), 6),
-            "median_translation_sigma_deg": round(float(np.median(trans)), 6),
-            "share_uncertain": round(float(np.mean(reference_sigma_deg(rot, trans) > protocol.UNCERTAIN_REFERENCE_DEG)), 6),
-            "share_translation_uncertain": round(float(np.mean(trans > protocol.UNCERTAIN_REFERENCE_DEG)), 6)}
+    return {
+        "pairs": len(rows),
+        "median_rotation_sigma_deg": round(float(np.median(rot)), 6),
+        "median_translation_sigma_deg": round(float(np.median(trans)), 6),
+        "share_uncertain": round(float(np.mean(reference_sigma_deg(rot, trans) > protocol.UNCERTAIN_REFERENCE_DEG)), 6),
+        "share_translation_uncertain": round(float(np.mean(trans > protocol.UNCERTAIN_REFERENCE_DEG)), 6),
+    }
 
 
 # For an error with an isotropic Gaussian distribution whose RMS angle is sigma, the share
 # within k sigma and the median of error / sigma: a rotation error has 3 degrees of freedom
 # (P(chi2_3 <= 3 k^2)), a direction error 2 (P(chi2_2 <= 2 k^2) = 1 - exp(-k^2)).
-GAUSSIAN_SHARE_WITHIN = {"rotation": {1: 0.6084, 2: 0.9926, 3: 1.0000},
-                         "translation": {1: 0.6321, 2: 0.9817, 3: 0.9999}}
+GAUSSIAN_SHARE_WITHIN = {
+    "rotation": {1: 0.6084, 2: 0.9926, 3: 1.0000},
+    "translation": {1: 0.6321, 2: 0.9817, 3: 0.9999},
+}
 GAUSSIAN_MEDIAN_RATIO = {"rotation": 0.8881, "translation": 0.8326}
 
 
@@ -49,7 +54,9 @@ def sigma_calibration(errors: np.ndarray, sigmas: np.ndarray, kind: str) -> dict
     ratio = np.asarray(errors, float) / np.maximum(np.asarray(sigmas, float), 1e-12)
     if ratio.size == 0:
         return {"pairs": 0}
-    return {"pairs": int(ratio.size),
-            "within": {k: round(float(np.mean(ratio <= k)), 4) for k in (1, 2, 3)},
-            "expected": GAUSSIAN_SHARE_WITHIN[kind],
-            "factor": round(float(np.median(ratio) / GAUSSIAN_MEDIAN_RATIO[kind]), 3)}
+    return {
+        "pairs": int(ratio.size),
+        "within": {k: round(float(np.mean(ratio <= k)), 4) for k in (1, 2, 3)},
+        "expected": GAUSSIAN_SHARE_WITHIN[kind],
+        "factor": round(float(np.median(ratio) / GAUSSIAN_MEDIAN_RATIO[kind]), 3),
+    }

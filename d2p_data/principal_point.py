@@ -42,8 +42,9 @@ def prior_sigma_px(width: int, height: int) -> float:
     return PRIOR_SIGMA_FRACTION * max(width, height)
 
 
-def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, systematic_px: float = 0.0,
-           rendered: bool = False):
+def decide(
+    recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, systematic_px: float = 0.0, rendered: bool = False
+):
     """(model, record): the model with its principal point refined when the rule allows (else the
     model itself) and the record of the decision: refined, reason, shift_px, sigma_px (the
     standard deviation the error bars carry), prior_sigma_px. systematic_px: the error bars'
@@ -53,34 +54,57 @@ def decide(recon, *, fixed: bool, refine_focal: bool, refine_extra: bool, system
     used = sorted({recon.image(i).camera_id for i in recon.reg_image_ids()})
     camera = recon.cameras[used[0]]
     prior = prior_sigma_px(camera.width, camera.height)
-    record = {"refined": False, "prior_sigma_px": round(prior, 4), "sigma_px": [round(prior, 4)] * 2,
-              "shift_px": [0.0, 0.0]}
+    record = {
+        "refined": False,
+        "prior_sigma_px": round(prior, 4),
+        "sigma_px": [round(prior, 4)] * 2,
+        "shift_px": [0.0, 0.0],
+    }
     if fixed:
-        return recon, {**record, "sigma_px": [0.0, 0.0],
-                       "reason": "the given intrinsics are held fixed (a calibrated camera)"}
+        return recon, {
+            **record,
+            "sigma_px": [0.0, 0.0],
+            "reason": "the given intrinsics are held fixed (a calibrated camera)",
+        }
     if rendered:  # held where the mapper holds it, which is where a renderer puts it
-        return recon, {**record, "sigma_px": [0.0, 0.0],
-                       "reason": "the images were rendered by an ideal camera (sfm.rendered): the image centre"}
+        return recon, {
+            **record,
+            "sigma_px": [0.0, 0.0],
+            "reason": "the images were rendered by an ideal camera (sfm.rendered): the image centre",
+        }
     if len(used) != 1:
         return recon, {**record, "reason": f"{len(used)} cameras: a principal point is refined for one shared camera"}
     fit = colmap.principal_point_fit(recon, refine_focal=refine_focal, refine_extra=refine_extra)
     widened = [math.hypot(v, SYSTEMATIC_FACTOR * systematic_px) for v in fit.sigma_px]
     sigma, shift = max(widened), math.hypot(*fit.shift_px)
-    measured = {"fitted_shift_px": [round(v, 3) for v in fit.shift_px],
-                "fitted_sigma_px": [round(v, 4) for v in widened],
-                "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
-                "systematic_px": round(systematic_px, 4)}
+    measured = {
+        "fitted_shift_px": [round(v, 3) for v in fit.shift_px],
+        "fitted_sigma_px": [round(v, 4) for v in widened],
+        "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
+        "systematic_px": round(systematic_px, 4),
+    }
     if not all(math.isfinite(v) for v in (*widened, *fit.shift_px)) or sigma > MEASURED_FRACTION * prior:
-        return recon, {**record, **measured,
-                       "reason": f"the images constrain it to {sigma:.2f} px, no better than "
-                                 f"{MEASURED_FRACTION:g} x the {prior:.2f} px it is assumed to"}
+        return recon, {
+            **record,
+            **measured,
+            "reason": f"the images constrain it to {sigma:.2f} px, no better than "
+            f"{MEASURED_FRACTION:g} x the {prior:.2f} px it is assumed to",
+        }
     if shift > MAX_SHIFT_PRIORS * prior:
-        return recon, {**record, **measured,
-                       "reason": f"the fit moves it {shift:.1f} px, beyond {MAX_SHIFT_PRIORS:g} x {prior:.2f} px: "
-                                 "traded against the poses rather than measured"}
-    return fit.model, {**record, **measured, "refined": True, "shift_px": measured["fitted_shift_px"],
-                       "sigma_px": measured["fitted_sigma_px"],
-                       "reason": f"measured to {sigma:.2f} px by the images, moved {shift:.1f} px from the centre"}
+        return recon, {
+            **record,
+            **measured,
+            "reason": f"the fit moves it {shift:.1f} px, beyond {MAX_SHIFT_PRIORS:g} x {prior:.2f} px: "
+            "traded against the poses rather than measured",
+        }
+    return fit.model, {
+        **record,
+        **measured,
+        "refined": True,
+        "shift_px": measured["fitted_shift_px"],
+        "sigma_px": measured["fitted_sigma_px"],
+        "reason": f"measured to {sigma:.2f} px by the images, moved {shift:.1f} px from the centre",
+    }
 
 
 def recorded_sigma(meta: dict) -> list[float]:
@@ -91,11 +115,20 @@ def recorded_sigma(meta: dict) -> list[float]:
     if record is None:
         return [0.0, 0.0]
     values = record.get("sigma_px") if isinstance(record, dict) else None
-    if not (isinstance(values, list) and len(values) == 2
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    and 0 <= v <= MAX_RECORDED_SIGMA_PX for v in values)):
-        raise ValueError(f"gate.principal_point.sigma_px is {values!r}, not two numbers in "
-                         f"[0, {MAX_RECORDED_SIGMA_PX:g}] px")
+    if not (
+        isinstance(values, list)
+        and len(values) == 2
+        and all(
+            isinstance(v, (int, float))
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+            and 0 <= v <= MAX_RECORDED_SIGMA_PX
+            for v in values
+        )
+    ):
+        raise ValueError(
+            f"gate.principal_point.sigma_px is {values!r}, not two numbers in [0, {MAX_RECORDED_SIGMA_PX:g}] px"
+        )
     return [float(v) for v in values]
 
 

@@ -36,11 +36,26 @@ REQUIRED_MEMBERS = (MANIFEST_FILE, SCENE_FILE, PAIRS_FILE, PAIRS_RECORD_FILE, *M
 
 # Fields of a published scene.json and their JSON types.
 SCENE_SCHEMA = 1
-SCENE_JSON_FIELDS = {"schema": int, "name": str, "category": str, "tool": dict, "source": dict,
-                     "device": str, "licence": str, "anonymisation": dict, "options": dict}
+SCENE_JSON_FIELDS = {
+    "schema": int,
+    "name": str,
+    "category": str,
+    "tool": dict,
+    "source": dict,
+    "device": str,
+    "licence": str,
+    "anonymisation": dict,
+    "options": dict,
+}
 # Fields a scene.json may hold besides, and their types (None: null allowed).
-SCENE_JSON_OPTIONAL = {"anonymise": bool, "created": str, "ground_truth": (str, type(None)), "stats": dict,
-                       "gate": dict, "cameras": list}
+SCENE_JSON_OPTIONAL = {
+    "anonymise": bool,
+    "created": str,
+    "ground_truth": (str, type(None)),
+    "stats": dict,
+    "gate": dict,
+    "cameras": list,
+}
 # The anonymisation record's fields and their types.
 ANONYMISATION_FIELDS = {"applied": bool, "requested": bool, "reason": str, "fill": str, "fill_color": list}
 
@@ -56,8 +71,9 @@ def _type_problems(doc: dict, fields: dict, where: str, required: bool) -> list[
     return problems
 
 
-def scene_json_problems(meta, *, packaged: bool, folder_name: str | None = None,
-                        is_safe_name: Callable[[str], bool] = lambda name: True) -> list[str]:
+def scene_json_problems(
+    meta, *, packaged: bool, folder_name: str | None = None, is_safe_name: Callable[[str], bool] = lambda name: True
+) -> list[str]:
     """What keeps a scene.json from being one (empty: nothing): its shape, the types of its
     fields and of the records validate reads (options, gate cameras, anonymisation), its
     schema version, a name equal to the scene folder's (the package's), and a name and a
@@ -86,8 +102,10 @@ def scene_json_problems(meta, *, packaged: bool, folder_name: str | None = None,
     if isinstance(meta.get("anonymisation"), dict):
         problems += _type_problems(meta["anonymisation"], ANONYMISATION_FIELDS, "anonymisation.", required=False)
         colour = meta["anonymisation"].get("fill_color")
-        if isinstance(colour, list) and (len(colour) != 3 or not all(
-                isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255 for c in colour)):
+        if isinstance(colour, list) and (
+            len(colour) != 3
+            or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255 for c in colour)
+        ):
             problems.append("anonymisation.fill_color is not three values 0..255")
     return problems
 
@@ -173,8 +191,9 @@ class ReprojectionCheck:
         return f"mean {self.mean:.3f} px over {self.observations} observations (must be < {self.limit:g} px)"
 
 
-def reprojection_check(errors: dict[str, np.ndarray], limit: float = MAX_MEAN_REPROJECTION_ERROR_PX
-                       ) -> ReprojectionCheck:
+def reprojection_check(
+    errors: dict[str, np.ndarray], limit: float = MAX_MEAN_REPROJECTION_ERROR_PX
+) -> ReprojectionCheck:
     """The rule over per-image error arrays; a model without observations fails (mean inf)."""
     every = np.concatenate(list(errors.values())) if errors else np.zeros(0)
     return ReprojectionCheck(float(every.mean()) if every.size else float("inf"), int(every.size), limit)
@@ -184,8 +203,10 @@ def check_error_limit(value: float, what: str) -> None:
     """A stricter limit than the protocol's is allowed; a looser one would build a scene that
     `validate` (and the package stage, which runs it) rejects."""
     if not 0 < value <= MAX_MEAN_REPROJECTION_ERROR_PX:
-        raise ValueError(f"{what} must be in (0, {MAX_MEAN_REPROJECTION_ERROR_PX:g}] px: the D2P protocol "
-                         f"publishes models with a mean reprojection error below {MAX_MEAN_REPROJECTION_ERROR_PX:g} px")
+        raise ValueError(
+            f"{what} must be in (0, {MAX_MEAN_REPROJECTION_ERROR_PX:g}] px: the D2P protocol "
+            f"publishes models with a mean reprojection error below {MAX_MEAN_REPROJECTION_ERROR_PX:g} px"
+        )
 
 
 # -- The pair rule ------------------------------------------------------------------------------
@@ -216,11 +237,15 @@ SIGMA_RTOL, SIGMA_ATOL = 1e-3, 1e-6
 def check_pair_rule(min_overlap: float, min_covisible: int) -> None:
     """Stricter pair settings are allowed; looser ones publish pairs the protocol does not have."""
     if not MIN_OVERLAP <= min_overlap <= 1:
-        raise ValueError(f"min_overlap must be in [{MIN_OVERLAP:g}, 1]: the D2P protocol keeps pairs with at "
-                         f"least {MIN_OVERLAP:.0%} overlap")
+        raise ValueError(
+            f"min_overlap must be in [{MIN_OVERLAP:g}, 1]: the D2P protocol keeps pairs with at "
+            f"least {MIN_OVERLAP:.0%} overlap"
+        )
     if min_covisible < MIN_COVISIBLE:
-        raise ValueError(f"min_covisible must be >= {MIN_COVISIBLE}: the D2P protocol keeps pairs with at least "
-                         f"{MIN_COVISIBLE} co-visible points")
+        raise ValueError(
+            f"min_covisible must be >= {MIN_COVISIBLE}: the D2P protocol keeps pairs with at least "
+            f"{MIN_COVISIBLE} co-visible points"
+        )
 
 
 def recorded_pair_rule(meta: dict) -> tuple[float, int]:
@@ -255,8 +280,10 @@ class Covisibility(NamedTuple):
     overlap: np.ndarray
 
     def lookup(self) -> dict[tuple[int, int], tuple[int, float]]:
-        return {(int(a), int(b)): (int(c), float(o))
-                for a, b, c, o in zip(self.image1, self.image2, self.covisible, self.overlap)}
+        return {
+            (int(a), int(b)): (int(c), float(o))
+            for a, b, c, o in zip(self.image1, self.image2, self.covisible, self.overlap)
+        }
 
 
 def covisibility(obs: Observations, on_track_length=None) -> Covisibility:
@@ -273,7 +300,7 @@ def covisibility(obs: Observations, on_track_length=None) -> Covisibility:
     lengths = np.diff(cut)
     keys, xy_a, xy_b = [], [], []
     track_lengths = np.unique(lengths[lengths >= 2])
-    for length in (on_track_length(track_lengths) if on_track_length else track_lengths):
+    for length in on_track_length(track_lengths) if on_track_length else track_lengths:
         starts = cut[:-1][lengths == length]
         rows = starts[:, None] + np.arange(length)  # (tracks, length) observation indices
         a, b = np.triu_indices(length, 1)
@@ -335,20 +362,33 @@ def pairs_record_problems(record) -> list[str]:
     if not isinstance(rows, list):
         return problems + ["pairs is not a list"]
     for k, row in enumerate(rows):
-        ok = isinstance(row, dict) and isinstance(row.get("image1"), str) and isinstance(row.get("image2"), str) \
-            and isinstance(row.get("covisible"), int) and not isinstance(row.get("covisible"), bool) \
-            and isinstance(row.get("overlap"), (int, float)) and not isinstance(row.get("overlap"), bool) \
+        ok = (
+            isinstance(row, dict)
+            and isinstance(row.get("image1"), str)
+            and isinstance(row.get("image2"), str)
+            and isinstance(row.get("covisible"), int)
+            and not isinstance(row.get("covisible"), bool)
+            and isinstance(row.get("overlap"), (int, float))
+            and not isinstance(row.get("overlap"), bool)
             and 0 <= row["overlap"] < float("inf")
+        )
         if not ok:
             # overlap may pass 1: observations outside the cropped undistorted view still count
             problems.append(f"pairs[{k}] is not {{image1, image2, covisible, overlap >= 0}}")
             break
-        bad = [f for f in PAIR_SIGMA_FIELDS if not (isinstance(row.get(f), (int, float))
-                                                    and not isinstance(row[f], bool) and 0 <= row[f] <= MAX_SIGMA_DEG)]
+        bad = [
+            f
+            for f in PAIR_SIGMA_FIELDS
+            if not (
+                isinstance(row.get(f), (int, float)) and not isinstance(row[f], bool) and 0 <= row[f] <= MAX_SIGMA_DEG
+            )
+        ]
         if bad:
-            problems.append(f"pairs[{k}] has no finite, non-negative {' and '.join(bad)} (degrees, at most "
-                            f"{MAX_SIGMA_DEG:g}; a scene built before pairs carried error bars has none: "
-                            "rerun 'd2p-data pairs SCENE')")
+            problems.append(
+                f"pairs[{k}] has no finite, non-negative {' and '.join(bad)} (degrees, at most "
+                f"{MAX_SIGMA_DEG:g}; a scene built before pairs carried error bars has none: "
+                "rerun 'd2p-data pairs SCENE')"
+            )
             break
     return problems
 
@@ -378,9 +418,16 @@ class Selection:
         return [(obs.names[a], obs.names[b]) for a, b in zip(self.image1, self.image2)]
 
 
-def select_pairs(obs: Observations, *, max_pairs: int = MAX_PAIRS, min_overlap: float = MIN_OVERLAP,
-                 min_covisible: int = MIN_COVISIBLE, seed: int = PAIR_SEED, on_track_length=None,
-                 allowed: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> Selection:
+def select_pairs(
+    obs: Observations,
+    *,
+    max_pairs: int = MAX_PAIRS,
+    min_overlap: float = MIN_OVERLAP,
+    min_covisible: int = MIN_COVISIBLE,
+    seed: int = PAIR_SEED,
+    on_track_length=None,
+    allowed: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> Selection:
     """Valid pairs (co-visible points and overlap), then the weighted draw down to max_pairs.
     allowed: given the valid pairs' image indices, which of them may be drawn (a stricter
     scene rule, e.g. a bound on the reference's uncertainty); the draw is over those."""

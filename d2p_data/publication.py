@@ -20,17 +20,27 @@ def published_meta(meta: dict) -> dict:
     """scene.json as published: provenance, options, stats; no local paths, no times."""
     source = meta.get("source", {})
     return {
-        "schema": protocol.SCENE_SCHEMA, "name": meta["name"], "category": meta["category"], "tool": meta["tool"],
-        "source": {"name": Path(source.get("path", "")).name, "kind": source.get("kind"),
-                   "sha256": source.get("sha256"), "bytes": source.get("bytes"),
-                   "duration_s": source.get("duration_s"), "size": source.get("size"),
-                   # what the video declared and what was published (an HDR source tone-mapped)
-                   **({"colour": source["colour"]} if source.get("colour") else {})},
-        "device": meta.get("device", "unknown"), "licence": meta.get("licence", "unknown"),
+        "schema": protocol.SCENE_SCHEMA,
+        "name": meta["name"],
+        "category": meta["category"],
+        "tool": meta["tool"],
+        "source": {
+            "name": Path(source.get("path", "")).name,
+            "kind": source.get("kind"),
+            "sha256": source.get("sha256"),
+            "bytes": source.get("bytes"),
+            "duration_s": source.get("duration_s"),
+            "size": source.get("size"),
+            # what the video declared and what was published (an HDR source tone-mapped)
+            **({"colour": source["colour"]} if source.get("colour") else {}),
+        },
+        "device": meta.get("device", "unknown"),
+        "licence": meta.get("licence", "unknown"),
         "anonymisation": anonymisation_record(meta),
         "options": meta.get("options", {}),
         "stats": {k: v for k, v in meta.get("stats", {}).items() if k != "package"},
-        "gate": meta.get("gate"), "cameras": meta.get("cameras"),
+        "gate": meta.get("gate"),
+        "cameras": meta.get("cameras"),
     }
 
 
@@ -48,7 +58,8 @@ def published_files(scene: SceneDir, meta: dict, *, include_masks: bool) -> dict
     if include_masks and scene.masks_dir.is_dir():
         for path in list_images(scene.masks_dir):
             files[f"{protocol.MASKS_DIR}/{path.name}"] = path
-    files[protocol.SCENE_FILE] = (json.dumps(json.loads(canonical_json(meta)), indent=2, sort_keys=True)
-                                  + "\n").encode()
+    files[protocol.SCENE_FILE] = (
+        json.dumps(json.loads(canonical_json(meta)), indent=2, sort_keys=True) + "\n"
+    ).encode()
     files[protocol.MANIFEST_FILE] = manifest_text(files).encode()
     return files

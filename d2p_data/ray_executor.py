@@ -1,5 +1,5 @@
 """Ray as an executor: joining a cluster (or starting a local one) and mapping a function over
-items as Ray tasks. `build --executor ray` (ray_build.py) and `d2p-eval run --executor ray`
+items as Ray tasks. `build --executor ray` (build/ray.py) and `d2p-eval run --executor ray`
 use it; nothing here knows about scenes or stages.
 """
 
@@ -36,8 +36,13 @@ def ray_session(address: str | None) -> Iterator[Any]:
     if ray.is_initialized():
         yield ray
         return
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="WARNING",
-             runtime_env={"env_vars": _WORKER_ENV})
+    ray.init(
+        address=address,
+        include_dashboard=False,
+        log_to_driver=False,
+        logging_level="WARNING",
+        runtime_env={"env_vars": _WORKER_ENV},
+    )
     try:
         yield ray
     finally:

@@ -21,8 +21,11 @@ def readable(value: Any) -> str:
     if isinstance(value, dict):
         return ", ".join(f"{label(k)} {readable(v)}" for k, v in value.items())
     if isinstance(value, (list, tuple)):
-        return " ".join(readable(v) for v in value) if all(isinstance(v, (int, float)) for v in value) \
+        return (
+            " ".join(readable(v) for v in value)
+            if all(isinstance(v, (int, float)) for v in value)
             else ", ".join(readable(v) for v in value)
+        )
     return str(value)
 
 

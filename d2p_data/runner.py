@@ -17,16 +17,17 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from . import resources, scene_record
 from .errors import D2PError, InputError, MissingDependencyError
 from .io.fsutil import exclusive_lock, is_disk_full, no_space_error, remove_stale_temps
 from .io.hashing import sha256_file, sha256_json
-from .log import FileLogHandler, PACKAGE_LOGGER, get_logger
-from . import resources, scene_record
+from .log import PACKAGE_LOGGER, FileLogHandler, get_logger
 from .options import options_to_dict, result_options
 from .scene import SceneDir
 from .stages import STAGE_NAMES, STAGES, Stage, stage_by_name
 from .stages.base import StageResult
 from .state import SceneState, now_iso
+from .weights.cache import all_missing
 
 log = get_logger(__name__)
 
@@ -71,8 +72,9 @@ def outputs_fingerprint(scene: SceneDir, paths: list) -> dict[str, Any]:
             out[key] = {"bytes": size, "sha256": sha256_file(path) if size <= FULL_HASH_BYTES else None}
         elif path.is_dir():
             files = sorted(p for p in path.rglob("*") if p.is_file())
-            out[key] = sha256_json([[p.relative_to(path).as_posix(), p.stat().st_size, p.stat().st_mtime_ns]
-                                    for p in files])
+            out[key] = sha256_json(
+                [[p.relative_to(path).as_posix(), p.stat().st_size, p.stat().st_mtime_ns] for p in files]
+            )
         else:
             out[key] = None
     return out
@@ -84,8 +86,12 @@ def outputs_content(scene: SceneDir, paths: list) -> str:
     doc = []
     for path in paths:
         files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
-        doc.append([str(path.relative_to(scene.root)) if path.is_relative_to(scene.root) else str(path),
-                    [[p.relative_to(path).as_posix() if p != path else "", sha256_file(p)] for p in files]])
+        doc.append(
+            [
+                str(path.relative_to(scene.root)) if path.is_relative_to(scene.root) else str(path),
+                [[p.relative_to(path).as_posix() if p != path else "", sha256_file(p)] for p in files],
+            ]
+        )
     return sha256_json(doc)
 
 
@@ -115,8 +121,9 @@ def run_stages(
         return _run_locked(scene, options, names, selected, force, from_stage)
 
 
-def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], selected: list[str],
-                force: bool, from_stage: str | None) -> list[StageOutcome]:
+def _run_locked(
+    scene: SceneDir, options: dict[str, Any], names: list[str], selected: list[str], force: bool, from_stage: str | None
+) -> list[StageOutcome]:
     first = names.index(selected[0])
     state = SceneState.load(scene)
     scene_record.write(scene, state)  # what state.json says, should a run have stopped between the two
@@ -159,8 +166,13 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
             and all(p.exists() for p in stage.outputs(scene))
             and entry.get("outputs") == outputs_fingerprint(scene, stage.outputs(scene))
         )
-        if entry is not None and not unchanged and entry.get("options_hash") == ohash \
-                and entry.get("inputs_hash") == inputs_hash and entry.get("status") in ("done", "rejected"):
+        if (
+            entry is not None
+            and not unchanged
+            and entry.get("options_hash") == ohash
+            and entry.get("inputs_hash") == inputs_hash
+            and entry.get("status") in ("done", "rejected")
+        ):
             log.info("%s: its outputs changed since it ran; running it again", stage.name)
         if unchanged and not forcing:
             log.info("%s: unchanged, skipped (%s)", stage.name, entry["status"])
@@ -186,8 +198,9 @@ def _run_locked(scene: SceneDir, options: dict[str, Any], names: list[str], sele
     return outcomes
 
 
-def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage], hashes: dict[str, str],
-                  rerun_all: bool) -> None:
+def _check_models(
+    state: SceneState, options: dict[str, Any], stages: list[Stage], hashes: dict[str, str], rerun_all: bool
+) -> None:
     """Every model the stages about to run will load is present, before the first one starts.
     A stage already done with these options is not asked (a finished scene reruns nothing)."""
     missing: list[MissingDependencyError] = []
@@ -201,8 +214,6 @@ def _check_models(state: SceneState, options: dict[str, Any], stages: list[Stage
         except MissingDependencyError as exc:
             missing.append(exc)
     if missing:
-        from .weights.cache import all_missing
-
         raise all_missing(missing)
 
 
@@ -216,8 +227,13 @@ def _run_one(
     pkg_logger.addHandler(handler)
     if pkg_logger.level == logging.NOTSET or pkg_logger.level > logging.DEBUG:
         pkg_logger.setLevel(logging.DEBUG)
-    base = {"version": stage.version, "options_hash": ohash, "inputs_hash": inputs_hash,
-            "options": options_to_dict(opts), "started": now_iso()}
+    base = {
+        "version": stage.version,
+        "options_hash": ohash,
+        "inputs_hash": inputs_hash,
+        "options": options_to_dict(opts),
+        "started": now_iso(),
+    }
     state.set(stage.name, {**base, "status": "running"})
     log.debug("%s: running with %s", stage.name, options_to_dict(opts))
     measured = resources.reset_peak()
@@ -240,10 +256,20 @@ def _run_one(
         handler.close()
     seconds = time.perf_counter() - start
     peak = resources.peak_rss_mb() if measured else None
-    state.set(stage.name, {**base, "status": result.status, "stats": result.stats, "reason": result.reason,
-                           "record": result.record, "finished": now_iso(), "seconds": round(seconds, 6),
-                           **({"peak_rss_mb": round(peak, 1)} if peak is not None else {}),
-                           "outputs": outputs_fingerprint(scene, stage.outputs(scene))})
+    state.set(
+        stage.name,
+        {
+            **base,
+            "status": result.status,
+            "stats": result.stats,
+            "reason": result.reason,
+            "record": result.record,
+            "finished": now_iso(),
+            "seconds": round(seconds, 6),
+            **({"peak_rss_mb": round(peak, 1)} if peak is not None else {}),
+            "outputs": outputs_fingerprint(scene, stage.outputs(scene)),
+        },
+    )
     _refresh_rewritten_outputs(scene, state, stage)
     # a crash before this line leaves scene.json one stage behind state.json; the next run's
     # first write (run_stages) composes it again

@@ -26,9 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError
-from .io.fsutil import atomic_write_json
+from .io.fsutil import atomic_write_json, require_regular_file
 from .names import is_safe
 from .protocol import SCENE_FILE, PublishedLayout
+
 
 def check_name(kind: str, name: str) -> str:
     """A category, scene or group name becomes a folder: it must pass the one safe-name rule
@@ -230,8 +231,11 @@ class SceneDir:
 
     def layout_names(self) -> set[str]:
         """The names of the entries a scene writes directly inside its folder."""
-        paths = [getattr(self, name) for name, attr in vars(SceneDir).items()
-                 if isinstance(attr, property) and name.endswith(("_dir", "_path")) and name != "source_path"]
+        paths = [
+            getattr(self, name)
+            for name, attr in vars(SceneDir).items()
+            if isinstance(attr, property) and name.endswith(("_dir", "_path")) and name != "source_path"
+        ]
         return {p.relative_to(self.root).parts[0] for p in paths if isinstance(p, Path) and p != self.root}
 
     # scene.json: provenance (source, category, device, licence), options, stats.
@@ -246,13 +250,22 @@ class SceneDir:
                 path=self.root,
                 hint="create one with 'd2p-data frames SOURCE --out DIR' or 'd2p-data ingest'",
             )
-        meta = read_json_file(self.scene_json_path, "scene.json",
-                              hint="restore it from the scene's package, or ingest the source into a new folder")
-        if not isinstance(meta, dict) or not isinstance(meta.get("source"), dict) \
-                or not isinstance(meta.get("category"), str) or not isinstance(meta.get("options", {}), dict):
-            raise InputError("scene.json is not a scene record (a mapping with source, category and options)",
-                             path=self.scene_json_path,
-                             hint="restore it from the scene's package, or ingest the source into a new folder")
+        meta = read_json_file(
+            self.scene_json_path,
+            "scene.json",
+            hint="restore it from the scene's package, or ingest the source into a new folder",
+        )
+        if (
+            not isinstance(meta, dict)
+            or not isinstance(meta.get("source"), dict)
+            or not isinstance(meta.get("category"), str)
+            or not isinstance(meta.get("options", {}), dict)
+        ):
+            raise InputError(
+                "scene.json is not a scene record (a mapping with source, category and options)",
+                path=self.scene_json_path,
+                hint="restore it from the scene's package, or ingest the source into a new folder",
+            )
         return meta
 
     def write_meta(self, meta: dict[str, Any]) -> None:
@@ -270,7 +283,6 @@ MAX_JSON_BYTES = 64 << 20
 def read_json_file(path: Path, what: str, hint: str | None = None) -> Any:
     """A JSON working file, or an InputError naming it: too large, not UTF-8, not JSON,
     nested past the parser's depth, or not a regular file."""
-    from .io.fsutil import require_regular_file
 
     require_regular_file(path, what, hint)
     if path.stat().st_size > MAX_JSON_BYTES:
@@ -305,8 +317,6 @@ def path_kind(path: Path) -> str:
     if not path.exists():
         raise InputError("no such file or folder", path=path)
     if not path.is_dir():
-        from .io.fsutil import require_regular_file
-
         require_regular_file(path, "scene tarball")
         if not path.name.endswith(TARBALL_SUFFIXES):
             raise InputError("not a scene tarball (.tar.gz)", path=path)

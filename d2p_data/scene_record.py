@@ -49,8 +49,11 @@ def compose(identity_part: dict[str, Any], state: SceneState, previous: dict[str
         entry = state.get(stage.name)
         if not entry or entry.get("status") not in FINISHED:
             continue
-        stats[stage.name] = {"status": entry["status"], **(entry.get("stats") or {}),
-                             **({"reason": entry["reason"]} if entry.get("reason") else {})}
+        stats[stage.name] = {
+            "status": entry["status"],
+            **(entry.get("stats") or {}),
+            **({"reason": entry["reason"]} if entry.get("reason") else {}),
+        }
         meta.update(stage_record(entry, stage, previous))
     if stats:
         meta[STATS] = stats

@@ -34,8 +34,9 @@ class SceneState:
         if data.get("schema") != SCHEMA:
             raise InputError(f"unsupported state schema {data.get('schema')!r}", path=path, hint=hint)
         stages = data.get("stages", {})
-        if not isinstance(stages, dict) or not all(isinstance(k, str) and isinstance(v, dict)
-                                                   for k, v in stages.items()):
+        if not isinstance(stages, dict) or not all(
+            isinstance(k, str) and isinstance(v, dict) for k, v in stages.items()
+        ):
             raise InputError("state file's stages are not a mapping of stage records", path=path, hint=hint)
         return cls(scene, dict(stages))
 

@@ -17,13 +17,15 @@ from pathlib import Path
 import numpy as np
 
 # Axis-aligned boxes (min corner, max corner): pedestal, body, head, and two side blocks.
-BOXES = np.array([
-    [[-1.2, -1.2, 0.0], [1.2, 1.2, 0.7]],
-    [[-0.6, -0.45, 0.7], [0.6, 0.45, 2.2]],
-    [[-0.35, -0.35, 2.2], [0.35, 0.35, 2.8]],
-    [[2.2, -3.0, 0.0], [3.0, -2.2, 1.2]],
-    [[-3.2, 1.8, 0.0], [-2.4, 2.8, 0.9]],
-])
+BOXES = np.array(
+    [
+        [[-1.2, -1.2, 0.0], [1.2, 1.2, 0.7]],
+        [[-0.6, -0.45, 0.7], [0.6, 0.45, 2.2]],
+        [[-0.35, -0.35, 2.2], [0.35, 0.35, 2.8]],
+        [[2.2, -3.0, 0.0], [3.0, -2.2, 1.2]],
+        [[-3.2, 1.8, 0.0], [-2.4, 2.8, 0.9]],
+    ]
+)
 GROUND_RADIUS = 16.0
 
 
@@ -35,7 +37,8 @@ class OrbitSpec:
     k1: float = -0.04
     """Distortion of the rendering camera: SIMPLE_RADIAL's k (lens "radial") or RADIAL_FISHEYE's k1 (lens "fisheye")."""
     lens: str = "radial"
-    """radial: a rectilinear lens (SIMPLE_RADIAL); fisheye: an equidistant fisheye (RADIAL_FISHEYE, an action camera's wide mode)."""
+    """radial: a rectilinear lens (SIMPLE_RADIAL); fisheye: an equidistant fisheye (RADIAL_FISHEYE, an action
+    camera's wide mode)."""
     radius: float = 7.0
     height_m: float = 2.2
     target_z: float = 1.2
@@ -107,10 +110,18 @@ def _fisheye_rays(xd: np.ndarray, yd: np.ndarray, k1: float) -> np.ndarray:
 def camera_record(spec: OrbitSpec) -> dict:
     """The rendering camera in COLMAP's terms (the ground truth's `camera`)."""
     if spec.lens == "fisheye":
-        return {"model": "RADIAL_FISHEYE", "width": spec.width, "height": spec.height,
-                "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1, 0.0]}
-    return {"model": "SIMPLE_RADIAL", "width": spec.width, "height": spec.height,
-            "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1]}
+        return {
+            "model": "RADIAL_FISHEYE",
+            "width": spec.width,
+            "height": spec.height,
+            "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1, 0.0],
+        }
+    return {
+        "model": "SIMPLE_RADIAL",
+        "width": spec.width,
+        "height": spec.height,
+        "params": [spec.focal, spec.width / 2, spec.height / 2, spec.k1],
+    }
 
 
 def _undistorted_rays(spec: OrbitSpec) -> np.ndarray:
@@ -165,8 +176,9 @@ def _hit_picture(pic: Picture, centre: np.ndarray, d: np.ndarray, best_t: np.nda
     colour[hit] = pic.image[row, col, ::-1].astype(np.float32) / 255.0  # BGR picture, RGB buffer
 
 
-def _trace(R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.ndarray,
-           pictures: tuple[Picture, ...] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _trace(
+    R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.ndarray, pictures: tuple[Picture, ...] = ()
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Distance along each ray to the first surface (inf: sky), its RGB colour (float, 0-1;
     zeros without `noise`: a depth-only trace skips the texture, the costly part) and the rays'
     world directions."""
@@ -213,8 +225,14 @@ def _trace(R: np.ndarray, t: np.ndarray, noise: "_Noise | None", rays_cam: np.nd
     return best_t, colour, d
 
 
-def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_cam: np.ndarray,
-           pictures: tuple[Picture, ...] = ()) -> np.ndarray:
+def render(
+    spec: OrbitSpec,
+    R: np.ndarray,
+    t: np.ndarray,
+    noise: _Noise,
+    rays_cam: np.ndarray,
+    pictures: tuple[Picture, ...] = (),
+) -> np.ndarray:
     """(H, W, 3) uint8 BGR image of the scene from the camera cam_from_world = (R, t)."""
     best_t, colour, d = _trace(R, t, noise, rays_cam, pictures)
     sky = ~np.isfinite(best_t)
@@ -223,8 +241,9 @@ def render(spec: OrbitSpec, R: np.ndarray, t: np.ndarray, noise: _Noise, rays_ca
     return np.ascontiguousarray(image[..., ::-1])
 
 
-def render_depth(R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                 pictures: tuple[Picture, ...] = ()) -> np.ndarray:
+def render_depth(
+    R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, int], pictures: tuple[Picture, ...] = ()
+) -> np.ndarray:
     """(h, w) float32 z-depth (metres along the optical axis; 0 where the ray meets no surface)
     of a PINHOLE camera K of `size` (w, h) at cam_from_world (R, t): the exact depth of the
     scene an undistorted image of it shows, sampled at pixel centres."""
@@ -273,15 +292,24 @@ def render_orbit(spec: OrbitSpec, pictures: tuple[Picture, ...] = ()) -> Iterato
         yield RenderedFrame(time_s, image, R, t, blurred)
 
 
-def write_video(path: Path, frames: Iterator[tuple[float, np.ndarray]], *, fps: float, rotation: int = 0,
-                crf: int = 20, codec: str = "libx264", faststart: bool = False,
-                encoder_options: dict[str, str] | None = None) -> None:
+def write_video(
+    path: Path,
+    frames: Iterator[tuple[float, np.ndarray]],
+    *,
+    fps: float,
+    rotation: int = 0,
+    crf: int = 20,
+    codec: str = "libx264",
+    faststart: bool = False,
+    encoder_options: dict[str, str] | None = None,
+) -> None:
     """Encode BGR frames at the given presentation times (seconds; may be irregular).
 
     faststart puts the index (moov) before the data, as streaming-friendly files do.
     encoder_options go to the encoder as given (e.g. {"g": "7"}: a keyframe every 7 frames)."""
-    import av
     from fractions import Fraction
+
+    import av
 
     path.parent.mkdir(parents=True, exist_ok=True)
     options = {"movflags": "+faststart"} if faststart else {}
@@ -316,14 +344,23 @@ def make_orbit_video(video_path: Path, gt_path: Path, spec: OrbitSpec = OrbitSpe
 
     def frames():
         for f in render_orbit(spec):
-            records.append({"time_s": round(f.time_s, 6), "R": f.R.round(12).tolist(),
-                            "t": f.t.round(12).tolist(), "blurred": bool(f.blurred)})
+            records.append(
+                {
+                    "time_s": round(f.time_s, 6),
+                    "R": f.R.round(12).tolist(),
+                    "t": f.t.round(12).tolist(),
+                    "blurred": bool(f.blurred),
+                }
+            )
             yield f.time_s, f.image
 
     write_video(Path(video_path), frames(), fps=spec.fps, crf=crf)
-    gt = {"convention": "cam_from_world: x_cam = R @ X_world + t",
-          "camera": camera_record(spec),
-          "spec": {k: v for k, v in spec.__dict__.items()}, "frames": records}
+    gt = {
+        "convention": "cam_from_world: x_cam = R @ X_world + t",
+        "camera": camera_record(spec),
+        "spec": {k: v for k, v in spec.__dict__.items()},
+        "frames": records,
+    }
     Path(gt_path).write_text(json.dumps(gt, indent=1) + "\n", encoding="utf-8")
     return gt
 
@@ -332,8 +369,15 @@ def make_orbit_video(video_path: Path, gt_path: Path, spec: OrbitSpec = OrbitSpe
 STREAM_TAGS = {"sdr": (1, 1, 1, 1), "hlg": (9, 18, 9, 1), "pq": (9, 16, 9, 1)}
 
 
-def write_tagged_video(path: Path, frames: Iterator[np.ndarray], *, fps: float, kind: str, codec: str = "libx265",
-                       encoder_options: dict[str, str] | None = None) -> Path:
+def write_tagged_video(
+    path: Path,
+    frames: Iterator[np.ndarray],
+    *,
+    fps: float,
+    kind: str,
+    codec: str = "libx265",
+    encoder_options: dict[str, str] | None = None,
+) -> Path:
     """Encode frames as a phone tags them: `sdr`, RGB uint8 to 8-bit BT.709 (limited range);
     `hlg` or `pq`, R'G'B' signal uint16 (full scale, BT.2020 primaries) to 10-bit BT.2020 NCL
     tagged with that transfer. The caller makes the signal (tests/test_hdr.py, benchmarks/)."""
@@ -352,10 +396,12 @@ def write_tagged_video(path: Path, frames: Iterator[np.ndarray], *, fps: float, 
                 cc.color_primaries, cc.color_trc, cc.colorspace, cc.color_range = tags
             if kind == "sdr":
                 frame = av.VideoFrame.from_ndarray(image, format="rgb24").reformat(
-                    format="yuv420p", dst_colorspace="ITU709", dst_color_range=1)
+                    format="yuv420p", dst_colorspace="ITU709", dst_color_range=1
+                )
             else:
                 frame = av.VideoFrame.from_ndarray(image, format="rgb48le").reformat(
-                    format="yuv420p10le", dst_colorspace="BT2020", dst_color_range=1)
+                    format="yuv420p10le", dst_colorspace="BT2020", dst_color_range=1
+                )
             frame.color_primaries, frame.color_trc, frame.colorspace, frame.color_range = tags
             frame.pts = i
             for packet in stream.encode(frame):

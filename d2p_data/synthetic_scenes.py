@@ -10,8 +10,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .synthetic import OrbitSpec, Picture, _Noise, _undistorted_rays, camera_record, motion_blur, orbit_pose, render, \
-    write_video
+from .synthetic import (
+    OrbitSpec,
+    Picture,
+    _Noise,
+    _undistorted_rays,
+    camera_record,
+    motion_blur,
+    orbit_pose,
+    render,
+    write_video,
+)
 
 
 @dataclass(frozen=True)
@@ -44,8 +53,11 @@ def foliage_pictures(seed: int, count: int = 10, radius: float = 4.6) -> tuple[P
         image = np.clip(fine * (0.55 + 0.9 * coarse), 0, 1)
         angle = 360.0 * k / count + float(rng.uniform(-8, 8))
         a = np.radians(angle)
-        pictures.append(Picture((image[..., ::-1] * 255).astype(np.uint8),
-                                (radius * np.cos(a), radius * np.sin(a), 0.0), 1.6, angle))
+        pictures.append(
+            Picture(
+                (image[..., ::-1] * 255).astype(np.uint8), (radius * np.cos(a), radius * np.sin(a), 0.0), 1.6, angle
+            )
+        )
     return tuple(pictures)
 
 
@@ -77,8 +89,13 @@ def pictures_at(static: tuple[Picture, ...], walkers: tuple[Walker, ...], time_s
     return static + tuple(p for w in walkers if (p := w.at(time_s)) is not None)
 
 
-def make_phone_video(video_path: Path, gt_path: Path, spec: PhoneVideoSpec, static: tuple[Picture, ...] = (),
-                     walkers: tuple[Walker, ...] = ()) -> dict:
+def make_phone_video(
+    video_path: Path,
+    gt_path: Path,
+    spec: PhoneVideoSpec,
+    static: tuple[Picture, ...] = (),
+    walkers: tuple[Walker, ...] = (),
+) -> dict:
     """Render and encode a phone-like video (PhoneVideoSpec) and write its ground truth: the
     sharp frame of each window with its exact pose (cam_from_world), the lens, and where the
     walkers were. Returns the ground-truth record."""
@@ -95,21 +112,34 @@ def make_phone_video(video_path: Path, gt_path: Path, spec: PhoneVideoSpec, stat
             time_s = middle / fps
             R, t = orbit_pose(orbit, time_s)
             sharp = render(orbit, R, t, noise, rays, pictures_at(static, walkers, time_s))
-            records.append({"time_s": round(time_s, 6), "R": R.round(12).tolist(), "t": t.round(12).tolist(),
-                            "people": sum(w.at(time_s) is not None for w in walkers)})
+            records.append(
+                {
+                    "time_s": round(time_s, 6),
+                    "R": R.round(12).tolist(),
+                    "t": t.round(12).tolist(),
+                    "people": sum(w.at(time_s) is not None for w in walkers),
+                }
+            )
             for i in range(window * fps, (window + 1) * fps):
-                image = sharp if i == middle else motion_blur(sharp, int(rng.integers(9, 17)),
-                                                              float(rng.uniform(0, 180)))
+                image = (
+                    sharp if i == middle else motion_blur(sharp, int(rng.integers(9, 17)), float(rng.uniform(0, 180)))
+                )
                 yield i / fps, image
 
     if spec.codec == "libx265":
-        options = {"crf": str(spec.crf), "preset": "ultrafast",
-                   "x265-params": f"log-level=error:keyint={spec.keyframe_interval}:min-keyint={spec.keyframe_interval}"}
+        options = {
+            "crf": str(spec.crf),
+            "preset": "ultrafast",
+            "x265-params": f"log-level=error:keyint={spec.keyframe_interval}:min-keyint={spec.keyframe_interval}",
+        }
     else:
         options = {"g": str(spec.keyframe_interval), "preset": "fast"}
     write_video(Path(video_path), frames(), fps=fps, crf=spec.crf, codec=spec.codec, encoder_options=options)
-    gt = {"convention": "cam_from_world: x_cam = R @ X_world + t", "camera": camera_record(orbit),
-          "spec": {**orbit.__dict__, "video_fps": fps, "keyframe_interval": spec.keyframe_interval,
-                   "codec": spec.codec}, "frames": records}
+    gt = {
+        "convention": "cam_from_world: x_cam = R @ X_world + t",
+        "camera": camera_record(orbit),
+        "spec": {**orbit.__dict__, "video_fps": fps, "keyframe_interval": spec.keyframe_interval, "codec": spec.codec},
+        "frames": records,
+    }
     Path(gt_path).write_text(json.dumps(gt, indent=1) + "\n", encoding="utf-8")
     return gt

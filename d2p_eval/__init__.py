@@ -15,14 +15,32 @@ errors."""
 from .geometry import pose_error_deg, pose_errors_deg, relative_pose, rotation_error_deg, translation_angle_deg
 from .metrics import maa_steps, pose_auc
 
-__all__ = ["DepthMethod", "EvalScene", "RunOptions", "evaluate", "evaluate_depth_function", "find_scene_dirs", "load_scene", "maa_steps",
-           "pose_auc", "pose_error_deg", "pose_errors_deg", "relative_pose", "rotation_error_deg",
-           "translation_angle_deg"]
+__all__ = [
+    "DepthMethod",
+    "EvalScene",
+    "RunOptions",
+    "evaluate",
+    "evaluate_depth_function",
+    "find_scene_dirs",
+    "load_scene",
+    "maa_steps",
+    "pose_auc",
+    "pose_error_deg",
+    "pose_errors_deg",
+    "relative_pose",
+    "rotation_error_deg",
+    "translation_angle_deg",
+]
 
-_LAZY = {"DepthMethod": ("depth", "DepthMethod"), "EvalScene": ("dataset", "EvalScene"),
-         "find_scene_dirs": ("dataset", "find_scene_dirs"), "load_scene": ("dataset", "load_scene"),
-         "RunOptions": ("evaluate", "RunOptions"), "evaluate": ("evaluate", "run"),
-         "evaluate_depth_function": ("evaluate", "evaluate_depth_function")}
+_LAZY = {
+    "DepthMethod": ("depth", "DepthMethod"),
+    "EvalScene": ("dataset", "EvalScene"),
+    "find_scene_dirs": ("dataset", "find_scene_dirs"),
+    "load_scene": ("dataset", "load_scene"),
+    "RunOptions": ("evaluate", "RunOptions"),
+    "evaluate": ("evaluate", "run"),
+    "evaluate_depth_function": ("evaluate", "evaluate_depth_function"),
+}
 
 
 def __getattr__(name: str):

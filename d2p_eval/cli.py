@@ -1,4 +1,5 @@
-"""d2p-eval command line: `run` (evaluate depth maps on D2P scenes), `estimators`, `maa`."""
+"""d2p-eval command line: `run` (evaluate depth maps on D2P scenes), `estimators`, `maa`, `merge`,
+`export` (scenes in the reference evaluator's layout, with d2p-eval's matches)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,28 @@ import typer
 from d2p_data.cli.common import error_handler, exit_codes, json_text, make_app
 from d2p_data.cli.common import run as run_app
 from d2p_data.errors import InputError
+from d2p_data.log import progress_bar
+from d2p_data.protocol import UNCERTAIN_REFERENCE_DEG
+from d2p_data.ray_executor import ray_session
 
+from . import depth as depthmod
+from .depth_model import DepthModelOptions, onnx_depth_method
+from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings, catalogue, poselib_monodepth_available
+from .evaluate import RunOptions
+from .evaluate import run as run_eval
 from .metrics import maa_steps, pose_auc
+from .reference_export import export_reference
+from .report import (
+    MAX_ERROR_DEG,
+    error_value,
+    markdown_table,
+    merge_runs,
+    method_table,
+    read_csv_rows,
+    scene_metrics,
+    write_reports,
+    write_run_record,
+)
 
 app = make_app("d2p-eval", "Score depth maps on D2P scenes by the relative poses they help estimate.", "d2p_eval")
 log = logging.getLogger("d2p_eval.cli")
@@ -23,45 +44,136 @@ def _split(values: list[str]) -> list[str]:
     return [v.strip() for value in values for v in value.split(",") if v.strip()]
 
 
-@app.command(epilog=exit_codes(0, 2, 3, c3="a missing model (--matcher aliked_lightglue)"),
-             short_help="Score depth maps on D2P scenes: mAA@10 per estimator.")
+@app.command(
+    epilog=exit_codes(0, 2, 3, c3="a missing model (--matcher aliked_lightglue)"),
+    short_help="Score depth maps on D2P scenes: mAA@10 per estimator.",
+)
 @handle_errors
 def run(
-    dataset: Annotated[Path, typer.Option(help="A scene (images/ + sparse/), a folder of scenes, or of categories of scenes.")],
+    dataset: Annotated[
+        Path, typer.Option(help="A scene (images/ + sparse/), a folder of scenes, or of categories of scenes.")
+    ],
     out: Annotated[Path, typer.Option(help="Output folder: tables, plots, per-pair CSV, caches.")],
-    depth: Annotated[Optional[list[Path]], typer.Option(help="A depth method's folder (repeatable); its name labels the results.")] = None,
+    depth: Annotated[
+        Optional[list[Path]], typer.Option(help="A depth method's folder (repeatable); its name labels the results.")
+    ] = None,
     gt: Annotated[bool, typer.Option(help="Also run with depth triangulated from the reference poses.")] = True,
     baselines: Annotated[bool, typer.Option(help="Also run the depth-free baselines B and B_f on all matches.")] = True,
-    estimators: Annotated[Optional[list[str]], typer.Option(help="Estimators, comma separated or repeated (see `d2p-eval estimators`). Default: all of the paper's.")] = None,
-    matches: Annotated[Optional[Path], typer.Option(help="Matches in the reference HDF5 layout: a file, or a folder with <scene>*.h5.")] = None,
-    matcher: Annotated[str, typer.Option(help="Matcher when --matches is not given, cached under OUT/matches: sift (COLMAP SIFT) or aliked_lightglue (the sfm backend's ALIKED + LightGlue; `d2p-data models setup --vegetation`).")] = "sift",
+    estimators: Annotated[
+        Optional[list[str]],
+        typer.Option(
+            help="Estimators, comma separated or repeated (see `d2p-eval estimators`). Default: all of the paper's."
+        ),
+    ] = None,
+    matches: Annotated[
+        Optional[Path], typer.Option(help="Matches in the reference HDF5 layout: a file, or a folder with <scene>*.h5.")
+    ] = None,
+    matcher: Annotated[
+        str,
+        typer.Option(
+            help="Matcher when --matches is not given, cached under OUT/matches: sift (COLMAP SIFT) or "
+            "aliked_lightglue (the sfm backend's ALIKED + LightGlue; `d2p-data models setup --vegetation`)."
+        ),
+    ] = "sift",
     iterations: Annotated[int, typer.Option(help="RANSAC iterations (exactly this many, as the paper).")] = 1000,
     sampson_px: Annotated[float, typer.Option(help="Sampson threshold in pixels.")] = 2.0,
     reproj_px: Annotated[float, typer.Option(help="Reprojection threshold in pixels.")] = 16.0,
-    final_loss: Annotated[str, typer.Option(help="Final refinement loss: cauchy (what the benchmark ran) or truncated_cauchy (what the paper text says).")] = "cauchy",
-    png_scale: Annotated[float, typer.Option(help="Depth per unit of a 16-bit PNG (0.001: millimetres to metres).")] = 0.001,
-    max_pairs: Annotated[int, typer.Option(help="A scene's pair list longer than N is drawn down to N as the reference draws from a fixed list (0: the whole list).")] = 0,
-    first: Annotated[int, typer.Option(help="Then evaluate only the first N pairs of each list, in the order drawn (the reference's --first; 0: all).")] = 0,
+    final_loss: Annotated[
+        str,
+        typer.Option(
+            help="Final refinement loss: cauchy (what the benchmark ran) or truncated_cauchy (what the paper text "
+            "says)."
+        ),
+    ] = "cauchy",
+    png_scale: Annotated[
+        float, typer.Option(help="Depth per unit of a 16-bit PNG (0.001: millimetres to metres).")
+    ] = 0.001,
+    max_pairs: Annotated[
+        int,
+        typer.Option(
+            help="A scene's pair list longer than N is drawn down to N as the reference draws from a fixed list (0: "
+            "the whole list)."
+        ),
+    ] = 0,
+    first: Annotated[
+        int,
+        typer.Option(
+            help="Then evaluate only the first N pairs of each list, in the order drawn (the reference's --first; 0: "
+            "all)."
+        ),
+    ] = 0,
     jobs: Annotated[int, typer.Option(help="Worker processes over pairs.")] = 1,
-    executor: Annotated[str, typer.Option(help="local: this machine (--jobs processes); ray: chunks of pairs as tasks on a Ray cluster (pip install -e '.[ray]').")] = "local",
-    address: Annotated[Optional[str], typer.Option(help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one].")] = None,
-    max_gt_sigma: Annotated[float, typer.Option(help="Score only pairs whose reference pose is known within this many degrees (both sigmas of pairs.json; 0: every pair).")] = 0.0,
-    depth_model: Annotated[Optional[list[Path]], typer.Option(help="An ONNX depth model (repeatable), run with onnxruntime on every image of the pairs; its maps are resized to the image and cached under OUT/depth/ (docs/eval.md).")] = None,
-    depth_input_size: Annotated[Optional[str], typer.Option(help="The depth model's input WxH (default: its fixed input size, or its metadata d2p.input_size, else the image's own size).")] = None,
-    depth_output: Annotated[Optional[str], typer.Option(help="What the model gives: metric, relative or disparity (default: its metadata d2p.output, else metric).")] = None,
-    depth_mean: Annotated[Optional[str], typer.Option(help="RGB mean the [0, 1] image is normalised with, r,g,b (default: the model's metadata d2p.mean, else ImageNet's).")] = None,
-    depth_std: Annotated[Optional[str], typer.Option(help="RGB standard deviation, r,g,b (default: the model's metadata d2p.std, else ImageNet's).")] = None,
-    device: Annotated[str, typer.Option(help="Where the depth model runs: cpu, or cuda (onnxruntime's CUDA provider where present).")] = "cpu",
-    skip_incomplete: Annotated[bool, typer.Option(help="Leave out, with a warning, a scene that lacks a depth map or its matches file, instead of stopping before any pair (the tables say which were left out).")] = False,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (mAA per scene, method and estimator; the files written) instead of the tables.")] = False,
+    executor: Annotated[
+        str,
+        typer.Option(
+            help="local: this machine (--jobs processes); ray: chunks of pairs as tasks on a Ray cluster (pip "
+            "install -e '.[ray]')."
+        ),
+    ] = "local",
+    address: Annotated[
+        Optional[str],
+        typer.Option(
+            help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one]."
+        ),
+    ] = None,
+    max_gt_sigma: Annotated[
+        float,
+        typer.Option(
+            help="Score only pairs whose reference pose is known within this many degrees (both sigmas of "
+            "pairs.json; 0: every pair)."
+        ),
+    ] = 0.0,
+    depth_model: Annotated[
+        Optional[list[Path]],
+        typer.Option(
+            help="An ONNX depth model (repeatable), run with onnxruntime on every image of the pairs; its maps are "
+            "resized to the image and cached under OUT/depth/ (docs/eval.md)."
+        ),
+    ] = None,
+    depth_input_size: Annotated[
+        Optional[str],
+        typer.Option(
+            help="The depth model's input WxH (default: its fixed input size, or its metadata d2p.input_size, else "
+            "the image's own size)."
+        ),
+    ] = None,
+    depth_output: Annotated[
+        Optional[str],
+        typer.Option(
+            help="What the model gives: metric, relative or disparity (default: its metadata d2p.output, else metric)."
+        ),
+    ] = None,
+    depth_mean: Annotated[
+        Optional[str],
+        typer.Option(
+            help="RGB mean the [0, 1] image is normalised with, r,g,b (default: the model's metadata d2p.mean, else "
+            "ImageNet's)."
+        ),
+    ] = None,
+    depth_std: Annotated[
+        Optional[str],
+        typer.Option(help="RGB standard deviation, r,g,b (default: the model's metadata d2p.std, else ImageNet's)."),
+    ] = None,
+    device: Annotated[
+        str, typer.Option(help="Where the depth model runs: cpu, or cuda (onnxruntime's CUDA provider where present).")
+    ] = "cpu",
+    skip_incomplete: Annotated[
+        bool,
+        typer.Option(
+            help="Leave out, with a warning, a scene that lacks a depth map or its matches file, instead of stopping "
+            "before any pair (the tables say which were left out)."
+        ),
+    ] = False,
+    json_out: Annotated[
+        bool,
+        typer.Option(
+            "--json",
+            help="Print one JSON document (mAA per scene, method and estimator; the files written) instead of the "
+            "tables.",
+        ),
+    ] = False,
 ) -> None:
     """Evaluate depth maps: match every pair, read depth at the keypoints, estimate relative pose, report mAA@10."""
-    from d2p_data.log import progress_bar
-
-    from . import depth as depthmod
-    from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings
-    from .evaluate import RunOptions, run as run_eval
-    from .report import write_reports, write_run_record
 
     if iterations < 1 or jobs < 1 or max_pairs < 0 or first < 0 or sampson_px <= 0 or reproj_px <= 0:
         raise InputError("--iterations and --jobs must be >= 1, --max-pairs and --first >= 0, thresholds > 0")
@@ -69,7 +181,7 @@ def run(
         raise InputError("--max-gt-sigma must be a finite number of degrees >= 0 (0: every pair)")
     if final_loss not in ("cauchy", "truncated_cauchy"):
         raise InputError(f"unknown --final-loss {final_loss!r}", hint="cauchy or truncated_cauchy")
-    methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else [])
+    methods = [depthmod.DepthMethod(depthmod.NONE, None)] if baselines else []
     methods += [depthmod.DepthMethod(depthmod.GT, None)] if gt else []
     methods += [depthmod.method_from_path(p, png_scale) for p in depth or []]
     models = _depth_models(depth_model or [], depth_input_size, depth_output, depth_mean, depth_std, device)
@@ -78,13 +190,23 @@ def run(
     names = [m.name for m in methods]
     if len(set(names)) != len(names):
         raise InputError(f"two depth methods share a name ({', '.join(names)})", hint="rename one folder")
-    settings = EstimatorSettings(iterations=iterations, sampson_px=sampson_px, reproj_px=reproj_px,
-                                 final_loss=final_loss)
+    settings = EstimatorSettings(
+        iterations=iterations, sampson_px=sampson_px, reproj_px=reproj_px, final_loss=final_loss
+    )
     if executor not in ("local", "ray"):
         raise InputError(f"unknown --executor {executor!r}", hint="local or ray")
-    opts = RunOptions(estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS, settings=settings,
-                      matcher=matcher, matches=matches, jobs=jobs, max_pairs=max_pairs, first=first,
-                      executor=executor, max_gt_sigma=max_gt_sigma, skip_incomplete=skip_incomplete)
+    opts = RunOptions(
+        estimators=tuple(_split(estimators)) if estimators else DEFAULT_ESTIMATORS,
+        settings=settings,
+        matcher=matcher,
+        matches=matches,
+        jobs=jobs,
+        max_pairs=max_pairs,
+        first=first,
+        executor=executor,
+        max_gt_sigma=max_gt_sigma,
+        skip_incomplete=skip_incomplete,
+    )
     _check_estimators_have_depth(opts.estimators, methods + [depthmod.DepthMethod("model", None)] * bool(models))
     from threadpoolctl import threadpool_limits
 
@@ -94,33 +216,43 @@ def run(
     # with OpenBLAS's 2 threads on 2 cores)
     with threadpool_limits(limits=1, user_api="blas"):
         if executor == "ray":
-            from d2p_data.ray_executor import ray_session
-
             with ray_session(address):
-                records = run_eval(dataset, methods, out, opts, progress=progress_bar, stats=stats,
-                                   depth_models=models)
+                records = run_eval(dataset, methods, out, opts, progress=progress_bar, stats=stats, depth_models=models)
         else:
             records = run_eval(dataset, methods, out, opts, progress=progress_bar, stats=stats, depth_models=models)
     if not records and stats.get("skipped"):
-        raise InputError(f"no pair was evaluated: every scene with pairs lacks an input and was left out "
-                         f"({'; '.join(f'{w}: {why}' for w, why in stats['skipped'].items())})", path=dataset)
+        raise InputError(
+            f"no pair was evaluated: every scene with pairs lacks an input and was left out "
+            f"({'; '.join(f'{w}: {why}' for w, why in stats['skipped'].items())})",
+            path=dataset,
+        )
     if not records:
         raise InputError("no pair was evaluated", path=dataset, hint="check that the scenes have pairs")
     skipped = stats.get("skipped") or {}
     paths = write_reports(records, out, skipped=skipped)
     write_run_record(out, opts, [m.name for m in methods], [str(p) for p in depth or []], skipped=skipped)
     if json_out:
-        from .report import scene_metrics
-
-        typer.echo(json_text({"rows": scene_metrics(records), "records": len(records), "computed": stats["computed"],
-                              "reused": stats["reused"], "files": paths, "uncertainty": stats.get("uncertainty", {})}))
+        typer.echo(
+            json_text(
+                {
+                    "rows": scene_metrics(records),
+                    "records": len(records),
+                    "computed": stats["computed"],
+                    "reused": stats["reused"],
+                    "files": paths,
+                    "uncertainty": stats.get("uncertainty", {}),
+                }
+            )
+        )
         return
     _print_summary(records, paths)
     for where, why in skipped.items():
         typer.echo(f"left out (--skip-incomplete): {where}: {why}")
     _print_uncertainty(stats.get("uncertainty", {}))
-    typer.echo(f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
-               "(same settings, matches, depths and reference poses)")
+    typer.echo(
+        f"\n{stats['computed']} results computed, {stats['reused']} reused from {out / 'cache'} "
+        "(same settings, matches, depths and reference poses)"
+    )
 
 
 def _numbers(text: str | None, count: int, what: str, sep: str = ",") -> tuple | None:
@@ -135,33 +267,36 @@ def _numbers(text: str | None, count: int, what: str, sep: str = ",") -> tuple |
     return values
 
 
-def _depth_models(paths: list[Path], size: str | None, output: str | None, mean: str | None, std: str | None,
-                  device: str) -> list:
+def _depth_models(
+    paths: list[Path], size: str | None, output: str | None, mean: str | None, std: str | None, device: str
+) -> list:
     """One factory per --depth-model: (scenes, out) -> the DepthMethod of its cached maps."""
-    from .depth_model import DepthModelOptions, onnx_depth_method
 
     wh = _numbers(size, 2, "--depth-input-size", "x")
-    opts = DepthModelOptions(input_size=tuple(int(v) for v in wh) if wh else None, mean=_numbers(mean, 3, "--depth-mean"),
-                             std=_numbers(std, 3, "--depth-std"), output=output, device=device)
+    opts = DepthModelOptions(
+        input_size=tuple(int(v) for v in wh) if wh else None,
+        mean=_numbers(mean, 3, "--depth-mean"),
+        std=_numbers(std, 3, "--depth-std"),
+        output=output,
+        device=device,
+    )
     opts.check()
     return [lambda scenes, out, path=path: onnx_depth_method(scenes, path, opts, out) for path in paths]
 
 
 def _check_estimators_have_depth(estimators: tuple[str, ...], methods: list) -> None:
     """A depth estimator with only the depth-free baselines to run on would evaluate nothing."""
-    from . import depth as depthmod
-    from .estimators import catalogue
 
     specs = catalogue()
     needing = [e for e in estimators if e in specs and specs[e].needs_depth]
     if needing and len(needing) == len(estimators) and all(m.name == depthmod.NONE for m in methods):
-        raise InputError(f"{', '.join(needing)} need{'s' if len(needing) == 1 else ''} depth, and no depth method "
-                         "is given", hint="give --depth DIR (or leave --gt on for the depth triangulated from the "
-                         "reference poses)")
+        raise InputError(
+            f"{', '.join(needing)} need{'s' if len(needing) == 1 else ''} depth, and no depth method is given",
+            hint="give --depth DIR (or leave --gt on for the depth triangulated from the reference poses)",
+        )
 
 
 def _print_summary(records: list[dict], paths: dict) -> None:
-    from .report import markdown_table, method_table, scene_metrics
 
     rows = scene_metrics(records)
     typer.echo("mAA@10, continuous AUC (the number the D2P paper reports), mean over scenes:\n")
@@ -169,34 +304,40 @@ def _print_summary(records: list[dict], paths: dict) -> None:
     typer.echo("per scene:\n")
     typer.echo(markdown_table(rows, "maa_auc"))
     cdfs = sum(1 for k in paths if k.startswith("cdf_"))
-    typer.echo(f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']} (also the IMC-step mAA and "
-               f"runtimes), {paths['latex']}, {paths['overview']} and {cdfs} CDF plots beside it")
+    typer.echo(
+        f"wrote {paths['pairs']}, {paths['scenes']}, {paths['markdown']} (also the IMC-step mAA and "
+        f"runtimes), {paths['latex']}, {paths['overview']} and {cdfs} CDF plots beside it"
+    )
 
 
 def _print_uncertainty(per_scene: dict) -> None:
-    from d2p_data.protocol import UNCERTAIN_REFERENCE_DEG
 
     if not per_scene:
         return
-    typer.echo(f"\nreference poses (pairs.json sigmas of the pairs scored): median rotation / translation sigma, "
-               f"share of pairs less certain than {UNCERTAIN_REFERENCE_DEG:g} deg:\n")
+    typer.echo(
+        f"\nreference poses (pairs.json sigmas of the pairs scored): median rotation / translation sigma, "
+        f"share of pairs less certain than {UNCERTAIN_REFERENCE_DEG:g} deg:\n"
+    )
     typer.echo("| scene | pairs | rotation sigma | translation sigma | uncertain |")
     typer.echo("|---|---|---|---|---|")
     for scene, u in per_scene.items():
         if not u.get("pairs"):
             typer.echo(f"| {scene} | {u.get('pairs_without_sigma', 0)} | no sigmas | no sigmas | |")
             continue
-        typer.echo(f"| {scene} | {u['pairs']} | {u['median_rotation_sigma_deg']:.3f} deg | "
-                   f"{u['median_translation_sigma_deg']:.3f} deg | {u['share_uncertain']:.1%} |")
+        typer.echo(
+            f"| {scene} | {u['pairs']} | {u['median_rotation_sigma_deg']:.3f} deg | "
+            f"{u['median_translation_sigma_deg']:.3f} deg | {u['share_uncertain']:.1%} |"
+        )
 
 
 @app.command("estimators")
 def list_estimators() -> None:
     """List the estimators with what they assume."""
-    from .estimators import catalogue, poselib_monodepth_available
     for spec in catalogue().values():
-        typer.echo(f"{spec.name:10s} {'depth' if spec.needs_depth else 'no depth':8s} "
-                   f"{'shared focal' if spec.shared_focal else 'known K':12s} {spec.description}")
+        typer.echo(
+            f"{spec.name:10s} {'depth' if spec.needs_depth else 'no depth':8s} "
+            f"{'shared focal' if spec.shared_focal else 'known K':12s} {spec.description}"
+        )
     if not poselib_monodepth_available():
         typer.echo("(PL_* estimators appear when the installed poselib has estimate_monodepth_relative_pose)")
 
@@ -204,18 +345,25 @@ def list_estimators() -> None:
 @app.command(epilog=exit_codes(0, 2), short_help="mAA of a run's per-pair errors, per scene or pooled.")
 @handle_errors
 def maa(
-    errors_csv: Annotated[Path, typer.Argument(help="CSV with a column of pose errors in degrees (pairs.csv of a run).")],
+    errors_csv: Annotated[
+        Path, typer.Argument(help="CSV with a column of pose errors in degrees (pairs.csv of a run).")
+    ],
     column: Annotated[str, typer.Option(help="Name of the error column.")] = "pose_err_deg",
     threshold: Annotated[float, typer.Option(help="Threshold of the AUC in degrees.")] = 10.0,
     depth: Annotated[Optional[list[str]], typer.Option(help="Only these depth methods (repeatable).")] = None,
     estimator: Annotated[Optional[list[str]], typer.Option(help="Only these estimators (repeatable).")] = None,
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
-    pooled: Annotated[bool, typer.Option(help="One number pooled over every pair left, instead of the paper's mean over scenes per depth x estimator.")] = False,
+    pooled: Annotated[
+        bool,
+        typer.Option(
+            help="One number pooled over every pair left, instead of the paper's mean over scenes per depth x "
+            "estimator."
+        ),
+    ] = False,
 ) -> None:
-    """mAA of a CSV of errors (pairs.csv): the paper's definition, each scene's mAA then the mean over scenes (per category too), as continuous AUC and as IMC steps; --pooled: one number over the pairs."""
+    """mAA of a CSV of errors (pairs.csv): the paper's definition, each scene's mAA then the mean over scenes (per
+    category too), as continuous AUC and as IMC steps; --pooled: one number over the pairs."""
     import math
-
-    from .report import MAX_ERROR_DEG, error_value, read_csv_rows
 
     if not (math.isfinite(threshold) and 1 <= threshold <= MAX_ERROR_DEG):
         raise InputError(f"--threshold {threshold:g} is not an angle in [1, {MAX_ERROR_DEG:g}] deg")
@@ -238,15 +386,21 @@ def maa(
     groups: dict[tuple[str, ...], list[float]] = {}
     for r in rows:
         groups.setdefault((r["depth"], r["estimator"]) if grouped else ("all",), []).append(r[column])
-    typer.echo(f"{'depth':<14} {'estimator':<10} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} "
-               f"{f'mAA@{int(threshold)} IMC steps':>18}" if grouped else
-               f"{'rows':<25} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} {f'mAA@{int(threshold)} IMC steps':>18}")
+    typer.echo(
+        f"{'depth':<14} {'estimator':<10} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} "
+        f"{f'mAA@{int(threshold)} IMC steps':>18}"
+        if grouped
+        else f"{'rows':<25} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} {f'mAA@{int(threshold)} IMC steps':>18}"
+    )
     for key, values in groups.items():
         label = f"{key[0]:<14} {key[1]:<10}" if grouped else f"{'all (pooled)':<25}"
-        typer.echo(f"{label} {len(values):>6} {pose_auc(values, threshold):>12.2f} "
-                   f"{maa_steps(values, int(threshold)):>18.2f}")
-    typer.echo("pooled over pairs: not the D2P paper's definition, which averages per-scene values (the default "
-               "where the CSV has a scene column); IMC steps: mean accuracy at 1..N deg, not comparable with the AUC.")
+        typer.echo(
+            f"{label} {len(values):>6} {pose_auc(values, threshold):>12.2f} {maa_steps(values, int(threshold)):>18.2f}"
+        )
+    typer.echo(
+        "pooled over pairs: not the D2P paper's definition, which averages per-scene values (the default "
+        "where the CSV has a scene column); IMC steps: mean accuracy at 1..N deg, not comparable with the AUC."
+    )
 
 
 def _print_scene_means(rows: list[dict], column: str, threshold: float) -> None:
@@ -259,8 +413,10 @@ def _print_scene_means(rows: list[dict], column: str, threshold: float) -> None:
         per_scene.setdefault((r["depth"], r["estimator"], r.get("category", ""), r["scene"]), []).append(r[column])
     categories = sorted({key[2] for key in per_scene})
     blocks = [("all scenes", None)] + ([(f"category {c}", c) for c in categories] if len(categories) > 1 else [])
-    typer.echo(f"{'depth':<14} {'estimator':<10} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} "
-               f"{f'mAA@{int(threshold)} IMC steps':>18} {'scenes':>7}")
+    typer.echo(
+        f"{'depth':<14} {'estimator':<10} {'pairs':>6} {f'mAA@{threshold:g} AUC':>12} "
+        f"{f'mAA@{int(threshold)} IMC steps':>18} {'scenes':>7}"
+    )
     for title, category in blocks:
         if len(blocks) > 1:
             typer.echo(f"{title}:")
@@ -271,24 +427,60 @@ def _print_scene_means(rows: list[dict], column: str, threshold: float) -> None:
         for (depth, estimator), scenes in methods.items():
             auc = float(np.mean([pose_auc(v, threshold) for v in scenes]))
             steps = float(np.mean([maa_steps(v, int(threshold)) for v in scenes]))
-            typer.echo(f"{depth:<14} {estimator:<10} {sum(map(len, scenes)):>6} {auc:>12.2f} {steps:>18.2f} "
-                       f"{len(scenes):>7}")
-    typer.echo("mean over scenes of each scene's mAA, as the D2P paper reports and `run` prints (--pooled: one "
-               "number over the pairs, not the paper's); IMC steps: mean accuracy at 1..N deg, not comparable with "
-               "the AUC.")
+            typer.echo(
+                f"{depth:<14} {estimator:<10} {sum(map(len, scenes)):>6} {auc:>12.2f} {steps:>18.2f} {len(scenes):>7}"
+            )
+    typer.echo(
+        "mean over scenes of each scene's mAA, as the D2P paper reports and `run` prints (--pooled: one "
+        "number over the pairs, not the paper's); IMC steps: mean accuracy at 1..N deg, not comparable with "
+        "the AUC."
+    )
 
 
 @app.command(epilog=exit_codes(0, 2), short_help="Combine runs made on several machines into one report.")
 @handle_errors
 def merge(
-    runs: Annotated[list[Path], typer.Argument(help="Output folders of d2p-eval run (each with run.json and pairs.csv).")],
+    runs: Annotated[
+        list[Path], typer.Argument(help="Output folders of d2p-eval run (each with run.json and pairs.csv).")
+    ],
     out: Annotated[Path, typer.Option(help="Folder for the merged tables and plots.")],
 ) -> None:
     """Combine runs made on separate machines or shards into one report; runs made with other settings are refused."""
-    from .report import merge_runs
 
     records, paths = merge_runs(runs, out)
     _print_summary(records, paths)
+
+
+@app.command(epilog=exit_codes(0, 2, 3), short_help="Write scenes in the D2P reference evaluator's layout.")
+@handle_errors
+def export(
+    dataset: Annotated[Path, typer.Argument(help="Dataset root built by 'd2p-data build' (or one scene folder).")],
+    out: Annotated[Path, typer.Option(help="Folder for the reference evaluator's layout.")] = Path("reference"),
+    group: Annotated[
+        Optional[str],
+        typer.Option(help="Benchmark group for every scene (default: each scene's category, as the reference groups)."),
+    ] = None,
+    max_pairs: Annotated[
+        int,
+        typer.Option(
+            help="Draw each scene's pair list down to N, as d2p-eval run --max-pairs does; the list written is what "
+            "the reference evaluates (default 0: the whole list)."
+        ),
+    ] = 0,
+    matches: Annotated[
+        Optional[str],
+        typer.Option(
+            help="Also write each scene's matches as <scene>_<matcher>.h5 for the reference's --matches: a matcher "
+            "(sift, aliked_lightglue; computed, cached in OUT) or the --out folder of a d2p-eval run."
+        ),
+    ] = None,
+) -> None:
+    """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
+    if max_pairs < 0:
+        raise InputError("--max-pairs must be >= 0")
+    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None, matches=matches)
+    for line in summary:
+        typer.echo(line)
 
 
 def main() -> None:

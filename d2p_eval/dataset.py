@@ -21,6 +21,7 @@ from d2p_data.io import colmap, pair_lists, reference_layout
 from d2p_data.io.fsutil import require_regular_file
 from d2p_data.names import is_safe, safe_stem
 from d2p_data.pose_uncertainty import uncertainty_summary
+from d2p_data.scene import read_json_file
 
 from .geometry import relative_pose
 
@@ -54,8 +55,10 @@ class EvalScene:
 
     def uncertainty(self) -> dict:
         """The scene's pairs' median sigmas and share less certain than the first threshold."""
-        rows = [{"rotation_sigma_deg": r, "translation_sigma_deg": t}
-                for r, t in (self.sigmas[p] for p in self.pairs if p in self.sigmas)]
+        rows = [
+            {"rotation_sigma_deg": r, "translation_sigma_deg": t}
+            for r, t in (self.sigmas[p] for p in self.pairs if p in self.sigmas)
+        ]
         return {**uncertainty_summary(rows), "pairs_without_sigma": sum(p not in self.sigmas for p in self.pairs)}
 
     @property
@@ -77,8 +80,11 @@ def find_scene_dirs(dataset: Path) -> list[Path]:
     found = sorted(p for p in dataset.glob("*") if is_scene(p))
     found += sorted(p for p in dataset.glob("*/*") if is_scene(p))
     if not found:
-        raise InputError("holds no scene (a folder with images/ and sparse/)", path=dataset,
-                         hint="point --dataset at a scene, a folder of scenes or a folder of categories")
+        raise InputError(
+            "holds no scene (a folder with images/ and sparse/)",
+            path=dataset,
+            hint="point --dataset at a scene, a folder of scenes or a folder of categories",
+        )
     return found
 
 
@@ -108,8 +114,11 @@ def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[li
         return [], "sampled"
     repeated = pair_lists.repeated_pairs(pairs)
     if repeated:
-        raise InputError(f"lists pairs twice or an image with itself ({repeated[0]}): each would be scored again",
-                         path=root / source, hint="list each pair once")
+        raise InputError(
+            f"lists pairs twice or an image with itself ({repeated[0]}): each would be scored again",
+            path=root / source,
+            hint="list each pair once",
+        )
     for pair in pairs:
         if pair[0] not in images or pair[1] not in images:
             raise InputError(f"pair {' '.join(pair)} names an image the model does not hold", path=root / source)
@@ -119,7 +128,6 @@ def _read_pairs(root: Path, name: str, images: dict[str, EvalImage]) -> tuple[li
 def _read_sigmas(root: Path) -> dict[tuple[str, str], tuple[float, float]]:
     """Each pair's reference sigmas from pairs.json, when it holds them all in the published
     shape (an older or foreign record: none, and every pair counts as of unknown certainty)."""
-    from d2p_data.scene import read_json_file
 
     path = protocol.PublishedLayout(root).pairs_json_path
     if not path.is_file():
@@ -131,8 +139,10 @@ def _read_sigmas(root: Path) -> dict[tuple[str, str], tuple[float, float]]:
         return {}
     if protocol.pairs_record_problems(record):
         return {}
-    return {(r["image1"], r["image2"]): (float(r["rotation_sigma_deg"]), float(r["translation_sigma_deg"]))
-            for r in record["pairs"]}
+    return {
+        (r["image1"], r["image2"]): (float(r["rotation_sigma_deg"]), float(r["translation_sigma_deg"]))
+        for r in record["pairs"]
+    }
 
 
 def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
@@ -156,8 +166,9 @@ def load_scene(root: Path, dataset: Path | None = None) -> EvalScene:
         obs = colmap.observations(recon)
         pairs = protocol.select_pairs(obs).names(obs)
     sigmas = _read_sigmas(root) if source == protocol.PAIRS_FILE else {}
-    return EvalScene(root.name, _category(root, Path(dataset) if dataset else root.parent), root, images, pairs, source,
-                     sigmas)
+    return EvalScene(
+        root.name, _category(root, Path(dataset) if dataset else root.parent), root, images, pairs, source, sigmas
+    )
 
 
 def relative_gt(scene: EvalScene, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:

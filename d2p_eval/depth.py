@@ -46,8 +46,9 @@ class DepthMethod:
 
     def _h5_files(self, scene: str) -> list[Path]:
         if scene not in self._h5:
-            found = (sorted(self.root.glob(reference_layout.depth_h5_pattern(scene)))
-                     + sorted((self.root / scene).glob("*.h5")))
+            found = sorted(self.root.glob(reference_layout.depth_h5_pattern(scene))) + sorted(
+                (self.root / scene).glob("*.h5")
+            )
             for path in found:  # a FIFO would block open() until killed: refused before any is read
                 require_regular_file(path, "depth file")
             self._h5[scene] = found
@@ -58,8 +59,12 @@ class DepthMethod:
         the module docstring), or None; nothing is read but an HDF5 file's dataset names."""
         stem = Path(image).stem
         for folder in (self.root / scene, self.root):
-            for candidate in (folder / f"{stem}.npy", folder / f"{image}.npy", folder / f"{stem}.npz",
-                              folder / f"{stem}.png"):
+            for candidate in (
+                folder / f"{stem}.npy",
+                folder / f"{image}.npy",
+                folder / f"{stem}.npz",
+                folder / f"{stem}.png",
+            ):
                 if _present(candidate):
                     return candidate
         for h5 in self._h5_files(scene):
@@ -72,9 +77,12 @@ class DepthMethod:
         """The depth map of one image, float64, validated against the image size (w, h)."""
         path = self.find(scene, image)
         if path is None:
-            raise InputError(f"no depth map for image {image} of scene {scene}", path=self.root,
-                             hint=f"expected {scene}/{Path(image).stem}.npy|.npz|.png or {scene}_depth_<method>.h5 "
-                                  "(see docs/eval.md)")
+            raise InputError(
+                f"no depth map for image {image} of scene {scene}",
+                path=self.root,
+                hint=f"expected {scene}/{Path(image).stem}.npy|.npz|.png or {scene}_depth_<method>.h5 "
+                "(see docs/eval.md)",
+            )
         if path.suffix == ".npy":
             return _validated(_read_npy(path, size), path, size)
         if path.suffix == ".npz":
@@ -102,11 +110,18 @@ def _check_declared(shape: tuple, dtype, path: Path, size: tuple[int, int]) -> N
     w, h = size
     dims = [d for d in shape if d != 1] if len(shape) == 3 else list(shape)
     if len(dims) != 2 or np.dtype(dtype).hasobject or np.dtype(dtype).itemsize > 8:
-        raise InputError(f"cannot be read as a depth map: it declares a {np.dtype(dtype)} array of shape "
-                         f"{tuple(shape)}, not an (H, W) depth map", path=path, hint=_NPY_HINT)
+        raise InputError(
+            f"cannot be read as a depth map: it declares a {np.dtype(dtype)} array of shape "
+            f"{tuple(shape)}, not an (H, W) depth map",
+            path=path,
+            hint=_NPY_HINT,
+        )
     if dims[0] > MAX_UPSCALE * h or dims[1] > MAX_UPSCALE * w:
-        raise InputError(f"declares a {dims[1]}x{dims[0]} depth map, more than {MAX_UPSCALE}x its {w}x{h} image on "
-                         "a side", path=path, hint="write depth at the image resolution")
+        raise InputError(
+            f"declares a {dims[1]}x{dims[0]} depth map, more than {MAX_UPSCALE}x its {w}x{h} image on a side",
+            path=path,
+            hint="write depth at the image resolution",
+        )
 
 
 def _npy_header(fh) -> tuple[tuple, np.dtype]:
@@ -124,8 +139,9 @@ def _read_npy(path: Path, size: tuple[int, int]) -> np.ndarray:
             _check_declared(*_npy_header(fh), path, size)
         return np.load(path, allow_pickle=False)
     except _NPY_ERRORS as exc:
-        raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
-                         hint=_NPY_HINT) from None
+        raise InputError(
+            f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path, hint=_NPY_HINT
+        ) from None
 
 
 def _read_npz(path: Path, size: tuple[int, int]) -> np.ndarray:
@@ -139,11 +155,17 @@ def _read_npz(path: Path, size: tuple[int, int]) -> np.ndarray:
                 _check_declared(*_npy_header(member), path, size)
             return z["depth"]
     except zipfile.BadZipFile as exc:
-        raise InputError(f"cannot be read as a depth map (BadZipFile: {str(exc)[:120]})", path=path,
-                         hint="write it with numpy.savez(path, depth=depth)") from None
+        raise InputError(
+            f"cannot be read as a depth map (BadZipFile: {str(exc)[:120]})",
+            path=path,
+            hint="write it with numpy.savez(path, depth=depth)",
+        ) from None
     except _NPY_ERRORS as exc:
-        raise InputError(f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})", path=path,
-                         hint="write it with numpy.savez(path, depth=depth)") from None
+        raise InputError(
+            f"cannot be read as a depth map ({type(exc).__name__}: {str(exc)[:120]})",
+            path=path,
+            hint="write it with numpy.savez(path, depth=depth)",
+        ) from None
 
 
 def _present(path: Path) -> bool:
@@ -169,8 +191,11 @@ def _read_png16(path: Path, size: tuple[int, int]) -> np.ndarray:
     if img is None:
         raise InputError("cannot be read as an image", path=path)
     if img.dtype != np.uint16 or img.ndim != 2:
-        raise InputError(f"is a {img.dtype} image with {1 if img.ndim == 2 else img.shape[2]} channels; depth "
-                         "PNGs must be single-channel 16-bit", path=path)
+        raise InputError(
+            f"is a {img.dtype} image with {1 if img.ndim == 2 else img.shape[2]} channels; depth "
+            "PNGs must be single-channel 16-bit",
+            path=path,
+        )
     depth = img.astype(np.float64)
     depth[img == 0] = np.nan
     return depth
@@ -187,16 +212,25 @@ def _validated(depth: np.ndarray, path: Path, size: tuple[int, int], png: bool =
         depth = depth.reshape(depth.shape[1:] if depth.shape[0] == 1 else depth.shape[:2])
     real = np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)
     if depth.ndim != 2 or not real or depth.dtype == np.bool_:
-        raise InputError(f"is a {depth.dtype} array of shape {depth.shape}, not an (H, W) depth map of real numbers",
-                         path=path, hint=_NPY_HINT)
+        raise InputError(
+            f"is a {depth.dtype} array of shape {depth.shape}, not an (H, W) depth map of real numbers",
+            path=path,
+            hint=_NPY_HINT,
+        )
     w, h = size
     hd, wd = depth.shape
     if hd * MAX_DOWNSCALE < h or wd * MAX_DOWNSCALE < w:
-        raise InputError(f"is {wd}x{hd}, more than {MAX_DOWNSCALE}x smaller than its {w}x{h} image on a side",
-                         path=path, hint="write depth at the image resolution (or at most 10x smaller)")
+        raise InputError(
+            f"is {wd}x{hd}, more than {MAX_DOWNSCALE}x smaller than its {w}x{h} image on a side",
+            path=path,
+            hint="write depth at the image resolution (or at most 10x smaller)",
+        )
     if (hd, wd) != (h, w) and abs((wd / hd) / (w / h) - 1.0) > 0.01:
-        raise InputError(f"is {wd}x{hd} but its image is {w}x{h}, with another aspect ratio", path=path,
-                         hint="write depth at the image resolution (or the same aspect ratio)")
+        raise InputError(
+            f"is {wd}x{hd} but its image is {w}x{h}, with another aspect ratio",
+            path=path,
+            hint="write depth at the image resolution (or the same aspect ratio)",
+        )
     return depth.astype(np.float64, copy=False)
 
 
@@ -243,6 +277,9 @@ def method_from_path(path: Path, png_scale: float = 0.001) -> DepthMethod:
     if str(path) in (GT, NONE):
         return DepthMethod(str(path), None)
     if not path.is_dir():
-        raise InputError("is not a depth folder", path=path,
-                         hint="pass a folder of depth maps, or 'gt' / 'none' for the built-in baselines")
+        raise InputError(
+            "is not a depth folder",
+            path=path,
+            hint="pass a folder of depth maps, or 'gt' / 'none' for the built-in baselines",
+        )
     return DepthMethod(path.name, path, png_scale)

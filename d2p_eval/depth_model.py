@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from d2p_data.backends.onnx_session import device_in_use, session
 from d2p_data.errors import InputError
 from d2p_data.io.fsutil import require_regular_file
 from d2p_data.io.hashing import sha256_file
@@ -71,6 +72,7 @@ class DepthModelOptions:
 
 def _metadata_options(meta: dict[str, str], opts: DepthModelOptions, path: Path) -> DepthModelOptions:
     """Options not given, from the model's metadata_props, then the defaults."""
+
     def numbers(key: str, count: int):
         if key not in meta:
             return None
@@ -83,10 +85,13 @@ def _metadata_options(meta: dict[str, str], opts: DepthModelOptions, path: Path)
         return values
 
     size = numbers("d2p.input_size", 2)
-    filled = replace(opts, input_size=opts.input_size or (tuple(int(v) for v in size) if size else None),
-                     mean=opts.mean or numbers("d2p.mean", 3) or IMAGENET_MEAN,
-                     std=opts.std or numbers("d2p.std", 3) or IMAGENET_STD,
-                     output=opts.output or meta.get("d2p.output") or "metric")
+    filled = replace(
+        opts,
+        input_size=opts.input_size or (tuple(int(v) for v in size) if size else None),
+        mean=opts.mean or numbers("d2p.mean", 3) or IMAGENET_MEAN,
+        std=opts.std or numbers("d2p.std", 3) or IMAGENET_STD,
+        output=opts.output or meta.get("d2p.output") or "metric",
+    )
     filled.check()
     return filled
 
@@ -95,21 +100,27 @@ class OnnxDepthModel:
     """image (H x W x 3 uint8 RGB) -> depth at the model's output size, through onnxruntime."""
 
     def __init__(self, path: Path, opts: DepthModelOptions):
-        from d2p_data.backends.onnx_session import device_in_use, session
 
         self.path = require_regular_file(Path(path), "depth model")
-        providers = ("CUDAExecutionProvider", "CPUExecutionProvider") if opts.device == "cuda" else \
-            ("CPUExecutionProvider",)
+        providers = (
+            ("CUDAExecutionProvider", "CPUExecutionProvider") if opts.device == "cuda" else ("CPUExecutionProvider",)
+        )
         try:
             self.session = session(self.path, providers)
         except Exception as exc:  # noqa: BLE001 - onnxruntime's own exception types
-            raise InputError(f"cannot be loaded as an ONNX model ({str(exc).splitlines()[0][:200]})",
-                             path=self.path, hint="export the model with torch.onnx.export (docs/eval.md)") from None
+            raise InputError(
+                f"cannot be loaded as an ONNX model ({str(exc).splitlines()[0][:200]})",
+                path=self.path,
+                hint="export the model with torch.onnx.export (docs/eval.md)",
+            ) from None
         self.device = device_in_use(providers)
         inputs = self.session.get_inputs()
         if len(inputs) != 1 or len(inputs[0].shape) != 4:
-            raise InputError(f"has {len(inputs)} inputs of shapes {[i.shape for i in inputs]}; a depth model takes "
-                             "one image tensor (1, 3, H, W)", path=self.path)
+            raise InputError(
+                f"has {len(inputs)} inputs of shapes {[i.shape for i in inputs]}; a depth model takes "
+                "one image tensor (1, 3, H, W)",
+                path=self.path,
+            )
         self.input_name = inputs[0].name
         fixed = inputs[0].shape[2:]
         meta = self.session.get_modelmeta().custom_metadata_map or {}
@@ -132,8 +143,11 @@ class OnnxDepthModel:
         try:
             out = self.session.run(None, {self.input_name: tensor})[0]
         except Exception as exc:  # noqa: BLE001 - onnxruntime's own exception types
-            raise InputError(f"failed on a {size[0]}x{size[1]} image ({str(exc).splitlines()[0][:200]})",
-                             path=self.path, hint="give the model's input size with --depth-input-size") from None
+            raise InputError(
+                f"failed on a {size[0]}x{size[1]} image ({str(exc).splitlines()[0][:200]})",
+                path=self.path,
+                hint="give the model's input size with --depth-input-size",
+            ) from None
         return np.asarray(out)
 
 
@@ -142,8 +156,11 @@ def _as_map(out: np.ndarray, source: str) -> np.ndarray:
     while squeezed.ndim > 2 and squeezed.shape[0] == 1:
         squeezed = squeezed[0]
     if squeezed.ndim != 2 or min(squeezed.shape) < 2 or not np.issubdtype(squeezed.dtype, np.number):
-        raise InputError(f"gives an output of shape {tuple(np.shape(out))} ({np.asarray(out).dtype}); a depth map is "
-                         "(1, 1, H, W), (1, H, W) or (H, W) of numbers", path=source)
+        raise InputError(
+            f"gives an output of shape {tuple(np.shape(out))} ({np.asarray(out).dtype}); a depth map is "
+            "(1, 1, H, W), (1, H, W) or (H, W) of numbers",
+            path=source,
+        )
     return squeezed.astype(np.float64)
 
 
@@ -160,8 +177,9 @@ def _to_depth(depth: np.ndarray, size: tuple[int, int], output: str) -> np.ndarr
     return depth.astype(np.float32)
 
 
-def depth_folder(scenes: list[EvalScene], model, out: Path, *, name: str, key: str | None,
-                 output: str = "metric") -> DepthMethod:
+def depth_folder(
+    scenes: list[EvalScene], model, out: Path, *, name: str, key: str | None, output: str = "metric"
+) -> DepthMethod:
     """Every image of the scenes' pairs through `model` (rgb -> depth), written as a depth
     folder under OUT/depth/; with a key, maps already there are reused (the same model file
     and options)."""
@@ -195,14 +213,19 @@ def depth_folder(scenes: list[EvalScene], model, out: Path, *, name: str, key: s
 def onnx_depth_method(scenes: list[EvalScene], path: Path, opts: DepthModelOptions, out: Path) -> DepthMethod:
     opts.check()
     model = OnnxDepthModel(path, opts)
-    log.info("depth model %s on %s: input %s, output %s", Path(path).name, model.device,
-             "the image's size" if model.opts.input_size is None else "x".join(map(str, model.opts.input_size)),
-             model.opts.output)
+    log.info(
+        "depth model %s on %s: input %s, output %s",
+        Path(path).name,
+        model.device,
+        "the image's size" if model.opts.input_size is None else "x".join(map(str, model.opts.input_size)),
+        model.opts.output,
+    )
     return depth_folder(scenes, model, out, name=Path(path).stem, key=model.key(), output=model.opts.output)
 
 
-def callable_depth_method(scenes: list[EvalScene], fn: Callable[[np.ndarray], np.ndarray], out: Path, *,
-                          name: str, output: str = "metric") -> DepthMethod:
+def callable_depth_method(
+    scenes: list[EvalScene], fn: Callable[[np.ndarray], np.ndarray], out: Path, *, name: str, output: str = "metric"
+) -> DepthMethod:
     if output not in OUTPUT_KINDS:
         raise InputError(f"unknown depth output kind {output!r}", hint=", ".join(OUTPUT_KINDS))
     return depth_folder(scenes, fn, out, name=name, key=None, output=output)

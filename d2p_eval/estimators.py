@@ -6,7 +6,7 @@
 | B_f | B_f | poselib 6-point shared focal | none | shared, unknown |
 | H, H_a | H, H_a | this project: P3P / 3PT_suv, Sampson scoring, hybrid LO | scale / affine | known |
 | H_f, H_af | H_f, H_a,f | this project: 3PT_s00f / 4PT_suvf | scale / affine | shared, unknown |
-| H_R, H_a_R, H_f_R, H_af_R | X^R | as above, symmetric reprojection scoring and refinement, on GT-consistent matches | | |
+| H_R, H_a_R, H_f_R, H_af_R | X^R | as above; symmetric reprojection scoring, refinement; GT-consistent matches | | |
 | PL_H, PL_H_a, ... | | PoseLib's own `estimate_monodepth_*` (upstream master builds only) | | |
 
 Hyperparameters default to the paper's: Sampson 2 px, reprojection 16 px, 1000 iterations,
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .solvers.minimal import SOLVERS
 from .solvers.hypotheses import Hypotheses, PairData, sampson_sq
+from .solvers.minimal import SOLVERS
 from .solvers.ransac import FreeParams, RansacConfig, Thresholds, lo_ransac
 
 
@@ -95,8 +95,9 @@ def gt_consistent(pair: PairInput, max_px: float) -> np.ndarray:
 class HybridEstimator:
     """H, H_a, H_f, H_af and their R variants, implemented in this project."""
 
-    def __init__(self, name: str, solver: str, *, shift: bool, focal: bool, reprojection_only: bool,
-                 settings: EstimatorSettings):
+    def __init__(
+        self, name: str, solver: str, *, shift: bool, focal: bool, reprojection_only: bool, settings: EstimatorSettings
+    ):
         self.name, self.solver, self.settings = name, solver, settings
         self.free = FreeParams(shift=shift, focal=focal)
         self.reprojection_only = reprojection_only
@@ -117,21 +118,38 @@ class HybridEstimator:
             x1, x2 = normalised(kp1, pair.K1), normalised(kp2, pair.K2)
             unit = 0.5 * (1.0 / _focal(pair.K1) + 1.0 / _focal(pair.K2))
         thr = Thresholds(s.sampson_px * unit, s.reproj_px * unit)
-        cfg = RansacConfig(iterations=s.iterations, weight_sampson=-1.0 if self.reprojection_only else 1.0,
-                           final_loss=s.final_loss, seed=s.seed)
+        cfg = RansacConfig(
+            iterations=s.iterations,
+            weight_sampson=-1.0 if self.reprojection_only else 1.0,
+            final_loss=s.final_loss,
+            seed=s.seed,
+        )
         k, solver = SOLVERS[self.solver]
         model, info = lo_ransac(PairData(x1, x2, d1, d2), solver, k, thr, self.free, cfg)
         runtime = time.perf_counter() - start
         if model is None:
             return Estimate(None, None, len(kp1), 0, runtime)
         focal = float(model.q[0] / unit) if self.free.focal else float("nan")
-        return Estimate(model.R[0], model.t[0], len(kp1), info.num_inliers, runtime, scale=float(model.s[0]),
-                        shift1=float(model.u[0]), shift2=float(model.v[0]), focal=focal)
+        return Estimate(
+            model.R[0],
+            model.t[0],
+            len(kp1),
+            info.num_inliers,
+            runtime,
+            scale=float(model.s[0]),
+            shift1=float(model.u[0]),
+            shift2=float(model.v[0]),
+            focal=focal,
+        )
 
 
 def _poselib_camera(K: np.ndarray, size) -> dict:
-    return {"model": "PINHOLE", "width": int(size[0]), "height": int(size[1]),
-            "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+    return {
+        "model": "PINHOLE",
+        "width": int(size[0]),
+        "height": int(size[1]),
+        "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
+    }
 
 
 class PoselibBaseline:
@@ -142,9 +160,15 @@ class PoselibBaseline:
 
     def __call__(self, pair: PairInput) -> Estimate:
         import poselib
+
         s = self.settings
-        ransac = {"max_epipolar_error": s.sampson_px, "max_iterations": s.iterations,
-                  "min_iterations": s.iterations, "progressive_sampling": False, "seed": s.seed}
+        ransac = {
+            "max_epipolar_error": s.sampson_px,
+            "max_iterations": s.iterations,
+            "min_iterations": s.iterations,
+            "progressive_sampling": False,
+            "seed": s.seed,
+        }
         bundle = {"max_iterations": 100, "loss_type": "CAUCHY"}
         start = time.perf_counter()
         n = len(pair.kp1)
@@ -156,11 +180,18 @@ class PoselibBaseline:
             image_pair, info = poselib.estimate_shared_focal_relative_pose(kp1, kp2, pp, ransac, bundle)
             pose, focal = image_pair.pose, float(image_pair.camera1.focal())
         else:
-            pose, info = poselib.estimate_relative_pose(kp1, kp2, _poselib_camera(pair.K1, pair.size1),
-                                                        _poselib_camera(pair.K2, pair.size2), ransac, bundle)
+            pose, info = poselib.estimate_relative_pose(
+                kp1, kp2, _poselib_camera(pair.K1, pair.size1), _poselib_camera(pair.K2, pair.size2), ransac, bundle
+            )
             focal = float("nan")
-        return Estimate(np.array(pose.R), np.array(pose.t), n, int(info.get("num_inliers", 0)),
-                        time.perf_counter() - start, focal=focal)
+        return Estimate(
+            np.array(pose.R),
+            np.array(pose.t),
+            n,
+            int(info.get("num_inliers", 0)),
+            time.perf_counter() - start,
+            focal=focal,
+        )
 
 
 class PoselibMonodepth:
@@ -173,32 +204,55 @@ class PoselibMonodepth:
 
     def options(self) -> dict:
         s = self.settings
-        opt = {"max_errors": [s.reproj_px, s.sampson_px], "estimate_shift": self.shift,
-               "ransac": {"max_iterations": s.iterations, "min_iterations": s.iterations,
-                          "progressive_sampling": False, "seed": s.seed}}
+        opt = {
+            "max_errors": [s.reproj_px, s.sampson_px],
+            "estimate_shift": self.shift,
+            "ransac": {
+                "max_iterations": s.iterations,
+                "min_iterations": s.iterations,
+                "progressive_sampling": False,
+                "seed": s.seed,
+            },
+        }
         if self.reprojection_only:
             opt["weight_sampson"] = -1.0
         return opt
 
     def __call__(self, pair: PairInput) -> Estimate:
         import poselib
+
         keep = gt_consistent(pair, self.settings.sampson_px) if self.reprojection_only else np.ones(len(pair.kp1), bool)
         kp1, kp2 = np.ascontiguousarray(pair.kp1[keep], float), np.ascontiguousarray(pair.kp2[keep], float)
         d1, d2 = np.ascontiguousarray(pair.d1[keep], float), np.ascontiguousarray(pair.d2[keep], float)
         start = time.perf_counter()
         if self.focal:
             c1, c2 = np.array(pair.size1, float) / 2, np.array(pair.size2, float) / 2
-            result, info = poselib.estimate_monodepth_shared_focal_relative_pose(kp1 - c1, kp2 - c2, d1, d2, self.options())
+            result, info = poselib.estimate_monodepth_shared_focal_relative_pose(
+                kp1 - c1, kp2 - c2, d1, d2, self.options()
+            )
             geometry, focal = result.geometry, float(result.camera1.focal())
         else:
             geometry, info = poselib.estimate_monodepth_relative_pose(
-                kp1, kp2, d1, d2, _poselib_camera(pair.K1, pair.size1), _poselib_camera(pair.K2, pair.size2),
-                self.options())
+                kp1,
+                kp2,
+                d1,
+                d2,
+                _poselib_camera(pair.K1, pair.size1),
+                _poselib_camera(pair.K2, pair.size2),
+                self.options(),
+            )
             focal = float("nan")
-        return Estimate(np.array(geometry.pose.R), np.array(geometry.pose.t), len(kp1),
-                        int(info.get("num_inliers", 0)), time.perf_counter() - start,
-                        scale=float(geometry.scale), shift1=float(getattr(geometry, "shift1", 0.0)),
-                        shift2=float(getattr(geometry, "shift2", 0.0)), focal=focal)
+        return Estimate(
+            np.array(geometry.pose.R),
+            np.array(geometry.pose.t),
+            len(kp1),
+            int(info.get("num_inliers", 0)),
+            time.perf_counter() - start,
+            scale=float(geometry.scale),
+            shift1=float(getattr(geometry, "shift1", 0.0)),
+            shift2=float(getattr(geometry, "shift2", 0.0)),
+            focal=focal,
+        )
 
 
 _HYBRID = {  # name: (solver, shift, focal, latex)
@@ -217,18 +271,30 @@ def catalogue() -> dict[str, EstimatorSpec]:
     }
     for suffix in ("", "_R"):
         for name, (_, shift, focal, latex) in _HYBRID.items():
-            kind = ("affine" if shift else "scale") + ("-invariant, shared focal" if focal else "-invariant, calibrated")
+            kind = ("affine" if shift else "scale") + (
+                "-invariant, shared focal" if focal else "-invariant, calibrated"
+            )
             if suffix:
-                specs[name + suffix] = EstimatorSpec(name + suffix, latex[:-1] + "^{R}$", True, focal,
-                                                     f"symmetric reprojection only, GT-consistent matches, {kind}")
+                specs[name + suffix] = EstimatorSpec(
+                    name + suffix,
+                    latex[:-1] + "^{R}$",
+                    True,
+                    focal,
+                    f"symmetric reprojection only, GT-consistent matches, {kind}",
+                )
             else:
                 specs[name] = EstimatorSpec(name, latex, True, focal, f"hybrid Sampson + reprojection, {kind}")
     if poselib_monodepth_available():
         for name in list(specs):
             if name.startswith("H"):
                 base = specs[name]
-                specs[f"PL_{name}"] = EstimatorSpec(f"PL_{name}", r"PL " + base.latex, True, base.shared_focal,
-                                                    "PoseLib's own implementation of " + name)
+                specs[f"PL_{name}"] = EstimatorSpec(
+                    f"PL_{name}",
+                    r"PL " + base.latex,
+                    True,
+                    base.shared_focal,
+                    "PoseLib's own implementation of " + name,
+                )
     return specs
 
 

@@ -15,16 +15,22 @@ from pathlib import Path
 
 import numpy as np
 
+from d2p_data._version import __version__
 from d2p_data.errors import InputError
 from d2p_data.io.hashing import sha256_text
+from d2p_data.io.reference_layout import read_matches_h5
+from d2p_data.pose_uncertainty import reference_sigma_deg
+from d2p_data.protocol import redraw
+from d2p_data.ray_executor import map_on_ray
 from d2p_data.readable import plural
 
 from . import depth as depthmod
 from .dataset import EvalScene, find_scene_dirs, load_scene, relative_gt
+from .depth_model import callable_depth_method
 from .estimators import DEFAULT_ESTIMATORS, EstimatorSettings, PairInput, catalogue, make_estimator, normalised
 from .geometry import pose_errors_deg
+from .matches import check_matcher, compute_matches, find_matches_file
 from .output_dir import claim_output_dir
-from .depth_model import callable_depth_method
 from .report import scene_metrics, write_reports
 
 log = logging.getLogger(__name__)
@@ -46,10 +52,16 @@ class RunOptions:
 
     def cache_key(self) -> str:
         """What every result depends on besides its pair's inputs: settings and code version."""
-        from d2p_data._version import __version__
 
-        text = json.dumps({"v": CACHE_VERSION, "version": __version__, "settings": asdict(self.settings),
-                           "matcher": "file" if self.matches else self.matcher}, sort_keys=True)
+        text = json.dumps(
+            {
+                "v": CACHE_VERSION,
+                "version": __version__,
+                "settings": asdict(self.settings),
+                "matcher": "file" if self.matches else self.matcher,
+            },
+            sort_keys=True,
+        )
         return sha256_text(text)[:16]
 
 
@@ -83,23 +95,51 @@ def run_pair_task(task: PairTask, settings: EstimatorSettings) -> list[dict]:
     """Every estimator on one pair -> one record each (an estimator that raises scores 180 deg)."""
     records = []
     for name in task.estimators:
-        record = {"scene": task.scene, "category": task.category, "depth": task.method, "estimator": name,
-                  "image1": task.image1, "image2": task.image2, "num_matches": len(task.pair.kp1),
-                  "invalid_depth": round(task.invalid_depth, 4), "focal_gt_px": round(task.focal_gt, 3),
-                  "_key": task.key}
+        record = {
+            "scene": task.scene,
+            "category": task.category,
+            "depth": task.method,
+            "estimator": name,
+            "image1": task.image1,
+            "image2": task.image2,
+            "num_matches": len(task.pair.kp1),
+            "invalid_depth": round(task.invalid_depth, 4),
+            "focal_gt_px": round(task.focal_gt, 3),
+            "_key": task.key,
+        }
         try:
             # a degenerate pair overflows or divides by zero inside a solver: its estimate is then
             # not finite and scores as failed (180 deg) below; numpy's warnings say nothing more
             with np.errstate(all="ignore"):
                 est = make_estimator(name, settings)(task.pair)
             r, te, pose = pose_errors_deg(est.R, est.t, task.pair.R_gt, task.pair.t_gt)
-            record.update(num_input=est.num_input, num_inliers=est.num_inliers, rot_err_deg=r, t_err_deg=te,
-                          pose_err_deg=pose, runtime_s=est.runtime_s, scale=est.scale, shift1=est.shift1,
-                          shift2=est.shift2, focal_px=est.focal, error="")
+            record.update(
+                num_input=est.num_input,
+                num_inliers=est.num_inliers,
+                rot_err_deg=r,
+                t_err_deg=te,
+                pose_err_deg=pose,
+                runtime_s=est.runtime_s,
+                scale=est.scale,
+                shift1=est.shift1,
+                shift2=est.shift2,
+                focal_px=est.focal,
+                error="",
+            )
         except Exception as exc:  # the reference counts a failing estimator as 180 deg; keep the reason
-            record.update(num_input=len(task.pair.kp1), num_inliers=0, rot_err_deg=180.0, t_err_deg=180.0,
-                          pose_err_deg=180.0, runtime_s=float("nan"), scale=float("nan"), shift1=float("nan"),
-                          shift2=float("nan"), focal_px=float("nan"), error=f"{type(exc).__name__}: {exc}")
+            record.update(
+                num_input=len(task.pair.kp1),
+                num_inliers=0,
+                rot_err_deg=180.0,
+                t_err_deg=180.0,
+                pose_err_deg=180.0,
+                runtime_s=float("nan"),
+                scale=float("nan"),
+                shift1=float("nan"),
+                shift2=float("nan"),
+                focal_px=float("nan"),
+                error=f"{type(exc).__name__}: {exc}",
+            )
         records.append(record)
     return records
 
@@ -141,16 +181,15 @@ class ResultCache:
 
 
 def _scene_matches(scene: EvalScene, opts: RunOptions, out: Path) -> dict[tuple[str, str], np.ndarray]:
-    from d2p_data.io.reference_layout import read_matches_h5
 
-    from .matches import compute_matches, find_matches_file
     if opts.matches is not None:
         return read_matches_h5(find_matches_file(opts.matches, scene.name), scene.pairs, scene.image_sizes())
     return compute_matches(scene, opts.matcher, out / "matches")
 
 
-def _pair_input(scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmod.DepthMethod,
-                depth_cache: dict) -> tuple[PairInput, float]:
+def _pair_input(
+    scene: EvalScene, a: str, b: str, m: np.ndarray, method: depthmod.DepthMethod, depth_cache: dict
+) -> tuple[PairInput, float]:
     """The estimators' input for one pair, and the share of its matches dropped because a
     depth at them is NaN, infinite or <= 0."""
     ia, ib = scene.images[a], scene.images[b]
@@ -187,16 +226,19 @@ def validate_estimators(names: Iterable[str]) -> tuple[str, ...]:
 INVALID_DEPTH_WARNING = 0.25
 
 
-def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: RunOptions,
-        progress=None, stats: dict | None = None, depth_models: list | None = None) -> list[dict]:
+def run(
+    dataset: Path,
+    methods: list[depthmod.DepthMethod],
+    out: Path,
+    opts: RunOptions,
+    progress=None,
+    stats: dict | None = None,
+    depth_models: list | None = None,
+) -> list[dict]:
     """Evaluate and return every record for the requested scenes, methods and estimators;
     `stats` (when given) receives how many records were computed and how many reused.
     depth_models: callables (scenes, out) -> DepthMethod, run once the pairs are drawn, whose
     maps join `methods` (a depth model's, depth_model.py)."""
-    from d2p_data.pose_uncertainty import reference_sigma_deg
-    from d2p_data.protocol import redraw  # the reference's draw from a fixed list
-
-    from .matches import check_matcher
 
     specs = catalogue()
     estimators = validate_estimators(opts.estimators)
@@ -209,15 +251,24 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
     for scene in scenes:
         scene.pairs = redraw(scene.pairs, opts.max_pairs)
         if opts.first:
-            scene.pairs = scene.pairs[:opts.first]
+            scene.pairs = scene.pairs[: opts.first]
         if opts.max_gt_sigma:
-            kept = [p for p in scene.pairs
-                    if p in scene.sigmas and reference_sigma_deg(*scene.sigmas[p]) <= opts.max_gt_sigma]
-            log.info("%s: %d of %d pairs have a reference known within %g deg", scene.name, len(kept),
-                     len(scene.pairs), opts.max_gt_sigma)
+            kept = [
+                p
+                for p in scene.pairs
+                if p in scene.sigmas and reference_sigma_deg(*scene.sigmas[p]) <= opts.max_gt_sigma
+            ]
+            log.info(
+                "%s: %d of %d pairs have a reference known within %g deg",
+                scene.name,
+                len(kept),
+                len(scene.pairs),
+                opts.max_gt_sigma,
+            )
             if not scene.sigmas:
-                log.warning("%s: its pairs carry no reference sigmas (pairs.json); --max-gt-sigma leaves none",
-                            scene.name)
+                log.warning(
+                    "%s: its pairs carry no reference sigmas (pairs.json); --max-gt-sigma leaves none", scene.name
+                )
             scene.pairs = kept
         if stats is not None:
             stats.setdefault("uncertainty", {})[f"{scene.category}/{scene.name}"] = scene.uncertainty()
@@ -229,9 +280,11 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
             raise InputError(f"two depth methods share a name ({', '.join(names)})", hint="rename a model or folder")
     lacking = preflight([scene for scene in scenes if scene.pairs], methods, opts)
     if lacking and not opts.skip_incomplete:
-        raise InputError(f"{len(lacking)} scene{'s' if len(lacking) > 1 else ''} lack inputs, nothing was run: "
-                         + " | ".join(f"{where}: {why}" for where, why in lacking.items()),
-                         hint="add what is missing, or pass --skip-incomplete to leave those scenes out")
+        raise InputError(
+            f"{len(lacking)} scene{'s' if len(lacking) > 1 else ''} lack inputs, nothing was run: "
+            + " | ".join(f"{where}: {why}" for where, why in lacking.items()),
+            hint="add what is missing, or pass --skip-incomplete to leave those scenes out",
+        )
     for where, why in lacking.items():
         log.warning("%s left out (--skip-incomplete): %s", where, why)
     if stats is not None:
@@ -258,13 +311,21 @@ def run(dataset: Path, methods: list[depthmod.DepthMethod], out: Path, opts: Run
                 todo = tuple(e for e in wanted if not cache.has(a, b, e, key_of[(a, b)]))
                 if todo:
                     focal_gt = 0.25 * float(np.trace(scene.images[a].K[:2, :2]) + np.trace(scene.images[b].K[:2, :2]))
-                    tasks.append(PairTask(scene.name, scene.category, method.name, a, b, pair, todo, focal_gt,
-                                          key_of[(a, b)], invalid))
+                    tasks.append(
+                        PairTask(
+                            scene.name, scene.category, method.name, a, b, pair, todo, focal_gt, key_of[(a, b)], invalid
+                        )
+                    )
             computed = sum(len(t.estimators) for t in tasks)
             counts["computed"] += computed
             counts["reused"] += len(scene.pairs) * len(wanted) - computed
-            log.info("%s / %s: %s to run, %d with every result reused (same inputs)", scene.name,
-                     method.name, plural(len(tasks), "pair"), len(scene.pairs) - len(tasks))
+            log.info(
+                "%s / %s: %s to run, %d with every result reused (same inputs)",
+                scene.name,
+                method.name,
+                plural(len(tasks), "pair"),
+                len(scene.pairs) - len(tasks),
+            )
             _warn_invalid_depth(scene.name, method.name, dropped)
             _execute(tasks, opts, cache, progress, f"{scene.name}/{method.name}")
             for a, b in scene.pairs:
@@ -278,7 +339,6 @@ def preflight(scenes: list[EvalScene], methods: list[depthmod.DepthMethod], opts
     """Every input of every scene checked before the first pair (a depth map for every image of
     its pairs in every depth folder, its matches file when matches are given): scene -> what it
     lacks. Nothing is read but names; all that is missing is said at once."""
-    from .matches import find_matches_file
 
     missing: dict[str, list[str]] = {}
     for scene in scenes:
@@ -295,8 +355,9 @@ def preflight(scenes: list[EvalScene], methods: list[depthmod.DepthMethod], opts
             absent = [name for name in images if method.find(scene.name, name) is None]
             if absent:
                 shown = ", ".join(absent[:3]) + (f" and {len(absent) - 3} more" if len(absent) > 3 else "")
-                missing.setdefault(where, []).append(f"no '{method.name}' depth map for {len(absent)} of its "
-                                                     f"{len(images)} images ({shown})")
+                missing.setdefault(where, []).append(
+                    f"no '{method.name}' depth map for {len(absent)} of its {len(images)} images ({shown})"
+                )
     return {where: "; ".join(reasons) for where, reasons in missing.items()}
 
 
@@ -308,8 +369,13 @@ def _warn_invalid_depth(scene: str, method: str, dropped: list[tuple[float, int]
         return
     share = sum(s * n for s, n in dropped) / total
     if share > INVALID_DEPTH_WARNING:
-        log.warning("%s / %s: the depth is NaN, infinite or <= 0 at %.0f%% of the matches; those are "
-                    "dropped before every estimator (column invalid_depth of pairs.csv)", scene, method, 100 * share)
+        log.warning(
+            "%s / %s: the depth is NaN, infinite or <= 0 at %.0f%% of the matches; those are "
+            "dropped before every estimator (column invalid_depth of pairs.csv)",
+            scene,
+            method,
+            100 * share,
+        )
     else:
         log.info("%s / %s: %.1f%% of the matches dropped for invalid depth", scene, method, 100 * share)
 
@@ -340,9 +406,8 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
         if opts.executor == "ray":
             # the same chunks a process pool gets, spread over the cluster; every pair's result
             # is computed on its own, so the report equals a local run's
-            from d2p_data.ray_executor import map_on_ray
 
-            groups = [tasks[i:i + RAY_CHUNK] for i in range(0, len(tasks), RAY_CHUNK)]
+            groups = [tasks[i : i + RAY_CHUNK] for i in range(0, len(tasks), RAY_CHUNK)]
             for group, records in zip(groups, map_on_ray(_run_chunk, groups, opts.settings)):
                 cache.add(records)
                 if bar:
@@ -355,11 +420,13 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
                     bar.update(1)
             return
         chunk = max(1, min(8, len(tasks) // (4 * opts.jobs) or 1))
-        groups = [tasks[i:i + chunk] for i in range(0, len(tasks), chunk)]
+        groups = [tasks[i : i + chunk] for i in range(0, len(tasks), chunk)]
         # spawn: COLMAP and BLAS threads in the parent make fork unsafe. One BLAS thread per
         # worker: the GEMMs are small and jobs x threads would oversubscribe the cores.
-        with _single_threaded_children(), \
-                ProcessPoolExecutor(max_workers=opts.jobs, mp_context=get_context("spawn")) as pool:
+        with (
+            _single_threaded_children(),
+            ProcessPoolExecutor(max_workers=opts.jobs, mp_context=get_context("spawn")) as pool,
+        ):
             futures = [pool.submit(_run_chunk, g, opts.settings) for g in groups]
             for group, future in zip(groups, futures):
                 cache.add(future.result())
@@ -370,17 +437,31 @@ def _execute(tasks: list[PairTask], opts: RunOptions, cache: ResultCache, progre
             bar.close()
 
 
-def evaluate_depth_function(dataset: Path, fn, out: Path, *, name: str = "model", output: str = "metric",
-                            opts: RunOptions | None = None, gt: bool = True, baselines: bool = True):
+def evaluate_depth_function(
+    dataset: Path,
+    fn,
+    out: Path,
+    *,
+    name: str = "model",
+    output: str = "metric",
+    opts: RunOptions | None = None,
+    gt: bool = True,
+    baselines: bool = True,
+):
     """A depth model that never leaves its framework: fn(image H x W x 3 uint8 RGB) -> depth
     (h x w float, any size of the image's aspect ratio), on every image of the dataset's pairs,
     scored as `d2p-eval run` scores a depth folder. Returns (rows of the per-scene table:
     report.scene_metrics, every per-pair record). output: metric, relative or disparity."""
-    methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else []) + \
-        ([depthmod.DepthMethod(depthmod.GT, None)] if gt else [])
-    records = run(dataset, methods, Path(out), opts or RunOptions(),
-                  depth_models=[lambda scenes, where: callable_depth_method(scenes, fn, where, name=name,
-                                                                            output=output)])
+    methods = ([depthmod.DepthMethod(depthmod.NONE, None)] if baselines else []) + (
+        [depthmod.DepthMethod(depthmod.GT, None)] if gt else []
+    )
+    records = run(
+        dataset,
+        methods,
+        Path(out),
+        opts or RunOptions(),
+        depth_models=[lambda scenes, where: callable_depth_method(scenes, fn, where, name=name, output=output)],
+    )
     if records:
         write_reports(records, Path(out))
     return scene_metrics(records), records

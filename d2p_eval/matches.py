@@ -3,7 +3,7 @@
 Reference layout (formats.md): one HDF5 file per scene, dataset `"<key1>-<key2>"` with rows
 `[x1, y1, x2, y2]` (optionally a 5th score column), keys like `images\\frame_00012.jpg`.
 Computed matches are written in that same layout to `<out>/matches/<category>/<scene>_<matcher>.h5`,
-so a rerun reuses them and the reference can read them (`d2p-data export --matches` copies them):
+so a rerun reuses them and the reference can read them (`d2p-eval export --matches` copies them):
 * `sift`: COLMAP SIFT and its nearest-neighbour matcher with ratio and cross check;
 * `aliked_lightglue`: the sfm stage's ALIKED keypoints and LightGlue matcher through
   onnxruntime (d2p_data.backends.aliked_lightglue), the same models and settings.
@@ -20,10 +20,16 @@ from pathlib import Path
 
 import numpy as np
 
+from d2p_data.backends import aliked_lightglue as al
+from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, AlikedLightGlueOptions
+from d2p_data.backends.lightglue_runner import LightGlueRunner
+from d2p_data.backends.onnx_session import device_in_use
 from d2p_data.errors import InputError
-from d2p_data.io import pair_lists, reference_layout
+from d2p_data.io import colmap, pair_lists, reference_layout
 from d2p_data.io.fsutil import is_regular_file, require_regular_file
 from d2p_data.io.hashing import sha256_file
+from d2p_data.log import progress_bar
+from d2p_data.weights import cache
 
 from .dataset import EvalScene
 
@@ -36,14 +42,20 @@ def holds_matches(path: Path) -> bool:
     of shape (N, 4) or (N, 5). A scene file (<scene>.h5: '<key>_R', '_K', ...) or a depth file
     ('<key>_depth') has none, whatever its file name."""
     import h5py
+
     if not is_regular_file(path):
         return False
     try:
         with h5py.File(path, "r") as fh:
             for name in fh:
                 item = fh[name]
-                if isinstance(item, h5py.Dataset) and item.ndim == 2 and item.shape[1] in (4, 5) and "-" in name \
-                        and not reference_layout.is_per_image_dataset(name):
+                if (
+                    isinstance(item, h5py.Dataset)
+                    and item.ndim == 2
+                    and item.shape[1] in (4, 5)
+                    and "-" in name
+                    and not reference_layout.is_per_image_dataset(name)
+                ):
                     return True
     except OSError:
         return False
@@ -63,8 +75,11 @@ def find_matches_file(matches: Path, scene: str) -> Path:
         require_regular_file(candidate, "matches file")
     found = [c for c in candidates if holds_matches(c)]
     if not found:
-        raise InputError(f"holds no matches file for scene {scene}", path=matches,
-                         hint=f"expected {scene}_<matcher>.h5 (datasets '<key1>-<key2>', N x 4) in it or in {scene}/")
+        raise InputError(
+            f"holds no matches file for scene {scene}",
+            path=matches,
+            hint=f"expected {scene}_<matcher>.h5 (datasets '<key1>-<key2>', N x 4) in it or in {scene}/",
+        )
     return found[0]
 
 
@@ -73,6 +88,7 @@ def _reuse(cached: Path, pairs: list[tuple[str, str]], meta: dict) -> dict[tuple
     if not cached.is_file():
         return None
     import h5py
+
     with h5py.File(cached, "r") as fh:
         stored = dict(fh["metadata"].attrs) if "metadata" in fh else {}
     if {k: str(v) for k, v in stored.items()} != {k: str(v) for k, v in meta.items()}:
@@ -117,7 +133,6 @@ def check_matcher(matcher: str, *, models: bool = True) -> None:
     if matcher not in MATCHERS:
         raise InputError(f"unknown matcher {matcher!r}", hint=f"one of {', '.join(MATCHERS)}, or --matches FILE")
     if models and matcher == "aliked_lightglue":
-        from d2p_data.backends.aliked_lightglue import AlikedLightGlueBackend, AlikedLightGlueOptions
         AlikedLightGlueBackend().check_models(AlikedLightGlueOptions())
 
 
@@ -137,31 +152,38 @@ def unique_rows(matches: np.ndarray) -> np.ndarray:
     return matches[np.sort(first)]
 
 
-def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192,
-                 max_image_size: int = 1600, num_threads: int = 2) -> dict[tuple[str, str], np.ndarray]:
+def sift_matches(
+    scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8192, max_image_size: int = 1600, num_threads: int = 2
+) -> dict[tuple[str, str], np.ndarray]:
     """SIFT matches of every pair, computed once with COLMAP and cached in the reference layout."""
     cached = cached_matches_path(scene, "sift", cache_dir)
     cached.parent.mkdir(parents=True, exist_ok=True)
-    from d2p_data.io import colmap
 
     # the device is part of the key: GPU SIFT's features are not the CPU's
-    meta = {"matcher": "sift", "version": SIFT_MATCHES_VERSION, "max_num_features": max_num_features,
-            "max_image_size": max_image_size,
-            "device": colmap.sift_device(), "scene": f"{scene.category}/{scene.name}",
-            "content_sha256": scene_content(scene)}
+    meta = {
+        "matcher": "sift",
+        "version": SIFT_MATCHES_VERSION,
+        "max_num_features": max_num_features,
+        "max_image_size": max_image_size,
+        "device": colmap.sift_device(),
+        "scene": f"{scene.category}/{scene.name}",
+        "content_sha256": scene_content(scene),
+    }
     reused = _reuse(cached, scene.pairs, meta)
     if reused is not None:
         return reused
-    from d2p_data.log import progress_bar
 
     names = sorted({n for pair in scene.pairs for n in pair})
     with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".sift-") as tmp:
         db = Path(tmp) / "database.db"
         pairs_txt = Path(tmp) / "pairs.txt"
         pair_lists.write_pairs(pairs_txt, scene.pairs)
-        settings = colmap.SiftSettings(camera=colmap.CameraSettings("PINHOLE", single_camera=False),
-                                       max_image_size=max_image_size,
-                                       max_num_features=max_num_features, num_threads=num_threads)
+        settings = colmap.SiftSettings(
+            camera=colmap.CameraSettings("PINHOLE", single_camera=False),
+            max_image_size=max_image_size,
+            max_num_features=max_num_features,
+            num_threads=num_threads,
+        )
         with colmap.colmap_log(Path(tmp) / "colmap.log"):
             with progress_bar(desc=f"{scene.name}: sift features", total=len(names), unit="image") as bar:
                 colmap.extract_sift(db, scene.image_dir, names, settings, on_progress=bar.update)
@@ -172,26 +194,30 @@ def sift_matches(scene: EvalScene, cache_dir: Path, *, max_num_features: int = 8
     return reference_layout.read_matches_h5(cached, scene.pairs, scene.image_sizes())  # as a rerun reads them
 
 
-def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
-                             threads: int = -1) -> dict[tuple[str, str], np.ndarray]:
+def aliked_lightglue_matches(
+    scene: EvalScene, cache_dir: Path, settings=None, threads: int = -1
+) -> dict[tuple[str, str], np.ndarray]:
     """ALIKED + LightGlue matches of every pair with the sfm backend's models and settings
     (AlikedLightGlueOptions()), cached in the reference layout; keypoints in COLMAP coordinates as
     SIFT's (the first pixel spans [0, 1))."""
-    from d2p_data.backends import aliked_lightglue as al
-    from d2p_data.backends.lightglue_runner import LightGlueRunner
-    from d2p_data.backends.onnx_session import device_in_use
-    from d2p_data.log import progress_bar
-    from d2p_data.weights import cache
 
     s = settings or al.AlikedLightGlueOptions()
     extractor_path = cache.resolve(s.extractor)
     matcher_name, matcher_path = al.resolve_matcher(s.adaptive)
-    meta = {"matcher": "aliked_lightglue", "extractor": s.extractor,
-            "extractor_sha256": sha256_file(extractor_path), "lightglue": matcher_name,
-            "lightglue_sha256": sha256_file(matcher_path), "max_image_size": s.max_image_size,
-            "max_keypoints": s.max_keypoints, "min_score": s.min_score, "matcher_min_score": s.matcher_min_score,
-            "device": device_in_use(s.providers), "scene": f"{scene.category}/{scene.name}",
-            "content_sha256": scene_content(scene)}
+    meta = {
+        "matcher": "aliked_lightglue",
+        "extractor": s.extractor,
+        "extractor_sha256": sha256_file(extractor_path),
+        "lightglue": matcher_name,
+        "lightglue_sha256": sha256_file(matcher_path),
+        "max_image_size": s.max_image_size,
+        "max_keypoints": s.max_keypoints,
+        "min_score": s.min_score,
+        "matcher_min_score": s.matcher_min_score,
+        "device": device_in_use(s.providers),
+        "scene": f"{scene.category}/{scene.name}",
+        "content_sha256": scene_content(scene),
+    }
     cached = cached_matches_path(scene, "aliked_lightglue", cache_dir)
     cached.parent.mkdir(parents=True, exist_ok=True)
     reused = _reuse(cached, scene.pairs, meta)
@@ -203,8 +229,9 @@ def aliked_lightglue_matches(scene: EvalScene, cache_dir: Path, settings=None,
     with progress_bar(desc=f"{scene.name}: ALIKED", total=len(names), unit="image") as bar:
         for name in names:
             rgb = al.read_rgb(scene.image_dir / name)
-            points, descriptors, _ = extractor.extract(rgb, max_side=s.max_image_size,
-                                                       max_keypoints=s.max_keypoints, min_score=s.min_score)
+            points, descriptors, _ = extractor.extract(
+                rgb, max_side=s.max_image_size, max_keypoints=s.max_keypoints, min_score=s.min_score
+            )
             features[name] = (points.astype(np.float64), descriptors, (rgb.shape[1], rgb.shape[0]))
             bar.update(1)
     runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=threads, providers=s.providers)

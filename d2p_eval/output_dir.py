@@ -19,12 +19,17 @@ def claim_output_dir(out: Path) -> Path:
     """Make `out` (or take it back) as d2p-eval's folder; refuse one it did not write."""
     out = Path(out)
     if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise InputError("exists and is not a folder d2p-eval wrote; it is left as it is", path=out,
-                         hint="give a new or empty folder for --out")
+        raise InputError(
+            "exists and is not a folder d2p-eval wrote; it is left as it is",
+            path=out,
+            hint="give a new or empty folder for --out",
+        )
     if out.is_dir() and not (out / OWNER_MARK).is_file() and any(out.iterdir()):
-        raise InputError("is a folder d2p-eval did not write (no .d2p-eval-output mark); nothing in it was "
-                         "changed", path=out, hint="give a new or empty folder for --out, or one an earlier "
-                         "d2p-eval run wrote")
+        raise InputError(
+            "is a folder d2p-eval did not write (no .d2p-eval-output mark); nothing in it was changed",
+            path=out,
+            hint="give a new or empty folder for --out, or one an earlier d2p-eval run wrote",
+        )
     out.mkdir(parents=True, exist_ok=True)
     mark = out / OWNER_MARK
     if not mark.is_file():

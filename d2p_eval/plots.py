@@ -18,8 +18,14 @@ import numpy as np
 from .metrics import pose_auc
 from .order import estimator_order, method_order
 
-_FAMILY_COLOURS = {"B": "#111111", "B_f": "#8c8c8c", "H": "#1f77b4", "H_a": "#ff7f0e", "H_f": "#2ca02c",
-                   "H_af": "#9467bd"}
+_FAMILY_COLOURS = {
+    "B": "#111111",
+    "B_f": "#8c8c8c",
+    "H": "#1f77b4",
+    "H_a": "#ff7f0e",
+    "H_f": "#2ca02c",
+    "H_af": "#9467bd",
+}
 _OTHER_COLOURS = ("#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728")
 # depth methods: none black, gt grey, the others a palette apart from the estimators' colours
 _METHOD_COLOURS = ("#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02", "#a6761d")
@@ -28,8 +34,9 @@ _METHOD_COLOURS = ("#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab
 def estimator_style(name: str, others: list[str]) -> dict:
     """Colour and line style of an estimator: its family's colour, dashed for an R variant."""
     family = name[:-2] if name.endswith("_R") else name
-    colour = _FAMILY_COLOURS.get(family) or _OTHER_COLOURS[others.index(name) % len(_OTHER_COLOURS)
-                                                            if name in others else 0]
+    colour = (
+        _FAMILY_COLOURS.get(family) or _OTHER_COLOURS[others.index(name) % len(_OTHER_COLOURS) if name in others else 0]
+    )
     return {"color": colour, "linestyle": "--" if name.endswith("_R") else (":" if family == "B_f" else "-")}
 
 
@@ -47,8 +54,14 @@ def _cdf(ax, errors: dict[str, list[float]], label: str, style: dict) -> None:
     with the mean over scenes of each scene's mAA@10 AUC."""
     e = np.sort(np.concatenate([np.asarray(v, float) for v in errors.values()]))
     value = float(np.mean([pose_auc(np.asarray(v, float)) for v in errors.values()]))
-    ax.step(np.r_[0, e], np.r_[0, np.arange(1, e.size + 1) / e.size], where="post", lw=1.4,
-            label=f"{label}  {value:.1f}", **style)
+    ax.step(
+        np.r_[0, e],
+        np.r_[0, np.arange(1, e.size + 1) / e.size],
+        where="post",
+        lw=1.4,
+        label=f"{label}  {value:.1f}",
+        **style,
+    )
 
 
 def _cdf_axes(ax, title: str, max_deg: float, legend_title: str) -> None:
@@ -59,8 +72,9 @@ def _cdf_axes(ax, title: str, max_deg: float, legend_title: str) -> None:
     ax.set_ylabel("fraction of pairs (every scene)")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), title=legend_title, title_fontsize=8,
-              frameon=False)
+    ax.legend(
+        fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), title=legend_title, title_fontsize=8, frameon=False
+    )
 
 
 def _save_png(fig, path: Path) -> Path:
@@ -85,6 +99,7 @@ def _errors_by(records: list[dict], outer: str, inner: str) -> dict[str, dict[st
 def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Path:
     """One image: a panel per depth method (two to a row), the error CDF of every estimator run with it."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -99,7 +114,7 @@ def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Pat
         for estimator in sorted(by_method[method], key=estimator_order()):
             _cdf(ax, by_method[method][estimator], estimator, estimator_style(estimator, others))
         _cdf_axes(ax, f"depth: {method}", max_deg, "estimator  mAA@10, mean over scenes")
-    for ax in list(axes.flat)[len(methods):]:
+    for ax in list(axes.flat)[len(methods) :]:
         ax.set_visible(False)
     fig.tight_layout()
     return _save_png(fig, path)
@@ -108,6 +123,7 @@ def overview_plot(records: list[dict], path: Path, max_deg: float = 30.0) -> Pat
 def cdf_plots(records: list[dict], folder: Path, max_deg: float = 30.0) -> list[Path]:
     """One PNG per estimator: the fraction of pairs below each pose error, a line per depth method."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

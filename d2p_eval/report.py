@@ -14,17 +14,40 @@ from pathlib import Path
 
 import numpy as np
 
-from d2p_data.io.fsutil import atomic_write_text
+from d2p_data._version import __version__
+from d2p_data.errors import InputError
+from d2p_data.io.fsutil import atomic_write_json, atomic_write_text, require_regular_file
+from d2p_data.scene import read_json_file
 
 from .estimators import catalogue
 from .metrics import maa_steps, pose_auc
+from .order import estimator_order as _estimator_order
+from .order import method_order as _method_order
 from .output_dir import claim_output_dir
-from .order import estimator_order as _estimator_order, method_order as _method_order
 from .plots import cdf_plots, overview_plot
 
-PAIR_COLUMNS = ("scene", "category", "depth", "estimator", "image1", "image2", "num_matches", "invalid_depth", "num_input",
-                "num_inliers", "rot_err_deg", "t_err_deg", "pose_err_deg", "runtime_s", "scale", "shift1",
-                "shift2", "focal_px", "focal_gt_px", "error")
+PAIR_COLUMNS = (
+    "scene",
+    "category",
+    "depth",
+    "estimator",
+    "image1",
+    "image2",
+    "num_matches",
+    "invalid_depth",
+    "num_input",
+    "num_inliers",
+    "rot_err_deg",
+    "t_err_deg",
+    "pose_err_deg",
+    "runtime_s",
+    "scale",
+    "shift1",
+    "shift2",
+    "focal_px",
+    "focal_gt_px",
+    "error",
+)
 
 
 def write_pairs_csv(records: list[dict], path: Path) -> None:
@@ -44,11 +67,19 @@ def scene_metrics(records: list[dict], threshold: float = 10.0) -> list[dict]:
     for (category, scene, method, estimator), recs in sorted(groups.items()):
         errors = [float(r["pose_err_deg"]) for r in recs]
         runtimes = [float(r["runtime_s"]) for r in recs if np.isfinite(float(r["runtime_s"]))]
-        rows.append({"category": category, "scene": scene, "depth": method, "estimator": estimator,
-                     "pairs": len(recs), "maa_auc": pose_auc(errors, threshold),
-                     "maa_steps": maa_steps(errors, int(threshold)),
-                     "median_err_deg": float(np.median(errors)),
-                     "median_runtime_s": float(np.median(runtimes)) if runtimes else float("nan")})
+        rows.append(
+            {
+                "category": category,
+                "scene": scene,
+                "depth": method,
+                "estimator": estimator,
+                "pairs": len(recs),
+                "maa_auc": pose_auc(errors, threshold),
+                "maa_steps": maa_steps(errors, int(threshold)),
+                "median_err_deg": float(np.median(errors)),
+                "median_runtime_s": float(np.median(runtimes)) if runtimes else float("nan"),
+            }
+        )
     return rows
 
 
@@ -59,10 +90,17 @@ def _table(rows: list[dict], metric: str):
     specs = catalogue()
     # the depth-free baselines once, in the `none` row: under a depth method they ran on its usable
     # matches only (scenes.csv and pairs.csv keep those rows)
-    row_keys = sorted({(r["depth"], r["estimator"]) for r in rows
-                       if r["depth"] == "none" or r["estimator"] not in specs or specs[r["estimator"]].needs_depth
-                       or not any(q["depth"] == "none" for q in rows)},
-                      key=lambda k: (*_method_order(k[0]), estimator_order(k[1])))
+    row_keys = sorted(
+        {
+            (r["depth"], r["estimator"])
+            for r in rows
+            if r["depth"] == "none"
+            or r["estimator"] not in specs
+            or specs[r["estimator"]].needs_depth
+            or not any(q["depth"] == "none" for q in rows)
+        },
+        key=lambda k: (*_method_order(k[0]), estimator_order(k[1])),
+    )
     categories: dict[str, list[str]] = defaultdict(list)
     for r in rows:
         if r["scene"] not in categories[r["category"]]:
@@ -127,12 +165,19 @@ def latex_table(rows: list[dict], metric: str, caption: str) -> str:
             groups[-1][1] += 1
         else:
             groups.append([label, 1])
-    out = [r"\begin{table*}[t]", r"\centering", r"\footnotesize",
-           r"\begin{tabular}{ll" + "r" * len(columns) + "}", r"\toprule"]
-    out.append(" & & " + " & ".join(rf"\multicolumn{{{n}}}{{c}}{{{esc(label)}}}" if label else " & " * (n - 1)
-                                     for label, n in groups) + r" \\")
-    out.append("Depth & Estimator & " + " & ".join(esc(s if s not in ("mean",) else c) for c, s in columns)
-               + r" \\")
+    out = [
+        r"\begin{table*}[t]",
+        r"\centering",
+        r"\footnotesize",
+        r"\begin{tabular}{ll" + "r" * len(columns) + "}",
+        r"\toprule",
+    ]
+    out.append(
+        " & & "
+        + " & ".join(rf"\multicolumn{{{n}}}{{c}}{{{esc(label)}}}" if label else " & " * (n - 1) for label, n in groups)
+        + r" \\"
+    )
+    out.append("Depth & Estimator & " + " & ".join(esc(s if s not in ("mean",) else c) for c, s in columns) + r" \\")
     out.append(r"\midrule")
     best = _best_per_column(cells)
     previous = None
@@ -159,8 +204,9 @@ def method_table(rows: list[dict], metric: str) -> str:
     estimators = sorted({r["estimator"] for r in rows}, key=_estimator_order())
     methods = sorted({r["depth"] for r in rows}, key=_method_order)
     categories = sorted({r["category"] for r in rows})
-    blocks = [("all scenes", rows)] + ([(c, [r for r in rows if r["category"] == c]) for c in categories]
-                                       if len(categories) > 1 else [])
+    blocks = [("all scenes", rows)] + (
+        [(c, [r for r in rows if r["category"] == c]) for c in categories] if len(categories) > 1 else []
+    )
     out = []
     for title, subset in blocks:
         value: dict[tuple[str, str], list[float]] = defaultdict(list)
@@ -181,30 +227,58 @@ def method_table(rows: list[dict], metric: str) -> str:
 
 def write_reports(records: list[dict], out: Path, skipped: dict[str, str] | None = None) -> dict[str, Path]:
     rows = scene_metrics(records)
-    paths = {"pairs": out / "pairs.csv", "scenes": out / "scenes.csv", "markdown": out / "summary.md",
-             "latex": out / "summary.tex"}
+    paths = {
+        "pairs": out / "pairs.csv",
+        "scenes": out / "scenes.csv",
+        "markdown": out / "summary.md",
+        "latex": out / "summary.tex",
+    }
     write_pairs_csv(records, paths["pairs"])
     buf = io.StringIO()
-    cols = ("category", "scene", "depth", "estimator", "pairs", "maa_auc", "maa_steps", "median_err_deg",
-            "median_runtime_s")
+    cols = (
+        "category",
+        "scene",
+        "depth",
+        "estimator",
+        "pairs",
+        "maa_auc",
+        "maa_steps",
+        "median_err_deg",
+        "median_runtime_s",
+    )
     writer = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
     writer.writeheader()
     for r in rows:
         writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
     atomic_write_text(paths["scenes"], buf.getvalue())
-    md = ["# d2p-eval summary", "",
-          "## mAA@10, continuous AUC, depth method x estimator (mean over scenes)", "",
-          method_table(rows, "maa_auc"),
-          "## mAA@10, continuous AUC (the number the D2P paper reports)", "", markdown_table(rows, "maa_auc"),
-          "## mAA@10, IMC steps (mean accuracy at 1..10 deg; not comparable with the AUC)", "",
-          markdown_table(rows, "maa_steps"),
-          "## Median runtime per pair [s]", "", markdown_table(rows, "median_runtime_s", bold_best=False)]
+    md = [
+        "# d2p-eval summary",
+        "",
+        "## mAA@10, continuous AUC, depth method x estimator (mean over scenes)",
+        "",
+        method_table(rows, "maa_auc"),
+        "## mAA@10, continuous AUC (the number the D2P paper reports)",
+        "",
+        markdown_table(rows, "maa_auc"),
+        "## mAA@10, IMC steps (mean accuracy at 1..10 deg; not comparable with the AUC)",
+        "",
+        markdown_table(rows, "maa_steps"),
+        "## Median runtime per pair [s]",
+        "",
+        markdown_table(rows, "median_runtime_s", bold_best=False),
+    ]
     if skipped:  # a mean over scenes is over these scenes only: say which were left out, and why
-        md[2:2] = ["**Left out (--skip-incomplete):** " + "; ".join(f"{where}: {why}" for where, why in skipped.items()),
-                   ""]
+        md[2:2] = [
+            "**Left out (--skip-incomplete):** " + "; ".join(f"{where}: {why}" for where, why in skipped.items()),
+            "",
+        ]
     atomic_write_text(paths["markdown"], "\n".join(md))
-    atomic_write_text(paths["latex"], latex_table(rows, "maa_auc", "Pose mAA@10 (continuous AUC) per scene.")
-                      + "\n" + latex_table(rows, "maa_steps", "Pose mAA@10 (IMC steps 1..10 deg) per scene."))
+    atomic_write_text(
+        paths["latex"],
+        latex_table(rows, "maa_auc", "Pose mAA@10 (continuous AUC) per scene.")
+        + "\n"
+        + latex_table(rows, "maa_steps", "Pose mAA@10 (IMC steps 1..10 deg) per scene."),
+    )
     for path in cdf_plots(records, out / "plots"):
         paths[path.stem] = path
     paths["overview"] = overview_plot(records, out / "plots" / "overview.png")
@@ -216,18 +290,24 @@ RUN_RECORD = "run.json"
 _MERGE_KEYS = ("version", "settings", "matcher", "matches")
 
 
-def write_run_record(out: Path, opts, methods: list[str], depth_folders: list[str],
-                     skipped: dict[str, str] | None = None) -> Path:
+def write_run_record(
+    out: Path, opts, methods: list[str], depth_folders: list[str], skipped: dict[str, str] | None = None
+) -> Path:
     """`run.json`: what a run was made with, so its results can be merged with another's."""
     from dataclasses import asdict
 
-    from d2p_data._version import __version__
-    from d2p_data.io.fsutil import atomic_write_json
-
-    record = {"version": __version__, "settings": asdict(opts.settings), "matcher": opts.matcher,
-              "matches": str(opts.matches) if opts.matches else None, "estimators": list(opts.estimators),
-              "methods": methods, "depth_folders": depth_folders, "max_pairs": opts.max_pairs, "first": opts.first,
-              **({"skipped_scenes": skipped} if skipped else {})}
+    record = {
+        "version": __version__,
+        "settings": asdict(opts.settings),
+        "matcher": opts.matcher,
+        "matches": str(opts.matches) if opts.matches else None,
+        "estimators": list(opts.estimators),
+        "methods": methods,
+        "depth_folders": depth_folders,
+        "max_pairs": opts.max_pairs,
+        "first": opts.first,
+        **({"skipped_scenes": skipped} if skipped else {}),
+    }
     path = Path(out) / RUN_RECORD
     atomic_write_json(path, record)
     return path
@@ -240,8 +320,6 @@ MAX_ERROR_DEG = 180.0  # a pose error is an angle; NaN (a failed estimate) count
 def read_csv_rows(path: Path) -> list[dict]:
     """The rows of a CSV file with a header, or an InputError naming it (not a regular file,
     too large, not UTF-8, malformed, no header)."""
-    from d2p_data.errors import InputError
-    from d2p_data.io.fsutil import require_regular_file
 
     path = require_regular_file(Path(path), "CSV file")
     if path.stat().st_size > MAX_CSV_BYTES:
@@ -265,7 +343,6 @@ def read_csv_rows(path: Path) -> list[dict]:
 def error_value(text: str, path: Path, column: str, row: int) -> float:
     """A pose error in degrees from a CSV cell: '' or 'nan' is a failed estimate (NaN); any
     other value must be a number in [0, 180]."""
-    from d2p_data.errors import InputError
 
     if text in ("", "nan", "NaN"):
         return float("nan")
@@ -274,8 +351,11 @@ def error_value(text: str, path: Path, column: str, row: int) -> float:
     except ValueError:
         raise InputError(f"row {row}: {column} {text!r} is not a number", path=path) from None
     if not 0.0 <= value <= MAX_ERROR_DEG:
-        raise InputError(f"row {row}: {column} {text!r} is not an angle in [0, {MAX_ERROR_DEG:g}] deg", path=path,
-                         hint="pose errors are angles in degrees (nan for a failed estimate)")
+        raise InputError(
+            f"row {row}: {column} {text!r} is not an angle in [0, {MAX_ERROR_DEG:g}] deg",
+            path=path,
+            hint="pose errors are angles in degrees (nan for a failed estimate)",
+        )
     return value
 
 
@@ -285,10 +365,22 @@ _ANGLE_COLUMNS = {"rot_err_deg", "t_err_deg", "pose_err_deg"}
 
 def read_pairs_csv(path: Path) -> list[dict]:
     """pairs.csv back into records (numbers as floats), every angle checked."""
-    from d2p_data.errors import InputError
 
-    numeric = {"num_matches", "invalid_depth", "num_input", "num_inliers", "rot_err_deg", "t_err_deg",
-               "pose_err_deg", "runtime_s", "scale", "shift1", "shift2", "focal_px", "focal_gt_px"}
+    numeric = {
+        "num_matches",
+        "invalid_depth",
+        "num_input",
+        "num_inliers",
+        "rot_err_deg",
+        "t_err_deg",
+        "pose_err_deg",
+        "runtime_s",
+        "scale",
+        "shift1",
+        "shift2",
+        "focal_px",
+        "focal_gt_px",
+    }
     rows = read_csv_rows(path)
     missing = [k for k in PAIRS_CSV_KEYS if rows and k not in rows[0]]
     if missing:
@@ -309,8 +401,6 @@ def merge_runs(runs: list[Path], out: Path) -> tuple[list[dict], dict[str, Path]
     """The records of several runs (shards of one evaluation, or runs on separate machines) in
     one report. Runs made with other settings, matches or versions are refused; a pair and
     estimator in two runs must agree, and is kept once."""
-    from d2p_data.errors import InputError
-    from d2p_data.scene import read_json_file
 
     reference, records, seen = None, [], {}
     for run in runs:
@@ -325,19 +415,24 @@ def merge_runs(runs: list[Path], out: Path) -> tuple[list[dict], dict[str, Path]
             reference = (run, shared)
         elif shared != reference[1]:
             differ = [k for k in _MERGE_KEYS if shared[k] != reference[1][k]]
-            raise InputError(f"was made with other {', '.join(differ)} than {reference[0]}", path=run,
-                             hint="merge only runs made with the same settings, matches and version")
+            raise InputError(
+                f"was made with other {', '.join(differ)} than {reference[0]}",
+                path=run,
+                hint="merge only runs made with the same settings, matches and version",
+            )
         for rec in read_pairs_csv(pairs_path):
             key = (rec["scene"], rec["depth"], rec["estimator"], rec["image1"], rec["image2"])
             if key in seen:
                 if seen[key] != rec["pose_err_deg"] and not (np.isnan(seen[key]) and np.isnan(rec["pose_err_deg"])):
-                    raise InputError(f"{'/'.join(key)} has another result in another run", path=run,
-                                     hint="the runs evaluated the same pair with other inputs (depth maps?)")
+                    raise InputError(
+                        f"{'/'.join(key)} has another result in another run",
+                        path=run,
+                        hint="the runs evaluated the same pair with other inputs (depth maps?)",
+                    )
                 continue
             seen[key] = rec["pose_err_deg"]
             records.append(rec)
     out = claim_output_dir(out)
     paths = write_reports(records, out)
-    from d2p_data.io.fsutil import atomic_write_json
     atomic_write_json(out / RUN_RECORD, {**reference[1], "merged_from": [str(r) for r in runs]})
     return records, paths

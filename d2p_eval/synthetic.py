@@ -8,10 +8,19 @@ from .estimators import PairInput
 from .solvers.hypotheses import rodrigues
 
 
-def synthetic_pair(rng: np.random.Generator, *, n: int = 1000, focal: float = 800.0, size=(1024, 768),
-                   noise_px: float = 0.5, outliers: float = 0.2, depth_scale: float = 1.0,
-                   depth_shift: tuple[float, float] = (0.0, 0.0), depth_noise: float = 0.0,
-                   baseline: float = 1.0) -> PairInput:
+def synthetic_pair(
+    rng: np.random.Generator,
+    *,
+    n: int = 1000,
+    focal: float = 800.0,
+    size=(1024, 768),
+    noise_px: float = 0.5,
+    outliers: float = 0.2,
+    depth_scale: float = 1.0,
+    depth_shift: tuple[float, float] = (0.0, 0.0),
+    depth_noise: float = 0.0,
+    baseline: float = 1.0,
+) -> PairInput:
     """Points in front of both cameras, seen at `focal` px; the depths handed to the estimator are
     depth_scale * z2 + shift (z1 + shift for image 1), with multiplicative noise, and a fraction
     of the image-2 keypoints replaced by uniform outliers."""

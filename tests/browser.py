@@ -48,10 +48,24 @@ class Browser:
             os.dup2(high_w, 4)
 
         self.proc = subprocess.Popen(
-            [executable, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--hide-scrollbars",
-             "--allow-file-access-from-files", "--remote-debugging-pipe", f"--user-data-dir={self.profile}",
-             f"--window-size={width},1000", "about:blank"],
-            preexec_fn=fds, pass_fds=(3, 4), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                executable,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--no-first-run",
+                "--hide-scrollbars",
+                "--allow-file-access-from-files",
+                "--remote-debugging-pipe",
+                f"--user-data-dir={self.profile}",
+                f"--window-size={width},1000",
+                "about:blank",
+            ],
+            preexec_fn=fds,
+            pass_fds=(3, 4),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         for fd in (to_chrome_r, from_chrome_w, high_r, high_w):
             os.close(fd)
         self._buffer = b""
@@ -120,23 +134,32 @@ class Browser:
         out = PageLoad()
 
         def value(expression: str):
-            return self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True},
-                             session=session)["result"].get("value")
+            return self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True}, session=session)[
+                "result"
+            ].get("value")
 
-        out.images = value("[...document.images].map(i => ({src: i.getAttribute('src'), complete: i.complete,"
-                           " width: i.naturalWidth}))")
-        out.figures = value("Object.fromEntries([...document.querySelectorAll('[data-figure]')]"
-                            ".map(e => [e.dataset.figure, e.textContent.trim()]))")
+        out.images = value(
+            "[...document.images].map(i => ({src: i.getAttribute('src'), complete: i.complete, width: i.naturalWidth}))"
+        )
+        out.figures = value(
+            "Object.fromEntries([...document.querySelectorAll('[data-figure]')]"
+            ".map(e => [e.dataset.figure, e.textContent.trim()]))"
+        )
         out.links = value("[...document.querySelectorAll('a[href]')].map(a => a.href)")
         height = value("document.documentElement.scrollHeight")
-        self.send("Emulation.setDeviceMetricsOverride", {"width": self.width, "height": int(height),
-                                                         "deviceScaleFactor": 1, "mobile": False}, session=session)
+        self.send(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": self.width, "height": int(height), "deviceScaleFactor": 1, "mobile": False},
+            session=session,
+        )
         shot = self.send("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True}, session=session)
         out.screenshot = base64.b64decode(shot["data"])
         for event in self.events:
             method, params = event.get("method"), event.get("params", {})
             if method == "Runtime.consoleAPICalled" and params.get("type") in ("error", "assert"):
-                out.errors.append(" ".join(str(a.get("value", a.get("description", ""))) for a in params.get("args", [])))
+                out.errors.append(
+                    " ".join(str(a.get("value", a.get("description", ""))) for a in params.get("args", []))
+                )
             elif method == "Runtime.exceptionThrown":
                 out.errors.append(params.get("exceptionDetails", {}).get("text", "exception"))
             elif method == "Log.entryAdded" and params.get("entry", {}).get("level") == "error":

@@ -23,8 +23,14 @@ def orbit_scene(tmp_path_factory):
     from d2p_data.manifest import SceneSpec
 
     out = tmp_path_factory.mktemp("orbit")
-    spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                     anonymise=False, licence="MIT", device="synthetic")
+    spec = SceneSpec(
+        name="orbit",
+        category="statues",
+        source=REPO / "examples" / "orbit" / "orbit.mp4",
+        anonymise=False,
+        licence="MIT",
+        device="synthetic",
+    )
     result = ingest(spec, out, overrides={"frames": {"fps": 0.5}, "sfm": {"num_threads": 2}})
     assert result.outcomes[-1].stage == "package" and result.outcomes[-1].status == "done", result.outcomes
     return result.scene
@@ -43,7 +49,22 @@ def cli():
     """Invoke d2p-data in-process; returns the typer Result."""
     from typer.testing import CliRunner
 
-    from d2p_data.cli import app
+    from d2p_data.cli.commands import app
+
+    runner = CliRunner()
+
+    def invoke(*args: str):
+        return runner.invoke(app, [str(a) for a in args], catch_exceptions=False, env={"COLUMNS": "400"})
+
+    return invoke
+
+
+@pytest.fixture()
+def eval_cli():
+    """Invoke d2p-eval in-process; returns the typer Result."""
+    from typer.testing import CliRunner
+
+    from d2p_eval.cli import app
 
     runner = CliRunner()
 
@@ -62,6 +83,7 @@ def learned_models_dir(tmp_path_factory):
     import importlib.util
 
     from d2p_data.weights import cache, catalogue
+
     for module, how in (("torch", "pip install torch==2.13.0"), ("onnxscript", "pip install -e '.[export]'")):
         if importlib.util.find_spec(module) is None:
             pytest.skip(f"exporting the models needs {module}: {how}")
@@ -73,6 +95,7 @@ def learned_models_dir(tmp_path_factory):
     try:
         # each export runs in a process of its own; two at a time overlap their Python tracing
         from concurrent.futures import ThreadPoolExecutor
+
         with ThreadPoolExecutor(max_workers=2) as pool:
             list(pool.map(cache.export, LEARNED_MODELS))
     finally:

@@ -8,15 +8,22 @@ from pathlib import Path, PureWindowsPath
 import numpy as np
 
 
-def synthetic_eval_scene(root: Path, *, seed: int = 2, num_pairs: int = 6, outliers: float = 0.25,
-                         noise_px: float = 0.5) -> dict:
+def synthetic_eval_scene(
+    root: Path, *, seed: int = 2, num_pairs: int = 6, outliers: float = 0.25, noise_px: float = 0.5
+) -> dict:
     import h5py
     import pycolmap
 
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=6,
-                                               num_points3D=800, camera_width=640, camera_height=480,
-                                               camera_model_id=pycolmap.CameraModelId.PINHOLE,
-                                               camera_params=[600.0, 600.0, 320.0, 240.0])
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=6,
+        num_points3D=800,
+        camera_width=640,
+        camera_height=480,
+        camera_model_id=pycolmap.CameraModelId.PINHOLE,
+        camera_params=[600.0, 600.0, 320.0, 240.0],
+    )
     pycolmap.set_random_seed(seed)
     recon = pycolmap.synthesize_dataset(options)
     scene = root / "statues" / "synth"
@@ -41,8 +48,9 @@ def synthetic_eval_scene(root: Path, *, seed: int = 2, num_pairs: int = 6, outli
         obs[image.name] = pts
         depth_true[image.name] = depth
     names = sorted(obs)
-    candidates = sorted(((len(set(obs[a]) & set(obs[b])), a, b) for i, a in enumerate(names)
-                         for b in names[i + 1:]), reverse=True)[:num_pairs]
+    candidates = sorted(
+        ((len(set(obs[a]) & set(obs[b])), a, b) for i, a in enumerate(names) for b in names[i + 1 :]), reverse=True
+    )[:num_pairs]
     pairs = [(a, b) for _, a, b in candidates]
     (scene / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
     matches_path = root / "matches" / "synth_truth.h5"
@@ -72,5 +80,11 @@ def synthetic_eval_scene(root: Path, *, seed: int = 2, num_pairs: int = 6, outli
                 filled = np.where(np.isnan(filled), shifted, filled)
         np.save(good / f"{stem}.npy", filled)
         np.save(noisy / f"{stem}.npy", rng.uniform(1, 30, size=depth.shape).astype(np.float32))
-    return {"dataset": root / "statues", "scene": scene, "matches": matches_path.parent, "pairs": pairs,
-            "good": good.parent, "noisy": noisy.parent}
+    return {
+        "dataset": root / "statues",
+        "scene": scene,
+        "matches": matches_path.parent,
+        "pairs": pairs,
+        "good": good.parent,
+        "noisy": noisy.parent,
+    }

@@ -26,14 +26,23 @@ def blur(image: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(image, (0, 0), sigma)
 
 
-def write_av_video(path: Path, frames, *, times=None, fps: float = 10, rotation: int = 0,
-                   codec: str = "libx264", encoder_options: dict[str, str] | None = None) -> Path:
+def write_av_video(
+    path: Path,
+    frames,
+    *,
+    times=None,
+    fps: float = 10,
+    rotation: int = 0,
+    codec: str = "libx264",
+    encoder_options: dict[str, str] | None = None,
+) -> Path:
     """Encode BGR frames with PyAV at given presentation times (irregular times: VFR)."""
     from d2p_data.synthetic import write_video
 
     times = times if times is not None else [i / fps for i in range(len(frames))]
-    write_video(path, zip(times, frames), fps=fps, rotation=rotation, crf=18, codec=codec,
-                encoder_options=encoder_options)
+    write_video(
+        path, zip(times, frames), fps=fps, rotation=rotation, crf=18, codec=codec, encoder_options=encoder_options
+    )
     return path
 
 

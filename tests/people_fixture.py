@@ -12,6 +12,7 @@ import numpy as np
 def person_cutouts(people_dir: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     """The quidditch photo's people as (BGR crop, bool mask) from easy-anon's reference mask."""
     import cv2
+
     image = cv2.imread(str(people_dir / "quidditch_vancouver.jpg"))
     masked = cv2.imread(str(people_dir / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
     count, labels, stats, _ = cv2.connectedComponentsWithStats(masked.astype(np.uint8))
@@ -19,7 +20,7 @@ def person_cutouts(people_dir: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     for k in range(1, count):
         x, y, w, h, area = stats[k]
         if area > 3000:
-            cuts.append((image[y:y + h, x:x + w].copy(), labels[y:y + h, x:x + w] == k))
+            cuts.append((image[y : y + h, x : x + w].copy(), labels[y : y + h, x : x + w] == k))
     return cuts
 
 
@@ -34,8 +35,16 @@ def make_people_orbit(folder: Path, people_dir: Path, *, duration_s: float = 24.
     cuts = person_cutouts(people_dir)
     rng = np.random.default_rng(4)
     frames, truth = [], []
-    walkers = [{"cut": cuts[i % len(cuts)], "x": rng.uniform(0.1, 0.8), "vx": rng.uniform(-0.04, 0.04),
-                "y": 0.35 + 0.1 * i, "scale": 0.45 - 0.07 * i} for i in range(2)]
+    walkers = [
+        {
+            "cut": cuts[i % len(cuts)],
+            "x": rng.uniform(0.1, 0.8),
+            "vx": rng.uniform(-0.04, 0.04),
+            "y": 0.35 + 0.1 * i,
+            "scale": 0.45 - 0.07 * i,
+        }
+        for i in range(2)
+    ]
     for i, frame in enumerate(render_orbit(spec, (picture,))):
         image = frame.image.copy()
         gt = np.zeros(image.shape[:2], bool)
@@ -48,9 +57,9 @@ def make_people_orbit(folder: Path, people_dir: Path, *, duration_s: float = 24.
             y = int(wk["y"] * spec.height)
             h, w = mask_s.shape
             h, w = min(h, spec.height - y), min(w, spec.width - x)
-            region = image[y:y + h, x:x + w]
+            region = image[y : y + h, x : x + w]
             region[mask_s[:h, :w]] = crop_s[:h, :w][mask_s[:h, :w]]
-            gt[y:y + h, x:x + w] |= mask_s[:h, :w]
+            gt[y : y + h, x : x + w] |= mask_s[:h, :w]
         frames.append((frame.time_s, image))
         truth.append(gt)
     video = folder / "people_orbit.mp4"

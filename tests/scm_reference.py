@@ -14,8 +14,17 @@ import sys
 import types
 from unittest import mock
 
-_KORNIA = ("kornia", "kornia.color", "kornia.feature", "kornia.feature.disk", "kornia.feature.disk.disk",
-           "kornia.feature.laf", "kornia.utils", "kornia.geometry", "kornia.geometry.transform")
+_KORNIA = (
+    "kornia",
+    "kornia.color",
+    "kornia.feature",
+    "kornia.feature.disk",
+    "kornia.feature.disk.disk",
+    "kornia.feature.laf",
+    "kornia.utils",
+    "kornia.geometry",
+    "kornia.geometry.transform",
+)
 
 
 def load():
@@ -36,7 +45,8 @@ def load():
     resnet = types.ModuleType("torchvision.models.resnet")
     resnet.conv1x1 = lambda i, o, stride=1: torch.nn.Conv2d(i, o, 1, stride=stride, bias=False)
     resnet.conv3x3 = lambda i, o, stride=1, groups=1, dilation=1: torch.nn.Conv2d(
-        i, o, 3, stride=stride, padding=dilation, groups=groups, bias=False, dilation=dilation)
+        i, o, 3, stride=stride, padding=dilation, groups=groups, bias=False, dilation=dilation
+    )
     models = types.ModuleType("torchvision.models")
     models.resnet = resnet
     tv.models = models

@@ -4,8 +4,8 @@ the model registry (tiny ONNX graphs with the real I/O names), CenterFace decodi
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,12 +55,15 @@ class Scene:
         rows = [(pid, x, y) for pid, x, y in self.xy[k] if 0 <= x < SHAPE[1] and 0 <= y < SHAPE[0]]
         ids = np.array([r[0] for r in rows], np.int64)
         xy = np.array([r[1:] for r in rows], float).reshape(-1, 2)
-        return ImagePoints(xy, np.full(len(ids), VIEWS), np.array([self.parallax[i] for i in ids]), ids,
-                           np.full(len(ids), 0.5))
+        return ImagePoints(
+            xy, np.full(len(ids), VIEWS), np.array([self.parallax[i] for i in ids]), ids, np.full(len(ids), 0.5)
+        )
 
     def decide(self, detections: dict[int, list[Region]], opts=OPTS, overrides=None) -> list[SceneImage]:
-        images = [SceneImage(f"f{k}", detections.get(k, []), self.points(k), (overrides or {}).get(k, {}), SHAPE)
-                  for k in range(self.images)]
+        images = [
+            SceneImage(f"f{k}", detections.get(k, []), self.points(k), (overrides or {}).get(k, {}), SHAPE)
+            for k in range(self.images)
+        ]
         decide_scene(images, opts)
         return images
 
@@ -107,7 +110,7 @@ def test_a_passer_by_is_masked_in_every_view():
         (r,) = im.regions
         assert r.kept is None and r.points > OPTS.statue_min_points, r.record()
         assert r.codetected < 0.3 and "co-detected" in r.rule
-        assert final_mask(im.regions, SHAPE, OPTS)[r.box[1]:r.box[3], r.box[0]:r.box[2]].all()
+        assert final_mask(im.regions, SHAPE, OPTS)[r.box[1] : r.box[3], r.box[0] : r.box[2]].all()
 
 
 def test_a_companion_moving_with_the_camera_is_masked():
@@ -205,14 +208,17 @@ def test_dilation_grows_the_mask_by_a_fraction_of_the_long_side():
     assert mask[50, 91] and mask[50, 118] and not mask[50, 85]
 
 
-@pytest.mark.parametrize("bad,message", [
-    ({"backends": "faces,hats"}, "backends must be"),
-    ({"backends": "external"}, "needs external_command"),
-    ({"person_sizes": (32,)}, "person_sizes"),
-    ({"fill_color": (0, 0)}, "fill_color"),
-    ({"overrides": {"a.jpg": {"mask": [[10, 10, 5, 20]]}}}, "x2 > x1"),
-    ({"overrides": {"a.jpg": {"blur": []}}}, "'mask' and/or 'keep'"),
-])
+@pytest.mark.parametrize(
+    "bad,message",
+    [
+        ({"backends": "faces,hats"}, "backends must be"),
+        ({"backends": "external"}, "needs external_command"),
+        ({"person_sizes": (32,)}, "person_sizes"),
+        ({"fill_color": (0, 0)}, "fill_color"),
+        ({"overrides": {"a.jpg": {"mask": [[10, 10, 5, 20]]}}}, "x2 > x1"),
+        ({"overrides": {"a.jpg": {"blur": []}}}, "'mask' and/or 'keep'"),
+    ],
+)
 def test_bad_options_are_refused(bad, message):
     with pytest.raises(ValueError, match=message):
         AnonymiseOptions(**bad)
@@ -242,6 +248,7 @@ def test_centerface_decoding_and_nms():
 def _tiny_model(path, inputs, outputs):
     import onnx
     from onnx import TensorProto, helper
+
     ins = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, "h", "w"]) for n in inputs]
     outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 3, "h", "w"]) for n in outputs]
     nodes = [helper.make_node("Identity", [inputs[0]], [o]) for o in outputs]
@@ -259,6 +266,7 @@ def models_dir(tmp_path, monkeypatch):
 
 def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path):
     from d2p_data.weights import cache, verify
+
     good = _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"])
     path = verify.import_file("yolov5s-seg", good)
     assert path == models_dir / "yolov5s-seg.onnx" and cache.record("yolov5s-seg")["source"] == "import"
@@ -275,6 +283,7 @@ def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path
 
 def test_verify_catches_a_changed_file(models_dir, tmp_path):
     from d2p_data.weights import verify
+
     verify.import_file("yolov5s-seg", _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"]))
     cached = models_dir / "yolov5s-seg.onnx"
     cached.write_bytes(cached.read_bytes() + b"\0")
@@ -284,6 +293,7 @@ def test_verify_catches_a_changed_file(models_dir, tmp_path):
 
 def test_missing_model_fails_closed_naming_the_commands(models_dir, monkeypatch):
     from d2p_data.weights import cache
+
     monkeypatch.setattr(cache, "package_file", lambda src: None)
     with pytest.raises(MissingDependencyError) as err:
         cache.resolve("yolov5s-seg")
@@ -295,6 +305,7 @@ def test_missing_model_fails_closed_naming_the_commands(models_dir, monkeypatch)
 
 def test_a_package_file_with_the_wrong_sha256_is_refused(models_dir, tmp_path, monkeypatch):
     from d2p_data.weights import cache
+
     fake = tmp_path / "centerface.onnx"
     fake.write_bytes(b"tampered")
     monkeypatch.setattr(cache, "package_file", lambda src: fake)
@@ -304,6 +315,7 @@ def test_a_package_file_with_the_wrong_sha256_is_refused(models_dir, tmp_path, m
 
 def test_models_cli_lists_and_reports_missing_models(models_dir, cli, monkeypatch):
     from d2p_data.weights import cache
+
     monkeypatch.setattr(cache, "package_file", lambda src: None)
     result = cli("models", "list")
     assert result.exit_code == 0 and "yolov5s-seg" in result.output and "GPL-3.0" in result.output
@@ -312,15 +324,19 @@ def test_models_cli_lists_and_reports_missing_models(models_dir, cli, monkeypatc
 
 
 def test_external_backend_reads_easy_anon_polarity(tmp_path):
-    from d2p_data.stages.anonymise.detection import run_external
     import cv2
+
+    from d2p_data.stages.anonymise.detection import run_external
+
     images = tmp_path / "imgs"
     images.mkdir()
     cv2.imwrite(str(images / "a.jpg"), np.zeros((20, 30, 3), np.uint8))
     script = tmp_path / "fake_anon.py"
-    script.write_text("import sys, numpy as np, cv2, pathlib\n"
-                      "out = pathlib.Path(sys.argv[2]); m = np.full((20, 30), 255, np.uint8); m[5:10, 5:10] = 0\n"
-                      "cv2.imwrite(str(out / 'a.png'), m)\n")
+    script.write_text(
+        "import sys, numpy as np, cv2, pathlib\n"
+        "out = pathlib.Path(sys.argv[2]); m = np.full((20, 30), 255, np.uint8); m[5:10, 5:10] = 0\n"
+        "cv2.imwrite(str(out / 'a.png'), m)\n"
+    )
     masks = run_external(f"{sys.executable} {script} {{input}} {{output}}", images, ["a.jpg"])
     assert masks["a.jpg"].sum() == 25 and masks["a.jpg"][7, 7]
     with pytest.raises(InputError, match="not found"):
@@ -332,6 +348,7 @@ def test_external_backend_reads_easy_anon_polarity(tmp_path):
 
 def test_zoom_tiles_look_only_where_the_first_pass_may_have_missed_someone():
     from d2p_data.stages.anonymise.detection import zoom_tiles
+
     shape = (1080, 1920)  # the first pass at 640 sees a third of each side
     big = _person((100, 100, 400, 900))  # 267 px tall at 640: nobody small near it
     assert zoom_tiles([big], [], shape, 640, 2.0) == []
@@ -349,6 +366,7 @@ def test_zoom_tiles_look_only_where_the_first_pass_may_have_missed_someone():
 
 def test_zoom_tiles_that_would_cost_more_than_the_whole_image_give_the_whole_image():
     from d2p_data.stages.anonymise.detection import zoom_tiles
+
     h, w = shape = (1080, 1920)
     corners = [_person((x, y, x + 20, y + 60)) for x in (100, 1700) for y in (100, 900)]
     assert zoom_tiles(corners, [], shape, 640, 2.0) == [(0, 0, w, h)]
@@ -362,6 +380,7 @@ class _FakeFaces:
 
     def detect(self, rgb, threshold, *, scale=1.0):
         from d2p_data.backends.faces import Detection
+
         h, w = rgb.shape[:2]
         self.calls.append(((h, w), scale))
         # one face on the small person's head, 110 px from the bottom right corner of any input
@@ -376,17 +395,20 @@ class _FakePersons:
 
     def detect_with_candidates(self, rgb, size, threshold, candidate_threshold):
         from d2p_data.backends.persons import Person
+
         self.calls.append((rgb.shape[:2], size))
         return [Person((1800, 950, 1830, 1040), 0.8, np.ones((90, 30), bool), size)], []
 
     def detect(self, rgb, size, threshold):
         from d2p_data.backends.persons import Person
+
         self.calls.append((rgb.shape[:2], size))
         return [Person((5, 5, 25, 65), 0.7, np.ones((60, 20), bool), size)]
 
 
 def _fake_detectors(opts):
     from d2p_data.stages.anonymise.detection import Detectors
+
     det = Detectors.__new__(Detectors)
     det.opts, det.faces, det.persons, det.models = opts, _FakeFaces(), _FakePersons(), []
     return det
@@ -419,6 +441,7 @@ def test_full_resolution_faces_need_no_second_face_pass():
 def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(models_dir, monkeypatch, cli, tmp_path):
     """Before frames runs (minutes for a long video), naming every missing model and its command."""
     from d2p_data.weights import cache
+
     monkeypatch.setattr(cache, "package_file", lambda src: None)
     video = Path(__file__).resolve().parents[1] / "examples" / "orbit" / "orbit.mp4"
     result = cli("ingest", video, "--out", tmp_path / "runs", "--anonymise")

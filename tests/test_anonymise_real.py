@@ -43,8 +43,12 @@ def models(tmp_path_factory):
             os.environ["D2P_MODELS_DIR"] = saved
 
 
-def _run(shared_data, name, detectors, opts=AnonymiseOptions(), **kw):
+DEFAULT_OPTIONS = AnonymiseOptions()
+
+
+def _run(shared_data, name, detectors, opts=DEFAULT_OPTIONS, **kw):
     import cv2
+
     bgr = cv2.imread(str(shared_data / "people" / name))
     return anonymise_image(bgr, detectors, opts, **kw)
 
@@ -58,6 +62,7 @@ def _people(regions) -> int:
 
 def test_quidditch_mask_agrees_with_easy_anon(shared_data, models):
     import cv2
+
     mask, _ = _run(shared_data, "quidditch_vancouver.jpg", models)
     ref = cv2.imread(str(shared_data / "people" / "quidditch_vancouver_easyanon_mask.png"), cv2.IMREAD_GRAYSCALE) < 128
     iou = (mask & ref).sum() / (mask | ref).sum()
@@ -66,10 +71,17 @@ def test_quidditch_mask_agrees_with_easy_anon(shared_data, models):
     assert iou > 0.8 and cover > 0.97
 
 
-@pytest.mark.parametrize("name,people,least", [
-    ("coco_000000014439.jpg", 18, 14), ("coco_000000087038.jpg", 18, 14), ("coco_000000570688.jpg", 30, 15),
-    ("packt_haying.jpg", 18, 15), ("packt_woodcutters.jpg", 5, 5), ("quidditch_vancouver.jpg", 4, 4),
-])
+@pytest.mark.parametrize(
+    "name,people,least",
+    [
+        ("coco_000000014439.jpg", 18, 14),
+        ("coco_000000087038.jpg", 18, 14),
+        ("coco_000000570688.jpg", 30, 15),
+        ("packt_haying.jpg", 18, 15),
+        ("packt_woodcutters.jpg", 5, 5),
+        ("quidditch_vancouver.jpg", 4, 4),
+    ],
+)
 def test_people_are_found_in_crowds(shared_data, models, name, people, least):
     """`people` is a rough count by eye (../shared/docs/anonymise.md), `least` what we require."""
     mask, regions = _run(shared_data, name, models)
@@ -107,10 +119,10 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     packages and validates."""
     import cv2
     import pycolmap
-
-    from d2p_data.manifest import SceneSpec
-    from d2p_data.ingest import ingest
     from people_fixture import make_people_orbit
+
+    from d2p_data.ingest import ingest
+    from d2p_data.manifest import SceneSpec
 
     fixture = make_people_orbit(tmp_path, shared_data / "people")
     spec = SceneSpec(name="people", category="statues", source=fixture["video"], licence="test", device="synthetic")
@@ -143,8 +155,10 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
                     print("kept region overlapping a pasted person", name, r, round(float(share), 2))
                 leaked += share > 0.5  # a kept detection that is mostly a pasted person
     kept_images = {k["image"] for k in report["kept_for_review"] if k["kind"] == "person"}
-    print(f"people scene: pasted people covered {min(coverage):.3f} (worst image) {np.mean(coverage):.3f} (mean); "
-          f"statue kept in {len(kept_images)}/{len(coverage)} images")
+    print(
+        f"people scene: pasted people covered {min(coverage):.3f} (worst image) {np.mean(coverage):.3f} (mean); "
+        f"statue kept in {len(kept_images)}/{len(coverage)} images"
+    )
     assert min(coverage) > 0.9
     assert leaked == 0
     assert len(kept_images) >= len(coverage) // 3
@@ -155,7 +169,9 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     assert "masks_applied" in cli("validate", scene.root, "--json").output
     meta = json.loads(scene.scene_json_path.read_text())
     assert meta["anonymisation"]["applied"] and {m["name"] for m in meta["anonymisation"]["models"]} == {
-        "centerface", "yolov5s-seg"}
+        "centerface",
+        "yolov5s-seg",
+    }
     # an unmasked image put back into the scene is caught by validate
     worst = max(report["images"], key=lambda e: e["masked_fraction"])["image"]
     (scene.images_dir / worst).write_bytes((scene.unmasked_images_dir / worst).read_bytes())
@@ -167,14 +183,15 @@ def test_passers_by_in_vtest_frames_are_masked(shared_data, models):
     """vtest.avi's pedestrians, through the stage's own functions (the static video never
     reaches the stage: sfm rejects it): without SfM evidence every detection is masked."""
     from d2p_data.io.colmap import ImagePoints
+    from d2p_data.io.video import sample_frames
     from d2p_data.stages.anonymise.detection import detect_image
     from d2p_data.stages.anonymise.regions import SceneImage, decide_scene, final_mask
 
-    from d2p_data.io.video import sample_frames
-
     frames = sample_frames(shared_data / "video" / "vtest.avi", 4)
-    images = [SceneImage(f"f{k}", detect_image(bgr, models), ImagePoints.empty(), {}, bgr.shape[:2])
-              for k, bgr in enumerate(frames)]
+    images = [
+        SceneImage(f"f{k}", detect_image(bgr, models), ImagePoints.empty(), {}, bgr.shape[:2])
+        for k, bgr in enumerate(frames)
+    ]
     decide_scene(images, AnonymiseOptions())
     for image in images:
         people = [r for r in image.regions if r.kind == "person"]

@@ -41,13 +41,19 @@ def test_run_stages_with_options_on_top(orbit_scene, tmp_path):
 
 
 def test_ingest_source_and_its_errors(tmp_path):
-    result = d2p_data.ingest_source(REPO / "examples" / "orbit" / "orbit.mp4", tmp_path, name="api",
-                                    options={"frames": {"fps": 0.5}}, until="frames")
+    result = d2p_data.ingest_source(
+        REPO / "examples" / "orbit" / "orbit.mp4",
+        tmp_path,
+        name="api",
+        options={"frames": {"fps": 0.5}},
+        until="frames",
+    )
     assert result.scene.root == tmp_path / "statues" / "api"
     assert [o.stage for o in result.outcomes] == ["frames"] and result.rejected is None
     with pytest.raises(InputError, match="max_mean_error"):
-        d2p_data.ingest_source(REPO / "examples" / "orbit" / "orbit.mp4", tmp_path, name="api",
-                               options={"gate": {"max_mean_error": 2.0}})
+        d2p_data.ingest_source(
+            REPO / "examples" / "orbit" / "orbit.mp4", tmp_path, name="api", options={"gate": {"max_mean_error": 2.0}}
+        )
     with pytest.raises(InputError, match="not a scene folder"):
         d2p_data.open_scene(tmp_path)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from helpers import textured, write_av_video
 
 
@@ -120,8 +119,7 @@ def test_bad_option_value(tmp_path, cli, good_video):
 
 
 def test_unknown_category(tmp_path, cli, good_video):
-    _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--category", "moon"),
-                 "unknown category 'moon'")
+    _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--category", "moon"), "unknown category 'moon'")
 
 
 def test_stage_on_a_folder_that_is_not_a_scene(tmp_path, cli):
@@ -130,29 +128,45 @@ def test_stage_on_a_folder_that_is_not_a_scene(tmp_path, cli):
 
 def test_unknown_stage_names(tmp_path, cli, good_video):
     _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--until", "sfmm"), "unknown stage 'sfmm'")
-    _check_error(cli("ingest", good_video, "--out", tmp_path / "runs", "--from", "anonymize"),
-                 "unknown stage 'anonymize'")
+    _check_error(
+        cli("ingest", good_video, "--out", tmp_path / "runs", "--from", "anonymize"), "unknown stage 'anonymize'"
+    )
 
 
 def test_options_looser_than_the_protocol(tmp_path, cli, good_video):
     """A looser limit would build a scene the package stage's validation then rejects: it is
     refused when the options are read, before any stage runs."""
     out = tmp_path / "runs"
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "gate.max_mean_error=1.5"),
-                 "max_mean_error must be in (0, 1] px", "D2P protocol")
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "pairs.min_overlap=0.05"),
-                 "min_overlap must be in [0.1, 1]")
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "pairs.min_covisible=5"),
-                 "min_covisible must be >= 20")
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "gate.max_mean_error=1.5"),
+        "max_mean_error must be in (0, 1] px",
+        "D2P protocol",
+    )
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "pairs.min_overlap=0.05"), "min_overlap must be in [0.1, 1]"
+    )
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "pairs.min_covisible=5"), "min_covisible must be >= 20"
+    )
     _no_scene_left(out)
 
 
 def test_feature_backend_typo_and_a_renamed_option(tmp_path, cli, good_video):
     out = tmp_path / "runs"
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "sfm.feature_backend=aliked"),
-                 "sfm.feature_backend", "'sift'", "'aliked_lightglue'")
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "sfm.aliked_max_keypoints=1024"),
-                 "unknown option 'aliked_max_keypoints'", "aliked_lightglue.max_keypoints")
-    _check_error(cli("ingest", good_video, "--out", out, "--set", "sfm.aliked_lightglue.max_keypoints=many"),
-                 "sfm.aliked_lightglue.max_keypoints", "expected an integer")
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "sfm.feature_backend=aliked"),
+        "sfm.feature_backend",
+        "'sift'",
+        "'aliked_lightglue'",
+    )
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "sfm.aliked_max_keypoints=1024"),
+        "unknown option 'aliked_max_keypoints'",
+        "aliked_lightglue.max_keypoints",
+    )
+    _check_error(
+        cli("ingest", good_video, "--out", out, "--set", "sfm.aliked_lightglue.max_keypoints=many"),
+        "sfm.aliked_lightglue.max_keypoints",
+        "expected an integer",
+    )
     _no_scene_left(out)

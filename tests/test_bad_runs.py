@@ -12,11 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
+from test_bad_input import _check_error, _no_scene_left
 
 from d2p_data.io import fsutil
 from d2p_data.scene import SceneDir
-
-from test_bad_input import _check_error, _no_scene_left
 
 REPO = Path(__file__).resolve().parents[1]
 ORBIT = REPO / "examples" / "orbit" / "orbit.mp4"
@@ -58,10 +57,11 @@ def orbit_built(tmp_path_factory) -> SceneDir:
     out = tmp_path_factory.mktemp("orbit")
     from typer.testing import CliRunner
 
-    from d2p_data.cli import app
+    from d2p_data.cli.commands import app
 
-    result = CliRunner().invoke(app, ["ingest", str(ORBIT), "--out", str(out), "--manifest", str(MANIFEST),
-                                      "--fps", "0.5"])
+    result = CliRunner().invoke(
+        app, ["ingest", str(ORBIT), "--out", str(out), "--manifest", str(MANIFEST), "--fps", "0.5"]
+    )
     assert result.exit_code == 0, result.output
     return SceneDir(out / "statues" / "orbit")
 
@@ -87,14 +87,22 @@ def test_a_tampered_package_is_rebuilt_on_rerun(orbit_built, tmp_path, cli):
 def test_a_second_run_on_a_scene_exits_at_once_naming_the_first(orbit_built, tmp_path, cli):
     scene = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_built.root, scene.root)
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(REPO)!r})
         from d2p_data.io.fsutil import exclusive_lock
         with exclusive_lock({str(scene.lock_path)!r}, "scene orbit"):
             print("locked", flush=True)
             time.sleep(30)
-        """)], stdout=subprocess.PIPE, text=True)
+        """),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         start = time.perf_counter()
@@ -131,8 +139,9 @@ def test_disk_full_inside_a_stage_is_one_line_and_a_failed_state(orbit_built, tm
 def _unshare_tmpfs_works() -> bool:
     if not shutil.which("unshare") or sys.platform != "linux":
         return False
-    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt && true"],
-                           capture_output=True)
+    probe = subprocess.run(
+        ["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt && true"], capture_output=True
+    )
     return probe.returncode == 0
 
 
@@ -142,9 +151,11 @@ def test_a_full_disk_stops_with_one_line_before_the_big_write(tmp_path, size, st
         pytest.skip("needs root and unshare -m to mount a small tmpfs")
     mount = tmp_path / "small"
     mount.mkdir()
-    script = (f"mount -t tmpfs -o size={size} tmpfs {mount} && cd {REPO} && "
-              f"{sys.executable} -m d2p_data ingest {ORBIT} --out {mount}/runs --manifest {MANIFEST}; "
-              f"echo exit=$?; cat {mount}/runs/statues/orbit/state.json 2>/dev/null")
+    script = (
+        f"mount -t tmpfs -o size={size} tmpfs {mount} && cd {REPO} && "
+        f"{sys.executable} -m d2p_data ingest {ORBIT} --out {mount}/runs --manifest {MANIFEST}; "
+        f"echo exit=$?; cat {mount}/runs/statues/orbit/state.json 2>/dev/null"
+    )
     run = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=300)
     output = run.stdout + run.stderr
     errors = [line for line in output.splitlines() if line.startswith("error:")]
@@ -159,8 +170,10 @@ def test_small_input_classes(tmp_path, cli):
     out = tmp_path / "runs"
     _check_error(cli("ingest", ORBIT, "--out", out, "--fps", "inf"), "fps: expected a finite number")
     evil = tmp_path / "evil.yaml"
-    evil.write_text("version: 1\ncategories:\n  ../evil:\n    sfm: {matching: exhaustive}\nscenes:\n"
-                    f"  - {{name: orbit, category: statues, source: {ORBIT}}}\n")
+    evil.write_text(
+        "version: 1\ncategories:\n  ../evil:\n    sfm: {matching: exhaustive}\nscenes:\n"
+        f"  - {{name: orbit, category: statues, source: {ORBIT}}}\n"
+    )
     _check_error(cli("build", evil, "--out", out), "invalid category name '../evil'")
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -191,19 +204,23 @@ def test_require_free_space_names_the_folder(tmp_path, monkeypatch):
 
 def test_a_rerun_of_an_anonymised_scene_skips_every_stage(tmp_path):
     """anonymise rewrites the images undistort wrote: that is no tampering, nothing reruns."""
-    from d2p_data.manifest import SceneSpec
     from d2p_data.ingest import ingest
+    from d2p_data.manifest import SceneSpec
 
     script = tmp_path / "fake_anon.py"
-    script.write_text("import sys, pathlib, cv2, numpy as np\n"
-                      "src, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])\n"
-                      "for p in sorted(src.iterdir()):\n"
-                      "    h, w = cv2.imread(str(p)).shape[:2]\n"
-                      "    m = np.full((h, w), 255, np.uint8); m[10:40, 10:40] = 0\n"
-                      "    cv2.imwrite(str(out / (p.stem + '.png')), m)\n")
+    script.write_text(
+        "import sys, pathlib, cv2, numpy as np\n"
+        "src, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])\n"
+        "for p in sorted(src.iterdir()):\n"
+        "    h, w = cv2.imread(str(p)).shape[:2]\n"
+        "    m = np.full((h, w), 255, np.uint8); m[10:40, 10:40] = 0\n"
+        "    cv2.imwrite(str(out / (p.stem + '.png')), m)\n"
+    )
     spec = SceneSpec(name="orbit", category="statues", source=ORBIT, anonymise=True)
-    overrides = {"frames": {"fps": 0.5}, "anonymise": {
-        "backends": "external", "external_command": f"{sys.executable} {script} {{input}} {{output}}"}}
+    overrides = {
+        "frames": {"fps": 0.5},
+        "anonymise": {"backends": "external", "external_command": f"{sys.executable} {script} {{input}} {{output}}"},
+    }
     first = ingest(spec, tmp_path / "runs", overrides=overrides)
     assert [o.status for o in first.outcomes] == ["done"] * 7, first.outcomes
     again = ingest(spec, tmp_path / "runs", overrides=overrides)
@@ -214,8 +231,12 @@ def test_a_rerun_of_an_anonymised_scene_skips_every_stage(tmp_path):
 def _biggest_output(scene: SceneDir, stage: str) -> int:
     from d2p_data.stages import stage_by_name
 
-    sizes = [p.stat().st_size for out in stage_by_name(stage).outputs(scene)
-             for p in ([out] if out.is_file() else out.rglob("*") if out.is_dir() else []) if p.is_file()]
+    sizes = [
+        p.stat().st_size
+        for out in stage_by_name(stage).outputs(scene)
+        for p in ([out] if out.is_file() else out.rglob("*") if out.is_dir() else [])
+        if p.is_file()
+    ]
     if stage == "sfm":
         sizes.append(scene.database_path.stat().st_size)
     return max(sizes)
@@ -244,8 +265,14 @@ def test_a_file_size_limit_in_each_writing_stage_is_one_line_and_a_failed_stage(
         scene = SceneDir(tmp_path / "fresh")
     else:
         args = [stage, str(scene.root), "--force"]
-    run = subprocess.run([sys.executable, "-m", "d2p_data", *args], capture_output=True, text=True, cwd=REPO,
-                         preexec_fn=limited, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-m", "d2p_data", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        preexec_fn=limited,
+        timeout=300,
+    )
     errors = [line for line in run.stderr.splitlines() if line.startswith("error:")]
     assert run.returncode == 2 and len(errors) == 1, (run.returncode, run.stderr[-3000:])
     assert "no space left on device" in errors[0] and "file-size limit" in errors[0] or stage != "sfm", errors

@@ -12,14 +12,19 @@ from d2p_data.stages.sfm import SfmOptions, check_camera_sizes
 
 
 def _camera(model: str, params: list[float], width: int = 1000, height: int = 700):
-    return colmap.camera_from_record({"camera_id": 1, "model": model, "width": width, "height": height,
-                                      "params": params})
+    return colmap.camera_from_record(
+        {"camera_id": 1, "model": model, "width": width, "height": height, "params": params}
+    )
 
 
 def test_lens_like_distortions_pass_the_rule():
-    for model, params in (("SIMPLE_PINHOLE", [800, 500, 350]), ("SIMPLE_RADIAL", [800, 500, 350, -0.15]),
-                          ("SIMPLE_RADIAL", [800, 500, 350, 0.1]), ("RADIAL", [800, 500, 350, -0.05, 0.01]),
-                          ("OPENCV", [800, 805, 500, 350, -0.05, 0.01, 0.001, -0.001])):
+    for model, params in (
+        ("SIMPLE_PINHOLE", [800, 500, 350]),
+        ("SIMPLE_RADIAL", [800, 500, 350, -0.15]),
+        ("SIMPLE_RADIAL", [800, 500, 350, 0.1]),
+        ("RADIAL", [800, 500, 350, -0.05, 0.01]),
+        ("OPENCV", [800, 805, 500, 350, -0.05, 0.01, 0.001, -0.001]),
+    ):
         check = cameras.check_camera(_camera(model, params))
         assert check.plausible, (model, params, check)
 
@@ -63,15 +68,23 @@ def test_per_image_cameras_default_to_one_distortion_parameter():
     assert SfmOptions(camera_mode="per_image", camera_model="RADIAL").camera().model == "RADIAL"
 
 
-@pytest.mark.parametrize("values, message", [
-    ({"camera_model": "PINHOLE", "camera_params": "1520.4,1525.9,302.3"},
-     "camera_model PINHOLE takes 4 camera_params (fx, fy, cx, cy), got 3"),
-    ({"camera_params": "1520.4,302.3,246.9"}, "need the camera_model they are for"),
-    ({"camera_model": "SIMPLE_PINHOLE", "camera_params": "a,b,c"}, "not comma-separated numbers"),
-    ({"camera_model": "SIMPLE_PINHOLE", "camera_params": "-5,300,200"}, "focal length in camera_params must be > 0"),
-    ({"camera_model": "SIMPLE_PINHOLE", "camera_params": "nan,300,200"}, "finite"),
-    ({"refine_intrinsics": False}, "give camera_params too"),
-])
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        (
+            {"camera_model": "PINHOLE", "camera_params": "1520.4,1525.9,302.3"},
+            "camera_model PINHOLE takes 4 camera_params (fx, fy, cx, cy), got 3",
+        ),
+        ({"camera_params": "1520.4,302.3,246.9"}, "need the camera_model they are for"),
+        ({"camera_model": "SIMPLE_PINHOLE", "camera_params": "a,b,c"}, "not comma-separated numbers"),
+        (
+            {"camera_model": "SIMPLE_PINHOLE", "camera_params": "-5,300,200"},
+            "focal length in camera_params must be > 0",
+        ),
+        ({"camera_model": "SIMPLE_PINHOLE", "camera_params": "nan,300,200"}, "finite"),
+        ({"refine_intrinsics": False}, "give camera_params too"),
+    ],
+)
 def test_wrong_camera_params_are_input_errors_naming_the_model(values, message):
     with pytest.raises(InputError) as info:
         options_from_dict(SfmOptions, values, where="options.sfm")
@@ -92,8 +105,9 @@ def test_mixed_image_sizes_are_refused_at_once_naming_them(tmp_path):
     assert "camera_mode=per_image" in text
     check_camera_sizes(sizes, SfmOptions(camera_mode="per_image"), tmp_path)  # a camera each: fine
     with pytest.raises(InputError, match="outside"):
-        check_camera_sizes({"a.jpg": (640, 480)}, SfmOptions(camera_model="SIMPLE_PINHOLE",
-                                                             camera_params="500,700,240"), tmp_path)
+        check_camera_sizes(
+            {"a.jpg": (640, 480)}, SfmOptions(camera_model="SIMPLE_PINHOLE", camera_params="500,700,240"), tmp_path
+        )
 
 
 def test_mixed_sizes_fail_the_cli_with_one_line(tmp_path, cli):

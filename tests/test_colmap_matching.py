@@ -44,8 +44,12 @@ def test_raw_matches_are_the_same_with_and_without_verification(tmp_path):
         work = tmp_path / str(verify)
         work.mkdir()
         write_pairs(work / "pairs.txt", pairs)
-        settings = colmap.SiftSettings(camera=colmap.CameraSettings("PINHOLE", single_camera=False),
-                                       max_image_size=640, max_num_features=2048, num_threads=1)
+        settings = colmap.SiftSettings(
+            camera=colmap.CameraSettings("PINHOLE", single_camera=False),
+            max_image_size=640,
+            max_num_features=2048,
+            num_threads=1,
+        )
         with colmap.colmap_log(work / "colmap.log"):
             colmap.extract_sift(work / "database.db", images, names, settings)
             colmap.match_pairs_file(work / "database.db", work / "pairs.txt", 1, verify=verify)

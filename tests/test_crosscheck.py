@@ -8,12 +8,11 @@ import shutil
 
 import numpy as np
 import pytest
+from test_pose_sigmas import _noisy_adjusted, _scene
 
 from d2p_data import crosscheck
 from d2p_data.io import colmap
 from d2p_data.scene import SceneDir
-
-from test_pose_sigmas import _noisy_adjusted, _scene
 
 
 def _second_scene(root, model) -> SceneDir:
@@ -28,8 +27,17 @@ def _second_scene(root, model) -> SceneDir:
 
 def _pairs_record(model, pairs) -> dict:
     sigmas = colmap.published_pair_sigmas(model, pairs).pairs
-    return {"pairs": [{"image1": a, "image2": b, "rotation_sigma_deg": sigmas[(a, b)].rotation_deg,
-                       "translation_sigma_deg": sigmas[(a, b)].translation_deg} for a, b in pairs]}
+    return {
+        "pairs": [
+            {
+                "image1": a,
+                "image2": b,
+                "rotation_sigma_deg": sigmas[(a, b)].rotation_deg,
+                "translation_sigma_deg": sigmas[(a, b)].translation_deg,
+            }
+            for a, b in pairs
+        ]
+    }
 
 
 def test_two_agreeing_models_flag_nothing_and_a_turned_frame_is_flagged(tmp_path):
@@ -38,9 +46,17 @@ def test_two_agreeing_models_flag_nothing_and_a_turned_frame_is_flagged(tmp_path
     exact = _scene(12, 300, 11)
     published, other = _noisy_adjusted(exact, 1), _noisy_adjusted(exact, 2)
     names = sorted(published.image(i).name for i in published.reg_image_ids())
-    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:k + 4]]
-    record = crosscheck.compare(SceneDir(tmp_path / "p"), published, _pairs_record(published, pairs),
-                                _second_scene(tmp_path / "s1", other), "sift", "gate", "done", None)
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1 : k + 4]]
+    record = crosscheck.compare(
+        SceneDir(tmp_path / "p"),
+        published,
+        _pairs_record(published, pairs),
+        _second_scene(tmp_path / "s1", other),
+        "sift",
+        "gate",
+        "done",
+        None,
+    )
     s = record["summary"]
     assert s["pairs_checked"] == len(pairs) and s["pairs_flagged"] == 0, s
     assert s["median_rotation_diff_deg"] < 0.2 and s["images_registered_by_both"] == 12
@@ -50,8 +66,16 @@ def test_two_agreeing_models_flag_nothing_and_a_turned_frame_is_flagged(tmp_path
     R = pycolmap.Rotation3d(np.array([0.0, np.radians(2.0), 0.0]))
     pose = image.cam_from_world()
     turned.frame(image.frame_id).rig_from_world = pycolmap.Rigid3d(R * pose.rotation, R * pose.translation)
-    record = crosscheck.compare(SceneDir(tmp_path / "p"), published, _pairs_record(published, pairs),
-                                _second_scene(tmp_path / "s2", turned), "sift", "gate", "done", None)
+    record = crosscheck.compare(
+        SceneDir(tmp_path / "p"),
+        published,
+        _pairs_record(published, pairs),
+        _second_scene(tmp_path / "s2", turned),
+        "sift",
+        "gate",
+        "done",
+        None,
+    )
     flagged = {(p["image1"], p["image2"]) for p in record["pairs"] if p["flagged"]}
     assert flagged == {p for p in pairs if names[5] in p}, flagged
     worst = max(record["images"], key=lambda r: r["rotation_diff_deg"])
@@ -65,7 +89,7 @@ def test_what_both_assumed_is_varied_on_the_published_model():
 
     exact, model = _offset_scene(16, 600, 8, offset=(12.0, -9.0))
     names = sorted(model.image(i).name for i in model.reg_image_ids())
-    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]][:40]
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1 :]][:40]
     held = {"gate": {"principal_point": {"refined": False}}}
     rows = crosscheck.sensitivity(model, pairs, held)
     assert [r["assumption"] for r in rows][0] == "principal point free"
@@ -73,8 +97,10 @@ def test_what_both_assumed_is_varied_on_the_published_model():
     from d2p_data.compare import relative_pose_errors
 
     error, _ = relative_pose_errors(colmap.world_from_cam_poses(model), colmap.world_from_cam_poses(exact), pairs)
-    print(f"principal point 15 px off: the free variant moves the pairs by {moved:.3f} deg, the reference's error "
-          f"{np.median(error):.3f} deg")
+    print(
+        f"principal point 15 px off: the free variant moves the pairs by {moved:.3f} deg, the reference's error "
+        f"{np.median(error):.3f} deg"
+    )
     assert moved > 0.5 * np.median(error)  # the sensitivity sees the bias the reference carries
     refined = {"gate": {"principal_point": {"refined": True}}}
     assert crosscheck.sensitivity(model, pairs, refined)[0]["assumption"] == "principal point held at the image centre"
@@ -89,8 +115,16 @@ def test_the_flag_needs_both_three_sigma_and_half_a_degree():
 
 def test_a_second_scene_that_stopped_compares_nothing(tmp_path, orbit_scene):
     published = colmap.read_model(orbit_scene.sparse_dir)
-    record = crosscheck.compare(orbit_scene, published, json.loads(orbit_scene.pairs_json_path.read_text()),
-                                SceneDir(tmp_path / "none"), "aliked_lightglue", "sfm", "rejected", "too few")
+    record = crosscheck.compare(
+        orbit_scene,
+        published,
+        json.loads(orbit_scene.pairs_json_path.read_text()),
+        SceneDir(tmp_path / "none"),
+        "aliked_lightglue",
+        "sfm",
+        "rejected",
+        "too few",
+    )
     assert record["summary"]["pairs_checked"] == 0 and record["second_reason"] == "too few"
 
 
@@ -116,7 +150,7 @@ def test_crosscheck_of_the_orbit_with_aliked_lightglue(orbit_scene, tmp_path, cl
     shutil.copytree(orbit_scene.root, scene.root)
     result = cli("crosscheck", scene.root, "--json")
     assert result.exit_code == 0, result.output
-    record = json.loads(result.output[result.output.index("{"):])
+    record = json.loads(result.output[result.output.index("{") :])
     s = record["summary"]
     print(f"crosscheck orbit: {s}")
     assert record["second_backend"] == "aliked_lightglue" and record["second_status"] == "done"
@@ -127,4 +161,4 @@ def test_crosscheck_of_the_orbit_with_aliked_lightglue(orbit_scene, tmp_path, cl
     page = scene.report_index_path.read_text()
     assert "id='crosscheck'" in page and "What both reconstructions assumed" in page
     again = cli("crosscheck", scene.root, "--json")  # resumed: the second scene's stages are skipped
-    assert again.exit_code == 0 and json.loads(again.output[again.output.index("{"):])["summary"] == s
+    assert again.exit_code == 0 and json.loads(again.output[again.output.index("{") :])["summary"] == s

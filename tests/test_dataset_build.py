@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import json
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from d2p_data import resources, synthetic, synthetic_scenes
-from d2p_data.build_progress import BuildProgress, estimate_remaining
+from d2p_data.build.progress import BuildProgress, estimate_remaining
+from d2p_data.build.scene import SceneOutcome
 from d2p_data.log import format_duration
-from d2p_data.build_scene import SceneOutcome
 from d2p_data.manifest import SceneSpec
 from d2p_data.scene import SceneDir
 from d2p_data.state import SceneState, stage_costs
@@ -36,11 +35,15 @@ def test_durations_read_as_a_person_plans():
 
 
 def test_stage_costs_skip_what_did_not_finish(tmp_path):
-    state = SceneState(SceneDir(tmp_path), {
-        "frames": {"status": "done", "seconds": 2.5, "peak_rss_mb": 120.0},
-        "sfm": {"status": "rejected", "seconds": 7.0},
-        "gate": {"status": "running"},
-        "undistort": {"status": "failed", "seconds": 1.0}})
+    state = SceneState(
+        SceneDir(tmp_path),
+        {
+            "frames": {"status": "done", "seconds": 2.5, "peak_rss_mb": 120.0},
+            "sfm": {"status": "rejected", "seconds": 7.0},
+            "gate": {"status": "running"},
+            "undistort": {"status": "failed", "seconds": 1.0},
+        },
+    )
     costs = stage_costs(state)
     assert list(costs) == ["frames", "sfm"]
     assert costs["frames"].peak_rss_mb == 120.0 and costs["sfm"].peak_rss_mb is None
@@ -58,11 +61,15 @@ def test_a_stage_peak_is_its_own_not_the_process_high_water_mark():
 
 
 def test_build_progress_prints_a_line_per_scene_with_stage_times_and_an_eta(tmp_path, caplog):
-    specs = [SceneSpec(name=n, category=c, source=tmp_path) for n, c in
-             (("a", "statues"), ("b", "statues"), ("c", "vegetation"))]
+    specs = [
+        SceneSpec(name=n, category=c, source=tmp_path)
+        for n, c in (("a", "statues"), ("b", "statues"), ("c", "vegetation"))
+    ]
     scene = SceneDir.create(tmp_path, "statues", "a")
     scene.root.mkdir(parents=True)
-    SceneState(scene, {"frames": {"status": "done", "seconds": 30.0}, "sfm": {"status": "done", "seconds": 570.0}}).save()
+    SceneState(
+        scene, {"frames": {"status": "done", "seconds": 30.0}, "sfm": {"status": "done", "seconds": 570.0}}
+    ).save()
     with caplog.at_level(logging.INFO, logger="d2p_data"):
         with BuildProgress(specs, tmp_path) as progress:
             progress.started(specs[0])
@@ -106,10 +113,12 @@ def test_walkers_are_there_only_on_their_way():
 
 
 def test_phone_video_keeps_one_exactly_posed_frame_a_second(tmp_path, cli):
-    spec = synthetic_scenes.PhoneVideoSpec(synthetic.OrbitSpec(width=320, height=180, focal=280.0, duration_s=5.0),
-                                           codec="libx265")
-    gt = synthetic_scenes.make_phone_video(tmp_path / "v.mp4", tmp_path / "gt.json", spec,
-                                           synthetic_scenes.foliage_pictures(0, count=4))
+    spec = synthetic_scenes.PhoneVideoSpec(
+        synthetic.OrbitSpec(width=320, height=180, focal=280.0, duration_s=5.0), codec="libx265"
+    )
+    gt = synthetic_scenes.make_phone_video(
+        tmp_path / "v.mp4", tmp_path / "gt.json", spec, synthetic_scenes.foliage_pictures(0, count=4)
+    )
     assert [f["time_s"] for f in gt["frames"]] == [0.5, 1.5, 2.5, 3.5, 4.5]
     result = cli("frames", tmp_path / "v.mp4", "--out", tmp_path / "scene")
     assert result.exit_code == 0, result.output

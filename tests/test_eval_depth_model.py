@@ -11,12 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from eval_fixtures import synthetic_eval_scene
+from helpers import textured
 from typer.testing import CliRunner
 
 from d2p_eval.cli import app
-
-from eval_fixtures import synthetic_eval_scene
-from helpers import textured
 
 onnx = pytest.importorskip("onnx")
 MEAN, STD = np.float32([0.485, 0.456, 0.406]), np.float32([0.229, 0.224, 0.225])
@@ -38,12 +37,16 @@ def _model(path: Path, *, bad: bool = False) -> Path:
         nodes = [helper.make_node("Identity", ["image"], ["depth"])]
         inits = []
     else:
-        inits = [helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
-                 helper.make_tensor("ends", TensorProto.INT64, [1], [1]),
-                 helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
-                 helper.make_tensor("three", TensorProto.FLOAT, [], [3.0])]
-        nodes = [helper.make_node("Slice", ["image", "starts", "ends", "axes"], ["red"]),
-                 helper.make_node("Add", ["red", "three"], ["depth"])]
+        inits = [
+            helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
+            helper.make_tensor("ends", TensorProto.INT64, [1], [1]),
+            helper.make_tensor("axes", TensorProto.INT64, [1], [1]),
+            helper.make_tensor("three", TensorProto.FLOAT, [], [3.0]),
+        ]
+        nodes = [
+            helper.make_node("Slice", ["image", "starts", "ends", "axes"], ["red"]),
+            helper.make_node("Add", ["red", "three"], ["depth"]),
+        ]
     graph = helper.make_graph(nodes, "toy_depth", [image], [depth], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
@@ -75,8 +78,18 @@ def test_a_depth_model_in_one_command_equals_its_maps_written_to_files(scene, tm
     import d2p_eval
 
     model = _model(tmp_path / "toy.onnx")
-    common = ["--dataset", scene["dataset"], "--matches", scene["matches"], "--estimators", "H", "--no-gt",
-              "--no-baselines", "--iterations", "100"]
+    common = [
+        "--dataset",
+        scene["dataset"],
+        "--matches",
+        scene["matches"],
+        "--estimators",
+        "H",
+        "--no-gt",
+        "--no-baselines",
+        "--iterations",
+        "100",
+    ]
     ran = _invoke("run", *common, "--depth-model", model, "--depth-input-size", "320x240", "--out", tmp_path / "a")
     assert ran.exit_code == 0, ran.output
     cached = sorted((tmp_path / "a" / "depth").glob("toy-*/synth/*.npy"))
@@ -88,8 +101,10 @@ def test_a_depth_model_in_one_command_equals_its_maps_written_to_files(scene, tm
     for name in images:
         rgb = cv2.imread(str(scene["scene"] / "images" / name))[..., ::-1]
         small = _toy_depth_at_model_size(np.ascontiguousarray(rgb)).astype(np.float64)
-        np.save(folder / f"{Path(name).stem}.npy", cv2.resize(small, (640, 480), interpolation=cv2.INTER_LINEAR)
-                .astype(np.float32))
+        np.save(
+            folder / f"{Path(name).stem}.npy",
+            cv2.resize(small, (640, 480), interpolation=cv2.INTER_LINEAR).astype(np.float32),
+        )
     by_hand = _invoke("run", *common, "--depth", folder.parent, "--out", tmp_path / "b")
     assert by_hand.exit_code == 0, by_hand.output
     assert _h_maa(tmp_path / "a") == _h_maa(tmp_path / "b")
@@ -97,8 +112,9 @@ def test_a_depth_model_in_one_command_equals_its_maps_written_to_files(scene, tm
     from d2p_eval.estimators import EstimatorSettings
 
     opts = d2p_eval.RunOptions(estimators=("H",), settings=EstimatorSettings(iterations=100), matches=scene["matches"])
-    rows, records = d2p_eval.evaluate_depth_function(scene["dataset"], _toy_depth_at_model_size, tmp_path / "c",
-                                                     name="toy", opts=opts, gt=False, baselines=False)
+    rows, records = d2p_eval.evaluate_depth_function(
+        scene["dataset"], _toy_depth_at_model_size, tmp_path / "c", name="toy", opts=opts, gt=False, baselines=False
+    )
     assert [r["maa_auc"] for r in rows if r["estimator"] == "H"] == [pytest.approx(_h_maa(tmp_path / "a"), abs=1e-4)]
     assert len(records) == len(scene["pairs"])
     # a rerun reuses the cached maps
@@ -108,22 +124,48 @@ def test_a_depth_model_in_one_command_equals_its_maps_written_to_files(scene, tm
 
 def test_a_model_whose_output_is_not_a_depth_map_is_one_line(scene, tmp_path):
     model = _model(tmp_path / "bad.onnx", bad=True)
-    result = _invoke("run", "--dataset", scene["dataset"], "--matches", scene["matches"], "--estimators", "H",
-                     "--no-gt", "--no-baselines", "--depth-model", model, "--out", tmp_path / "o")
+    result = _invoke(
+        "run",
+        "--dataset",
+        scene["dataset"],
+        "--matches",
+        scene["matches"],
+        "--estimators",
+        "H",
+        "--no-gt",
+        "--no-baselines",
+        "--depth-model",
+        model,
+        "--out",
+        tmp_path / "o",
+    )
     assert result.exit_code == 2, result.output
     line = result.output.strip().splitlines()[-1]
     assert line.startswith("error:") and "bad.onnx" in line and "gives an output of shape (1, 3, 480, 640)" in line
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--depth-output", "inverse"], "unknown depth output kind 'inverse'"),
-    (["--depth-input-size", "320"], "--depth-input-size '320' is not 2 numbers"),
-    (["--depth-std", "0,1,1"], "--depth-std values must be > 0"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--depth-output", "inverse"], "unknown depth output kind 'inverse'"),
+        (["--depth-input-size", "320"], "--depth-input-size '320' is not 2 numbers"),
+        (["--depth-std", "0,1,1"], "--depth-std values must be > 0"),
+    ],
+)
 def test_bad_depth_model_options_are_one_line(scene, tmp_path, args, message):
     model = _model(tmp_path / "toy.onnx")
-    result = _invoke("run", "--dataset", scene["dataset"], "--matches", scene["matches"], "--depth-model", model,
-                     "--out", tmp_path / "o", *args)
+    result = _invoke(
+        "run",
+        "--dataset",
+        scene["dataset"],
+        "--matches",
+        scene["matches"],
+        "--depth-model",
+        model,
+        "--out",
+        tmp_path / "o",
+        *args,
+    )
     assert result.exit_code == 2 and message in result.output, result.output
 
 

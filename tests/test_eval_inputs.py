@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from d2p_data.errors import InputError
+from d2p_data.io.reference_layout import read_matches_h5
 from d2p_eval import depth as depthmod
 from d2p_eval.dataset import load_scene
-from d2p_data.io.reference_layout import read_matches_h5
 from d2p_eval.solvers.hypotheses import rodrigues
 
 SIZE = (64, 48)  # (w, h)
@@ -36,6 +36,7 @@ def test_every_depth_format_reads_the_same_map(tmp_path, kind):
         cv2.imwrite(str(folder / "scene" / "img.png"), depth.astype(np.uint16))
     else:
         import h5py
+
         with h5py.File(folder / "scene_depth_mde.h5", "w") as fh:
             fh.create_dataset(f"{PureWindowsPath('images', 'img.jpg')}_depth", data=depth.astype(np.float16))
     method = depthmod.method_from_path(folder, png_scale=0.5 if kind == "png" else 0.001)
@@ -70,13 +71,16 @@ def test_gt_depth_is_triangulated_exactly():
     assert np.allclose(l1, P1[:, 2]) and np.allclose(l2, P2[:, 2])
 
 
-@pytest.mark.parametrize("case,message", [
-    ("missing", "no depth map for image img.jpg of scene scene"),
-    ("aspect", "with another aspect ratio"),
-    ("npz_key", "has no array 'depth'"),
-    ("png8", "must be single-channel 16-bit"),
-    ("rgb", "not an (H, W) depth map"),
-])
+@pytest.mark.parametrize(
+    "case,message",
+    [
+        ("missing", "no depth map for image img.jpg of scene scene"),
+        ("aspect", "with another aspect ratio"),
+        ("npz_key", "has no array 'depth'"),
+        ("png8", "must be single-channel 16-bit"),
+        ("rgb", "not an (H, W) depth map"),
+    ],
+)
 def test_bad_depth_inputs_name_the_file_and_the_fix(tmp_path, case, message):
     folder = tmp_path / "mde" / "scene"
     folder.mkdir(parents=True)
@@ -95,6 +99,7 @@ def test_bad_depth_inputs_name_the_file_and_the_fix(tmp_path, case, message):
 
 def test_reference_matches_are_found_in_either_order(tmp_path):
     import h5py
+
     path = tmp_path / "scene_splg_2048_noresize.h5"
     m = np.array([[1.0, 2.0, 3.0, 4.0, 0.9]])
     with h5py.File(path, "w") as fh:
@@ -107,10 +112,17 @@ def test_reference_matches_are_found_in_either_order(tmp_path):
 
 def _scene_with_camera(tmp_path, model: str, params):
     import pycolmap
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=4,
-                                               num_points3D=200, camera_width=320, camera_height=240,
-                                               camera_model_id=getattr(pycolmap.CameraModelId, model),
-                                               camera_params=params)
+
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=4,
+        num_points3D=200,
+        camera_width=320,
+        camera_height=240,
+        camera_model_id=getattr(pycolmap.CameraModelId, model),
+        camera_params=params,
+    )
     pycolmap.set_random_seed(1)
     recon = pycolmap.synthesize_dataset(options)
     scene = tmp_path / "cat" / "s"
@@ -145,15 +157,18 @@ def _huge_header(path):
     path.write_bytes(b"\x93NUMPY\x02\x00" + len(header).to_bytes(4, "little") + header.encode("latin1"))
 
 
-@pytest.mark.parametrize("case,message", [
-    ("corrupt", "cannot be read as a depth map"),
-    ("pickled", "cannot be read as a depth map"),
-    ("huge_header", "cannot be read as a depth map"),
-    ("empty", "more than 10x smaller than its 64x48 image"),
-    ("tiny", "is 4x3, more than 10x smaller"),
-    ("complex", "not an (H, W) depth map of real numbers"),
-    ("bool", "not an (H, W) depth map of real numbers"),
-])
+@pytest.mark.parametrize(
+    "case,message",
+    [
+        ("corrupt", "cannot be read as a depth map"),
+        ("pickled", "cannot be read as a depth map"),
+        ("huge_header", "cannot be read as a depth map"),
+        ("empty", "more than 10x smaller than its 64x48 image"),
+        ("tiny", "is 4x3, more than 10x smaller"),
+        ("complex", "not an (H, W) depth map of real numbers"),
+        ("bool", "not an (H, W) depth map of real numbers"),
+    ],
+)
 def test_depth_files_a_user_gets_wrong_are_one_line_naming_the_file(tmp_path, case, message):
     """Before: "internal error: ValueError/MemoryError/ZeroDivisionError" without the file, or a
     3x4 map and a complex map accepted."""
@@ -180,6 +195,7 @@ def test_depth_files_a_user_gets_wrong_are_one_line_naming_the_file(tmp_path, ca
 
 
 # --- issue 39: the evaluator's inputs bounded and checked like d2p-data's ---------------------
+
 
 def test_a_matches_file_declaring_millions_of_rows_is_refused_from_its_header(tmp_path):
     """A 1.4 kB file declaring 50,000,000 x 4 (unwritten chunks) took 7.98 GB and scored 50M
@@ -217,9 +233,13 @@ def test_a_fifo_is_refused_at_once_never_opened(tmp_path, where):
 
     folder = tmp_path / "mde"
     (folder / "scene").mkdir(parents=True)
-    fifo = {"npy": folder / "scene" / "img.npy", "h5 per scene": folder / "scene_depth_mde.h5",
-            "h5 in the scene folder": folder / "scene" / "depth.h5", "matches": tmp_path / "m" / "scene_sift.h5",
-            "image": None}[where]
+    fifo = {
+        "npy": folder / "scene" / "img.npy",
+        "h5 per scene": folder / "scene_depth_mde.h5",
+        "h5 in the scene folder": folder / "scene" / "depth.h5",
+        "matches": tmp_path / "m" / "scene_sift.h5",
+        "image": None,
+    }[where]
     if fifo is not None:
         fifo.parent.mkdir(parents=True, exist_ok=True)
         os.mkfifo(fifo)
@@ -251,8 +271,9 @@ def test_a_depth_h5_that_is_not_hdf5_is_one_line_naming_it(tmp_path, content):
         target.write_bytes(b"not hdf5 at all" * 100)
     else:
         target.symlink_to("/dev/zero")
-    with pytest.raises(InputError, match="not a readable HDF5 file" if content == "garbage"
-                       else "not a regular file") as err:
+    with pytest.raises(
+        InputError, match="not a readable HDF5 file" if content == "garbage" else "not a regular file"
+    ) as err:
         depthmod.method_from_path(folder).load("scene", "img.jpg", SIZE)
     assert err.value.path == target
 

@@ -17,8 +17,10 @@ THR = Thresholds(0.004, 0.03)
 def apply_step(model: Hypotheses, delta: np.ndarray, free: FreeParams) -> Hypotheses:
     """Hypotheses (B) from one model and B steps [w (3), t (3), s, (u, v), (q)], each through the
     refinement's own compiled step."""
-    rows = [kernels.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
-            for d in np.atleast_2d(delta)]
+    rows = [
+        kernels.apply_step(model.R[0], model.t[0], *_scalars(model), np.ascontiguousarray(d, float), *free.columns)
+        for d in np.atleast_2d(delta)
+    ]
     return Hypotheses(*(np.array(column) for column in zip(*rows)))
 
 
@@ -39,22 +41,45 @@ class _Objective:
         n = len(self.points[0])
         sq, valid = np.empty((n, 3)), np.empty((n, 3), bool)
         F, _ = self._epipolar(model, False)
-        cost = kernels.hybrid_cost(model.R[0], model.t[0], *_scalars(model), F, *self.points, self.lam, self.w_s,
-                                   self.loss.code, self.loss.c2, self.loss.invalid_cost, sq, valid)
+        cost = kernels.hybrid_cost(
+            model.R[0],
+            model.t[0],
+            *_scalars(model),
+            F,
+            *self.points,
+            self.lam,
+            self.w_s,
+            self.loss.code,
+            self.loss.c2,
+            self.loss.invalid_cost,
+            sq,
+            valid,
+        )
         return cost, sq, valid
 
     def normal_equations(self, model: Hypotheses, weights: np.ndarray):
         """J^T W J and J^T W r, W the IRLS weights (N, 3) of the blocks."""
         F, dF = self._epipolar(model, True)
-        return kernels.normal_equations(model.R[0], model.t[0], *_scalars(model), F, dF, *self.points, self.lam,
-                                        self.w_s, weights, *self.free.columns)
+        return kernels.normal_equations(
+            model.R[0],
+            model.t[0],
+            *_scalars(model),
+            F,
+            dF,
+            *self.points,
+            self.lam,
+            self.w_s,
+            weights,
+            *self.free.columns,
+        )
 
 
 def _pair(rng, n=60):
     """Random correspondences (most of them not consistent with any model: the residuals are
     large and varied, which exercises every term) and one model with non-trivial s, u, v, q."""
-    data = PairData(rng.normal(size=(n, 2)) * 0.4, rng.normal(size=(n, 2)) * 0.4,
-                    rng.uniform(3, 6, n), rng.uniform(3, 6, n))
+    data = PairData(
+        rng.normal(size=(n, 2)) * 0.4, rng.normal(size=(n, 2)) * 0.4, rng.uniform(3, 6, n), rng.uniform(3, 6, n)
+    )
     model = Hypotheses.one(rodrigues(rng.normal(size=(1, 3)) * 0.2)[0], rng.normal(size=3), 1.3, 0.2, -0.1, 1.4)
     return data, model
 
@@ -69,8 +94,14 @@ def _residual_vector(model: Hypotheses, data: PairData, w_s: float) -> np.ndarra
 
 def _fixed(model: Hypotheses, free: FreeParams) -> Hypotheses:
     """The model with the parameters that `free` does not refine at their neutral values."""
-    return Hypotheses(model.R, model.t, model.s, model.u if free.shift else np.zeros(1),
-                  model.v if free.shift else np.zeros(1), model.q if free.focal else np.ones(1))
+    return Hypotheses(
+        model.R,
+        model.t,
+        model.s,
+        model.u if free.shift else np.zeros(1),
+        model.v if free.shift else np.zeros(1),
+        model.q if free.focal else np.ones(1),
+    )
 
 
 @pytest.mark.parametrize("shift", [False, True])
@@ -116,8 +147,9 @@ def test_hybrid_cost_is_the_robust_sum_of_the_numpy_residuals(kind):
     cost, sq, valid = _Objective(data, THR, FreeParams(True, True), 1.0, loss).cost(model)
     fwd, bwd, ok1, ok2 = reprojection(model, data)
     assert 0 < (~ok1[0]).sum() + (~ok2[0]).sum() < len(data)
-    sq_ref = np.column_stack([sampson(model, data)[0] ** 2, THR.lam * (fwd[0] ** 2).sum(0),
-                              THR.lam * (bwd[0] ** 2).sum(0)])
+    sq_ref = np.column_stack(
+        [sampson(model, data)[0] ** 2, THR.lam * (fwd[0] ** 2).sum(0), THR.lam * (bwd[0] ** 2).sum(0)]
+    )
     valid_ref = np.column_stack([np.ones(len(data), bool), ok1[0], ok2[0]])
     np.testing.assert_array_equal(valid, valid_ref)
     np.testing.assert_allclose(sq[valid], sq_ref[valid], rtol=1e-10)
@@ -127,16 +159,23 @@ def test_hybrid_cost_is_the_robust_sum_of_the_numpy_residuals(kind):
     # the R variants have no Sampson block
     cost_r, _, valid_r = _Objective(data, THR, FreeParams(), -1.0, loss).cost(model)
     assert not valid_r[:, 0].any()
-    assert cost_r == pytest.approx(np.where(valid_ref[:, 1:], loss.rho(sq_ref[:, 1:]), loss.invalid_cost).sum(),
-                                   rel=1e-12)
+    assert cost_r == pytest.approx(
+        np.where(valid_ref[:, 1:], loss.rho(sq_ref[:, 1:]), loss.invalid_cost).sum(), rel=1e-12
+    )
 
 
 def test_reprojection_scores_equal_the_numpy_msac_scores():
     rng = np.random.default_rng(9)
     data, _ = _pair(rng, n=200)
     B = 40
-    models = Hypotheses(rodrigues(rng.normal(size=(B, 3)) * 0.2), rng.normal(size=(B, 3)), rng.uniform(0.5, 2, B),
-                    rng.normal(size=B) * 0.1, rng.normal(size=B) * 0.1, rng.uniform(0.8, 1.5, B))
+    models = Hypotheses(
+        rodrigues(rng.normal(size=(B, 3)) * 0.2),
+        rng.normal(size=(B, 3)),
+        rng.uniform(0.5, 2, B),
+        rng.normal(size=B) * 0.1,
+        rng.normal(size=B) * 0.1,
+        rng.uniform(0.8, 1.5, B),
+    )
     models.t[:10, 2] = 4.0  # some points behind camera 1 in the backward direction
     # the first model explains the first half of the points exactly (q = 1, u = v = 0)
     models.q[0], models.u[0], models.v[0] = 1.0, 0.0, 0.0
@@ -205,7 +244,9 @@ def _consistent_pair(rng, free: FreeParams, n=80, noise=0.0):
     return PairData(x1, x2, d1, P2[:, 2] / s - v), Hypotheses.one(R, t, s, u, v, q)
 
 
-@pytest.mark.parametrize("free", [FreeParams(), FreeParams(True, False), FreeParams(False, True), FreeParams(True, True)])
+@pytest.mark.parametrize(
+    "free", [FreeParams(), FreeParams(True, False), FreeParams(False, True), FreeParams(True, True)]
+)
 @pytest.mark.parametrize("w_s", [1.0, 0.0])
 def test_refinement_returns_to_the_model_that_made_the_points(free, w_s):
     from d2p_eval.solvers.ransac import refine
@@ -220,8 +261,11 @@ def test_refinement_returns_to_the_model_that_made_the_points(free, w_s):
     assert objective.cost(refined)[0] < 1e-16
     np.testing.assert_allclose(refined.R[0], truth.R[0], atol=1e-7)
     np.testing.assert_allclose(refined.t[0], truth.t[0], atol=1e-7)
-    np.testing.assert_allclose([refined.s[0], refined.u[0], refined.v[0], refined.q[0]],
-                               [truth.s[0], truth.u[0], truth.v[0], truth.q[0]], atol=1e-6)
+    np.testing.assert_allclose(
+        [refined.s[0], refined.u[0], refined.v[0], refined.q[0]],
+        [truth.s[0], truth.u[0], truth.v[0], truth.q[0]],
+        atol=1e-6,
+    )
 
 
 def test_refinement_never_raises_the_cost_and_stops_on_an_empty_weight():
@@ -233,8 +277,10 @@ def test_refinement_never_raises_the_cost_and_stops_on_an_empty_weight():
     start = apply_step(truth, rng.normal(size=free.count) * 0.05, free)
     loss = RobustLoss("truncated", THR.sampson)
     objective = _Objective(data, THR, free, 1.0, loss)
-    costs = [objective.cost(refine(start, data, THR, free, w_sampson=1.0, loss=loss, max_iterations=k))[0]
-             for k in (0, 1, 2, 5, 25)]
+    costs = [
+        objective.cost(refine(start, data, THR, free, w_sampson=1.0, loss=loss, max_iterations=k))[0]
+        for k in (0, 1, 2, 5, 25)
+    ]
     assert costs[0] == objective.cost(start)[0]
     assert all(b <= a for a, b in zip(costs, costs[1:])) and costs[-1] < costs[0]
     far = Hypotheses.one(rodrigues(np.array([[2.5, 0.0, 0.0]]))[0], np.array([30.0, 30.0, 0.0]), 1.0, 0.0, 0.0, 1.0)

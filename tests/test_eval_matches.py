@@ -47,7 +47,9 @@ def test_raw_matches_under_colmaps_floor_of_15_are_kept(tmp_path):
         return np.minimum(512 * d / np.linalg.norm(d, axis=1, keepdims=True), 255)  # COLMAP's SIFT scale
 
     shared = unit(8)
-    features = {ids[name][0]: (rng.uniform(1, 63, (48, 2)), np.vstack([shared, unit(40)])) for name in ("a.png", "b.png")}
+    features = {
+        ids[name][0]: (rng.uniform(1, 63, (48, 2)), np.vstack([shared, unit(40)])) for name in ("a.png", "b.png")
+    }
     colmap.write_features(database, features, "sift")
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.png b.png\n")

@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eval_fixtures import synthetic_eval_scene
 from typer.testing import CliRunner
 
 from d2p_eval.cli import app
-
-from eval_fixtures import synthetic_eval_scene
 
 pytest.importorskip("poselib")
 
@@ -37,9 +36,23 @@ def synth(tmp_path_factory):
 
 def test_run_scores_good_depth_above_noisy_depth_and_writes_every_output(synth, tmp_path):
     out = tmp_path / "out"
-    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-                     "--depth", synth["good"], "--depth", synth["noisy"], "--iterations", "200",
-                     "--estimators", "B,H,H_a,H_R")
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--depth",
+        synth["good"],
+        "--depth",
+        synth["noisy"],
+        "--iterations",
+        "200",
+        "--estimators",
+        "B,H,H_a,H_R",
+    )
     assert result.exit_code == 0, result.output
     assert "mAA@10" in result.output
     for name in ("pairs.csv", "scenes.csv", "summary.md", "summary.tex", "plots/cdf_H.png", "plots/cdf_B.png"):
@@ -60,8 +73,20 @@ def test_run_scores_good_depth_above_noisy_depth_and_writes_every_output(synth, 
 
 def test_rerun_resumes_from_the_cache_and_jobs_give_the_same_numbers(synth, tmp_path):
     out = tmp_path / "out"
-    args = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-            "--iterations", "100", "--estimators", "H,H_af", "--no-baselines"]
+    args = [
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--iterations",
+        "100",
+        "--estimators",
+        "H,H_af",
+        "--no-baselines",
+    ]
     assert _invoke(*args).exit_code == 0
 
     def errors(path):
@@ -85,8 +110,18 @@ def test_rerun_resumes_from_the_cache_and_jobs_give_the_same_numbers(synth, tmp_
 
 def test_changed_settings_are_not_served_from_the_cache(synth, tmp_path):
     out = tmp_path / "out"
-    base = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-            "--estimators", "H", "--no-baselines"]
+    base = [
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--estimators",
+        "H",
+        "--no-baselines",
+    ]
     assert _invoke(*base, "--iterations", "50").exit_code == 0
     result = _invoke(*base, "--iterations", "60")
     assert result.exit_code == 0 and f"{len(synth['pairs'])} results computed, 0 reused" in result.output
@@ -94,15 +129,19 @@ def test_changed_settings_are_not_served_from_the_cache(synth, tmp_path):
     assert len(keys) == 2 * len(synth["pairs"])  # a key per pair and setting
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--estimators", "H,Q"], "unknown estimator(s) Q"),
-    (["--depth", "/nonexistent/depth"], "is not a depth folder"),
-    (["--iterations", "0"], "--iterations"),
-    (["--final-loss", "huber"], "unknown --final-loss"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--estimators", "H,Q"], "unknown estimator(s) Q"),
+        (["--depth", "/nonexistent/depth"], "is not a depth folder"),
+        (["--iterations", "0"], "--iterations"),
+        (["--final-loss", "huber"], "unknown --final-loss"),
+    ],
+)
 def test_bad_arguments_exit_2_with_one_line(synth, tmp_path, args, message):
-    result = _invoke("run", "--dataset", synth["dataset"], "--out", tmp_path / "o", "--matches", synth["matches"],
-                     *args)
+    result = _invoke(
+        "run", "--dataset", synth["dataset"], "--out", tmp_path / "o", "--matches", synth["matches"], *args
+    )
     assert result.exit_code == 2, result.output
     assert message in result.output and "Traceback" not in result.output
 
@@ -130,13 +169,15 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
     from the reference poses against random depth maps."""
     from PIL import Image
 
-    from d2p_data.manifest import SceneSpec
     from d2p_data.ingest import ingest
+    from d2p_data.manifest import SceneSpec
 
-    spec = SceneSpec(name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images",
-                     anonymise=False)
-    result = ingest(spec, tmp_path / "ds", overrides={"sfm": {"camera_mode": "per_image", "num_threads": 2}},
-                    until="pairs")
+    spec = SceneSpec(
+        name="sacre_coeur", category="statues", source=shared_data / "sfm" / "sacre_coeur" / "images", anonymise=False
+    )
+    result = ingest(
+        spec, tmp_path / "ds", overrides={"sfm": {"camera_mode": "per_image", "num_threads": 2}}, until="pairs"
+    )
     assert [o.status for o in result.outcomes] == ["done"] * 6
     corrupt = tmp_path / "corrupt" / "sacre_coeur"
     corrupt.mkdir(parents=True)
@@ -145,13 +186,26 @@ def test_real_scene_gt_depth_scores_clearly_above_corrupted_depth(shared_data, t
         w, h = Image.open(image).size
         np.save(corrupt / f"{image.stem}.npy", rng.uniform(1, 50, (h, w)).astype(np.float32))
     out = tmp_path / "out"
-    run = _invoke("run", "--dataset", tmp_path / "ds", "--out", out, "--depth", corrupt.parent,
-                  "--estimators", "B,H,H_a,H_R", "--jobs", "2")
+    run = _invoke(
+        "run",
+        "--dataset",
+        tmp_path / "ds",
+        "--out",
+        out,
+        "--depth",
+        corrupt.parent,
+        "--estimators",
+        "B,H,H_a,H_R",
+        "--jobs",
+        "2",
+    )
     assert run.exit_code == 0, run.output
     assert list(out.glob("matches/*/sacre_coeur_sift.h5"))
     gt_h, bad_h = _maa(out, "gt", "H"), _maa(out, "corrupt", "H")
-    print(f"sacre_coeur mAA@10: B {_maa(out, 'none', 'B'):.1f}, H gt {gt_h:.1f}, H corrupt {bad_h:.1f}, "
-          f"H_R gt {_maa(out, 'gt', 'H_R'):.1f}, H_R corrupt {_maa(out, 'corrupt', 'H_R'):.1f}")
+    print(
+        f"sacre_coeur mAA@10: B {_maa(out, 'none', 'B'):.1f}, H gt {gt_h:.1f}, H corrupt {bad_h:.1f}, "
+        f"H_R gt {_maa(out, 'gt', 'H_R'):.1f}, H_R corrupt {_maa(out, 'corrupt', 'H_R'):.1f}"
+    )
     assert gt_h > 85 and gt_h > bad_h + 25
     assert _maa(out, "gt", "H_R") > _maa(out, "corrupt", "H_R") + 50
     assert "sacre_coeur" in (out / "summary.md").read_text()
@@ -166,12 +220,26 @@ def test_results_are_keyed_by_the_depths_not_the_folder_name(synth, tmp_path):
     """Before: b/mde after a/mde (or maps edited in place) printed "0 pairs to run, 3 cached"
     and reported a/mde's numbers."""
     import shutil
+
     good, noisy = tmp_path / "a" / "mde", tmp_path / "b" / "mde"
     shutil.copytree(synth["good"], good)
     shutil.copytree(synth["noisy"], noisy)
     out = tmp_path / "out"
-    base = ["run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"], "--iterations", "100",
-            "--estimators", "H", "--no-baselines", "--no-gt"]
+    base = [
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--iterations",
+        "100",
+        "--estimators",
+        "H",
+        "--no-baselines",
+        "--no-gt",
+    ]
     first = _invoke(*base, "--depth", good)
     assert first.exit_code == 0 and f"{len(synth['pairs'])} results computed, 0 reused" in first.output
     good_errors = _errors_of(out, "mde")
@@ -195,8 +263,23 @@ def test_all_nan_depth_warns_and_records_the_share_dropped(synth, tmp_path, capl
     for name in (synth["scene"] / "images").iterdir():
         np.save(nan / f"{name.stem}.npy", np.full((480, 640), np.nan, np.float32))
     out = tmp_path / "out"
-    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-                     "--iterations", "50", "--estimators", "H", "--no-gt", "--no-baselines", "--depth", nan.parent)
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--iterations",
+        "50",
+        "--estimators",
+        "H",
+        "--no-gt",
+        "--no-baselines",
+        "--depth",
+        nan.parent,
+    )
     assert result.exit_code == 0, result.output
     assert "the depth is NaN, infinite or <= 0 at 100% of the matches" in result.output
     with open(out / "pairs.csv", newline="") as fh:
@@ -206,8 +289,24 @@ def test_all_nan_depth_warns_and_records_the_share_dropped(synth, tmp_path, capl
 
 def test_maa_gives_a_row_per_depth_and_estimator_and_filters(synth, tmp_path):
     out = tmp_path / "out"
-    assert _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-                   "--iterations", "50", "--estimators", "B,H", "--depth", synth["good"]).exit_code == 0
+    assert (
+        _invoke(
+            "run",
+            "--dataset",
+            synth["dataset"],
+            "--out",
+            out,
+            "--matches",
+            synth["matches"],
+            "--iterations",
+            "50",
+            "--estimators",
+            "B,H",
+            "--depth",
+            synth["good"],
+        ).exit_code
+        == 0
+    )
     grouped = _invoke("maa", out / "pairs.csv")
     lines = [ln.split() for ln in grouped.output.splitlines() if ln.split() and ln.split()[0] in ("none", "gt", "good")]
     assert {(ln[0], ln[1]) for ln in lines} == {("none", "B"), ("gt", "B"), ("gt", "H"), ("good", "B"), ("good", "H")}
@@ -222,12 +321,28 @@ def test_maa_gives_a_row_per_depth_and_estimator_and_filters(synth, tmp_path):
 
 def test_the_summary_has_a_method_table_without_repeated_baselines_and_an_overview(synth, tmp_path):
     out = tmp_path / "out"
-    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-                     "--iterations", "50", "--estimators", "B,H", "--depth", synth["good"])
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--iterations",
+        "50",
+        "--estimators",
+        "B,H",
+        "--depth",
+        synth["good"],
+    )
     assert result.exit_code == 0 and (out / "plots" / "overview.png").is_file()
     table = result.output.split("mean over scenes:")[1].split("per scene:")[0]
-    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]] for ln in table.splitlines()
-            if ln.startswith("| ") and not ln.startswith("| depth")}
+    rows = {
+        ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
+        for ln in table.splitlines()
+        if ln.startswith("| ") and not ln.startswith("| depth")
+    }
     assert rows["none"][0] and not rows["none"][1]  # B on all matches; no H without depth
     assert not rows["good"][0] and rows["good"][1]  # H with depth; B under good is not repeated here
 
@@ -278,8 +393,21 @@ def test_a_depth_h5_that_is_not_hdf5_is_one_error_line_exit_2(synth, tmp_path):
     method = tmp_path / "mde"
     method.mkdir()
     (method / "synth_depth_mde.h5").write_bytes(b"\x00garbage" * 64)
-    result = _invoke("run", "--dataset", synth["dataset"], "--matches", synth["matches"], "--depth", method,
-                     "--out", tmp_path / "out", "--estimators", "H", "--no-baselines", "--no-gt")
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--matches",
+        synth["matches"],
+        "--depth",
+        method,
+        "--out",
+        tmp_path / "out",
+        "--estimators",
+        "H",
+        "--no-baselines",
+        "--no-gt",
+    )
     assert result.exit_code == 2, result.output
     lines = result.output.strip().splitlines()
     assert lines[-1].startswith("error:") and "synth_depth_mde.h5" in lines[-1] and "HDF5" in lines[-1], lines
@@ -295,10 +423,22 @@ def test_sigterm_during_a_run_is_one_line_not_a_stack_trace(synth, tmp_path):
     import sys
 
     code = "import sys; from d2p_eval.cli import main; sys.argv[0] = 'd2p-eval'; main()"
-    args = ["run", "--dataset", str(synth["dataset"]), "--matches", str(synth["matches"]), "--out",
-            str(tmp_path / "out"), "--iterations", "200000", "--estimators", "B"]
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], stderr=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True)
+    args = [
+        "run",
+        "--dataset",
+        str(synth["dataset"]),
+        "--matches",
+        str(synth["matches"]),
+        "--out",
+        str(tmp_path / "out"),
+        "--iterations",
+        "200000",
+        "--estimators",
+        "B",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, *args], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     seen = ""
     deadline = time.monotonic() + 60
     while "pairs to run" not in seen and time.monotonic() < deadline:
@@ -333,21 +473,50 @@ def test_missing_depth_maps_of_two_scenes_are_named_before_any_pair(synth, tmp_p
     dataset, matches, depth, first = _two_scene_dataset(synth, tmp_path)
     out = tmp_path / "out"
     start = time.perf_counter()
-    result = _invoke("run", "--dataset", dataset, "--matches", matches, "--depth", depth, "--out", out,
-                     "--estimators", "H")
+    result = _invoke(
+        "run", "--dataset", dataset, "--matches", matches, "--depth", depth, "--out", out, "--estimators", "H"
+    )
     assert result.exit_code == 2 and time.perf_counter() - start < 10, result.output
     line = result.output.strip().splitlines()[-1]
     assert "2 scenes lack inputs, nothing was run" in line and "statues/synth: no 'mde' depth map for 1 of" in line
     assert f"({first})" in line and "statues/synth2: no 'mde' depth map for" in line, line
     assert not out.exists()  # nothing written
-    skipped = _invoke("run", "--dataset", dataset, "--matches", matches, "--depth", depth, "--out", out,
-                      "--estimators", "H", "--iterations", "50", "--skip-incomplete")
+    skipped = _invoke(
+        "run",
+        "--dataset",
+        dataset,
+        "--matches",
+        matches,
+        "--depth",
+        depth,
+        "--out",
+        out,
+        "--estimators",
+        "H",
+        "--iterations",
+        "50",
+        "--skip-incomplete",
+    )
     assert skipped.exit_code == 2 and "no pair was evaluated" in skipped.output  # both scenes left out
     shutil_copy = __import__("shutil").copy
     for name in sorted({n for pair in synth["pairs"] for n in pair}):
         shutil_copy(synth["good"] / "synth" / f"{Path(name).stem}.npy", depth / "synth" / f"{Path(name).stem}.npy")
-    partial = _invoke("run", "--dataset", dataset, "--matches", matches, "--depth", depth, "--out", out,
-                      "--estimators", "H", "--iterations", "50", "--skip-incomplete")
+    partial = _invoke(
+        "run",
+        "--dataset",
+        dataset,
+        "--matches",
+        matches,
+        "--depth",
+        depth,
+        "--out",
+        out,
+        "--estimators",
+        "H",
+        "--iterations",
+        "50",
+        "--skip-incomplete",
+    )
     assert partial.exit_code == 0, partial.output
     assert "left out (--skip-incomplete): statues/synth2: no 'mde' depth map" in partial.output
     assert "Left out (--skip-incomplete):** statues/synth2" in (out / "summary.md").read_text()
@@ -355,8 +524,18 @@ def test_missing_depth_maps_of_two_scenes_are_named_before_any_pair(synth, tmp_p
 
 
 def test_a_depth_estimator_without_a_depth_method_names_the_cause(synth, tmp_path):
-    result = _invoke("run", "--dataset", synth["dataset"], "--matches", synth["matches"], "--out", tmp_path / "o",
-                     "--estimators", "H", "--no-gt")
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--matches",
+        synth["matches"],
+        "--out",
+        tmp_path / "o",
+        "--estimators",
+        "H",
+        "--no-gt",
+    )
     assert result.exit_code == 2 and "H needs depth, and no depth method is given" in result.output, result.output
     assert "no pair was evaluated" not in result.output
 
@@ -368,10 +547,29 @@ def test_progress_is_a_line_every_few_seconds_where_no_terminal_shows_a_bar(synt
     import sys
 
     code = "import sys; from d2p_eval.cli import main; sys.argv[0] = 'd2p-eval'; main()"
-    run = subprocess.run([sys.executable, "-c", code, "run", "--dataset", str(synth["dataset"]), "--matches",
-                          str(synth["matches"]), "--out", str(tmp_path / "out"), "--iterations", "50",
-                          "--estimators", "B", "--no-gt"], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "D2P_PROGRESS_SECONDS": "0"})
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "run",
+            "--dataset",
+            str(synth["dataset"]),
+            "--matches",
+            str(synth["matches"]),
+            "--out",
+            str(tmp_path / "out"),
+            "--iterations",
+            "50",
+            "--estimators",
+            "B",
+            "--no-gt",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "D2P_PROGRESS_SECONDS": "0"},
+    )
     assert run.returncode == 0, run.stderr
     total = len(synth["pairs"])
     lines = [line for line in run.stderr.splitlines() if line.startswith("INFO: synth/none: ")]
@@ -383,7 +581,7 @@ def test_maa_gives_the_papers_mean_over_scenes_by_default_and_names_the_pooled_o
     """Issue 40: `maa` gave B 77.56 pooled over pairs where `run` gave 80.96 as the mean over scenes."""
     csv_path = tmp_path / "pairs.csv"
     rows = ["category,scene,depth,estimator,pose_err_deg"]
-    rows += [f"statues,a,none,B,1.0" for _ in range(4)] + ["vegetation,b,none,B,50.0"]
+    rows += ["statues,a,none,B,1.0" for _ in range(4)] + ["vegetation,b,none,B,50.0"]
     csv_path.write_text("\n".join(rows) + "\n")
     from d2p_eval.metrics import pose_auc
 
@@ -396,18 +594,35 @@ def test_maa_gives_the_papers_mean_over_scenes_by_default_and_names_the_pooled_o
     assert "mean over scenes" in default.output and "category statues:" in default.output
     pooled = _invoke("maa", csv_path, "--pooled")
     assert float(next(ln for ln in pooled.output.splitlines() if "pooled" in ln).split()[3]) == pytest.approx(
-        pose_auc([1.0] * 4 + [50.0], 10), abs=0.01)
+        pose_auc([1.0] * 4 + [50.0], 10), abs=0.01
+    )
     assert "not the D2P paper's definition" in pooled.output
 
 
 def test_the_per_scene_table_shows_the_baselines_once(synth, tmp_path):
     out = tmp_path / "out"
-    result = _invoke("run", "--dataset", synth["dataset"], "--out", out, "--matches", synth["matches"],
-                     "--iterations", "50", "--estimators", "B,H", "--depth", synth["good"])
+    result = _invoke(
+        "run",
+        "--dataset",
+        synth["dataset"],
+        "--out",
+        out,
+        "--matches",
+        synth["matches"],
+        "--iterations",
+        "50",
+        "--estimators",
+        "B,H",
+        "--depth",
+        synth["good"],
+    )
     assert result.exit_code == 0, result.output
     per_scene = result.output.split("per scene:")[1].split("wrote ")[0]
-    rows = [tuple(c.strip() for c in ln.split("|")[1:3]) for ln in per_scene.splitlines()
-            if ln.startswith("| ") and not ln.startswith("| depth")]
+    rows = [
+        tuple(c.strip() for c in ln.split("|")[1:3])
+        for ln in per_scene.splitlines()
+        if ln.startswith("| ") and not ln.startswith("| depth")
+    ]
     assert ("none", "B") in rows and ("good", "H") in rows and ("gt", "H") in rows
     assert ("good", "B") not in rows and ("gt", "B") not in rows, rows  # issue 40: not under every depth row
     assert "good,B," in (out / "scenes.csv").read_text().replace("statues,synth,", "")  # still in the CSV

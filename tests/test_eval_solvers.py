@@ -11,8 +11,8 @@ import pytest
 
 from d2p_eval.estimators import EstimatorSettings, catalogue, gt_consistent, make_estimator
 from d2p_eval.geometry import pose_error_deg, rotation_error_deg
-from d2p_eval.solvers.minimal import SOLVERS, real_roots
 from d2p_eval.solvers.hypotheses import rodrigues
+from d2p_eval.solvers.minimal import SOLVERS, real_roots
 from d2p_eval.synthetic import synthetic_pair
 
 pytest.importorskip("poselib")
@@ -28,8 +28,9 @@ def _samples(rng, num, k, *, q=1.0, s=0.6, u=0.0, v=0.0):
     return (R, t), (x1, x2, P1[..., 2] - u, P2[..., 2] / s - v)
 
 
-@pytest.mark.parametrize("name,q,u,v", [("h", 1.0, 0.0, 0.0), ("ha", 1.0, 0.8, -1.5),
-                                        ("hf", 1.7, 0.0, 0.0), ("haf", 1.7, 0.8, -1.5)])
+@pytest.mark.parametrize(
+    "name,q,u,v", [("h", 1.0, 0.0, 0.0), ("ha", 1.0, 0.8, -1.5), ("hf", 1.7, 0.0, 0.0), ("haf", 1.7, 0.8, -1.5)]
+)
 def test_minimal_solver_recovers_the_exact_model(name, q, u, v):
     rng = np.random.default_rng(7)
     k, solver = SOLVERS[name]
@@ -37,9 +38,15 @@ def test_minimal_solver_recovers_the_exact_model(name, q, u, v):
     models, owner = solver(x1, x2, d1, d2)
     recovered = 0
     for sample in range(200):
-        err = [np.abs(models.R[j] - R).max() + np.abs(models.t[j] - t).max() + abs(models.s[j] - 0.6)
-               + abs(models.u[j] - u) + abs(models.v[j] - v) + abs(models.q[j] - q)
-               for j in np.flatnonzero(owner == sample)]
+        err = [
+            np.abs(models.R[j] - R).max()
+            + np.abs(models.t[j] - t).max()
+            + abs(models.s[j] - 0.6)
+            + abs(models.u[j] - u)
+            + abs(models.v[j] - v)
+            + abs(models.q[j] - q)
+            for j in np.flatnonzero(owner == sample)
+        ]
         recovered += bool(err) and min(err) < 1e-6
     assert recovered >= 196, f"{name}: exact model among the solutions for {recovered}/200 samples"
 
@@ -130,6 +137,7 @@ def test_poselib_monodepth_backend_is_called_like_the_reference(monkeypatch):
         return Geometry(pair.R_gt, pair.t_gt), {"num_inliers": len(x1)}
 
     import poselib
+
     fake = types.ModuleType("poselib")
     fake.__dict__.update({k: getattr(poselib, k) for k in dir(poselib) if not k.startswith("__")})
     fake.estimate_monodepth_relative_pose = estimate

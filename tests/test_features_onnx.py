@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 
 import numpy as np
+import onnx_fixtures
 import pytest
 
 from d2p_data.backends import aliked_lightglue as al
@@ -13,13 +14,14 @@ from d2p_data.backends.lightglue_runner import LightGlueRunner
 from d2p_data.errors import InputError, MissingDependencyError
 from d2p_data.io import colmap
 
-import onnx_fixtures
-
 
 @pytest.fixture()
 def graphs(tmp_path):
-    paths = {"aliked": tmp_path / "aliked.onnx", "lightglue": tmp_path / "lightglue.onnx",
-             "bundle": tmp_path / "bundle.zip"}
+    paths = {
+        "aliked": tmp_path / "aliked.onnx",
+        "lightglue": tmp_path / "lightglue.onnx",
+        "bundle": tmp_path / "bundle.zip",
+    }
     paths["aliked"].write_bytes(onnx_fixtures.aliked_graph())
     paths["lightglue"].write_bytes(onnx_fixtures.lightglue_graph())
     paths["bundle"].write_bytes(onnx_fixtures.lightglue_bundle())
@@ -118,11 +120,15 @@ def test_adaptive_lightglue_stops_at_the_first_confident_layer(graphs):
     assert result.stop_layer == 3
     pairs = {tuple(m) for m in result.matches.tolist()}
     assert {(int(i), j) for j, i in enumerate(perm)} <= pairs
-    true_scores = [s for (i, j), s in zip(result.matches.tolist(), result.scores) if (i, j) in
-                   {(int(a), b) for b, a in enumerate(perm)}]
+    true_scores = [
+        s
+        for (i, j), s in zip(result.matches.tolist(), result.scores)
+        if (i, j) in {(int(a), b) for b, a in enumerate(perm)}
+    ]
     assert np.allclose(true_scores, 0.3)
-    full = LightGlueRunner(graphs["bundle"], adaptive=False).match(kpts0, kpts1, desc0, desc1, (640, 480),
-                                                                   (640, 480), min_score=0.0)
+    full = LightGlueRunner(graphs["bundle"], adaptive=False).match(
+        kpts0, kpts1, desc0, desc1, (640, 480), (640, 480), min_score=0.0
+    )
     assert full.stop_layer == 9 and np.isclose(full.scores.max(), 0.9)  # layer 8 assignment
 
 
@@ -131,8 +137,7 @@ def test_adaptive_lightglue_prunes_points_and_maps_matches_back_to_the_original_
     pruned = list(range(0, 40, 4))  # every fourth point of image 0, interleaved with the rest
     desc0, desc1, perm = _bundle_descriptors(rng, pruned=pruned)
     kpts0, kpts1 = np.zeros((40, 2), np.float32), np.zeros((30, 2), np.float32)
-    result = LightGlueRunner(graphs["bundle"]).match(kpts0, kpts1, desc0, desc1, (640, 480), (640, 480),
-                                                     min_score=0.25)
+    result = LightGlueRunner(graphs["bundle"]).match(kpts0, kpts1, desc0, desc1, (640, 480), (640, 480), min_score=0.25)
     expected = {(int(i), j) for j, i in enumerate(perm)}
     assert {tuple(m) for m in result.matches.tolist()} == expected
     assert not set(result.matches[:, 0].tolist()) & set(pruned)
@@ -141,6 +146,7 @@ def test_adaptive_lightglue_prunes_points_and_maps_matches_back_to_the_original_
 
 def test_a_zip_without_a_manifest_is_not_a_lightglue_bundle(tmp_path):
     import zipfile
+
     path = tmp_path / "x.zip"
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr("encoder.onnx", b"")
@@ -152,6 +158,7 @@ def test_a_zip_without_a_manifest_is_not_a_lightglue_bundle(tmp_path):
 def tiny_models(graphs, tmp_path, monkeypatch):
     """The tiny graphs imported into an empty model cache (through the signature check)."""
     from d2p_data.weights import verify
+
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-n16rot", graphs["aliked"])
     verify.import_file("aliked-lightglue-adaptive", graphs["bundle"])
@@ -163,6 +170,7 @@ def tiny_models(graphs, tmp_path, monkeypatch):
 
 def _scene_images(folder, names, size=(256, 192)):
     import cv2
+
     folder.mkdir()
     rng = np.random.default_rng(3)
     for name in names:
@@ -176,6 +184,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
 
     from d2p_data.backends import features
     from d2p_data.io import colmap
+
     written = {}
     real_write = colmap.write_matches_and_verify
 
@@ -188,10 +197,18 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
     _scene_images(tmp_path / "frames", names)
     (tmp_path / "colmap").mkdir()
     job = features.FeatureJob(
-        database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
-        camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt", features_h5=tmp_path / "colmap" / "features.h5",
-        matches_h5=tmp_path / "colmap" / "matches.h5", learned=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False))
+        database=tmp_path / "colmap" / "database.db",
+        image_dir=tmp_path / "frames",
+        names=names,
+        camera=colmap.CameraSettings("RADIAL", True),
+        max_image_size=1600,
+        max_num_features=8192,
+        num_threads=1,
+        matched_pairs_path=tmp_path / "colmap" / "matched.txt",
+        features_h5=tmp_path / "colmap" / "features.h5",
+        matches_h5=tmp_path / "colmap" / "matches.h5",
+        learned=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False),
+    )
     backend = features.get("aliked_lightglue")
     backend.check(job)
     stats = backend.extract(job)
@@ -216,6 +233,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
     assert job.matched_pairs_path.read_text().splitlines() == ["a.png b.png", "a.png c.png", "b.png c.png"]
     # the scores COLMAP's database has no place for
     import h5py
+
     with h5py.File(job.features_h5) as fh:
         assert np.allclose(fh["a.png/scores"][()], [0.9, 0.9]) and fh["a.png/keypoints"].shape == (2, 2)
     with h5py.File(job.matches_h5) as fh:
@@ -225,15 +243,23 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
 
 def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
     from d2p_data.backends import features
+
     names = ["a.png", "b.png", "c.png"]
     _scene_images(tmp_path / "frames", names)
     (tmp_path / "colmap").mkdir()
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.png b.png\nb.png c.png\n")
     job = features.FeatureJob(
-        database=tmp_path / "colmap" / "database.db", image_dir=tmp_path / "frames", names=names,
-        camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=8192, num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt", learned=al.AlikedLightGlueOptions(matcher_min_score=0.0))
+        database=tmp_path / "colmap" / "database.db",
+        image_dir=tmp_path / "frames",
+        names=names,
+        camera=colmap.CameraSettings("RADIAL", True),
+        max_image_size=1600,
+        max_num_features=8192,
+        num_threads=1,
+        matched_pairs_path=tmp_path / "colmap" / "matched.txt",
+        learned=al.AlikedLightGlueOptions(matcher_min_score=0.0),
+    )
     backend = features.get("aliked_lightglue")
     backend.extract(job)
     stats = backend.match(job, pairs)
@@ -242,9 +268,17 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
 
 def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path, monkeypatch):
     from d2p_data.backends import features
+
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "empty"))
-    job = features.FeatureJob(database=tmp_path / "db.db", image_dir=tmp_path, names=[],
-                              camera=colmap.CameraSettings("RADIAL", True), max_image_size=1600, max_num_features=10, num_threads=1)
+    job = features.FeatureJob(
+        database=tmp_path / "db.db",
+        image_dir=tmp_path,
+        names=[],
+        camera=colmap.CameraSettings("RADIAL", True),
+        max_image_size=1600,
+        max_num_features=10,
+        num_threads=1,
+    )
     with pytest.raises(MissingDependencyError) as info:
         features.get("aliked_lightglue").check(job)
     text = str(info.value) + " " + (info.value.hint or "")
@@ -254,6 +288,7 @@ def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path,
 
 def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, graphs):
     from d2p_data.weights import verify
+
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-n16rot", graphs["aliked"])
     with pytest.raises(MissingDependencyError) as info:
@@ -264,6 +299,7 @@ def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, grap
 
 def test_fixed_matcher_is_used_when_the_adaptive_bundle_is_missing(tmp_path, monkeypatch, graphs, caplog):
     from d2p_data.weights import verify
+
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-lightglue", graphs["lightglue"])
     name, path = al.resolve_matcher(adaptive=True)
@@ -273,6 +309,7 @@ def test_fixed_matcher_is_used_when_the_adaptive_bundle_is_missing(tmp_path, mon
 
 def test_import_checks_the_signature_of_learned_models(graphs, tmp_path, monkeypatch):
     from d2p_data.weights import cache, verify
+
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     with pytest.raises(InputError, match="needs inputs"):
         verify.import_file("aliked-n16rot", graphs["lightglue"])
@@ -289,9 +326,12 @@ def test_official_colmap_urls_and_sha256_are_the_ones_compiled_into_pycolmap():
     import pycolmap
 
     from d2p_data.weights import catalogue
+
     core = open(pycolmap._core.__file__, "rb").read()
-    compiled = {m.group(2).decode(): (m.group(1).decode(), m.group(3).decode()) for m in re.finditer(
-        rb"(https://[\x21-\x7e]+?/([\w-]+\.onnx));\2;([0-9a-f]{64})", core)}
+    compiled = {
+        m.group(2).decode(): (m.group(1).decode(), m.group(3).decode())
+        for m in re.finditer(rb"(https://[\x21-\x7e]+?/([\w-]+\.onnx));\2;([0-9a-f]{64})", core)
+    }
     for name in ("aliked-n16rot", "aliked-n32", "aliked-lightglue"):
         spec = catalogue.MODELS[name]
         (url,) = [s for s in spec.sources if isinstance(s, catalogue.Url)]
@@ -301,8 +341,9 @@ def test_official_colmap_urls_and_sha256_are_the_ones_compiled_into_pycolmap():
 def test_vegetation_ingest_without_models_exits_3_naming_the_commands(tmp_path, monkeypatch, cli):
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "empty"))
     _scene_images(tmp_path / "photos", [f"{i}.png" for i in range(5)])
-    result = cli("ingest", tmp_path / "photos", "--category", "vegetation", "--out", tmp_path / "runs",
-                 "--no-anonymise")
+    result = cli(
+        "ingest", tmp_path / "photos", "--category", "vegetation", "--out", tmp_path / "runs", "--no-anonymise"
+    )
     assert result.exit_code == 3, result.output
     assert "Traceback" not in result.output
     assert "aliked-n16rot" in result.output and "d2p-data models export" in result.output

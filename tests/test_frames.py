@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from helpers import blur, textured, write_av_video, write_cv2_video
 
 from d2p_data.stages.frames import FramesOptions, blurred_mask, sharpness
-from helpers import blur, textured, write_av_video, write_cv2_video
 
 
 def _frames_index(scene_dir):
@@ -26,8 +26,9 @@ def test_sharpness_orders_blur_levels():
     assert scores[3] < 0.2 * scores[0]
 
 
-@pytest.mark.parametrize("size", [(1920, 1080), (1080, 1920), (3840, 2160), (1280, 720), (1440, 1080),
-                                  (1920, 1088), (1000, 700), (641, 480)])
+@pytest.mark.parametrize(
+    "size", [(1920, 1080), (1080, 1920), (3840, 2160), (1280, 720), (1440, 1080), (1920, 1088), (1000, 700), (641, 480)]
+)
 def test_sharpness_samples_the_pixels_opencvs_nearest_resize_samples(size):
     """Where the sizes divide, the score slices instead of resizing: the same pixels, the same
     score to the last bit (the frames chosen must not change); elsewhere it resizes."""
@@ -108,8 +109,9 @@ def test_rotation_metadata_is_applied(tmp_path, cli, rotation, codec):
         image = textured(120, 160, 2).copy()
         image[:20, :40] = 255  # marker in the stored top-left corner
         frames.append(image)
-    video = write_av_video(tmp_path / "rotated.mp4", frames, fps=5, rotation=rotation, codec=codec,
-                           encoder_options=CODECS[codec])
+    video = write_av_video(
+        tmp_path / "rotated.mp4", frames, fps=5, rotation=rotation, codec=codec, encoder_options=CODECS[codec]
+    )
     out = tmp_path / "scene"
     result = cli("frames", video, "--out", out, "--min-frames", 3)
     assert result.exit_code == 0, result.output
@@ -138,8 +140,9 @@ def test_variable_frame_rate_is_sampled_by_time(tmp_path, cli, codec):
         if not any(abs(t - s) < 1e-6 for s in sharp_times.values()):
             image = blur(image, 2.0)
         frames.append(image)
-    video = write_av_video(tmp_path / "vfr.mp4", frames, times=times, fps=30, codec=codec,
-                           encoder_options=CODECS[codec])
+    video = write_av_video(
+        tmp_path / "vfr.mp4", frames, times=times, fps=30, codec=codec, encoder_options=CODECS[codec]
+    )
     out = tmp_path / "scene"
     result = cli("frames", video, "--out", out)
     assert result.exit_code == 0, result.output

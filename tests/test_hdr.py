@@ -38,7 +38,9 @@ def _sdr_frames(count: int = 60) -> list[np.ndarray]:
 def _hlg_oetf(scene: np.ndarray) -> np.ndarray:
     a = 0.17883277
     b, c = 1 - 4 * a, 0.5 - a * np.log(4 * a)
-    return np.where(scene <= 1 / 12, np.sqrt(3 * np.maximum(scene, 0)), a * np.log(np.maximum(12 * scene - b, 1e-12)) + c)
+    return np.where(
+        scene <= 1 / 12, np.sqrt(3 * np.maximum(scene, 0)), a * np.log(np.maximum(12 * scene - b, 1e-12)) + c
+    )
 
 
 def _pq_inverse_eotf(nits: np.ndarray) -> np.ndarray:
@@ -73,8 +75,9 @@ def _write(path: Path, frames: list[np.ndarray], transfer: str | None) -> Path:
 def videos(tmp_path_factory) -> dict[str, Path]:
     folder = tmp_path_factory.mktemp("hdr")
     frames = _sdr_frames()
-    return {kind: _write(folder / f"{kind}.mp4", frames, None if kind == "sdr" else kind)
-            for kind in ("sdr", "hlg", "pq")}
+    return {
+        kind: _write(folder / f"{kind}.mp4", frames, None if kind == "sdr" else kind) for kind in ("sdr", "hlg", "pq")
+    }
 
 
 def _lab(path: Path) -> np.ndarray:
@@ -95,12 +98,21 @@ def test_hdr_comes_back_to_the_sdr_frames(videos, tmp_path, cli, kind, transfer)
     hdr = _frames_of(cli, videos[kind], tmp_path / kind)
     assert [f["time_s"] for f in hdr["kept"]] == [f["time_s"] for f in sdr["kept"]]  # the same frames chosen
     colour = hdr["colour"]
-    assert (colour["transfer"], colour["primaries"], colour["matrix"], colour["range"]) == \
-        (transfer, "bt2020", "bt2020nc", "tv") and colour["hdr"] is True and "BT.2408" in colour["published"]
+    assert (
+        (colour["transfer"], colour["primaries"], colour["matrix"], colour["range"])
+        == (transfer, "bt2020", "bt2020nc", "tv")
+        and colour["hdr"] is True
+        and "BT.2408" in colour["published"]
+    )
     assert sdr["colour"]["hdr"] is False and sdr["colour"]["matrix"] == "bt709"
-    differences = [np.median(np.linalg.norm(_lab(tmp_path / kind / "frames" / f["name"])
-                                            - _lab(tmp_path / "sdr" / "frames" / f["name"]), axis=-1))
-                   for f in hdr["kept"]]
+    differences = [
+        np.median(
+            np.linalg.norm(
+                _lab(tmp_path / kind / "frames" / f["name"]) - _lab(tmp_path / "sdr" / "frames" / f["name"]), axis=-1
+            )
+        )
+        for f in hdr["kept"]
+    ]
     print(f"{kind}: median dE76 per frame {np.round(differences, 2).tolist()}")
     assert max(differences) < 4.0  # 4:2:0 chroma in the HDR signal: an SDR re-encode alone is 1.9 from its source
 
@@ -153,8 +165,11 @@ def test_the_roll_off_keeps_sdr_and_reaches_white_at_the_peak():
     assert np.all(np.diff(y) >= -1e-9) and y.max() <= 1.0
 
 
-@pytest.mark.parametrize("name, fmt, telemetry", [("IMG_0001.mov", "mov", False), ("GX010001.MP4", "mp4", True)],
-                         ids=["iphone-mov", "gopro-mp4"])
+@pytest.mark.parametrize(
+    "name, fmt, telemetry",
+    [("IMG_0001.mov", "mov", False), ("GX010001.MP4", "mp4", True)],
+    ids=["iphone-mov", "gopro-mp4"],
+)
 def test_phone_containers_publish_only_pixels(tmp_path, cli, name, fmt, telemetry):
     """An iPhone-like .mov (HEVC after an audio stream, location and device tags) and a
     GoPro-like .MP4 (also a timed-data stream, like GPMF telemetry, carrying the location): the
@@ -162,7 +177,6 @@ def test_phone_containers_publish_only_pixels(tmp_path, cli, name, fmt, telemetr
     from fractions import Fraction
 
     import av
-
     from helpers import textured
 
     path = tmp_path / name

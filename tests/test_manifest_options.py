@@ -11,9 +11,9 @@ import pytest
 
 from d2p_data.cli.options import on_command_line
 from d2p_data.errors import InputError, ManifestError
+from d2p_data.ingest import resolve_options
 from d2p_data.manifest import load_manifest
 from d2p_data.options import field_docs, options_from_dict
-from d2p_data.ingest import resolve_options
 from d2p_data.stages import STAGES
 from d2p_data.stages.sfm import SfmOptions
 
@@ -55,8 +55,12 @@ def test_repo_manifest_loads():
 def test_good_manifest_and_layering(tmp_path):
     manifest = load_manifest(_write(tmp_path, GOOD))
     hall = manifest.scene("hall")
-    opts = resolve_options(hall.category, manifest_categories=manifest.categories,
-                           scene_options=hall.options, overrides={"sfm": {"seed": 3}})
+    opts = resolve_options(
+        hall.category,
+        manifest_categories=manifest.categories,
+        scene_options=hall.options,
+        overrides={"sfm": {"seed": 3}},
+    )
     assert opts["frames"].fps == 2.0 and isinstance(opts["frames"].fps, float)
     assert opts["sfm"].matching == "sequential" and opts["sfm"].sequential_overlap == 5
     assert opts["sfm"].seed == 3
@@ -66,20 +70,50 @@ def test_good_manifest_and_layering(tmp_path):
     assert resolve_options("vegetation")["sfm"].feature_backend == "aliked_lightglue"
 
 
-@pytest.mark.parametrize("text, line, needle", [
-    ("scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    colour: red\n", 5, "unknown key 'colour'"),
-    ("scenes:\n  - name: a\n    category: statues\n    source: missing.mp4\n", 4, "file not found"),
-    ("scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      frames: {fps: fast}\n", 6, "expected a number"),
-    ("scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      sfm: {colour: 1}\n", 6, "unknown option 'colour'"),
-    ("scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      sfm: {matching: random}\n", 6, "expected one of"),
-    ("scenes:\n  - name: a\n    category: planets\n    source: clip.mp4\n", 3, "unknown category 'planets'"),
-    ("scenes:\n  - name: a\n    source: clip.mp4\n", 2, "missing key 'category'"),
-    ("scenes:\n  - {name: a, category: statues, source: clip.mp4}\n  - {name: a, category: statues, source: clip.mp4}\n", 3, "listed twice"),
-    ("scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    anonymise: maybe\n", 5, "expected a bool"),
-    ("scenes: [\n", 2, "not valid YAML"),
-    ("version: 2\nscenes: []\n", 1, "only version 1"),
-    ("stages: []\n", 1, "unknown key 'stages'"),
-])
+@pytest.mark.parametrize(
+    "text, line, needle",
+    [
+        (
+            "scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    colour: red\n",
+            5,
+            "unknown key 'colour'",
+        ),
+        ("scenes:\n  - name: a\n    category: statues\n    source: missing.mp4\n", 4, "file not found"),
+        (
+            "scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      frames: "
+            "{fps: fast}\n",
+            6,
+            "expected a number",
+        ),
+        (
+            "scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      sfm: {colour: 1}\n",
+            6,
+            "unknown option 'colour'",
+        ),
+        (
+            "scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    options:\n      sfm: "
+            "{matching: random}\n",
+            6,
+            "expected one of",
+        ),
+        ("scenes:\n  - name: a\n    category: planets\n    source: clip.mp4\n", 3, "unknown category 'planets'"),
+        ("scenes:\n  - name: a\n    source: clip.mp4\n", 2, "missing key 'category'"),
+        (
+            "scenes:\n  - {name: a, category: statues, source: clip.mp4}\n  - "
+            "{name: a, category: statues, source: clip.mp4}\n",
+            3,
+            "listed twice",
+        ),
+        (
+            "scenes:\n  - name: a\n    category: statues\n    source: clip.mp4\n    anonymise: maybe\n",
+            5,
+            "expected a bool",
+        ),
+        ("scenes: [\n", 2, "not valid YAML"),
+        ("version: 2\nscenes: []\n", 1, "only version 1"),
+        ("stages: []\n", 1, "unknown key 'stages'"),
+    ],
+)
 def test_manifest_errors_name_file_key_and_line(tmp_path, text, line, needle):
     path = _write(tmp_path, text)
     with pytest.raises(ManifestError) as info:
@@ -131,7 +165,7 @@ def test_docs_cover_every_option_and_command():
         for f in dataclasses.fields(stage.options_type):
             assert f"`{f.name}`" in stages_doc, f"docs/stages.md misses {stage.name}.{f.name}"
     cli_doc = (REPO / "docs" / "cli.md").read_text()
-    from d2p_data.cli import app
+    from d2p_data.cli.commands import app
 
     for command in app.registered_commands:
         name = command.name or command.callback.__name__
@@ -143,16 +177,21 @@ def test_backend_settings_are_one_nested_mapping(tmp_path):
     layer key by key; the backend receives the one typed object."""
     from d2p_data.backends.aliked_lightglue import AlikedLightGlueOptions
 
-    opts = resolve_options("vegetation", manifest_categories={"vegetation": {"sfm": {
-        "aliked_lightglue": {"max_keypoints": 1024, "adaptive": False}}}},
-        overrides={"sfm": {"aliked_lightglue": {"max_keypoints": 512}}})["sfm"]
+    opts = resolve_options(
+        "vegetation",
+        manifest_categories={"vegetation": {"sfm": {"aliked_lightglue": {"max_keypoints": 1024, "adaptive": False}}}},
+        overrides={"sfm": {"aliked_lightglue": {"max_keypoints": 512}}},
+    )["sfm"]
     assert opts.aliked_lightglue == AlikedLightGlueOptions(max_keypoints=512, adaptive=False)
     with pytest.raises(InputError, match="expected a mapping"):
         options_from_dict(SfmOptions, {"aliked_lightglue": 1024})
     with pytest.raises(InputError, match=r"aliked_lightglue: max_image_size >= 64"):
         options_from_dict(SfmOptions, {"aliked_lightglue": {"max_image_size": 8}})
-    path = _write(tmp_path, "scenes:\n  - name: a\n    category: vegetation\n    source: clip.mp4\n    options:\n"
-                            "      sfm: {feature_backend: aliked_light}\n")
+    path = _write(
+        tmp_path,
+        "scenes:\n  - name: a\n    category: vegetation\n    source: clip.mp4\n    options:\n"
+        "      sfm: {feature_backend: aliked_light}\n",
+    )
     with pytest.raises(ManifestError, match="expected one of 'sift', 'aliked_lightglue'") as info:
         load_manifest(path)
     assert f"{path}:6" in info.value.one_line()

@@ -23,16 +23,26 @@ def test_safe_names_keep_safe_ones_and_fix_the_rest():
 
 
 @pytest.mark.realdata
-def test_awkward_names_go_through_ingest_export_and_the_evaluator(shared_data, tmp_path, cli):
+def test_awkward_names_go_through_ingest_export_and_the_evaluator(eval_cli, shared_data, tmp_path, cli):
     pytest.importorskip("poselib")
+    from test_pairs_package import reference_scenes
     from typer.testing import CliRunner
 
     from d2p_eval.cli import app as eval_app
 
-    from test_pairs_package import reference_scenes
-
-    awkward = ["a photo, one", "-dash", "café 2", "x,y,z", "plain", "with space", "naïve",
-               "--double", "comma,", "tab\there", "last"]
+    awkward = [
+        "a photo, one",
+        "-dash",
+        "café 2",
+        "x,y,z",
+        "plain",
+        "with space",
+        "naïve",
+        "--double",
+        "comma,",
+        "tab\there",
+        "last",
+    ]
     source = tmp_path / "photos"
     source.mkdir()
     originals = sorted((shared_data / "sfm" / "kermit").glob("*.jpg"))
@@ -48,13 +58,28 @@ def test_awkward_names_go_through_ingest_export_and_the_evaluator(shared_data, t
     assert published and all(is_safe(n) for n in published)
     assert "_dash.jpg" in published or "_dash.jpg" in {r["name"] for r in index["dropped_blurred"]}
     assert len(scene.joinpath("pairs.txt").read_text().split()) % 2 == 0
-    exported = cli("export", out, "--out", tmp_path / "ref")
+    exported = eval_cli("export", out, "--out", tmp_path / "ref")
     assert exported.exit_code == 0, exported.output
     scenes = reference_scenes(tmp_path / "ref")
     assert len(scenes[("statues", "kermit")]["pairs"]) == len(scene.joinpath("pairs.txt").read_text().splitlines())
-    run = CliRunner().invoke(eval_app, ["run", "--dataset", str(tmp_path / "ref" / "data"), "--out",
-                                        str(tmp_path / "eval"), "--no-gt", "--estimators", "B",
-                                        "--iterations", "100", "--first", "6"], env={"COLUMNS": "400"})
+    run = CliRunner().invoke(
+        eval_app,
+        [
+            "run",
+            "--dataset",
+            str(tmp_path / "ref" / "data"),
+            "--out",
+            str(tmp_path / "eval"),
+            "--no-gt",
+            "--estimators",
+            "B",
+            "--iterations",
+            "100",
+            "--first",
+            "6",
+        ],
+        env={"COLUMNS": "400"},
+    )
     assert run.exit_code == 0, run.output
     rows = (tmp_path / "eval" / "pairs.csv").read_text().splitlines()
     assert len(rows) == 1 + 6
@@ -65,13 +90,32 @@ def test_awkward_names_go_through_ingest_export_and_the_evaluator(shared_data, t
     work = tmp_path / "ref" / "work" / "statues"
     gt_file = work / "kermit" / "kermit.h5"
     assert not holds_matches(gt_file)
-    shutil.copy(next((tmp_path / "eval" / "matches").glob("*/kermit_sift.h5")), work / "kermit" / "kermit_sift_8192_noresize.h5")
+    shutil.copy(
+        next((tmp_path / "eval" / "matches").glob("*/kermit_sift.h5")), work / "kermit" / "kermit_sift_8192_noresize.h5"
+    )
     assert find_matches_file(work, "kermit").name == "kermit_sift_8192_noresize.h5"
-    again = CliRunner().invoke(eval_app, ["run", "--dataset", str(tmp_path / "ref" / "data"), "--out",
-                                          str(tmp_path / "eval2"), "--no-gt", "--estimators", "B",
-                                          "--iterations", "100", "--first", "6", "--matches", str(work)],
-                               env={"COLUMNS": "400"})
+    again = CliRunner().invoke(
+        eval_app,
+        [
+            "run",
+            "--dataset",
+            str(tmp_path / "ref" / "data"),
+            "--out",
+            str(tmp_path / "eval2"),
+            "--no-gt",
+            "--estimators",
+            "B",
+            "--iterations",
+            "100",
+            "--first",
+            "6",
+            "--matches",
+            str(work),
+        ],
+        env={"COLUMNS": "400"},
+    )
     assert again.exit_code == 0, again.output
+
     def results(folder):
         import csv
 

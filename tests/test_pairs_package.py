@@ -13,13 +13,13 @@ from pathlib import Path, PureWindowsPath
 import numpy as np
 import pytest
 
-from d2p_data.io import colmap
-from d2p_data.io.hashing import sha256_file
 from d2p_data.ingest import options_from_meta
+from d2p_data.io import colmap
+from d2p_data.io.colmap import observations
+from d2p_data.io.hashing import sha256_file
+from d2p_data.protocol import covisibility, sample_pairs
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
-from d2p_data.io.colmap import observations
-from d2p_data.protocol import covisibility, sample_pairs
 from d2p_data.validate import validate_path, validate_tarball
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,8 +47,14 @@ def brute_force_pairs(recon, min_covisible=20, min_overlap=0.1):
 def synthetic_model(num_frames=40, num_points=600, seed=3):
     import pycolmap
 
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=num_frames,
-                                               num_points3D=num_points, camera_width=640, camera_height=480)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=num_frames,
+        num_points3D=num_points,
+        camera_width=640,
+        camera_height=480,
+    )
     pycolmap.set_random_seed(seed)
     recon = pycolmap.synthesize_dataset(options)
     rng = np.random.default_rng(seed)
@@ -226,7 +232,9 @@ def test_unpack_refuses_oversized_members_and_special_files(tmp_path):
     assert any("member refused: scene/images/big.jpg (4096 bytes)" in p for p in report.problems)
     assert any("special member" in p for p in report.problems)
     assert sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()) == [
-        "scene/MANIFEST.sha256", "scene/ok.txt"]
+        "scene/MANIFEST.sha256",
+        "scene/ok.txt",
+    ]
 
 
 def _damaged_scene(orbit_scene, tmp_path, damage) -> SceneDir:
@@ -257,8 +265,9 @@ def test_validate_rejects_a_non_pinhole_camera(orbit_scene, tmp_path, cli):
         recon = colmap.read_model(scene.sparse_dir)
         camera = recon.cameras[1]
         fx, fy, cx, cy = camera.params
-        recon.cameras[1] = pycolmap.Camera(model="SIMPLE_RADIAL", width=camera.width, height=camera.height,
-                                           params=[fx, cx, cy, 0.0], camera_id=1)
+        recon.cameras[1] = pycolmap.Camera(
+            model="SIMPLE_RADIAL", width=camera.width, height=camera.height, params=[fx, cx, cy, 0.0], camera_id=1
+        )
         colmap.write_model(recon, scene.sparse_dir)
 
     scene = _damaged_scene(orbit_scene, tmp_path, distort)
@@ -293,7 +302,8 @@ def test_build_keeps_going_past_a_failing_scene(tmp_path, cli):
         "version: 1\nscenes:\n"
         "  - {name: orbit, category: statues, source: orbit.mp4, anonymise: false,\n"
         "     options: {frames: {fps: 0.5}}}\n"
-        "  - {name: flat, category: statues, source: flat.mp4, anonymise: false}\n")
+        "  - {name: flat, category: statues, source: flat.mp4, anonymise: false}\n"
+    )
     result = cli("build", tmp_path / "scene_manifest.yaml", "--out", tmp_path / "runs", "--jobs", 2)
     assert result.exit_code == 4, result.output
     rows = {line.split()[0]: line for line in result.output.splitlines() if line.startswith(("orbit", "flat"))}
@@ -348,12 +358,19 @@ def reference_scenes(root: Path, config_name: str = "d2p_benchmark.json") -> dic
             assert all(a in gt and b in gt for a, b in pairs)
             assert (data / "sparse" / "images.bin").is_file()
             assert (data / f"{name}_image_pairs.txt").read_text() == (work / f"{name}_image_pairs.txt").read_text()
-            scenes[(group, name)] = {"data": data, "work": work, "keys": keys, "pairs": pairs, "gt": gt,
-                                     "max_pairs": subset["max_pairs"], "cameras": subset["cameras"]}
+            scenes[(group, name)] = {
+                "data": data,
+                "work": work,
+                "keys": keys,
+                "pairs": pairs,
+                "gt": gt,
+                "max_pairs": subset["max_pairs"],
+                "cameras": subset["cameras"],
+            }
     return scenes
 
 
-def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
+def test_export_is_read_by_the_reference_data_path(eval_cli, orbit_scene, tmp_path, cli):
     dataset = tmp_path / "ds"
     shutil.copytree(orbit_scene.root, dataset / "statues" / "orbit")
     second = dataset / "vegetation" / "orbit_v"
@@ -361,7 +378,7 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
     meta = json.loads((second / "scene.json").read_text())
     (second / "scene.json").write_text(json.dumps({**meta, "name": "orbit_v", "category": "vegetation"}))
     out = tmp_path / "ref"
-    result = cli("export", dataset, "--out", out)
+    result = eval_cli("export", dataset, "--out", out)
     assert result.exit_code == 0, result.output
     config = json.loads((out / "d2p_benchmark.json").read_text())
     assert sorted(config) == ["statues", "vegetation"]  # one group per category, in one file
@@ -381,9 +398,13 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
     for key, gt in orbit["gt"].items():
         name = PureWindowsPath(key).name
         qw, qx, qy, qz = images[name][0]
-        R_bin = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-                          [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-                          [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+        R_bin = np.array(
+            [
+                [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+            ]
+        )
         assert np.allclose(gt["R"], R_bin, atol=1e-9) and np.allclose(gt["T"], images[name][1])
         import cv2
 
@@ -394,7 +415,7 @@ def test_export_is_read_by_the_reference_data_path(orbit_scene, tmp_path, cli):
     # drawn down to 7 as d2p-eval --max-pairs 7 draws it.
     from d2p_data.protocol import redraw
 
-    again = cli("export", dataset / "statues" / "orbit", "--out", moved, "--group", "extra", "--max-pairs", "7")
+    again = eval_cli("export", dataset / "statues" / "orbit", "--out", moved, "--group", "extra", "--max-pairs", "7")
     assert again.exit_code == 0, again.output
     merged = reference_scenes(moved)
     assert set(merged) == {("vegetation", "orbit_v"), ("extra", "orbit")}
@@ -419,4 +440,3 @@ def test_a_longer_fixed_list_is_drawn_as_the_reference_draws(orbit_scene):
     w = np.array([1.0 / (freq[a] + freq[b]) for a, b in pairs])
     np.random.seed(100)
     assert drawn == [pairs[k] for k in np.random.choice(len(pairs), size=7, replace=False, p=w / w.sum())]
-

@@ -1,5 +1,5 @@
 """The parallax rule on rendered scenes with exact poses: a plane seen with parallax is kept,
-a camera that only turns or never moves is rejected (d2p_data/parallax.py)."""
+a camera that only turns or never moves is rejected (d2p_data/stages/sfm/parallax.py)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 
 from d2p_data import parallax, synthetic
 from d2p_data.compare import compare_poses
+from d2p_data.ingest import ingest
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.ingest import ingest
 
 NUM_FRAMES = 12
 
@@ -40,8 +40,12 @@ def table_top_orbit() -> list[tuple[np.ndarray, np.ndarray]]:
     poses = []
     for k in range(NUM_FRAMES):
         a = 2 * np.pi * 0.35 * k / NUM_FRAMES
-        poses.append(synthetic.look_at(np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 10.0]),
-                                       np.array([0.6 * np.cos(a + 2), 0.6 * np.sin(a + 2), 0.0])))
+        poses.append(
+            synthetic.look_at(
+                np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 10.0]),
+                np.array([0.6 * np.cos(a + 2), 0.6 * np.sin(a + 2), 0.0]),
+            )
+        )
     return poses
 
 

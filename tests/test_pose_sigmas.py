@@ -13,10 +13,10 @@ import pytest
 
 from d2p_data import protocol
 from d2p_data.compare import relative_pose_errors
-from d2p_data.pose_uncertainty import reference_sigma_deg, sigma_calibration
 from d2p_data.ingest import options_from_meta
 from d2p_data.io import colmap
 from d2p_data.io.colmap.covariance import relative_pose_covariance
+from d2p_data.pose_uncertainty import reference_sigma_deg, sigma_calibration
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.validate import validate_path
@@ -25,8 +25,9 @@ from d2p_data.validate import validate_path
 def _scene(frames: int, points: int, seed: int):
     import pycolmap
 
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames,
-                                               num_points3D=points)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames, num_points3D=points
+    )
     pycolmap.set_random_seed(seed)
     return pycolmap.synthesize_dataset(options)
 
@@ -43,8 +44,15 @@ def test_sigmas_predict_the_spread_of_bundle_adjusted_poses():
     included."""
     exact = _scene(12, 300, 5)
     names = sorted(exact.image(i).name for i in exact.reg_image_ids())
-    pairs = [(names[0], names[1]), (names[0], names[7]), (names[2], names[3]), (names[2], names[9]),
-             (names[4], names[5]), (names[5], names[11]), (names[8], names[10])]
+    pairs = [
+        (names[0], names[1]),
+        (names[0], names[7]),
+        (names[2], names[3]),
+        (names[2], names[9]),
+        (names[4], names[5]),
+        (names[5], names[11]),
+        (names[8], names[10]),
+    ]
     truth = colmap.world_from_cam_poses(exact)
     rot_sq, trans_sq = np.zeros(len(pairs)), np.zeros(len(pairs))
     draws = 25
@@ -54,13 +62,13 @@ def test_sigmas_predict_the_spread_of_bundle_adjusted_poses():
         if predicted is None:
             predicted = colmap.relative_pose_sigmas(model, pairs)
         rot, trans = relative_pose_errors(colmap.world_from_cam_poses(model), truth, pairs)
-        rot_sq += rot ** 2
-        trans_sq += trans ** 2
+        rot_sq += rot**2
+        trans_sq += trans**2
     sig_rot = np.array([predicted.pairs[p].rotation_deg for p in pairs])
     sig_trans = np.array([predicted.pairs[p].translation_deg for p in pairs])
     assert 0.9 < predicted.residual_sigma_px < 1.1
-    rot_ratio = math.sqrt(rot_sq.sum() / draws / (sig_rot ** 2).sum())
-    trans_ratio = math.sqrt(trans_sq.sum() / draws / (sig_trans ** 2).sum())
+    rot_ratio = math.sqrt(rot_sq.sum() / draws / (sig_rot**2).sum())
+    trans_ratio = math.sqrt(trans_sq.sum() / draws / (sig_trans**2).sum())
     assert 0.8 < rot_ratio < 1.25 and 0.8 < trans_ratio < 1.25, (rot_ratio, trans_ratio)
     # pair by pair too: the translation's sigma differs between pairs by the factor the errors do
     per_pair = np.sqrt(trans_sq / draws) / sig_trans
@@ -100,7 +108,7 @@ def test_relative_covariance_is_the_first_order_propagation():
         K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
         if theta < 1e-12:
             return np.eye(3) + K
-        return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta ** 2 * K @ K
+        return np.eye(3) + math.sin(theta) / theta * K + (1 - math.cos(theta)) / theta**2 * K @ K
 
     def log(R):
         theta = math.acos(np.clip((np.trace(R) - 1) / 2, -1, 1))
@@ -146,13 +154,16 @@ def _edit_pairs_json(scene: SceneDir, edit) -> None:
     scene.pairs_json_path.write_text(json.dumps(record))
 
 
-@pytest.mark.parametrize("edit, reason", [
-    (lambda rows: rows[0].pop("translation_sigma_deg"), "translation_sigma_deg"),
-    (lambda rows: rows[1].update(rotation_sigma_deg=-0.1), "rotation_sigma_deg"),
-    (lambda rows: rows[2].update(translation_sigma_deg=float("nan")), "translation_sigma_deg"),
-    (lambda rows: rows[0].update(rotation_sigma_deg="0.1"), "rotation_sigma_deg"),
-    (lambda rows: rows[0].update(rotation_sigma_deg=True), "rotation_sigma_deg"),
-])
+@pytest.mark.parametrize(
+    "edit, reason",
+    [
+        (lambda rows: rows[0].pop("translation_sigma_deg"), "translation_sigma_deg"),
+        (lambda rows: rows[1].update(rotation_sigma_deg=-0.1), "rotation_sigma_deg"),
+        (lambda rows: rows[2].update(translation_sigma_deg=float("nan")), "translation_sigma_deg"),
+        (lambda rows: rows[0].update(rotation_sigma_deg="0.1"), "rotation_sigma_deg"),
+        (lambda rows: rows[0].update(rotation_sigma_deg=True), "rotation_sigma_deg"),
+    ],
+)
 def test_validate_refuses_a_pair_without_a_finite_sigma(orbit_scene, tmp_path, edit, reason):
     scene = SceneDir(tmp_path / "statues" / "orbit")
     shutil.copytree(orbit_scene.root, scene.root)
@@ -202,15 +213,33 @@ def test_d2p_eval_scores_only_pairs_known_better_than_max_gt_sigma(orbit_scene, 
     from d2p_eval.cli import app
 
     rows = json.loads(orbit_scene.pairs_json_path.read_text())["pairs"][:30]
-    limit = float(np.median([reference_sigma_deg(r["rotation_sigma_deg"], r["translation_sigma_deg"])
-                             for r in rows]))
-    wanted = {(r["image1"], r["image2"]) for r in rows
-              if reference_sigma_deg(r["rotation_sigma_deg"], r["translation_sigma_deg"]) <= limit}
-    result = CliRunner().invoke(app, ["run", "--dataset", str(orbit_scene.root), "--out", str(tmp_path / "ev"),
-                                      "--no-gt", "--estimators", "B", "--first", "30", "--max-gt-sigma", str(limit),
-                                      "--json"], env={"COLUMNS": "400"})
+    limit = float(np.median([reference_sigma_deg(r["rotation_sigma_deg"], r["translation_sigma_deg"]) for r in rows]))
+    wanted = {
+        (r["image1"], r["image2"])
+        for r in rows
+        if reference_sigma_deg(r["rotation_sigma_deg"], r["translation_sigma_deg"]) <= limit
+    }
+    result = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "--dataset",
+            str(orbit_scene.root),
+            "--out",
+            str(tmp_path / "ev"),
+            "--no-gt",
+            "--estimators",
+            "B",
+            "--first",
+            "30",
+            "--max-gt-sigma",
+            str(limit),
+            "--json",
+        ],
+        env={"COLUMNS": "400"},
+    )
     assert result.exit_code == 0, result.output
-    doc = json.loads(result.output[result.output.index("{"):])
+    doc = json.loads(result.output[result.output.index("{") :])
     import csv
 
     with open(doc["files"]["pairs"]) as f:

@@ -20,8 +20,9 @@ def _offset_scene(frames: int, points: int, seed: int, offset=(9.0, -7.0)):
     with 0.5 px noise adjusted with its principal point held at the centre)."""
     import pycolmap
 
-    options = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames,
-                                               num_points3D=points)
+    options = pycolmap.SyntheticDatasetOptions(
+        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=frames, num_points3D=points
+    )
     pycolmap.set_random_seed(seed)
     exact = pycolmap.synthesize_dataset(options)
     camera = exact.cameras[1]
@@ -45,7 +46,7 @@ def _offset_scene(frames: int, points: int, seed: int, offset=(9.0, -7.0)):
 
 def _median_rotation_error(model, exact) -> float:
     names = sorted(model.image(i).name for i in model.reg_image_ids())
-    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]]
+    pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1 :]]
     rot, _ = relative_pose_errors(colmap.world_from_cam_poses(model), colmap.world_from_cam_poses(exact), pairs)
     return float(np.median(rot))
 
@@ -67,8 +68,7 @@ def test_a_constrained_principal_point_is_refined_to_the_true_one():
 def test_a_systematic_displacement_holds_a_point_the_covariance_alone_would_refine():
     _, model = _offset_scene(20, 800, 3)
     prior = principal_point.prior_sigma_px(model.cameras[1].width, model.cameras[1].height)
-    held, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True,
-                                          systematic_px=prior)
+    held, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True, systematic_px=prior)
     assert not record["refined"] and held is model and "no better than" in record["reason"]
     assert record["sigma_px"] == [round(prior, 4)] * 2  # the bars carry the prior
 
@@ -81,15 +81,20 @@ def test_given_intrinsics_and_per_image_cameras_are_not_refined():
 
 def test_a_rendered_scene_holds_the_point_at_the_centre_and_its_bars_are_the_covariance():
     _, model = _offset_scene(20, 800, 3)
-    held, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True,
-                                          systematic_px=1.0, rendered=True)
+    held, record = principal_point.decide(
+        model, fixed=False, refine_focal=True, refine_extra=True, systematic_px=1.0, rendered=True
+    )
     assert held is model and not record["refined"] and record["sigma_px"] == [0.0, 0.0]
     assert "rendered" in record["reason"]
     camera = {"camera_id": 1, "model": "SIMPLE_RADIAL", "width": 640, "height": 480, "params": [300.0, 320, 240, 0.0]}
-    real = {"gate": {"principal_point": {"sigma_px": [3.2, 3.2]}, "cameras": [camera]},
-            "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
-    rendered = {"gate": {"principal_point": record, "cameras": [camera]},
-                "options": {"sfm": {**real["options"]["sfm"], "rendered": True}}}
+    real = {
+        "gate": {"principal_point": {"sigma_px": [3.2, 3.2]}, "cameras": [camera]},
+        "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}},
+    }
+    rendered = {
+        "gate": {"principal_point": record, "cameras": [camera]},
+        "options": {"sfm": {**real["options"]["sfm"], "rendered": True}},
+    }
     real["gate"]["systematic_deg"] = rendered["gate"]["systematic_deg"] = error_bars.SYSTEMATIC_DEG["sift"]
     floor = error_bars.floor_deg(error_bars.SYSTEMATIC_DEG["sift"])
     assert error_bars.inputs(real).principal_point_tilt_deg[0] == pytest.approx(math.degrees(3.2 / 300))
@@ -109,13 +114,20 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     for pair in pairs:
         a, b, c = own.pairs[pair], with_point.pairs[pair], with_both.pairs[pair]
         assert b.rotation_deg > a.rotation_deg and b.translation_deg > a.translation_deg
-        assert math.isclose(c.rotation_deg ** 2, b.rotation_deg ** 2 + 0.05 ** 2, rel_tol=1e-6)
-        assert math.isclose(c.translation_deg ** 2, b.translation_deg ** 2 + 0.05 ** 2, rel_tol=1e-6)
+        assert math.isclose(c.rotation_deg**2, b.rotation_deg**2 + 0.05**2, rel_tol=1e-6)
+        assert math.isclose(c.translation_deg**2, b.translation_deg**2 + 0.05**2, rel_tol=1e-6)
     camera = model.cameras[1]
-    record = {"camera_id": 1, "model": "SIMPLE_RADIAL", "width": camera.width, "height": camera.height,
-              "params": [1000.0, camera.width / 2, camera.height / 2, 0.0]}
-    meta = {"gate": {"principal_point": {"sigma_px": [5.0, 2.5]}, "cameras": [record], "systematic_deg": 0.04},
-            "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}}}
+    record = {
+        "camera_id": 1,
+        "model": "SIMPLE_RADIAL",
+        "width": camera.width,
+        "height": camera.height,
+        "params": [1000.0, camera.width / 2, camera.height / 2, 0.0],
+    }
+    meta = {
+        "gate": {"principal_point": {"sigma_px": [5.0, 2.5]}, "cameras": [record], "systematic_deg": 0.04},
+        "options": {"sfm": {"feature_backend": "sift", "max_image_size": 1600}},
+    }
     inputs = error_bars.inputs(meta)
     assert inputs.principal_point_tilt_deg == pytest.approx((math.degrees(5e-3), math.degrees(2.5e-3)))
     assert inputs.floor_deg == pytest.approx(math.sqrt(2) * error_bars.SYSTEMATIC_DEG["sift"])
@@ -123,12 +135,17 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     short = {**meta, "gate": {**meta["gate"], "cameras": [{**record, "params": [300.0, *record["params"][1:]]}]}}
     assert error_bars.inputs(short).floor_deg == inputs.floor_deg
     # a learned backend at 1024 px on a 2048 px image: displaced twice as much
-    learned = {**meta, "options": {"sfm": {"feature_backend": "aliked_lightglue",
-                                           "aliked_lightglue": {"max_image_size": 1024}}}}
-    wide = {"options": learned["options"], "gate": {**meta["gate"], "systematic_deg": 0.12,
-                                                    "cameras": [{**record, "width": 2048, "height": 1536}]}}
+    learned = {
+        **meta,
+        "options": {"sfm": {"feature_backend": "aliked_lightglue", "aliked_lightglue": {"max_image_size": 1024}}},
+    }
+    wide = {
+        "options": learned["options"],
+        "gate": {**meta["gate"], "systematic_deg": 0.12, "cameras": [{**record, "width": 2048, "height": 1536}]},
+    }
     assert error_bars.inputs(wide).floor_deg == pytest.approx(
-        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_DEG["aliked_lightglue"]))
+        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_DEG["aliked_lightglue"])
+    )
     # a record that disagrees with the rule is refused (validate reports it)
     with pytest.raises(ValueError, match="systematic_deg"):
         error_bars.inputs({**meta, "gate": {**meta["gate"], "systematic_deg": 0.001}})

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from d2p_data.build import build_dataset
-from d2p_data.build_scene import build_one
+from d2p_data.build.scene import build_one
 from d2p_data.manifest import SceneSpec, load_manifest
 from d2p_data.scene import SceneDir
 
@@ -24,9 +24,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _manifest(folder: Path, shared_data: Path | None, extra: str = "") -> Path:
     shutil.copy(REPO / "examples" / "orbit" / "orbit.mp4", folder / "orbit.mp4")
-    text = ("version: 1\nscenes:\n"
-            "  - {name: orbit, category: statues, source: orbit.mp4, anonymise: false,\n"
-            "     options: {frames: {fps: 0.5}}}\n")
+    text = (
+        "version: 1\nscenes:\n"
+        "  - {name: orbit, category: statues, source: orbit.mp4, anonymise: false,\n"
+        "     options: {frames: {fps: 0.5}}}\n"
+    )
     if shared_data is not None:
         text += f"  - {{name: kermit, category: statues, source: {shared_data / 'sfm' / 'kermit'}, anonymise: false}}\n"
     (folder / "scene_manifest.yaml").write_text(text + extra)
@@ -34,15 +36,17 @@ def _manifest(folder: Path, shared_data: Path | None, extra: str = "") -> Path:
 
 
 def _packages(out: Path) -> dict[str, str]:
-    return {p.parent.parent.name: json.loads((p.parent.parent / "scene.json").read_text())["stats"]["package"]["sha256"]
-            for p in sorted(out.glob("*/*/dist/*.tar.gz"))}
+    return {
+        p.parent.parent.name: json.loads((p.parent.parent / "scene.json").read_text())["stats"]["package"]["sha256"]
+        for p in sorted(out.glob("*/*/dist/*.tar.gz"))
+    }
 
 
 # ---------------------------------------------------------------- without a cluster
 
 
 def test_a_node_that_cannot_see_the_output_folder_fails_its_scene_at_once(tmp_path):
-    from d2p_data.ray_build import _scene_task
+    from d2p_data.build.ray import _scene_task
 
     spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4")
     outcome = _scene_task(spec, tmp_path, {}, 2, False, None, ".d2p-build-missing")
@@ -52,8 +56,9 @@ def test_a_node_that_cannot_see_the_output_folder_fails_its_scene_at_once(tmp_pa
 
 @pytest.mark.slow
 def test_a_scene_past_its_time_limit_fails_and_the_next_build_resumes_it(tmp_path):
-    spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                     anonymise=False)
+    spec = SceneSpec(
+        name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4", anonymise=False
+    )
     stopped = build_one(spec, tmp_path, {}, 2, False, timeout=1.5)
     assert stopped.status == "failed" and "time limit of 1.5 s" in stopped.detail and "resume" in stopped.detail
     state = json.loads(SceneDir(tmp_path / "statues" / "orbit").state_path.read_text())
@@ -77,8 +82,13 @@ def test_executor_ray_without_ray_names_the_extra(tmp_path, cli, monkeypatch):
 @pytest.fixture(scope="module")
 def ray_cluster():
     ray = pytest.importorskip("ray", reason="Ray is an optional extra: pip install -e '.[ray]'")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING",
-             runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        logging_level="WARNING",
+        runtime_env={"env_vars": {"OPENBLAS_NUM_THREADS": "1"}},
+    )
     yield ray
     ray.shutdown()
 
@@ -135,7 +145,9 @@ def test_a_worker_killed_mid_scene_is_retried_and_resumes(ray_cluster, local_bui
 @pytest.mark.slow
 def test_a_failing_scene_does_not_stop_the_others_on_ray(ray_cluster, tmp_path):
     (tmp_path / "broken.mp4").write_text("not a video")
-    manifest = _manifest(tmp_path, None, "  - {name: broken, category: statues, source: broken.mp4, anonymise: false}\n")
+    manifest = _manifest(
+        tmp_path, None, "  - {name: broken, category: statues, source: broken.mp4, anonymise: false}\n"
+    )
     outcomes = build_dataset(load_manifest(manifest), tmp_path / "runs", executor="ray")
     by_name = {o.scene: o for o in outcomes}
     assert by_name["orbit"].status == "done"

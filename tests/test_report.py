@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from d2p_data import synthetic
+from d2p_data.ingest import ingest
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.ingest import ingest
 from d2p_data.scene import SceneDir
 from d2p_data.scene_report import facts as F
 from d2p_data.scene_report import plots, render_dataset, render_scene
@@ -30,9 +30,15 @@ def dataset(tmp_path_factory):
     import cv2
 
     out = tmp_path_factory.mktemp("dataset")
-    orbit = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                      anonymise=False, licence="MIT", device="synthetic",
-                      ground_truth=REPO / "examples" / "orbit" / "orbit_gt.json")
+    orbit = SceneSpec(
+        name="orbit",
+        category="statues",
+        source=REPO / "examples" / "orbit" / "orbit.mp4",
+        anonymise=False,
+        licence="MIT",
+        device="synthetic",
+        ground_truth=REPO / "examples" / "orbit" / "orbit_gt.json",
+    )
     published = ingest(orbit, out, overrides={"frames": {"fps": 0.5}, "sfm": {"num_threads": 2}})
     assert published.outcomes[-1].stage == "package" and published.outcomes[-1].status == "done"
     spec = synthetic.OrbitSpec()
@@ -111,13 +117,15 @@ def test_dataset_page_lists_time_per_stage(dataset, cli):
     out, published, rejected = dataset
     assert cli("report", out).exit_code == 0
     text = (out / "index.html").read_text()
-    section = text[text.index("<h2>Time per stage</h2>"):]
+    section = text[text.index("<h2>Time per stage</h2>") :]
     costs = stage_costs(SceneState.load(published))
     assert list(costs)[:3] == ["frames", "sfm", "gate"] and "package" in costs
     assert all(c.seconds > 0 for c in costs.values())
     row = re.search(r"<tr data-costs='statues/orbit'>(.*?)</tr>", section).group(1)
-    assert row.count("<td class='num'>") == len([s for s in ("frames", "sfm", "gate", "undistort", "anonymise",
-                                                              "pairs", "package") if s in section]) + 2
+    assert (
+        row.count("<td class='num'>")
+        == len([s for s in ("frames", "sfm", "gate", "undistort", "anonymise", "pairs", "package") if s in section]) + 2
+    )
     assert "<tr data-costs='statues/tripod'>" in section and "<tr data-costs='total'>" in section
     if all(c.peak_rss_mb is not None for c in costs.values()):  # Linux: each stage's own peak
         assert " GB</div>" in row
@@ -218,14 +226,24 @@ def test_frame_rows_tell_what_became_of_each_frame(tmp_path):
     scene = SceneDir(tmp_path / "s")
     scene.images_dir.mkdir(parents=True)
     (scene.images_dir / "f2.jpg").write_bytes(b"")
-    scene.frames_index_path.write_text(json.dumps({
-        "kept": [{"name": f"f{k}.jpg", "time_s": float(k), "sharpness_rel": 1.0} for k in range(4)],
-        "dropped_blurred": [{"name": "f9.jpg", "time_s": 9.0, "sharpness_rel": 0.1}]}))
+    scene.frames_index_path.write_text(
+        json.dumps(
+            {
+                "kept": [{"name": f"f{k}.jpg", "time_s": float(k), "sharpness_rel": 1.0} for k in range(4)],
+                "dropped_blurred": [{"name": "f9.jpg", "time_s": 9.0, "sharpness_rel": 0.1}],
+            }
+        )
+    )
     scene.colmap_dir.mkdir()
     scene.sfm_summary_path.write_text(json.dumps({"unregistered": {"f0.jpg": "too few matches"}}))
-    scene.gate_report_path.write_text(json.dumps({"removed": [{"name": "f1.jpg", "reason": "blurred",
-                                                               "image_error": 1.7}],
-                                                  "per_image_error": {"f2.jpg": 0.4, "f3.jpg": 0.5}}))
+    scene.gate_report_path.write_text(
+        json.dumps(
+            {
+                "removed": [{"name": "f1.jpg", "reason": "blurred", "image_error": 1.7}],
+                "per_image_error": {"f2.jpg": 0.4, "f3.jpg": 0.5},
+            }
+        )
+    )
     rows = {r.name: r for r in F.frame_rows(scene)}
     assert rows["f0.jpg"].status == F.UNREGISTERED and rows["f0.jpg"].reason == "too few matches"
     assert rows["f1.jpg"].status == F.REMOVED and "blurred" in rows["f1.jpg"].reason
@@ -257,8 +275,18 @@ def test_trajectory_views_stand_the_cameras_upright():
         z /= np.linalg.norm(z)
         y = np.array([0, 0, -1.0])
         rotations.append(np.stack([np.cross(y, z), y, z], axis=1))  # world_from_cam columns
-    model = F.ModelFacts("m", [f"f{k}" for k in range(8)], centres, np.array(rotations), np.zeros((0, 3)),
-                         np.zeros(0), np.zeros(0), np.zeros(0), {}, np.zeros((8, 8)))
+    model = F.ModelFacts(
+        "m",
+        [f"f{k}" for k in range(8)],
+        centres,
+        np.array(rotations),
+        np.zeros((0, 3)),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0),
+        {},
+        np.zeros((8, 8)),
+    )
     a, b, up = plots.view_axes(model)
     assert np.allclose(up, [0, 0, 1]) and abs(a @ up) < 1e-9 and abs(b @ up) < 1e-9
     assert abs(a @ [1, 0, 0]) > 0.99  # the half circle spreads most along x
@@ -356,6 +384,7 @@ def test_a_broken_image_is_caught(browser, tmp_path):
 
 def test_global_flags_work_after_the_subcommand():
     from d2p_data.cli.common import hoist_global_flags
+
     assert hoist_global_flags(["ingest", "v.mp4", "-v", "--out", "x"]) == ["-v", "ingest", "v.mp4", "--out", "x"]
     assert hoist_global_flags(["status", "s", "-q"]) == ["-q", "status", "s"]
     assert hoist_global_flags(["report", "--", "-v"]) == ["report", "--", "-v"]  # a path called -v
@@ -376,9 +405,22 @@ def test_status_ingest_and_build_speak_json(dataset, cli, tmp_path):
     assert doc["report"] == str(scene.report_index_path)
     copy = tmp_path / "runs"
     shutil.copytree(scene.root.parent.parent, copy)
-    result = cli("ingest", REPO / "examples" / "orbit" / "orbit.mp4", "--scene", "orbit", "--out", copy,
-                 "--fps", "0.5", "--no-anonymise", "--set", "sfm.num_threads=2", "--json",
-                 "--ground-truth", REPO / "examples" / "orbit" / "orbit_gt.json")
+    result = cli(
+        "ingest",
+        REPO / "examples" / "orbit" / "orbit.mp4",
+        "--scene",
+        "orbit",
+        "--out",
+        copy,
+        "--fps",
+        "0.5",
+        "--no-anonymise",
+        "--set",
+        "sfm.num_threads=2",
+        "--json",
+        "--ground-truth",
+        REPO / "examples" / "orbit" / "orbit_gt.json",
+    )
     doc = json.loads(result.stdout)
     assert result.exit_code == 0 and doc["rejected"] is None
     assert [s["status"] for s in doc["stages"]] == ["skipped"] * 7 and doc["report"].endswith("index.html")
@@ -392,5 +434,6 @@ def test_eval_has_a_version(cli):
     from typer.testing import CliRunner
 
     from d2p_eval.cli import app
+
     result = CliRunner().invoke(app, ["--version"])
     assert result.exit_code == 0 and result.output.startswith("d2p-eval ")

@@ -40,12 +40,22 @@ def test_all_cores_means_the_cores_this_process_may_use(monkeypatch):
 
 def test_other_thread_counts_rerun_nothing(tmp_path, cli):
     out = tmp_path / "runs"
-    first = cli("ingest", REPO / "examples" / "orbit" / "orbit.mp4", "--out", out,
-                "--manifest", REPO / "scene_manifest.yaml")
+    first = cli(
+        "ingest", REPO / "examples" / "orbit" / "orbit.mp4", "--out", out, "--manifest", REPO / "scene_manifest.yaml"
+    )
     assert first.exit_code == 0, first.output
-    again = cli("ingest", REPO / "examples" / "orbit" / "orbit.mp4", "--out", out,
-                "--manifest", REPO / "scene_manifest.yaml", "--set", "sfm.num_threads=1",
-                "--set", "undistort.num_threads=1")
+    again = cli(
+        "ingest",
+        REPO / "examples" / "orbit" / "orbit.mp4",
+        "--out",
+        out,
+        "--manifest",
+        REPO / "scene_manifest.yaml",
+        "--set",
+        "sfm.num_threads=1",
+        "--set",
+        "undistort.num_threads=1",
+    )
     assert again.exit_code == 0, again.output
     for stage in ("frames", "sfm", "gate", "undistort", "pairs", "package"):
         assert f"{stage}" in again.output
@@ -55,8 +65,13 @@ def test_other_thread_counts_rerun_nothing(tmp_path, cli):
 
 
 def _cpu_load() -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\n"
-                             "while time.time() - t < 900: sum(i * i for i in range(10000))"])
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time\nt = time.time()\nwhile time.time() - t < 900: sum(i * i for i in range(10000))",
+        ]
+    )
 
 
 @pytest.mark.slow

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d2p_data.match_pairs import descriptor_sample, mutual_neighbour_counts, select_pairs
+from d2p_data.stages.sfm.pair_selection import descriptor_sample, mutual_neighbour_counts, select_pairs
 
 
 def _orbit_descriptors(rng, frames=12, per_frame=64, dim=32):

@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from helpers import textured, write_av_video
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,8 +39,9 @@ def _contents(path: Path) -> dict[str, bytes]:
 @pytest.fixture(scope="module")
 def short_video(tmp_path_factory) -> Path:
     """Two seconds: refused as a source (fewer than 5 frames at 1 FPS) before anything is written."""
-    return write_av_video(tmp_path_factory.mktemp("v") / "short.mp4", [textured(96, 128, i % 3) for i in range(20)],
-                          fps=10)
+    return write_av_video(
+        tmp_path_factory.mktemp("v") / "short.mp4", [textured(96, 128, i % 3) for i in range(20)], fps=10
+    )
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +71,7 @@ def photos(tmp_path_factory) -> Path:
 
 
 # -- 1. data loss ---------------------------------------------------------------------------------
+
 
 def test_a_failed_first_run_keeps_the_folder_it_was_given(tmp_path, cli, broken_video):
     out = tmp_path / "mine"
@@ -165,12 +166,16 @@ def test_a_dataset_page_of_the_users_is_not_overwritten(tmp_path, cli):
 
 # -- 3. inputs that cannot hang or blow up --------------------------------------------------------
 
-@pytest.mark.parametrize("text, needle", [
-    ("a: &a [x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a]\nscenes: [*b, *b]\n", "aliases"),
-    ("scenes: !!python/object/apply:os.system ['true']\n", "tags"),
-    ("scenes: " + "[" * 200 + "]" * 200 + "\n", "nested deeper"),
-    (b"scenes: []\nnotes: \xff\xfe\n", "not UTF-8"),
-])
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("a: &a [x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a]\nscenes: [*b, *b]\n", "aliases"),
+        ("scenes: !!python/object/apply:os.system ['true']\n", "tags"),
+        ("scenes: " + "[" * 200 + "]" * 200 + "\n", "nested deeper"),
+        (b"scenes: []\nnotes: \xff\xfe\n", "not UTF-8"),
+    ],
+)
 def test_a_hostile_manifest_is_a_manifest_error(tmp_path, cli, text, needle):
     path = tmp_path / "m.yaml"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
@@ -194,16 +199,19 @@ def test_duplicate_scene_names_are_found_in_linear_time(tmp_path):
     assert f"m.yaml:{n + 2}" in str(info.value)
 
 
-@pytest.mark.parametrize("flags, needle", [
-    (["--set", "sfm.seed=-1"], "seed must be in"),
-    (["--set", "sfm.max_num_features=0"], "max_num_features must be in"),
-    (["--set", "pairs.seed=-3"], "seed must be in"),
-    (["--set", "gate.soft_sharpness=.inf"], "finite number"),
-    (["--set", "nosuch.x=1"], "unknown stage"),
-    (["--set", "sfm.nosuch=1"], "unknown option 'nosuch'"),
-    (["--set", "sfm.aliked_lightglue.nosuch=1"], "has no setting"),
-    (["--set", "sfm.num_threads=-5"], "num_threads"),
-])
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--set", "sfm.seed=-1"], "seed must be in"),
+        (["--set", "sfm.max_num_features=0"], "max_num_features must be in"),
+        (["--set", "pairs.seed=-3"], "seed must be in"),
+        (["--set", "gate.soft_sharpness=.inf"], "finite number"),
+        (["--set", "nosuch.x=1"], "unknown stage"),
+        (["--set", "sfm.nosuch=1"], "unknown option 'nosuch'"),
+        (["--set", "sfm.aliked_lightglue.nosuch=1"], "has no setting"),
+        (["--set", "sfm.num_threads=-5"], "num_threads"),
+    ],
+)
 def test_options_are_checked_before_any_work(tmp_path, cli, broken_video, flags, needle):
     start = time.perf_counter()
     result = cli("ingest", broken_video, "--out", tmp_path / "runs", *flags)
@@ -220,19 +228,23 @@ def test_thread_counts_are_capped_at_the_cores():
     assert resolve_threads(1) == 1 and resolve_threads(-1) == available_cores()
 
 
-@pytest.mark.parametrize("which, content, needle", [
-    ("state.json", "[]", "state file is not a mapping"),
-    ("state.json", b"\xff\xfe{", "state file is not UTF-8"),
-    ("state.json", '{"schema": 1, "stages": []}', "not a mapping of stage records"),
-    ("scene.json", "[]", "not a scene record"),
-    ("scene.json", b'{"name": "\xff"}', "scene.json is not UTF-8"),
-    ("scene.json", "[" * 100000 + "]" * 100000, "nested too deeply"),
-])
+@pytest.mark.parametrize(
+    "which, content, needle",
+    [
+        ("state.json", "[]", "state file is not a mapping"),
+        ("state.json", b"\xff\xfe{", "state file is not UTF-8"),
+        ("state.json", '{"schema": 1, "stages": []}', "not a mapping of stage records"),
+        ("scene.json", "[]", "not a scene record"),
+        ("scene.json", b'{"name": "\xff"}', "scene.json is not UTF-8"),
+        ("scene.json", "[" * 100000 + "]" * 100000, "nested too deeply"),
+    ],
+)
 def test_broken_working_files_are_input_errors(tmp_path, cli, which, content, needle):
     scene = tmp_path / "statues" / "x"
     scene.mkdir(parents=True)
-    (scene / "scene.json").write_text('{"name": "x", "category": "statues", "source": {"path": "v.mp4"}, '
-                                      '"options": {}}')
+    (scene / "scene.json").write_text(
+        '{"name": "x", "category": "statues", "source": {"path": "v.mp4"}, "options": {}}'
+    )
     (scene / which).write_bytes(content if isinstance(content, bytes) else content.encode())
     _one_error(cli("status", scene), which, needle)
     _one_error(cli("sfm", scene), which)
@@ -247,6 +259,7 @@ def test_names_differing_only_in_case_are_renamed(tmp_path, cli):
 
 # -- d2p-eval maa and merge -------------------------------------------------------------------------
 
+
 def _eval(*args):
     from typer.testing import CliRunner
 
@@ -255,17 +268,20 @@ def _eval(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
-@pytest.mark.parametrize("content, flags, needle", [
-    ("pose_err_deg\n1.0\ninf\n", [], "not an angle"),
-    ("pose_err_deg\n-2\n", [], "not an angle"),
-    ("pose_err_deg\n7600\n", [], "not an angle"),
-    ("pose_err_deg\nabc\n", [], "not a number"),
-    (b"pose_err_deg\n\xff\n", [], "not UTF-8"),
-    ("pose_err_deg\n1.0\n", ["--threshold", "nan"], "--threshold"),
-    ("pose_err_deg\n1.0\n", ["--threshold", "0"], "--threshold"),
-    ("", [], "empty CSV"),
-    ("other\n1\n", [], "no column"),
-])
+@pytest.mark.parametrize(
+    "content, flags, needle",
+    [
+        ("pose_err_deg\n1.0\ninf\n", [], "not an angle"),
+        ("pose_err_deg\n-2\n", [], "not an angle"),
+        ("pose_err_deg\n7600\n", [], "not an angle"),
+        ("pose_err_deg\nabc\n", [], "not a number"),
+        (b"pose_err_deg\n\xff\n", [], "not UTF-8"),
+        ("pose_err_deg\n1.0\n", ["--threshold", "nan"], "--threshold"),
+        ("pose_err_deg\n1.0\n", ["--threshold", "0"], "--threshold"),
+        ("", [], "empty CSV"),
+        ("other\n1\n", [], "no column"),
+    ],
+)
 def test_maa_refuses_malformed_errors(tmp_path, content, flags, needle):
     path = tmp_path / "e.csv"
     path.write_bytes(content if isinstance(content, bytes) else content.encode())
@@ -301,8 +317,7 @@ def test_a_depth_file_declaring_a_huge_map_is_refused_unread(tmp_path):
     (tmp_path / "t").mkdir()
     np.save(tmp_path / "t" / "a.npy", np.ones((48, 64)))
     with open(tmp_path / "t" / "b.npy", "wb") as fh:  # a header declaring 1e10 floats, no data
-        np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False,
-                                                  "shape": (100000, 100000)})
+        np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (100000, 100000)})
     method = DepthMethod("m", tmp_path)
     with pytest.raises(InputError, match="declares a 200000x200000"):
         method.load("s", "a.jpg", (64, 48))

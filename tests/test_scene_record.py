@@ -48,8 +48,14 @@ def test_a_reingest_keeps_every_record(orbit_scene, tmp_path):
     meta = scene.read_meta()
     for section in ("stats", "gate", "cameras", "anonymisation"):
         assert section in meta, section
-    spec = SceneSpec(name="orbit", category="statues", source=REPO / "examples" / "orbit" / "orbit.mp4",
-                     anonymise=False, licence="MIT", device="synthetic")
+    spec = SceneSpec(
+        name="orbit",
+        category="statues",
+        source=REPO / "examples" / "orbit" / "orbit.mp4",
+        anonymise=False,
+        licence="MIT",
+        device="synthetic",
+    )
     for _ in range(2):  # the second re-ingest of the issue lost the anonymisation record
         result = ingest(spec, tmp_path, overrides={"frames": {"fps": 0.5}})
         assert {o.status for o in result.outcomes} == {"skipped"}
@@ -83,7 +89,10 @@ def test_scene_json_has_one_writer_and_each_section_one_owner():
     writers = []
     for path in sorted((REPO / "d2p_data").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Attribute) and node.attr in ("write_meta", "update_meta") \
-                    and isinstance(node.ctx, ast.Load):
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr in ("write_meta", "update_meta")
+                and isinstance(node.ctx, ast.Load)
+            ):
                 writers.append(path.relative_to(REPO).as_posix())
     assert sorted(set(writers)) == ["d2p_data/scene_record.py"]

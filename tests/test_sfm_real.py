@@ -8,17 +8,18 @@ import numpy as np
 import pytest
 
 from d2p_data.compare import rotation_angle_deg
+from d2p_data.ingest import ingest
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.ingest import ingest
 
 pytestmark = pytest.mark.realdata
 
 
 def _ingest(source, out, **overrides):
     # these tests are about SfM; anonymisation has its own tests (test_anonymise*.py)
-    spec = SceneSpec(name=source.name if source.is_dir() else source.stem, category="statues", source=source,
-                     anonymise=False)
+    spec = SceneSpec(
+        name=source.name if source.is_dir() else source.stem, category="statues", source=source, anonymise=False
+    )
     return ingest(spec, out, overrides=overrides, until="pairs")
 
 
@@ -51,8 +52,9 @@ def test_sacre_coeur_per_image_has_plausible_cameras_and_reference_rotations(sha
     from d2p_data.validate import validate_path
 
     root = shared_data / "sfm" / "sacre_coeur"
-    result = _ingest(root / "images", tmp_path, sfm={"camera_mode": "per_image", "camera_model": camera_model,
-                                                      "num_threads": 2})
+    result = _ingest(
+        root / "images", tmp_path, sfm={"camera_mode": "per_image", "camera_model": camera_model, "num_threads": 2}
+    )
     assert [o.status for o in result.outcomes] == ["done"] * 6, result.outcomes
     assert result.outcomes[1].stats["registered"] == 10
     gate = result.outcomes[2].stats
@@ -74,23 +76,28 @@ def test_sacre_coeur_per_image_has_plausible_cameras_and_reference_rotations(sha
     ref = _reference_rotations(root / "reference")
     names = sorted(set(est) & set(ref))
     assert len(names) == gate["images_after"]
-    errors = [rotation_angle_deg((ref[b] @ ref[a].T).T @ (est[b] @ est[a].T))
-              for i, a in enumerate(names) for b in names[i + 1:]]
+    errors = [
+        rotation_angle_deg((ref[b] @ ref[a].T).T @ (est[b] @ est[a].T))
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+    ]
     median = float(np.median(errors))
-    print(f"sacre_coeur ({camera_model}): {len(names)} images, relative rotation error median {median:.3f} deg, "
-          f"max {max(errors):.3f} deg")
+    print(
+        f"sacre_coeur ({camera_model}): {len(names)} images, relative rotation error median {median:.3f} deg, "
+        f"max {max(errors):.3f} deg"
+    )
     # Measured: auto 0.076 (max 0.188), RADIAL refit 0.069 (max 0.186); with the implausible
     # cameras it was 0.068 (max 0.196), plain COLMAP 0.16.
     assert median < 0.1
     assert max(errors) < 0.3
     assert all(r.passed for r in validate_path(result.scene.root)), [
-        (c.name, c.detail) for r in validate_path(result.scene.root) for c in r.checks if not c.passed]
+        (c.name, c.detail) for r in validate_path(result.scene.root) for c in r.checks if not c.passed
+    ]
 
 
 def test_sacre_coeur_with_one_shared_camera_is_refused_naming_the_sizes(shared_data, tmp_path, cli):
     """Ten photos of ten sizes: refused at once (it used to register 0/10 'because the video pans')."""
-    result = cli("ingest", shared_data / "sfm" / "sacre_coeur" / "images", "--out", tmp_path / "runs",
-                 "--no-anonymise")
+    result = cli("ingest", shared_data / "sfm" / "sacre_coeur" / "images", "--out", tmp_path / "runs", "--no-anonymise")
     assert result.exit_code == 2, result.output
     assert "10 different sizes" in result.output and "camera_mode=per_image" in result.output
     assert "parallax" not in result.output and "pans" not in result.output
@@ -99,8 +106,7 @@ def test_sacre_coeur_with_one_shared_camera_is_refused_naming_the_sizes(shared_d
 @pytest.mark.slow  # 70 s: after the incremental mapper finds no initial pair, the global mapper tries too
 def test_panning_video_is_rejected_with_a_reason(shared_data, tmp_path, cli):
     out = tmp_path / "runs"
-    result = cli("ingest", shared_data / "video" / "sample-5s.mp4", "--out", out,
-                 "--set", "sfm.num_threads=2")
+    result = cli("ingest", shared_data / "video" / "sample-5s.mp4", "--out", out, "--set", "sfm.num_threads=2")
     assert result.exit_code == 4, result.output
     assert "scene rejected at sfm" in result.output
     summary = json.loads((out / "statues" / "sample-5s" / "colmap" / "sfm.json").read_text())
@@ -141,8 +147,10 @@ def test_lund_forward_motion_is_reconstructed_by_the_global_fallback(shared_data
     assert sfm["mappers"].startswith("incremental SIMPLE_RADIAL ") and "global SIMPLE_RADIAL 2" in sfm["mappers"]
     record = json.loads(result.scene.sfm_summary_path.read_text())["mappers"]
     # every attempt until one registers all 29 (the third maps with RADIAL itself), each gated on a copy
-    assert [(m["mapper"], m["camera_model"]) for m in record][:2] == [("incremental", "SIMPLE_RADIAL"),
-                                                                      ("global", "SIMPLE_RADIAL")]
+    assert [(m["mapper"], m["camera_model"]) for m in record][:2] == [
+        ("incremental", "SIMPLE_RADIAL"),
+        ("global", "SIMPLE_RADIAL"),
+    ]
     (kept,) = [m for m in record if m["kept"]]
     assert kept["mapper"] == "global" and kept["registered"] == sfm["registered"] > record[0]["registered"]
     assert kept["published"] == max(m["published"] for m in record) == result.outcomes[2].stats["images_after"]

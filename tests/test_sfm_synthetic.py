@@ -10,22 +10,28 @@ import numpy as np
 import pytest
 
 from d2p_data.compare import compare_poses
+from d2p_data.ingest import ingest, options_from_meta
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
-from d2p_data.ingest import ingest, options_from_meta
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
-from d2p_data.match_pairs import sequential_pairs
-from d2p_data.stages.sfm import matching_mode, SfmOptions
+from d2p_data.stages.sfm import SfmOptions, matching_mode
+from d2p_data.stages.sfm.pair_selection import sequential_pairs
 
 
 def synthesize(folder: Path, seed: int = 1, num_frames: int = 10):
     import pycolmap
 
     options = pycolmap.SyntheticDatasetOptions(
-        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=num_frames, num_points3D=100,
-        camera_width=1024, camera_height=768, camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL,
-        camera_params=[1228.8, 512.0, 384.0, 0.03])
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=num_frames,
+        num_points3D=100,
+        camera_width=1024,
+        camera_height=768,
+        camera_model_id=pycolmap.CameraModelId.SIMPLE_RADIAL,
+        camera_params=[1228.8, 512.0, 384.0, 0.03],
+    )
     pycolmap.set_random_seed(seed)
     truth = pycolmap.synthesize_dataset(options)
     folder.mkdir(parents=True)
@@ -38,8 +44,12 @@ def synthetic_scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic")
     truth = synthesize(root / "images")
     spec = SceneSpec(name="synthetic", category="statues", source=root / "images")
-    result = ingest(spec, root / "runs", until="undistort", overrides={
-        "frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}})
+    result = ingest(
+        spec,
+        root / "runs",
+        until="undistort",
+        overrides={"frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}},
+    )
     return truth, result
 
 
@@ -227,9 +237,15 @@ def _synthesize_off_centre(folder: Path):
     import pycolmap
 
     options = pycolmap.SyntheticDatasetOptions(
-        num_rigs=1, num_cameras_per_rig=1, num_frames_per_rig=10, num_points3D=100,
-        camera_width=1024, camera_height=768, camera_model_id=pycolmap.CameraModelId.PINHOLE,
-        camera_params=[1228.8, 1228.8, 512.0 + 40.0, 384.0 - 30.0])
+        num_rigs=1,
+        num_cameras_per_rig=1,
+        num_frames_per_rig=10,
+        num_points3D=100,
+        camera_width=1024,
+        camera_height=768,
+        camera_model_id=pycolmap.CameraModelId.PINHOLE,
+        camera_params=[1228.8, 1228.8, 512.0 + 40.0, 384.0 - 30.0],
+    )
     pycolmap.set_random_seed(3)
     truth = pycolmap.synthesize_dataset(options)
     folder.mkdir(parents=True)
@@ -242,12 +258,17 @@ def test_known_intrinsics_held_fixed_beat_a_centred_principal_point(tmp_path):
     calibration, given and held fixed, gives far better relative rotations."""
     truth = _synthesize_off_centre(tmp_path / "images")
     errors = {}
-    for label, sfm in {"estimated": {"camera_model": "SIMPLE_RADIAL"},
-                       "calibrated": {"camera_model": "PINHOLE", "camera_params": "1228.8,1228.8,552,354",
-                                      "refine_intrinsics": False}}.items():
+    for label, sfm in {
+        "estimated": {"camera_model": "SIMPLE_RADIAL"},
+        "calibrated": {"camera_model": "PINHOLE", "camera_params": "1228.8,1228.8,552,354", "refine_intrinsics": False},
+    }.items():
         spec = SceneSpec(name=label, category="statues", source=tmp_path / "images", anonymise=False)
-        result = ingest(spec, tmp_path / "runs", until="undistort",
-                        overrides={"frames": {"image_format": "png"}, "sfm": {**sfm, "num_threads": 2}})
+        result = ingest(
+            spec,
+            tmp_path / "runs",
+            until="undistort",
+            overrides={"frames": {"image_format": "png"}, "sfm": {**sfm, "num_threads": 2}},
+        )
         assert [o.status for o in result.outcomes] == ["done"] * 4, result.outcomes
         est = colmap.world_from_cam_poses(colmap.read_model(result.scene.sparse_dir))
         errors[label] = compare_poses(est, colmap.world_from_cam_poses(truth)).summary()["relative_rotation_median_deg"]
@@ -263,9 +284,17 @@ def test_a_fully_registered_scene_runs_one_mapper(synthetic_scene):
     summary = json.loads(result.scene.sfm_summary_path.read_text())
     assert summary["registered"] == summary["total"]
     # one attempt: mapped with the family's one-parameter model, no gate trial (nothing to compare)
-    assert summary["mappers"] == [{"mapper": "incremental", "camera_model": "SIMPLE_RADIAL", "focal_prior": "default",
-                                   "registered": summary["total"], "total": summary["total"],
-                                   "mean_reprojection_error": summary["mean_reprojection_error"], "kept": True}]
+    assert summary["mappers"] == [
+        {
+            "mapper": "incremental",
+            "camera_model": "SIMPLE_RADIAL",
+            "focal_prior": "default",
+            "registered": summary["total"],
+            "total": summary["total"],
+            "mean_reprojection_error": summary["mean_reprojection_error"],
+            "kept": True,
+        }
+    ]
     assert "mappers" not in result.outcomes[1].stats
 
 
@@ -282,8 +311,12 @@ def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
     for k in range(2):
         cv2.imwrite(str(source / f"zz_noise{k}.png"), rng.integers(0, 255, (768, 1024, 3), dtype=np.uint8))
     spec = SceneSpec(name="noisy", category="statues", source=source)
-    run = ingest(spec, tmp_path / "runs", until="sfm", overrides={
-        "frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}})
+    run = ingest(
+        spec,
+        tmp_path / "runs",
+        until="sfm",
+        overrides={"frames": {"image_format": "png"}, "sfm": {"camera_model": "SIMPLE_RADIAL", "num_threads": 2}},
+    )
     summary = json.loads(run.scene.sfm_summary_path.read_text())
     tried = summary["mappers"]
     assert [m["mapper"] for m in tried] == ["incremental", "global"]
@@ -295,14 +328,23 @@ def test_frames_left_out_bring_in_the_other_mapper(synthetic_scene, tmp_path):
     assert run.outcomes[1].stats["mappers"].count("/12 (") == 2 and "gate " in run.outcomes[1].stats["mappers"]
 
 
-def _mapped(registered: int, error: float | None, *, published: int | None = None, gate_error: float = 0.5,
-            rejected: str | None = None):
+def _mapped(
+    registered: int,
+    error: float | None,
+    *,
+    published: int | None = None,
+    gate_error: float = 0.5,
+    rejected: str | None = None,
+):
     from d2p_data.stages.sfm import mapping
 
-    gate = {} if published is None else {"published": published, "gate_passed": published > 0,
-                                         "gate_error": gate_error}
-    return mapping.Mapped(mapping.Attempt("incremental", "SIMPLE_RADIAL", "default"), [],
-                          {"registered": registered, "mean_reprojection_error": error, "rejected": rejected}, gate)
+    gate = {} if published is None else {"published": published, "gate_passed": published > 0, "gate_error": gate_error}
+    return mapping.Mapped(
+        mapping.Attempt("incremental", "SIMPLE_RADIAL", "default"),
+        [],
+        {"registered": registered, "mean_reprojection_error": error, "rejected": rejected},
+        gate,
+    )
 
 
 def test_the_model_kept_is_the_one_the_gate_publishes_more_of():
@@ -314,8 +356,10 @@ def test_the_model_kept_is_the_one_the_gate_publishes_more_of():
     assert mapping.choose([whole, more_but_removed]) == 0
     assert mapping.choose([more_but_removed, whole]) == 1
     # the gate's count first, then registered frames, then the gate's error, then sfm's
-    assert mapping.choose([_mapped(12, 0.5, published=11, gate_error=0.7), _mapped(12, 0.6, published=11,
-                                                                               gate_error=0.6)]) == 1
+    assert (
+        mapping.choose([_mapped(12, 0.5, published=11, gate_error=0.7), _mapped(12, 0.6, published=11, gate_error=0.6)])
+        == 1
+    )
     assert mapping.choose([_mapped(12, 0.6, published=11), _mapped(12, 0.6, published=11)]) == 0  # a tie: the first
     assert mapping.choose([_mapped(12, 0.6, published=0), _mapped(6, 0.9, published=6)]) == 1  # one passes
     assert mapping.choose([_mapped(12, 0.4, published=12, rejected="no parallax"), _mapped(9, 0.9, published=9)]) == 1

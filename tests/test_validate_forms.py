@@ -5,10 +5,9 @@ they are read, and every FAIL names its cause in words. One test per class, thro
 
 from __future__ import annotations
 
-import json
-
 import bz2
 import gzip
+import json
 import lzma
 import shutil
 import struct
@@ -20,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_validate_hardening import _repack  # a package re-hashed after an edit
 
 from d2p_data.scene import SceneDir
-
-from test_validate_hardening import _repack  # a package re-hashed after an edit
 
 REPO = Path(__file__).resolve().parents[1]
 EXCEPTION_NAMES = ("Error:", "Error(", "Exception", "Traceback", "internal error", "unordered_map")
@@ -44,6 +42,7 @@ def _clean(result) -> None:
 
 
 # --- 1. the form is told from what is there -------------------------------------------------
+
 
 def test_an_unpacked_package_is_held_to_its_manifest(orbit_scene, tmp_path, cli):
     with tarfile.open(orbit_scene.package_path) as tar:
@@ -79,14 +78,19 @@ def test_a_dataset_of_every_form(orbit_scene, tmp_path, cli):
     result = cli("validate", root)
     assert result.exit_code == 4, result.output
     heads = sorted(line for line in result.output.splitlines() if line.startswith(("PASS", "FAIL")))
-    assert heads == sorted([f"PASS  scene folder: {root / 'statues' / 'orbit'}",
-                            f"PASS  tarball: {root / 'statues' / 'orbit' / 'dist' / 'orbit.tar.gz'}",
-                            f"PASS  unpacked package: {root / 'unpacked' / 'orbit'}",
-                            f"PASS  tarball: {root / 'copy.tar.gz'}",
-                            f"FAIL  unknown folder: {root / 'stray'}"]), result.output
+    assert heads == sorted(
+        [
+            f"PASS  scene folder: {root / 'statues' / 'orbit'}",
+            f"PASS  tarball: {root / 'statues' / 'orbit' / 'dist' / 'orbit.tar.gz'}",
+            f"PASS  unpacked package: {root / 'unpacked' / 'orbit'}",
+            f"PASS  tarball: {root / 'copy.tar.gz'}",
+            f"FAIL  unknown folder: {root / 'stray'}",
+        ]
+    ), result.output
 
 
 # --- 2. a stale package, and status from one source -----------------------------------------
+
 
 def test_a_stale_package_fails_and_status_agrees(orbit_scene, tmp_path, cli):
     scene = SceneDir(tmp_path / "statues" / "orbit")
@@ -111,22 +115,26 @@ def test_a_stale_package_fails_and_status_agrees(orbit_scene, tmp_path, cli):
 
 # --- 3. one gzip stream of one tar ------------------------------------------------------------
 
+
 def _gunzipped(orbit_scene) -> bytes:
     return gzip.decompress(orbit_scene.package_path.read_bytes())
 
 
-@pytest.mark.parametrize("case, reason", [
-    ("cut 8", "truncated: the gzip stream is cut short"),
-    ("cut 20", "truncated: the gzip stream is cut short"),
-    ("garbage", "1000 bytes after the end of the gzip stream"),
-    ("twice", "bytes after the end of the gzip stream"),
-    ("two tars", "data after the tar's end-of-archive blocks"),
-    ("crc", "the gzip CRC-32 does not match"),
-    ("xz", "the file is xz-compressed, not gzip"),
-    ("bz2", "the file is bzip2-compressed, not gzip"),
-    ("plain", "the file is an uncompressed tar, not gzip"),
-    ("cut member", "truncated member orbit/"),
-])
+@pytest.mark.parametrize(
+    "case, reason",
+    [
+        ("cut 8", "truncated: the gzip stream is cut short"),
+        ("cut 20", "truncated: the gzip stream is cut short"),
+        ("garbage", "1000 bytes after the end of the gzip stream"),
+        ("twice", "bytes after the end of the gzip stream"),
+        ("two tars", "data after the tar's end-of-archive blocks"),
+        ("crc", "the gzip CRC-32 does not match"),
+        ("xz", "the file is xz-compressed, not gzip"),
+        ("bz2", "the file is bzip2-compressed, not gzip"),
+        ("plain", "the file is an uncompressed tar, not gzip"),
+        ("cut member", "truncated member orbit/"),
+    ],
+)
 def test_a_tarball_that_is_not_intact_fails(orbit_scene, tmp_path, cli, case, reason):
     package = orbit_scene.package_path.read_bytes()
 
@@ -135,12 +143,18 @@ def test_a_tarball_that_is_not_intact_fails(orbit_scene, tmp_path, cli, case, re
         flipped[-8] ^= 1
         return bytes(flipped)
 
-    make = {"cut 8": lambda: package[:-8], "cut 20": lambda: package[:-20],
-            "garbage": lambda: package + bytes(range(250)) * 4, "twice": lambda: package + package,
-            "two tars": lambda: gzip.compress(_gunzipped(orbit_scene) * 2, mtime=0), "crc": crc,
-            "xz": lambda: lzma.compress(_gunzipped(orbit_scene)), "bz2": lambda: bz2.compress(_gunzipped(orbit_scene)),
-            "plain": lambda: _gunzipped(orbit_scene),
-            "cut member": lambda: gzip.compress(_gunzipped(orbit_scene)[:-20000], mtime=0)}
+    make = {
+        "cut 8": lambda: package[:-8],
+        "cut 20": lambda: package[:-20],
+        "garbage": lambda: package + bytes(range(250)) * 4,
+        "twice": lambda: package + package,
+        "two tars": lambda: gzip.compress(_gunzipped(orbit_scene) * 2, mtime=0),
+        "crc": crc,
+        "xz": lambda: lzma.compress(_gunzipped(orbit_scene)),
+        "bz2": lambda: bz2.compress(_gunzipped(orbit_scene)),
+        "plain": lambda: _gunzipped(orbit_scene),
+        "cut member": lambda: gzip.compress(_gunzipped(orbit_scene)[:-20000], mtime=0),
+    }
     made = make[case]()  # only this case's file is made
     path = tmp_path / "orbit.tar.gz"
     path.write_bytes(made)
@@ -152,6 +166,7 @@ def test_a_tarball_that_is_not_intact_fails(orbit_scene, tmp_path, cli, case, re
 
 
 # --- 4. two copies of the poses -------------------------------------------------------------
+
 
 def _edit_images_bin(data: bytes, change) -> bytes:
     """change(k, q, t) -> (q, t) for the k-th image record of images.bin."""
@@ -174,12 +189,23 @@ def _rotated(q):
     return np.array([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w])
 
 
-@pytest.mark.parametrize("case, change, reason", [
-    ("moved", lambda k, q, t: (_rotated(q), t + [3.0, -2.0, 5.0]), "images.bin and frames.bin give poses 90 deg"),
-    ("nan", lambda k, q, t: (q, t * np.nan if k == 2 else t), "the pose of image 3 (frame_00002.jpg) is not finite"),
-    ("inf", lambda k, q, t: ((q * np.inf if k == 0 else q), t), "the pose of image 1 (frame_00000.jpg) is not finite"),
-    ("zero", lambda k, q, t: (q * 0 if k == 1 else q, t), "has a rotation quaternion of norm 0, not 1"),
-])
+@pytest.mark.parametrize(
+    "case, change, reason",
+    [
+        ("moved", lambda k, q, t: (_rotated(q), t + [3.0, -2.0, 5.0]), "images.bin and frames.bin give poses 90 deg"),
+        (
+            "nan",
+            lambda k, q, t: (q, t * np.nan if k == 2 else t),
+            "the pose of image 3 (frame_00002.jpg) is not finite",
+        ),
+        (
+            "inf",
+            lambda k, q, t: ((q * np.inf if k == 0 else q), t),
+            "the pose of image 1 (frame_00000.jpg) is not finite",
+        ),
+        ("zero", lambda k, q, t: (q * 0 if k == 1 else q, t), "has a rotation quaternion of norm 0, not 1"),
+    ],
+)
 def test_both_copies_of_the_poses_are_checked(orbit_scene, tmp_path, cli, case, change, reason):
     def edit(files):
         files["sparse/images.bin"] = _edit_images_bin(files["sparse/images.bin"], change)
@@ -195,8 +221,9 @@ def test_without_frames_bin_the_one_copy_is_checked(orbit_scene, tmp_path, cli):
     def edit(files):
         for name in ("sparse/frames.bin", "sparse/rigs.bin"):
             files.pop(name)
-        files["sparse/images.bin"] = _edit_images_bin(files["sparse/images.bin"],
-                                                      lambda k, q, t: (q, t * np.nan if k == 0 else t))
+        files["sparse/images.bin"] = _edit_images_bin(
+            files["sparse/images.bin"], lambda k, q, t: (q, t * np.nan if k == 0 else t)
+        )
 
     result = cli("validate", _repack(orbit_scene.package_path, tmp_path / "p.tar.gz", edit))
     assert result.exit_code == 4 and "is not finite" in _lines(result)["pose_copies"], result.output
@@ -205,13 +232,14 @@ def test_without_frames_bin_the_one_copy_is_checked(orbit_scene, tmp_path, cli):
 
 # --- 5. tar headers and member counts bounded before they are read ---------------------------
 
+
 def _header(name: bytes, size: int, flag: bytes, magic: bytes = b"ustar\x0000") -> bytes:
     block = bytearray(512)
-    block[0:len(name)] = name
+    block[0 : len(name)] = name
     block[100:108] = b"0000644\0"
     block[124:136] = b"%011o\0" % size
     block[156:157] = flag
-    block[257:257 + len(magic)] = magic
+    block[257 : 257 + len(magic)] = magic
     block[148:156] = b" " * 8
     block[148:156] = b"%06o\0 " % sum(block)
     return bytes(block)
@@ -231,24 +259,28 @@ def _bomb_header(path: Path, flag: bytes, declared: int) -> Path:
 def _peak_validate_mb(path: Path) -> tuple[int, str, float, float]:
     """Exit code, output, seconds and peak RSS (MB) of `d2p-data validate PATH` in a process
     of its own."""
-    code = ("import resource, subprocess, sys, time\n"
-            "t = time.perf_counter()\n"
-            "p = subprocess.run([sys.executable, '-m', 'd2p_data', 'validate', sys.argv[1]], capture_output=True, "
-            "text=True)\n"
-            "print(p.returncode, time.perf_counter() - t, "
-            "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)\n"
-            "print(p.stdout + p.stderr)\n")
-    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, cwd=REPO,
-                          check=True)
+    code = (
+        "import resource, subprocess, sys, time\n"
+        "t = time.perf_counter()\n"
+        "p = subprocess.run([sys.executable, '-m', 'd2p_data', 'validate', sys.argv[1]], capture_output=True, "
+        "text=True)\n"
+        "print(p.returncode, time.perf_counter() - t, "
+        "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)\n"
+        "print(p.stdout + p.stderr)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, cwd=REPO, check=True)
     first, _, output = done.stdout.partition("\n")
     rc, seconds, peak = first.split()
     return int(rc), output, float(seconds), float(peak)
 
 
-@pytest.mark.parametrize("flag, reason", [
-    (b"L", "a GNU long-name header declares 1073741824 bytes; at most 65536 are read"),
-    (b"x", "a PAX header declares 1073741824 bytes; at most 65536 are read"),
-])
+@pytest.mark.parametrize(
+    "flag, reason",
+    [
+        (b"L", "a GNU long-name header declares 1073741824 bytes; at most 65536 are read"),
+        (b"x", "a PAX header declares 1073741824 bytes; at most 65536 are read"),
+    ],
+)
 def test_a_huge_tar_header_is_refused_before_it_is_read(tmp_path, flag, reason):
     path = _bomb_header(tmp_path / "bomb.tar.gz", flag, 1 << 30)
     assert path.stat().st_size < 1_200_000
@@ -274,18 +306,22 @@ def test_a_flood_of_members_is_refused_before_unpacking(tmp_path):
 
 # --- 6. causes named in the project's words ---------------------------------------------------
 
+
 def _set_u32(data: bytes, offset: int, value: int) -> bytes:
     out = bytearray(data)
     struct.pack_into("<I", out, offset, value)
     return bytes(out)
 
 
-@pytest.mark.parametrize("case, reason", [
-    ("camera", "image 1 (frame_00000.jpg) refers to camera 7, which cameras.bin does not hold"),
-    ("track", "'s track refers to image 1142, which images.bin does not hold"),
-    ("rig", "frames.bin: frame 1 refers to rig 9, which rigs.bin does not hold"),
-    ("no rigs", "frames.bin without rigs.bin"),
-])
+@pytest.mark.parametrize(
+    "case, reason",
+    [
+        ("camera", "image 1 (frame_00000.jpg) refers to camera 7, which cameras.bin does not hold"),
+        ("track", "'s track refers to image 1142, which images.bin does not hold"),
+        ("rig", "frames.bin: frame 1 refers to rig 9, which rigs.bin does not hold"),
+        ("no rigs", "frames.bin without rigs.bin"),
+    ],
+)
 def test_a_crafted_model_fails_with_its_cause(orbit_scene, tmp_path, cli, case, reason):
     def edit(files):
         if case == "camera":  # the first image record: u64 count, u32 id, 7 doubles, u32 camera
@@ -302,4 +338,3 @@ def test_a_crafted_model_fails_with_its_cause(orbit_scene, tmp_path, cli, case, 
     assert result.exit_code == 4 and time.perf_counter() - start < 30, result.output
     assert reason in _lines(result)["model"], result.output
     _clean(result)
-

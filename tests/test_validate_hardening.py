@@ -48,12 +48,15 @@ def scene_copy(orbit_scene, tmp_path):
     return SceneDir(root)
 
 
-@pytest.mark.parametrize("file, content, reason", [
-    ("points3D.bin", b"\xff" * 64, "declares 18446744073709551615 points"),
-    ("cameras.bin", b"\x01" + b"\x00" * 9, "cameras.bin: declares 1 cameras"),
-    ("images.bin", (10**12).to_bytes(8, "little") + b"\x00" * 200, "declares 1000000000000 images"),
-    ("images.bin", b"\x00" * 3, "not even a record count"),
-])
+@pytest.mark.parametrize(
+    "file, content, reason",
+    [
+        ("points3D.bin", b"\xff" * 64, "declares 18446744073709551615 points"),
+        ("cameras.bin", b"\x01" + b"\x00" * 9, "cameras.bin: declares 1 cameras"),
+        ("images.bin", (10**12).to_bytes(8, "little") + b"\x00" * 200, "declares 1000000000000 images"),
+        ("images.bin", b"\x00" * 3, "not even a record count"),
+    ],
+)
 def test_a_crafted_model_fails_in_seconds(scene_copy, file, content, reason, cli):
     (scene_copy.sparse_dir / file).write_bytes(content)
     start = time.perf_counter()

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import blur, textured, write_av_video
 
 from d2p_data.io.video import (
     WHOLE_STREAM,
@@ -18,8 +19,7 @@ from d2p_data.io.video import (
     probe_video,
     split_at_keyframes,
 )
-from d2p_data.stages.frame_windows import SharedWindows
-from helpers import blur, textured, write_av_video
+from d2p_data.stages.frames.windows import SharedWindows
 
 FPS = 10
 
@@ -42,8 +42,7 @@ def _video(tmp_path: Path, name: str, frames, **encoder) -> Path:
 
 
 def _digests(frames) -> list[tuple[float, str]]:
-    return [(f.time_s, hashlib.sha256(f.frame.to_ndarray(format="yuv420p").tobytes()).hexdigest())
-            for f in frames]
+    return [(f.time_s, hashlib.sha256(f.frame.to_ndarray(format="yuv420p").tobytes()).hexdigest()) for f in frames]
 
 
 def _has_encoder(name: str) -> bool:
@@ -56,10 +55,14 @@ def _has_encoder(name: str) -> bool:
     return True
 
 
-@pytest.mark.parametrize("codec, encoder", [
-    ("libx264", {"g": "7", "x264-params": "scenecut=0"}),
-    ("libx265", {"x265-params": "keyint=7:min-keyint=7:scenecut=0:open-gop=0:log-level=error"}),
-], ids=["h264", "hevc"])
+@pytest.mark.parametrize(
+    "codec, encoder",
+    [
+        ("libx264", {"g": "7", "x264-params": "scenecut=0"}),
+        ("libx265", {"x265-params": "keyint=7:min-keyint=7:scenecut=0:open-gop=0:log-level=error"}),
+    ],
+    ids=["h264", "hevc"],
+)
 def test_segments_decode_to_the_frames_of_one_decoder(tmp_path, codec, encoder):
     if not _has_encoder(codec):
         pytest.skip(f"this FFmpeg build has no {codec} encoder")
@@ -90,8 +93,7 @@ def test_no_cut_at_a_keyframe_that_is_not_an_idr(tmp_path):
 
 
 def test_no_cut_in_a_codec_whose_keyframes_cannot_be_checked(tmp_path):
-    video = write_av_video(tmp_path / "mpeg4.mp4", _panning(40), fps=FPS, codec="mpeg4",
-                           encoder_options={"g": "5"})
+    video = write_av_video(tmp_path / "mpeg4.mp4", _panning(40), fps=FPS, codec="mpeg4", encoder_options={"g": "5"})
     assert split_at_keyframes(video, 4) == [WHOLE_STREAM]
     assert split_at_keyframes(video, 1) == [WHOLE_STREAM]
 
@@ -115,7 +117,7 @@ def test_idr_is_read_from_either_framing():
 
 
 def _frames_run(cli, video: Path, out: Path, monkeypatch, cores: int, *extra) -> tuple[dict, dict[str, bytes]]:
-    monkeypatch.setattr("d2p_data.stages.frame_windows.available_cores", lambda: cores)
+    monkeypatch.setattr("d2p_data.stages.frames.windows.available_cores", lambda: cores)
     result = cli("frames", video, "--out", out, "--min-frames", 3, *extra)
     assert result.exit_code == 0, result.output
     index = json.loads((out / "frames.json").read_text())
@@ -134,7 +136,7 @@ def test_frames_stage_chooses_the_same_on_one_core_and_several(tmp_path, cli, mo
         cuts.append(real_split(path, parts))
         return cuts[-1]
 
-    monkeypatch.setattr("d2p_data.stages.frame_windows.split_at_keyframes", spy)
+    monkeypatch.setattr("d2p_data.stages.frames.windows.split_at_keyframes", spy)
     one, one_files = _frames_run(cli, video, tmp_path / "one", monkeypatch, 1, "--fps", fps_option)
     several, several_files = _frames_run(cli, video, tmp_path / "several", monkeypatch, 3, "--fps", fps_option)
     assert cuts and len(cuts[-1]) == 12  # 4 x 3 cores: cut into 12 segments, decoded 3 at a time
@@ -148,7 +150,7 @@ def test_a_segment_that_cannot_be_found_falls_back_to_one_decoder(tmp_path, cli,
     one, one_files = _frames_run(cli, video, tmp_path / "one", monkeypatch, 1)
     # A cut at a time that is no keyframe: the second segment never finds its start.
     bogus = [Segment(None, 3 * 1000 // FPS, None, 0.3), Segment(3 * 1000 // FPS, None, 0.3, None)]
-    monkeypatch.setattr("d2p_data.stages.frame_windows.split_at_keyframes", lambda path, parts: bogus)
+    monkeypatch.setattr("d2p_data.stages.frames.windows.split_at_keyframes", lambda path, parts: bogus)
     fallback, fallback_files = _frames_run(cli, video, tmp_path / "fallback", monkeypatch, 2)
     assert {k: v for k, v in one.items() if k != "source"} == {k: v for k, v in fallback.items() if k != "source"}
     assert one_files == fallback_files

@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import MissingDependencyError
+from .onnx_session import session
+
 MODEL = "centerface"  # the weights/catalogue.py entry this detector loads
 STRIDE = 4
 
@@ -29,9 +32,9 @@ def _dynamic_model_bytes(path: Path) -> bytes:
     try:
         import onnx
     except ImportError:
-        from ..errors import MissingDependencyError
-        raise MissingDependencyError("CenterFace needs the onnx package to accept any image size",
-                                     hint="pip install onnx") from None
+        raise MissingDependencyError(
+            "CenterFace needs the onnx package to accept any image size", hint="pip install onnx"
+        ) from None
     model = onnx.load(str(path))
     for value in list(model.graph.input[:1]) + list(model.graph.output):
         dims = value.type.tensor_type.shape.dim
@@ -59,8 +62,9 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
     return np.array(keep, np.int64)
 
 
-def decode(heat: np.ndarray, scale: np.ndarray, offset: np.ndarray, threshold: float,
-           sx: float, sy: float) -> tuple[np.ndarray, np.ndarray]:
+def decode(
+    heat: np.ndarray, scale: np.ndarray, offset: np.ndarray, threshold: float, sx: float, sy: float
+) -> tuple[np.ndarray, np.ndarray]:
     """CenterFace outputs (one image) -> boxes (K, 4) in input pixels scaled by (sx, sy), scores."""
     h = heat[0]
     # a centre is a 3x3 local maximum of the heatmap above the threshold
@@ -82,16 +86,17 @@ class CenterFace:
     name = "centerface"
 
     def __init__(self, path: Path, *, providers=("CPUExecutionProvider",)):
-        from .onnx_session import session
         self.path = Path(path)
         self.session = session(self.path, providers, model_bytes=_dynamic_model_bytes(self.path))
         self.input = self.session.get_inputs()[0].name
 
-    def detect(self, rgb: np.ndarray, threshold: float = 0.3, iou: float = 0.3, *,
-               scale: float = 1.0) -> list[Detection]:
+    def detect(
+        self, rgb: np.ndarray, threshold: float = 0.3, iou: float = 0.3, *, scale: float = 1.0
+    ) -> list[Detection]:
         """Faces in an RGB image seen at `scale` (1: full resolution, best on small faces; its
         cost is proportional to the pixels seen), as boxes in the image's own pixels."""
         import cv2
+
         h, w = rgb.shape[:2]
         scale = min(1.0, scale)
         th, tw = max(32, int(np.ceil(h * scale / 32)) * 32), max(32, int(np.ceil(w * scale / 32)) * 32)
@@ -104,4 +109,3 @@ class CenterFace:
         keep = nms(boxes, scores, iou)
         boxes = np.clip(boxes[keep], 0, [w, h, w, h])
         return [Detection(tuple(map(float, b)), float(s), "face") for b, s in zip(boxes, scores[keep])]
-

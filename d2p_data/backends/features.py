@@ -68,9 +68,18 @@ class SiftBackend:
 
     def extract(self, job: FeatureJob) -> dict:
         with progress_bar(desc="sfm: sift features", total=len(job.names), unit="image") as bar:
-            colmap.extract_sift(job.database, job.image_dir, job.names, colmap.SiftSettings(
-                camera=job.camera, max_image_size=job.max_image_size, max_num_features=job.max_num_features,
-                num_threads=job.num_threads), on_progress=bar.update)
+            colmap.extract_sift(
+                job.database,
+                job.image_dir,
+                job.names,
+                colmap.SiftSettings(
+                    camera=job.camera,
+                    max_image_size=job.max_image_size,
+                    max_num_features=job.max_num_features,
+                    num_threads=job.num_threads,
+                ),
+                on_progress=bar.update,
+            )
         return {}
 
     def match(self, job: FeatureJob, pairs_path: Path | None) -> dict:
@@ -87,8 +96,7 @@ class SiftBackend:
 # The backend names as a type: the sfm option is checked against it when options are read
 # (a manifest typo fails at load, the CLI lists the choices), before any stage runs.
 BackendName = Literal["sift", "aliked_lightglue"]
-_REGISTRY: dict[str, Callable[[], FeatureBackend]] = {"sift": SiftBackend,
-                                                      "aliked_lightglue": AlikedLightGlueBackend}
+_REGISTRY: dict[str, Callable[[], FeatureBackend]] = {"sift": SiftBackend, "aliked_lightglue": AlikedLightGlueBackend}
 assert set(_REGISTRY) == set(get_args(BackendName)), "every backend name has a backend"
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .onnx_session import session
 
 
 @dataclass(frozen=True)
@@ -30,15 +31,20 @@ class MatchResult:
 
 
 def _session(model: bytes | Path, threads: int, providers: tuple[str, ...]):
-    from .onnx_session import session
     if isinstance(model, bytes):
         return session(None, providers=providers, model_bytes=model, threads=threads)
     return session(model, providers=providers, threads=threads)
 
 
 class LightGlueRunner:
-    def __init__(self, path: Path, *, adaptive: bool = True, threads: int = -1,
-                 providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        adaptive: bool = True,
+        threads: int = -1,
+        providers: tuple[str, ...] = ("CPUExecutionProvider",),
+    ) -> None:
         path = Path(path)
         self.path = path
         self.bundle = zipfile.is_zipfile(path)
@@ -49,14 +55,23 @@ class LightGlueRunner:
                 if "manifest.json" not in names:
                     raise InputError("is a zip without manifest.json, not a LightGlue bundle", path=path)
                 self.manifest = json.loads(zf.read("manifest.json"))
-                absent = [k for k in ("layers", "confidence_thresholds", "depth_confidence", "width_confidence")
-                          if k not in self.manifest]
+                absent = [
+                    k
+                    for k in ("layers", "confidence_thresholds", "depth_confidence", "width_confidence")
+                    if k not in self.manifest
+                ]
                 if absent:
-                    raise InputError(f"LightGlue bundle manifest lacks {absent}", path=path,
-                                     hint="export it again: d2p-data models export aliked-lightglue-adaptive")
+                    raise InputError(
+                        f"LightGlue bundle manifest lacks {absent}",
+                        path=path,
+                        hint="export it again: d2p-data models export aliked-lightglue-adaptive",
+                    )
                 layers = self.manifest["layers"]
-                wanted = ["encoder.onnx"] + [f"layer{i}.onnx" for i in range(layers)] + \
-                    [f"assign{i}.onnx" for i in range(layers)]
+                wanted = (
+                    ["encoder.onnx"]
+                    + [f"layer{i}.onnx" for i in range(layers)]
+                    + [f"assign{i}.onnx" for i in range(layers)]
+                )
                 missing = [n for n in wanted if n not in names]
                 if missing:
                     raise InputError(f"LightGlue bundle lacks {missing}", path=path)
@@ -78,8 +93,16 @@ class LightGlueRunner:
         dim = next(i for i in inputs if i.name in ("desc", "desc0")).shape[-1]
         return dim if isinstance(dim, int) else 128
 
-    def match(self, kpts0: np.ndarray, kpts1: np.ndarray, desc0: np.ndarray, desc1: np.ndarray,
-              size0: tuple[int, int], size1: tuple[int, int], min_score: float = 0.1) -> MatchResult:
+    def match(
+        self,
+        kpts0: np.ndarray,
+        kpts1: np.ndarray,
+        desc0: np.ndarray,
+        desc1: np.ndarray,
+        size0: tuple[int, int],
+        size1: tuple[int, int],
+        min_score: float = 0.1,
+    ) -> MatchResult:
         """Match two keypoint sets ([N, 2] pixel centres at integers, [N, D] descriptors)."""
         if len(kpts0) < 2 or len(kpts1) < 2:  # the graphs need two points a side (COLMAP skips empty ones)
             return MatchResult(np.zeros((0, 2), np.int64), np.zeros(0, np.float32), 0)
@@ -87,8 +110,10 @@ class LightGlueRunner:
         d0, d1 = np.asarray(desc0, np.float32)[None], np.asarray(desc1, np.float32)[None]
         s0, s1 = np.array([size0], np.float32), np.array([size1], np.float32)
         if not self.bundle:
-            matches0, scores0 = self.graph.run(["matches0", "mscores0"], {
-                "kpts0": k0, "kpts1": k1, "desc0": d0, "desc1": d1, "image_size0": s0, "image_size1": s1})
+            matches0, scores0 = self.graph.run(
+                ["matches0", "mscores0"],
+                {"kpts0": k0, "kpts1": k1, "desc0": d0, "desc1": d1, "image_size0": s0, "image_size1": s1},
+            )
             stop = 9
         else:
             matches0, scores0, stop = self._adaptive(k0, k1, d0, d1, s0, s1)

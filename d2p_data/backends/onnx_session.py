@@ -9,6 +9,7 @@ from ..parallel import resolve_threads
 
 def quiet_options():
     import onnxruntime as ort
+
     options = ort.SessionOptions()
     options.log_severity_level = 3  # the shipped CenterFace lists initializers as inputs: one warning per tensor
     return options
@@ -18,6 +19,7 @@ def chosen_providers(providers: tuple[str, ...]) -> list[str]:
     """The providers a session asked for `providers` runs with: those onnxruntime has, in the
     order asked, and the CPU last (the fallback for what a GPU provider cannot run)."""
     import onnxruntime as ort
+
     available = set(ort.get_available_providers())
     chosen = [p for p in providers if p in available] or ["CPUExecutionProvider"]
     if "CPUExecutionProvider" not in chosen:
@@ -30,11 +32,16 @@ def device_in_use(providers: tuple[str, ...]) -> str:
     return "cuda" if chosen_providers(providers)[0] == "CUDAExecutionProvider" else "cpu"
 
 
-def session(path: Path | None, providers: tuple[str, ...] = ("CPUExecutionProvider",),
-            model_bytes: bytes | None = None, threads: int = -1):
+def session(
+    path: Path | None,
+    providers: tuple[str, ...] = ("CPUExecutionProvider",),
+    model_bytes: bytes | None = None,
+    threads: int = -1,
+):
     """An onnxruntime session; CUDA first when asked for and available, always CPU as fallback.
     threads -1: all cores (COLMAP's settings: sequential execution, one inter-op thread)."""
     import onnxruntime as ort
+
     chosen = chosen_providers(providers)
     options = quiet_options()
     options.intra_op_num_threads = resolve_threads(threads)

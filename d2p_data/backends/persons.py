@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .faces import nms
+from .onnx_session import session
 
 MODEL = "yolov5s-seg"  # the weights/catalogue.py entry this detector loads
 PAD_VALUE = 114
@@ -33,13 +34,16 @@ class Person:
 
 def letterbox(rgb: np.ndarray, size: int) -> tuple[np.ndarray, float, tuple[int, int]]:
     import cv2
+
     h, w = rgb.shape[:2]
     r = size / max(h, w)
     nh, nw = max(1, round(h * r)), max(1, round(w * r))
     th, tw = int(np.ceil(nh / STRIDE)) * STRIDE, int(np.ceil(nw / STRIDE)) * STRIDE
     top, left = (th - nh) // 2, (tw - nw) // 2
     canvas = np.full((th, tw, 3), PAD_VALUE, np.uint8)
-    canvas[top:top + nh, left:left + nw] = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR)
+    canvas[top : top + nh, left : left + nw] = cv2.resize(
+        rgb, (nw, nh), interpolation=cv2.INTER_AREA if r < 1 else cv2.INTER_LINEAR
+    )
     return canvas, r, (left, top)
 
 
@@ -55,15 +59,15 @@ class YoloSeg:
     name = "yolov5s-seg"
 
     def __init__(self, path: Path, providers=("CPUExecutionProvider",)):
-        from .onnx_session import session
         self.path = Path(path)
         self.session = session(self.path, providers)
 
     def detect(self, rgb: np.ndarray, size: int, threshold: float = 0.25, iou: float = 0.5) -> list[Person]:
         return self.detect_with_candidates(rgb, size, threshold, threshold, iou)[0]
 
-    def detect_with_candidates(self, rgb: np.ndarray, size: int, threshold: float, candidate_threshold: float,
-                               iou: float = 0.5) -> tuple[list[Person], list[tuple[int, int, int, int]]]:
+    def detect_with_candidates(
+        self, rgb: np.ndarray, size: int, threshold: float, candidate_threshold: float, iou: float = 0.5
+    ) -> tuple[list[Person], list[tuple[int, int, int, int]]]:
         """Persons scoring above `threshold` with their masks, and the boxes (image pixels) of the
         weaker candidates above `candidate_threshold`, after one NMS over both (a strong box
         suppresses the weak ones on it). Candidates get no mask: only where they are matters."""
@@ -81,14 +85,28 @@ class YoloSeg:
         boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
         order = nms(boxes, score, iou)
         strong = order[score[order] > threshold]
-        candidates = [b for b in (_image_box(box, r, (left, top), (h, w)) for box in boxes[order[score[order] <= threshold]])
-                      if b[2] > b[0] and b[3] > b[1]]
-        return self._with_masks(boxes[strong], score[strong], pred[strong, 85:117], proto, r, (left, top), (h, w), size), candidates
+        candidates = [
+            b
+            for b in (_image_box(box, r, (left, top), (h, w)) for box in boxes[order[score[order] <= threshold]])
+            if b[2] > b[0] and b[3] > b[1]
+        ]
+        return self._with_masks(
+            boxes[strong], score[strong], pred[strong, 85:117], proto, r, (left, top), (h, w), size
+        ), candidates
 
     @staticmethod
-    def _with_masks(boxes: np.ndarray, score: np.ndarray, coef: np.ndarray, proto: np.ndarray, r: float,
-                    pad: tuple[int, int], shape: tuple[int, int], size: int) -> list[Person]:
+    def _with_masks(
+        boxes: np.ndarray,
+        score: np.ndarray,
+        coef: np.ndarray,
+        proto: np.ndarray,
+        r: float,
+        pad: tuple[int, int],
+        shape: tuple[int, int],
+        size: int,
+    ) -> list[Person]:
         import cv2
+
         if len(boxes) == 0:
             return []
         left, top = pad
@@ -107,8 +125,13 @@ class YoloSeg:
             # affine map from output (box) pixels to prototype coordinates, centre-aligned
             sx, sy = (px2 - px1) / bw_px, (py2 - py1) / bh_px
             M = np.array([[sx, 0, px1 + 0.5 * sx - 0.5], [0, sy, py1 + 0.5 * sy - 0.5]], np.float64)
-            crop = cv2.warpAffine(m.astype(np.float32), M, (bw_px, bh_px),
-                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            crop = cv2.warpAffine(
+                m.astype(np.float32),
+                M,
+                (bw_px, bh_px),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
             mask = crop > 0.5
             if mask.any():
                 people.append(Person((ix1, iy1, ix2, iy2), float(s), mask, size))

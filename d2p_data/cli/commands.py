@@ -10,11 +10,30 @@ from typing import Annotated, Optional
 
 import typer
 
+from ..build import build_dataset
+from ..crosscheck import run_crosscheck
 from ..errors import InputError
+from ..ground_truth import ground_truth_summary
+from ..ingest import ingest as run_ingest
+from ..ingest import scene_spec
+from ..manifest import load_manifest
 from ..readable import plural
+from ..scene import SceneDir
+from ..scene_report import render_path
+from ..validate import validate_path
+from . import models, stages
 from .common import exit_codes, json_text, make_app, run
 from .options import parse_set
-from .output import EXIT_CODES, exit_for, handle_errors, print_outcomes
+from .output import (
+    EXIT_CODES,
+    exit_for,
+    ground_truth_lines,
+    handle_errors,
+    outcomes_document,
+    print_outcomes,
+    status_document,
+    status_lines,
+)
 
 app = make_app("d2p-data", "Turn handheld videos into Depth2Pose benchmark scenes.", "d2p_data")
 
@@ -23,37 +42,61 @@ app = make_app("d2p-data", "Turn handheld videos into Depth2Pose benchmark scene
 @handle_errors
 def ingest(
     source: Annotated[Path, typer.Argument(help="A video file, or a folder of images taken as sampled frames.")],
-    category: Annotated[str, typer.Option(help="Scene category: picks the default options (statues, vegetation, ...).")] = "statues",
+    category: Annotated[
+        str, typer.Option(help="Scene category: picks the default options (statues, vegetation, ...).")
+    ] = "statues",
     scene: Annotated[Optional[str], typer.Option(help="Scene name [default: the source's file name].")] = None,
     out: Annotated[Path, typer.Option(help="Dataset root; the scene goes to OUT/CATEGORY/SCENE.")] = Path("runs"),
     fps: Annotated[Optional[float], typer.Option(help="Frames per second to keep [default: 1].")] = None,
-    camera_model: Annotated[Optional[str], typer.Option(help="COLMAP camera model (sfm.camera_model): RADIAL_FISHEYE or OPENCV_FISHEYE for an action camera's wide modes, FULL_OPENCV for a wide rectilinear lens [default: the category's, auto].")] = None,
-    manifest: Annotated[Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")] = None,
-    ground_truth: Annotated[Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")] = None,
-    anonymise: Annotated[Optional[bool], typer.Option("--anonymise/--no-anonymise", help="--no-anonymise: the scene shows no people and may be packaged unmasked (recorded in scene.json) [default: anonymise, or the manifest's value].")] = None,
+    camera_model: Annotated[
+        Optional[str],
+        typer.Option(
+            help="COLMAP camera model (sfm.camera_model): RADIAL_FISHEYE or OPENCV_FISHEYE for an action camera's "
+            "wide modes, FULL_OPENCV for a wide rectilinear lens [default: the category's, auto]."
+        ),
+    ] = None,
+    manifest: Annotated[
+        Optional[Path], typer.Option(help="Take category presets and this scene's options from a scene_manifest.yaml.")
+    ] = None,
+    ground_truth: Annotated[
+        Optional[Path], typer.Option(help="Known camera poses (JSON) to compare the result with.")
+    ] = None,
+    set_: Annotated[
+        Optional[list[str]], typer.Option("--set", help="Any stage option, STAGE.OPTION=VALUE (repeatable).")
+    ] = None,
+    anonymise: Annotated[
+        Optional[bool],
+        typer.Option(
+            "--anonymise/--no-anonymise",
+            help="--no-anonymise: the scene shows no people and may be packaged unmasked (recorded in scene.json) "
+            "[default: anonymise, or the manifest's value].",
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option(help="Rerun every stage even when unchanged.")] = False,
     from_stage: Annotated[Optional[str], typer.Option("--from", help="Rerun from this stage on.")] = None,
     until: Annotated[Optional[str], typer.Option(help="Stop after this stage.")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (stages, report, ground truth) instead of text; logs stay on stderr.")] = False,
+    json_out: Annotated[
+        bool,
+        typer.Option(
+            "--json",
+            help="Print one JSON document (stages, report, ground truth) instead of text; logs stay on stderr.",
+        ),
+    ] = False,
 ) -> None:
     """Run the whole pipeline on one video or image folder (the main job). The scene's report is report/index.html."""
-    from ..ingest import ingest as run_ingest
-    from ..ingest import scene_spec
 
     overrides = parse_set(set_ or [])
     if fps is not None:
         overrides.setdefault("frames", {})["fps"] = fps
     if camera_model is not None:
         overrides.setdefault("sfm", {})["camera_model"] = camera_model
-    spec, categories = scene_spec(Path(source), name=scene, category=category, manifest=manifest,
-                                  ground_truth=ground_truth, anonymise=anonymise)
-    result = run_ingest(spec, out, manifest_categories=categories, overrides=overrides, force=force,
-                        from_stage=from_stage, until=until)
+    spec, categories = scene_spec(
+        Path(source), name=scene, category=category, manifest=manifest, ground_truth=ground_truth, anonymise=anonymise
+    )
+    result = run_ingest(
+        spec, out, manifest_categories=categories, overrides=overrides, force=force, from_stage=from_stage, until=until
+    )
     if json_out:
-        from ..ground_truth import ground_truth_summary
-        from .output import outcomes_document
-
         document = outcomes_document(result)
         if spec.ground_truth is not None:
             document["ground_truth"] = ground_truth_summary(result.scene, spec.ground_truth)
@@ -63,8 +106,6 @@ def ingest(
         return
     print_outcomes(result)
     if spec.ground_truth is not None:  # whatever the last stage did, compare the poses there are
-        from .output import ground_truth_lines
-
         for line in ground_truth_lines(result.scene, spec.ground_truth):
             typer.echo(line)
     exit_for(result)
@@ -77,8 +118,6 @@ def status(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of text.")] = False,
 ) -> None:
     """Show each stage's status, timing and stats for a scene."""
-    from .output import status_document, status_lines
-    from ..scene import SceneDir
 
     if json_out:
         typer.echo(json_text(status_document(SceneDir(scene_dir))))
@@ -87,23 +126,29 @@ def status(
         typer.echo(line)
 
 
-@app.command(epilog=exit_codes(0, 2, 4, c0="every scene is valid", c4="a check failed"), short_help="Prove a scene, tarball or dataset intact and within every rule.")
+@app.command(
+    epilog=exit_codes(0, 2, 4, c0="every scene is valid", c4="a check failed"),
+    short_help="Prove a scene, tarball or dataset intact and within every rule.",
+)
 @handle_errors
 def validate(
     path: Annotated[Path, typer.Argument(help="A scene folder, a scene tarball (.tar.gz) or a dataset root.")],
     json_out: Annotated[bool, typer.Option("--json", help="Print a JSON report instead of a table.")] = False,
-    deep: Annotated[bool, typer.Option("--deep", help="Also recompute every pair's error bar from the model's "
-                                                      "covariance (seconds a scene).")] = False,
+    deep: Annotated[
+        bool,
+        typer.Option(
+            "--deep", help="Also recompute every pair's error bar from the model's covariance (seconds a scene)."
+        ),
+    ] = False,
 ) -> None:
     """Prove a scene, a tarball or a dataset is intact and meets every rule, from the data itself."""
     import json
 
-    from ..validate import validate_path
-
     reports = validate_path(path, deep=deep)
     if json_out:
-        typer.echo(json.dumps({"passed": all(r.passed for r in reports),
-                               "scenes": [r.as_dict() for r in reports]}, indent=2))
+        typer.echo(
+            json.dumps({"passed": all(r.passed for r in reports), "scenes": [r.as_dict() for r in reports]}, indent=2)
+        )
     else:
         for report in reports:
             typer.echo(f"{'PASS' if report.passed else 'FAIL'}  {report.kind}: {report.path}")
@@ -117,32 +162,41 @@ def validate(
 @handle_errors
 def crosscheck(
     scene: Annotated[Path, typer.Argument(help="A published scene folder (through the pairs stage).")],
-    json_out: Annotated[bool, typer.Option("--json", help="Print report/crosscheck.json instead of the summary.")] = False,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print report/crosscheck.json instead of the summary.")
+    ] = False,
 ) -> None:
-    """Reconstruct the published images again with the other feature backend and report, per image and pair, where the two references differ (report/crosscheck.json; flagged: beyond 3 sigma and 0.5 deg)."""
-    from ..crosscheck import run_crosscheck
-    from ..scene import SceneDir
+    """Reconstruct the published images again with the other feature backend and report, per image and pair, where
+    the two references differ (report/crosscheck.json; flagged: beyond 3 sigma and 0.5 deg)."""
 
     result = run_crosscheck(SceneDir(scene))
     if json_out:
         typer.echo(json_text(result.record))
         return
     r, s = result.record, result.record["summary"]
-    typer.echo(f"{r['scene']}: second reconstruction with {r['second_backend']} "
-               f"({r['second_stopped_at']} {r['second_status']}{': ' + r['second_reason'] if r['second_reason'] else ''})")
+    typer.echo(
+        f"{r['scene']}: second reconstruction with {r['second_backend']} "
+        f"({r['second_stopped_at']} {r['second_status']}{': ' + r['second_reason'] if r['second_reason'] else ''})"
+    )
     if not s.get("pairs_checked"):
         typer.echo(f"no pair could be compared ({s.get('pairs', 0)} published)")
         return
-    typer.echo(f"images registered by both: {s['images_registered_by_both']} of {s['images']}; pairs compared: "
-               f"{s['pairs_checked']} of {s['pairs']}")
-    typer.echo(f"rotation difference: median {s['median_rotation_diff_deg']:.3f} deg, max "
-               f"{s['max_rotation_diff_deg']:.3f} deg; translation direction: median "
-               f"{s['median_translation_diff_deg']:.3f} deg, max {s['max_translation_diff_deg']:.3f} deg")
+    typer.echo(
+        f"images registered by both: {s['images_registered_by_both']} of {s['images']}; pairs compared: "
+        f"{s['pairs_checked']} of {s['pairs']}"
+    )
+    typer.echo(
+        f"rotation difference: median {s['median_rotation_diff_deg']:.3f} deg, max "
+        f"{s['max_rotation_diff_deg']:.3f} deg; translation direction: median "
+        f"{s['median_translation_diff_deg']:.3f} deg, max {s['max_translation_diff_deg']:.3f} deg"
+    )
     typer.echo(f"flagged ({r['rule']}): {plural(s['pairs_flagged'], 'pair')}")
     for p in result.flagged[:10]:
-        typer.echo(f"  {p['image1']} {p['image2']}: rotation {p['rotation_diff_deg']:.3f} deg (sigma "
-                   f"{p['rotation_sigma_deg']:.3f}), translation {p['translation_diff_deg']:.3f} deg (sigma "
-                   f"{p['translation_sigma_deg']:.3f})")
+        typer.echo(
+            f"  {p['image1']} {p['image2']}: rotation {p['rotation_diff_deg']:.3f} deg (sigma "
+            f"{p['rotation_sigma_deg']:.3f}), translation {p['translation_diff_deg']:.3f} deg (sigma "
+            f"{p['translation_sigma_deg']:.3f})"
+        )
     _echo_assumptions(r.get("assumptions", []))
     typer.echo(f"wrote {result.scene.crosscheck_path}")
 
@@ -152,25 +206,36 @@ def _echo_assumptions(rows: list[dict]) -> None:
     for row in rows:
         if row["median_rotation_diff_deg"] is None:
             continue
-        typer.echo(f"if {row['assumption']}: the pairs move by rotation median {row['median_rotation_diff_deg']:.3f} "
-                   f"deg (max {row['max_rotation_diff_deg']:.3f}), translation direction median "
-                   f"{row['median_translation_diff_deg']:.3f} deg (max {row['max_translation_diff_deg']:.3f}); "
-                   f"{row['mean_error_px']:.3f} px")
+        typer.echo(
+            f"if {row['assumption']}: the pairs move by rotation median {row['median_rotation_diff_deg']:.3f} "
+            f"deg (max {row['max_rotation_diff_deg']:.3f}), translation direction median "
+            f"{row['median_translation_diff_deg']:.3f} deg (max {row['max_translation_diff_deg']:.3f}); "
+            f"{row['mean_error_px']:.3f} px"
+        )
 
 
 @app.command(epilog=exit_codes(0, 2), short_help="Write the HTML report of a scene, a dataset or a tarball.")
 @handle_errors
 def report(
     path: Annotated[Path, typer.Argument(help="A scene folder, a dataset root or a scene tarball (.tar.gz).")],
-    out: Annotated[Optional[Path], typer.Option(help="For a tarball: a new folder to write the report to, or one an earlier report wrote (an existing folder of anything else is refused) [default: <tarball>_report next to it].")] = None,
+    out: Annotated[
+        Optional[Path],
+        typer.Option(
+            help="For a tarball: a new folder to write the report to, or one an earlier report wrote (an existing "
+            "folder of anything else is refused) [default: <tarball>_report next to it]."
+        ),
+    ] = None,
 ) -> None:
-    """Write the HTML report of a scene (report/index.html), of a dataset (index.html, with every scene's) or of a tarball, and print its path."""
-    from ..scene_report import render_path
+    """Write the HTML report of a scene (report/index.html), of a dataset (index.html, with every scene's) or of a
+    tarball, and print its path."""
 
     typer.echo(str(render_path(path, out)))
 
 
-@app.command(epilog=exit_codes(0, 2, 3, 4, c0="every scene done", c4="some scene was rejected or failed"), short_help="Build every scene of a manifest, resuming, in parallel.")
+@app.command(
+    epilog=exit_codes(0, 2, 3, 4, c0="every scene done", c4="some scene was rejected or failed"),
+    short_help="Build every scene of a manifest, resuming, in parallel.",
+)
 @handle_errors
 def build(
     manifest: Annotated[Path, typer.Argument(help="scene_manifest.yaml listing the scenes.")],
@@ -178,56 +243,79 @@ def build(
     jobs: Annotated[int, typer.Option(min=1, help="Scenes built at the same time (each gets cores/jobs threads).")] = 1,
     scene: Annotated[Optional[list[str]], typer.Option(help="Only these scenes (repeatable).")] = None,
     force: Annotated[bool, typer.Option(help="Rerun every stage of every scene.")] = False,
-    executor: Annotated[str, typer.Option(help="local: this machine's processes (--jobs at a time); ray: a task per scene on a Ray cluster (pip install -e '.[ray]'; OUT on storage every node sees).")] = "local",
-    address: Annotated[Optional[str], typer.Option(help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one].")] = None,
-    scene_timeout: Annotated[Optional[float], typer.Option(min=1, help="Stop a scene after this many seconds (it fails, and the next build resumes it) [default: no limit].")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON document (a record per scene) instead of the table.")] = False,
+    executor: Annotated[
+        str,
+        typer.Option(
+            help="local: this machine's processes (--jobs at a time); ray: a task per scene on a Ray cluster (pip "
+            "install -e '.[ray]'; OUT on storage every node sees)."
+        ),
+    ] = "local",
+    address: Annotated[
+        Optional[str],
+        typer.Option(
+            help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT [default: RAY_ADDRESS, else a local one]."
+        ),
+    ] = None,
+    scene_timeout: Annotated[
+        Optional[float],
+        typer.Option(
+            min=1,
+            help="Stop a scene after this many seconds (it fails, and the next build resumes it) [default: no limit].",
+        ),
+    ] = None,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON document (a record per scene) instead of the table.")
+    ] = False,
 ) -> None:
-    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary; the dataset page is OUT/index.html."""
-    from ..build import build_dataset
-    from ..manifest import load_manifest
+    """Build every scene of a manifest (resuming, in parallel, past failures) and print a summary; the dataset page
+    is OUT/index.html."""
 
-    outcomes = build_dataset(load_manifest(manifest), out, jobs=jobs, scenes=scene, force=force, executor=executor,
-                             address=address, scene_timeout=scene_timeout)
+    outcomes = build_dataset(
+        load_manifest(manifest),
+        out,
+        jobs=jobs,
+        scenes=scene,
+        force=force,
+        executor=executor,
+        address=address,
+        scene_timeout=scene_timeout,
+    )
     done = sum(o.status == "done" for o in outcomes)
     if json_out:
-        typer.echo(json_text({"scenes": [dataclasses.asdict(o) for o in outcomes], "done": done,
-                              "total": len(outcomes), "report": Path(out) / "index.html"}))
+        typer.echo(
+            json_text(
+                {
+                    "scenes": [dataclasses.asdict(o) for o in outcomes],
+                    "done": done,
+                    "total": len(outcomes),
+                    "report": Path(out) / "index.html",
+                }
+            )
+        )
         if done != len(outcomes):
             raise typer.Exit(4)
         return
     typer.echo(f"{'scene':<24} {'category':<12} {'status':<9} {'stage':<10} {'time':>7}  {'host':<16} detail")
     for o in outcomes:
-        typer.echo(f"{o.scene:<24} {o.category:<12} {o.status:<9} {o.stage:<10} {o.seconds:6.1f}s  {o.host:<16} {o.detail}")
+        typer.echo(
+            f"{o.scene:<24} {o.category:<12} {o.status:<9} {o.stage:<10} {o.seconds:6.1f}s  {o.host:<16} {o.detail}"
+        )
     typer.echo(f"{done}/{plural(len(outcomes), 'scene')} done")
     if done != len(outcomes):
         raise typer.Exit(4)
 
 
-@app.command(epilog=exit_codes(0, 2, 3), short_help="Write scenes in the D2P reference evaluator's layout.")
+@app.command(hidden=True, context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 @handle_errors
-def export(
-    dataset: Annotated[Path, typer.Argument(help="Dataset root built by 'd2p-data build' (or one scene folder).")],
-    out: Annotated[Path, typer.Option(help="Folder for the reference evaluator's layout.")] = Path("reference"),
-    group: Annotated[Optional[str], typer.Option(
-        help="Benchmark group for every scene (default: each scene's category, as the reference groups).")] = None,
-    max_pairs: Annotated[int, typer.Option(
-        help="Draw each scene's pair list down to N, as d2p-eval --max-pairs does; the list written is what the reference evaluates (default 0: the whole list).")] = 0,
-    matches: Annotated[Optional[str], typer.Option(
-        help="Also write each scene's matches as <scene>_<matcher>.h5 for the reference's --matches: a matcher (sift, aliked_lightglue; computed, cached in OUT) or the --out folder of a d2p-eval run.")] = None,
-) -> None:
-    """Write scenes in the layout and files the D2P reference evaluator reads (merging into OUT)."""
-    from ..reference_export import export_reference
-
-    if max_pairs < 0:
-        raise InputError("--max-pairs must be >= 0")
-    summary = export_reference(dataset, out, group=group, max_pairs=max_pairs or None, matches=matches)
-    for line in summary:
-        typer.echo(line)
+def export() -> None:
+    """Moved to d2p-eval export, which owns the reference layout's matches."""
+    raise InputError(
+        "'d2p-data export' is now 'd2p-eval export' (the same arguments)",
+        hint="d2p-eval export DATASET --out reference",
+    )
 
 
 def _register_subcommands() -> None:
-    from . import models, stages
 
     app.add_typer(models.models_app, name="models")
     stages.register(app)

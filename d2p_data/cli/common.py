@@ -4,7 +4,6 @@ after the subcommand), the error mapping, --json output.
 Errors: project errors become one `error:` line and their exit code, an interrupt exit code
 130, anything else one `internal error:` line — never a traceback."""
 
-
 import functools
 import gc
 import json
@@ -23,8 +22,13 @@ from ..log import configure_cli_logging
 
 # What each exit code means; a command's epilog lists the ones it can give (exit_codes).
 EXIT_CODE_MEANINGS = {
-    0: "done", 1: "a stage failed", 2: "bad input or usage, or no space left", 3: "a missing optional dependency or model",
-    4: "scene rejected by a rule (too few registered frames, the 1 px gate)", 130: "interrupted", 143: "terminated",
+    0: "done",
+    1: "a stage failed",
+    2: "bad input or usage, or no space left",
+    3: "a missing optional dependency or model",
+    4: "scene rejected by a rule (too few registered frames, the 1 px gate)",
+    130: "interrupted",
+    143: "terminated",
 }
 
 
@@ -62,7 +66,7 @@ def run(app) -> None:
     import signal
 
     signal.signal(signal.SIGTERM, _terminate)
-    # the quiet handler of the first moments (d2p_data/cli/__init__.py) gives way to the
+    # the quiet handler of the first moments (d2p_data/cli/entry.py) gives way to the
     # ordinary one: from here an interrupt unwinds, cleaning up, and the command says so
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
@@ -143,8 +147,10 @@ def make_app(program: str, help_text: str, package: str) -> typer.Typer:
     def main_callback(
         verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More log output (-v: debug).")] = 0,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Warnings and errors only.")] = False,
-        version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
-                                                        help="Print the version and exit.")] = None,
+        version: Annotated[
+            Optional[bool],
+            typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
+        ] = None,
     ) -> None:
         configure_cli_logging(-1 if quiet else verbose, package=package)
 

@@ -9,9 +9,10 @@ from typing import Annotated, Any, Optional, get_origin
 
 import typer
 
-from ..readable import default_text
 from ..errors import InputError
 from ..options import field_help, nested_options
+from ..readable import default_text
+from ..stages import STAGE_NAMES, stage_by_name
 
 
 def flag_name(field: str) -> str:
@@ -53,8 +54,7 @@ def option_parameters(options_type: type, prefix: str = "") -> list[inspect.Para
         else:  # a Literal becomes a choice, the rest typed values
             info = typer.Option(flag, help=help_text, show_default=False)
             annotation = Annotated[Optional[tp], info]
-        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None,
-                                        annotation=annotation))
+        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotation))
     return params
 
 
@@ -90,8 +90,9 @@ def parse_set(values: list[str]) -> dict[str, dict[str, Any]]:
         key, sep, raw = item.partition("=")
         stage, dot, option = key.partition(".")
         if not sep or not dot or not stage or not option:
-            raise typer.BadParameter(f"{item!r}: expected STAGE.OPTION=VALUE, e.g. sfm.matching=sequential",
-                                     param_hint="--set")
+            raise typer.BadParameter(
+                f"{item!r}: expected STAGE.OPTION=VALUE, e.g. sfm.matching=sequential", param_hint="--set"
+            )
         try:
             value = yaml.safe_load(raw) if raw else ""
         except yaml.YAMLError:
@@ -109,7 +110,6 @@ def _check_set_target(item: str, stage: str, option: str, inner: str | None) -> 
     """--set names a stage and an option it has (a nested setting: one of that backend's), as
     the manifest requires; anything else is an input error (one `error:` line, exit 2) before
     any work."""
-    from ..stages import STAGE_NAMES, stage_by_name
 
     where = f"--set {item!r}"
     if stage not in STAGE_NAMES:
@@ -120,13 +120,15 @@ def _check_set_target(item: str, stage: str, option: str, inner: str | None) -> 
         renamed = getattr(options_type, "RENAMED", {}).get(option)
         if renamed:
             raise InputError(f"{where}: unknown option {option!r} of the {stage} stage (it is {renamed!r} now)")
-        raise InputError(f"{where}: unknown option {option!r} of the {stage} stage",
-                         hint=f"options: {', '.join(sorted(fields))}")
+        raise InputError(
+            f"{where}: unknown option {option!r} of the {stage} stage", hint=f"options: {', '.join(sorted(fields))}"
+        )
     nested = nested_options(options_type)
     if inner is not None:
         if option not in nested:
             raise InputError(f"{where}: {stage}.{option} is not a group of settings")
         known = {f.name for f in dataclasses.fields(nested[option])}
         if inner not in known:
-            raise InputError(f"{where}: {stage}.{option} has no setting {inner!r}",
-                             hint=f"settings: {', '.join(sorted(known))}")
+            raise InputError(
+                f"{where}: {stage}.{option} has no setting {inner!r}", hint=f"settings: {', '.join(sorted(known))}"
+            )

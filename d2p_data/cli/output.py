@@ -10,8 +10,11 @@ from pathlib import Path
 import typer
 
 from ..ground_truth import ground_truth_summary
+from ..io import colmap
+from ..io.model_files import has_binary_model
 from ..readable import stats_text
 from ..scene import SceneDir
+from ..scene_report.facts import stage_rows
 from .common import error_handler, exit_codes
 
 log = logging.getLogger("d2p_data.cli")
@@ -52,28 +55,44 @@ def outcome_lines(result) -> list[str]:
 def outcomes_document(result) -> dict:
     """ingest --json: the scene, every stage's outcome, the verdict and the report."""
     rejected = result.rejected
-    return {"scene": str(result.scene.root),
-            "stages": [{"stage": o.stage, "status": o.status, "previous": o.previous, "seconds": round(o.seconds, 3),
-                        "reason": o.reason, "stats": o.stats} for o in result.outcomes],
-            "rejected": None if rejected is None else {"stage": rejected.stage, "reason": rejected.reason},
-            "report": str(result.scene.report_index_path) if result.scene.report_index_path.is_file() else None}
+    return {
+        "scene": str(result.scene.root),
+        "stages": [
+            {
+                "stage": o.stage,
+                "status": o.status,
+                "previous": o.previous,
+                "seconds": round(o.seconds, 3),
+                "reason": o.reason,
+                "stats": o.stats,
+            }
+            for o in result.outcomes
+        ],
+        "rejected": None if rejected is None else {"stage": rejected.stage, "reason": rejected.reason},
+        "report": str(result.scene.report_index_path) if result.scene.report_index_path.is_file() else None,
+    }
 
 
 def status_document(scene: SceneDir) -> dict:
     """status --json: what status prints, as data."""
-    from ..scene_report.facts import stage_rows
 
     meta = scene.read_meta()
-    stages = [{"stage": r.name, "status": r.status, "seconds": r.seconds, "reason": r.reason or None,
-               "stats": r.stats} for r in stage_rows(scene)]
-    return {"scene": str(scene.root), "name": meta["name"], "category": meta["category"],
-            "source": meta["source"].get("path"), "stages": stages,
-            "report": str(scene.report_index_path) if scene.report_index_path.is_file() else None}
+    stages = [
+        {"stage": r.name, "status": r.status, "seconds": r.seconds, "reason": r.reason or None, "stats": r.stats}
+        for r in stage_rows(scene)
+    ]
+    return {
+        "scene": str(scene.root),
+        "name": meta["name"],
+        "category": meta["category"],
+        "source": meta["source"].get("path"),
+        "stages": stages,
+        "report": str(scene.report_index_path) if scene.report_index_path.is_file() else None,
+    }
 
 
 def status_lines(scene: SceneDir) -> list[str]:
     """status: the rows status --json gives (scene_report.facts.stage_rows), as text."""
-    from ..scene_report.facts import stage_rows
 
     meta = scene.read_meta()
     lines = [f"scene {meta['name']} ({meta['category']}) from {meta['source']['path']}"]
@@ -89,7 +108,6 @@ def status_lines(scene: SceneDir) -> list[str]:
 
 
 def ground_truth_lines(scene: SceneDir, gt_path: Path) -> list[str]:
-    from ..io import colmap
 
     s = ground_truth_summary(scene, gt_path)
     if s is None:
@@ -103,16 +121,18 @@ def ground_truth_lines(scene: SceneDir, gt_path: Path) -> list[str]:
         f"max {100 * s['position_max_rel']:.2f} % of the trajectory radius",
         f"  relative rotation error (all pairs): median {s['relative_rotation_median_deg']:.3f} deg",
     ]
-    from ..io.model_files import has_binary_model
 
     true_camera = json.loads(Path(gt_path).read_text(encoding="utf-8")).get("camera")
     # the distorted camera: the gate's model, or sfm's where the gate rejected the scene
-    distorted = next((d for d in (scene.gated_model_dir, scene.sfm_model_dir) if d.is_dir() and has_binary_model(d)),
-                     None)
+    distorted = next(
+        (d for d in (scene.gated_model_dir, scene.sfm_model_dir) if d.is_dir() and has_binary_model(d)), None
+    )
     if true_camera and distorted is not None:
         cameras = colmap.camera_summaries(colmap.read_model(distorted))
         if len(cameras) == 1:
             est = cameras[0]
-            lines.append(f"  focal length: {est['params'][0]:.1f} px recovered, {true_camera['params'][0]:.1f} px "
-                         f"true ({est['model']} {', '.join(f'{p:.4g}' for p in est['params'])})")
+            lines.append(
+                f"  focal length: {est['params'][0]:.1f} px recovered, {true_camera['params'][0]:.1f} px "
+                f"true ({est['model']} {', '.join(f'{p:.4g}' for p in est['params'])})"
+            )
     return lines

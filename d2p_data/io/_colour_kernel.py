@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+
 @njit(cache=True, nogil=True)
-def convert(signal, table, hlg, luma, ootf, matrix, knee, peak_rel, rolloff, encode, steps,
-            out) -> None:  # pragma: no cover - compiled
+def convert(
+    signal, table, hlg, luma, ootf, matrix, knee, peak_rel, rolloff, encode, steps, out
+) -> None:  # pragma: no cover - compiled
     """signal (H, W, 3) uint16 -> out (H, W, 3) uint8. table: code -> light (HLG: scene light,
     the OOTF applied here as `ootf[int(Ys * steps)]`, its factor tabled over the luminance;
     PQ: light relative to SDR white). Light relative to SDR white, in BT.709 primaries, clipped

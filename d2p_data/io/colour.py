@@ -29,19 +29,57 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import InputError
+from ._colour_kernel import convert
 
 # FFmpeg's enum values (libavutil/pixfmt.h), by the names ffprobe prints.
-TRANSFERS = {1: "bt709", 2: "unknown", 4: "gamma22", 5: "gamma28", 6: "smpte170m", 7: "smpte240m", 8: "linear",
-             13: "iec61966-2-1", 14: "bt2020-10", 15: "bt2020-12", 16: "smpte2084", 18: "arib-std-b67"}
-PRIMARIES = {1: "bt709", 2: "unknown", 4: "bt470m", 5: "bt470bg", 6: "smpte170m", 7: "smpte240m", 9: "bt2020",
-             11: "smpte431", 12: "smpte432"}
-MATRICES = {0: "gbr", 1: "bt709", 2: "unknown", 4: "fcc", 5: "bt470bg", 6: "smpte170m", 7: "smpte240m",
-            9: "bt2020nc", 10: "bt2020c", 14: "ictcp"}
+TRANSFERS = {
+    1: "bt709",
+    2: "unknown",
+    4: "gamma22",
+    5: "gamma28",
+    6: "smpte170m",
+    7: "smpte240m",
+    8: "linear",
+    13: "iec61966-2-1",
+    14: "bt2020-10",
+    15: "bt2020-12",
+    16: "smpte2084",
+    18: "arib-std-b67",
+}
+PRIMARIES = {
+    1: "bt709",
+    2: "unknown",
+    4: "bt470m",
+    5: "bt470bg",
+    6: "smpte170m",
+    7: "smpte240m",
+    9: "bt2020",
+    11: "smpte431",
+    12: "smpte432",
+}
+MATRICES = {
+    0: "gbr",
+    1: "bt709",
+    2: "unknown",
+    4: "fcc",
+    5: "bt470bg",
+    6: "smpte170m",
+    7: "smpte240m",
+    9: "bt2020nc",
+    10: "bt2020c",
+    14: "ictcp",
+}
 RANGES = {0: "unknown", 1: "tv", 2: "pc"}
 HDR_TRANSFERS = ("smpte2084", "arib-std-b67")
 # The matrices swscale converts with (PyAV's names), by the stream's matrix.
-_SWS_MATRIX = {"bt709": "ITU709", "bt470bg": "ITU601", "smpte170m": "SMPTE170M", "smpte240m": "SMPTE240M",
-               "fcc": "FCC", "bt2020nc": "BT2020"}
+_SWS_MATRIX = {
+    "bt709": "ITU709",
+    "bt470bg": "ITU601",
+    "smpte170m": "SMPTE170M",
+    "smpte240m": "SMPTE240M",
+    "fcc": "FCC",
+    "bt2020nc": "BT2020",
+}
 
 HDR_REFERENCE_WHITE_NITS = 203.0  # ITU-R BT.2408
 HLG_DISPLAY_PEAK_NITS = 1000.0  # BT.2100's reference HLG display
@@ -49,11 +87,13 @@ PQ_DEFAULT_PEAK_NITS = 1000.0  # HDR10 masters at 1000 cd/m2 when the stream car
 KNEE = 0.9  # of SDR white: the roll-off starts here
 SDR_GAMMA = 2.4  # BT.1886
 # ITU-R BT.2087: linear BT.2020 RGB -> linear BT.709 RGB
-BT2020_TO_BT709 = np.array([[1.6605, -0.5876, -0.0728],
-                            [-0.1246, 1.1329, -0.0083],
-                            [-0.0182, -0.1006, 1.1187]], np.float32)
-CONVERSION = ("BT.2100 EOTF (HLG: 1000 cd/m2 display, gamma 1.2), BT.2408 reference white 203 cd/m2 -> SDR white, "
-              "BT.2087 primaries, Mobius roll-off above 0.9 on max(RGB), BT.1886 gamma 2.4, 8-bit BT.709")
+BT2020_TO_BT709 = np.array(
+    [[1.6605, -0.5876, -0.0728], [-0.1246, 1.1329, -0.0083], [-0.0182, -0.1006, 1.1187]], np.float32
+)
+CONVERSION = (
+    "BT.2100 EOTF (HLG: 1000 cd/m2 display, gamma 1.2), BT.2408 reference white 203 cd/m2 -> SDR white, "
+    "BT.2087 primaries, Mobius roll-off above 0.9 on max(RGB), BT.1886 gamma 2.4, 8-bit BT.709"
+)
 
 
 @dataclass(frozen=True)
@@ -76,8 +116,11 @@ class ColourTags:
         """For frames.json, scene.json and the report."""
         out = {k: v for k, v in asdict(self).items() if v is not None}
         out["hdr"] = self.hdr
-        out["published"] = (f"SDR BT.709 converted from {self.transfer} ({CONVERSION})" if self.hdr
-                            else f"as decoded ({self.matrix_used} matrix, {self.range_used} range)")
+        out["published"] = (
+            f"SDR BT.709 converted from {self.transfer} ({CONVERSION})"
+            if self.hdr
+            else f"as decoded ({self.matrix_used} matrix, {self.range_used} range)"
+        )
         return out
 
 
@@ -96,6 +139,7 @@ def guessed_matrix(width: int, height: int) -> str:
 
 def read_tags(frame, codec_context=None) -> ColourTags:
     """The tags of a decoded frame, the codec context's where the frame says nothing."""
+
     def pick(attr: str, table: dict) -> str:
         value = _name(table, getattr(frame, attr, 2))
         if value in ("unknown",) and codec_context is not None:
@@ -105,8 +149,15 @@ def read_tags(frame, codec_context=None) -> ColourTags:
     transfer, primaries = pick("color_trc", TRANSFERS), pick("color_primaries", PRIMARIES)
     matrix, colour_range = pick("colorspace", MATRICES), pick("color_range", RANGES)
     used = matrix if matrix in _SWS_MATRIX else guessed_matrix(frame.width, frame.height)
-    return ColourTags(transfer, primaries, matrix, colour_range, used, colour_range if colour_range != "unknown"
-                      else "tv", _mastering_peak(frame))
+    return ColourTags(
+        transfer,
+        primaries,
+        matrix,
+        colour_range,
+        used,
+        colour_range if colour_range != "unknown" else "tv",
+        _mastering_peak(frame),
+    )
 
 
 def _mastering_peak(frame) -> float | None:
@@ -126,16 +177,25 @@ def has_dolby_vision(frame) -> bool:
 def check_supported(tags: ColourTags, dolby_vision: bool, path) -> None:
     """Refuse, with one line, what the conversion cannot map faithfully."""
     if dolby_vision and tags.transfer not in HDR_TRANSFERS + ("bt709", "smpte170m", "iec61966-2-1"):
-        raise InputError("Dolby Vision without a compatible base layer (profile 5: IPTPQc2, no HLG, PQ or SDR "
-                         "base) cannot be converted", path=path,
-                         hint="record with HDR off or in a compatible mode (iPhones: HLG, profile 8.4), or export "
-                              "the video as HDR10 or SDR first")
+        raise InputError(
+            "Dolby Vision without a compatible base layer (profile 5: IPTPQc2, no HLG, PQ or SDR "
+            "base) cannot be converted",
+            path=path,
+            hint="record with HDR off or in a compatible mode (iPhones: HLG, profile 8.4), or export "
+            "the video as HDR10 or SDR first",
+        )
     if tags.hdr and tags.matrix in ("bt2020c", "ictcp"):
-        raise InputError(f"HDR with the {tags.matrix} matrix (constant luminance or ICtCp) is not supported",
-                         path=path, hint="export the video with the BT.2020 non-constant-luminance matrix")
+        raise InputError(
+            f"HDR with the {tags.matrix} matrix (constant luminance or ICtCp) is not supported",
+            path=path,
+            hint="export the video with the BT.2020 non-constant-luminance matrix",
+        )
     if tags.hdr and tags.primaries not in ("bt2020", "unknown"):
-        raise InputError(f"HDR ({tags.transfer}) with {tags.primaries} primaries is not supported", path=path,
-                         hint="export the video with BT.2020 primaries, or as SDR")
+        raise InputError(
+            f"HDR ({tags.transfer}) with {tags.primaries} primaries is not supported",
+            path=path,
+            hint="export the video with BT.2020 primaries, or as SDR",
+        )
 
 
 def swscale_matrix(tags: ColourTags) -> str:
@@ -206,15 +266,25 @@ def hdr_to_sdr(signal_rgb: np.ndarray, tags: ColourTags) -> np.ndarray:
     bytes on any machine load): table lookups for the per-channel transfer and the final gamma,
     the OOTF, the primaries, the roll-off. In numpy the same steps took 0.44 s a 1080p frame
     (0.08 in cache-sized bands with cv2.transform), most of a 4K HDR video's extra time."""
-    from ._colour_kernel import convert
 
     hlg = tags.transfer != "smpte2084"
     peak = HLG_DISPLAY_PEAK_NITS if hlg else (tags.peak_nits or PQ_DEFAULT_PEAK_NITS)
     peak_rel = peak / HDR_REFERENCE_WHITE_NITS
     out = np.empty(signal_rgb.shape, np.uint8)
-    convert(np.ascontiguousarray(signal_rgb), _signal_table(tags.transfer), hlg, _BT2020_LUMA.astype(np.float64),
-            _ootf_table(), BT2020_TO_BT709.astype(np.float64), KNEE, peak_rel, _rolloff_table(peak_rel),
-            _encode_table(), _ENCODE_STEPS, out)
+    convert(
+        np.ascontiguousarray(signal_rgb),
+        _signal_table(tags.transfer),
+        hlg,
+        _BT2020_LUMA.astype(np.float64),
+        _ootf_table(),
+        BT2020_TO_BT709.astype(np.float64),
+        KNEE,
+        peak_rel,
+        _rolloff_table(peak_rel),
+        _encode_table(),
+        _ENCODE_STEPS,
+        out,
+    )
     return out
 
 

@@ -99,8 +99,11 @@ def require_free_space(folder: Path, needed: int, what: str) -> None:
         probe = probe.parent
     free = shutil.disk_usage(probe).free
     if needed > free:
-        raise NoSpaceError(f"no space left for {what}: it may take up to {needed >> 20} MB, {free >> 20} MB are free",
-                           path=folder, hint="free some space (or build elsewhere) and rerun; finished stages are kept")
+        raise NoSpaceError(
+            f"no space left for {what}: it may take up to {needed >> 20} MB, {free >> 20} MB are free",
+            path=folder,
+            hint="free some space (or build elsewhere) and rerun; finished stages are kept",
+        )
 
 
 def tree_bytes(path: Path) -> int:
@@ -129,8 +132,11 @@ def is_disk_full(exc: BaseException) -> bool:
 def no_space_error(exc: BaseException, fallback: Path) -> NoSpaceError:
     if isinstance(exc, NoSpaceError):
         return exc
-    return NoSpaceError("no space left on device", path=getattr(exc, "filename", None) or fallback,
-                        hint="free some space and rerun; finished stages are kept")
+    return NoSpaceError(
+        "no space left on device",
+        path=getattr(exc, "filename", None) or fallback,
+        hint="free some space and rerun; finished stages are kept",
+    )
 
 
 _held_locks: dict[Path, int] = {}
@@ -154,8 +160,11 @@ def exclusive_lock(path: Path, what: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
-            raise InputError(f"{what} is being built by another process (pid {holder})", path=path.parent,
-                             hint="wait for it to finish, or stop it; a crashed run releases the lock") from None
+            raise InputError(
+                f"{what} is being built by another process (pid {holder})",
+                path=path.parent,
+                hint="wait for it to finish, or stop it; a crashed run releases the lock",
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         _held_locks[path] = fd
@@ -183,8 +192,9 @@ def require_regular_file(path: Path, what: str, hint: str | None = None) -> Path
     if stat.S_ISDIR(mode):
         raise InputError(f"{what} is a folder, not a file", path=path, hint=hint)
     if not stat.S_ISREG(mode):
-        raise InputError(f"{what} is not a regular file (a pipe, socket or device)", path=path,
-                         hint=hint or "give a regular file")
+        raise InputError(
+            f"{what} is not a regular file (a pipe, socket or device)", path=path, hint=hint or "give a regular file"
+        )
     return path
 
 
@@ -269,7 +279,7 @@ def remove_dead_temps(kind: str, directory: Path | None = None) -> None:
     for entry in entries:
         if not entry.name.startswith(prefix):
             continue
-        pid_text = entry.name[len(prefix):].partition("-")[0]
+        pid_text = entry.name[len(prefix) :].partition("-")[0]
         if not pid_text.isdigit() or int(pid_text) == os.getpid():
             continue
         try:
@@ -307,10 +317,14 @@ def check_replaceable_dir(path: Path, what: str) -> None:
     if not (path.exists() or path.is_symlink()):
         return
     if path.is_symlink() or not path.is_dir() or not (path / OWNER_MARK).is_file():
-        raise InputError(f"exists and is not a {what} written by d2p-data; it is left as it is", path=path,
-                         hint="give a new folder, or remove this one yourself")
+        raise InputError(
+            f"exists and is not a {what} written by d2p-data; it is left as it is",
+            path=path,
+            hint="give a new folder, or remove this one yourself",
+        )
 
 
 def mark_owned(path: Path, what: str) -> None:
-    (Path(path) / OWNER_MARK).write_text(f"written by d2p-data: {what}; the next run may replace this folder\n",
-                                         encoding="utf-8")
+    (Path(path) / OWNER_MARK).write_text(
+        f"written by d2p-data: {what}; the next run may replace this folder\n", encoding="utf-8"
+    )

@@ -7,15 +7,29 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, MissingDependencyError
 
 # HEIC/HEIF: what iPhones save by default, read with pillow-heif (libheif).
 HEIF_SUFFIXES = {".heic", ".heif"}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", *HEIF_SUFFIXES}
 # Photo formats a camera or phone may leave in a folder that are not read here: a folder that
 # holds any is refused naming them, so no input is ever dropped silently.
-UNREAD_PHOTO_SUFFIXES = {".avif", ".jxl", ".gif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2",
-                         ".raw", ".pef", ".srw"}
+UNREAD_PHOTO_SUFFIXES = {
+    ".avif",
+    ".jxl",
+    ".gif",
+    ".dng",
+    ".cr2",
+    ".cr3",
+    ".nef",
+    ".arw",
+    ".raf",
+    ".orf",
+    ".rw2",
+    ".raw",
+    ".pef",
+    ".srw",
+}
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -27,9 +41,12 @@ def check_no_unread_photos(folder: Path) -> None:
     unread = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in UNREAD_PHOTO_SUFFIXES)
     if unread:
         shown = ", ".join(unread[:5]) + (f" and {len(unread) - 5} more" if len(unread) > 5 else "")
-        raise InputError(f"holds {len(unread)} photo{'s' if len(unread) > 1 else ''} of a format d2p-data does not "
-                         f"read ({shown}); they would be left out of the scene", path=folder,
-                         hint="convert them to JPEG (or HEIC, PNG, TIFF, WebP), or move them out of the folder")
+        raise InputError(
+            f"holds {len(unread)} photo{'s' if len(unread) > 1 else ''} of a format d2p-data does not "
+            f"read ({shown}); they would be left out of the scene",
+            path=folder,
+            hint="convert them to JPEG (or HEIC, PNG, TIFF, WebP), or move them out of the folder",
+        )
 
 
 def _open_image(path: Path):
@@ -40,10 +57,11 @@ def _open_image(path: Path):
         try:
             import pillow_heif
         except ImportError:
-            from ..errors import MissingDependencyError
-
-            raise MissingDependencyError("reading HEIC/HEIF photos needs pillow-heif", path=path,
-                                         hint="pip install pillow-heif (a dependency of d2p-data)") from None
+            raise MissingDependencyError(
+                "reading HEIC/HEIF photos needs pillow-heif",
+                path=path,
+                hint="pip install pillow-heif (a dependency of d2p-data)",
+            ) from None
         # its transformations (irot/imir, what the EXIF orientation said) are applied on decode
         pillow_heif.register_heif_opener()
     return Image.open(path)
@@ -61,16 +79,23 @@ def decoded_size(path: Path) -> tuple[int, int]:
             # gigapixels): PIL's own decompression-bomb limit, as an input error.
             limit = Image.MAX_IMAGE_PIXELS
             if limit and width * height > limit:
-                raise InputError(f"image of {width}x{height} pixels, over the pixel limit of {limit}", path=path,
-                                 hint="downscale it, or remove it from the folder")
+                raise InputError(
+                    f"image of {width}x{height} pixels, over the pixel limit of {limit}",
+                    path=path,
+                    hint="downscale it, or remove it from the folder",
+                )
             image.load()
             return image.size
     except Image.DecompressionBombError as exc:
-        raise InputError(f"image over the pixel limit ({exc})", path=path,
-                         hint="downscale it, or remove it from the folder") from None
+        raise InputError(
+            f"image over the pixel limit ({exc})", path=path, hint="downscale it, or remove it from the folder"
+        ) from None
     except (OSError, SyntaxError, ValueError) as exc:
-        raise InputError(f"image does not decode to its end ({exc})", path=path,
-                         hint="the file is truncated or corrupt; replace it or remove it from the folder") from None
+        raise InputError(
+            f"image does not decode to its end ({exc})",
+            path=path,
+            hint="the file is truncated or corrupt; replace it or remove it from the folder",
+        ) from None
 
 
 def read_bgr(path: Path) -> np.ndarray:
@@ -133,8 +158,9 @@ _PLAIN_JFIF_LENGTH = 16
 def _jpeg_label(data: bytes, k: int, marker: int, length: int) -> str | None:
     if 0xE1 <= marker <= 0xEF or marker == 0xFE:
         return f"JPEG segment 0x{marker:02X}"
-    if marker == 0xE0 and (length != _PLAIN_JFIF_LENGTH or data[k + 4:k + 9] != b"JFIF\0"
-                           or data[k + 16:k + 18] != b"\x00\x00"):
+    if marker == 0xE0 and (
+        length != _PLAIN_JFIF_LENGTH or data[k + 4 : k + 9] != b"JFIF\0" or data[k + 16 : k + 18] != b"\x00\x00"
+    ):
         return "JPEG segment 0xE0 (not a plain JFIF header: a thumbnail or another application's data)"
     return None
 
@@ -165,7 +191,7 @@ def _jpeg_segments(data: bytes):
         if k + 4 > len(data):
             yield k, len(data), "a truncated JPEG segment"
             return
-        length = int.from_bytes(data[k + 2:k + 4], "big")
+        length = int.from_bytes(data[k + 2 : k + 4], "big")
         end = k + 2 + length
         if length < 2 or end > len(data):
             yield k, len(data), "a truncated JPEG segment"
@@ -187,8 +213,8 @@ def _png_segments(data: bytes):
         if k + 12 > len(data):
             yield k, len(data), "a truncated PNG chunk"
             return
-        end = k + 12 + int.from_bytes(data[k:k + 4], "big")
-        kind = data[k + 4:k + 8]
+        end = k + 12 + int.from_bytes(data[k : k + 4], "big")
+        kind = data[k + 4 : k + 8]
         if end > len(data):
             yield k, len(data), "a truncated PNG chunk"
             return
@@ -252,7 +278,7 @@ def jpeg_width(data: bytes) -> int | None:
         return None
     for start, end, _ in _segments(data):
         if end - start >= 9 and data[start] == 0xFF and data[start + 1] in _JPEG_SOF:
-            return int.from_bytes(data[start + 7:start + 9], "big")
+            return int.from_bytes(data[start + 7 : start + 9], "big")
     return None
 
 

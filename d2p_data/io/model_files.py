@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .colmap._runtime import _pycolmap
+
 REQUIRED = ("cameras.bin", "images.bin", "points3D.bin")
 OPTIONAL = ("rigs.bin", "frames.bin")
 # A name longer than this is no image name (and would make the NUL search scan the file).
@@ -45,9 +47,8 @@ class _Reader:
 
     def take(self, size: int, what: str) -> bytes:
         if size < 0 or size > self.remaining():
-            raise _Malformed(f"{self.name}: {what} needs {size} bytes at offset {self.pos}, "
-                             f"{self.remaining()} remain")
-        chunk = self.data[self.pos:self.pos + size]
+            raise _Malformed(f"{self.name}: {what} needs {size} bytes at offset {self.pos}, {self.remaining()} remain")
+        chunk = self.data[self.pos : self.pos + size]
         self.pos += size
         return chunk
 
@@ -58,8 +59,10 @@ class _Reader:
         """A count followed by records of at least record_bytes each: it must fit."""
         (n,) = self.unpack(fmt, what)
         if record_bytes and n > self.remaining() // record_bytes:
-            raise _Malformed(f"{self.name}: declares {n} {what}, but {self.remaining()} bytes hold at most "
-                             f"{self.remaining() // record_bytes}")
+            raise _Malformed(
+                f"{self.name}: declares {n} {what}, but {self.remaining()} bytes hold at most "
+                f"{self.remaining() // record_bytes}"
+            )
         return n
 
     def skip(self, size: int, what: str) -> None:
@@ -77,7 +80,6 @@ class _Reader:
 
 
 def _param_count(model_id: int) -> int | None:
-    from .colmap._runtime import _pycolmap
 
     pycolmap = _pycolmap()
     try:
@@ -98,7 +100,9 @@ class ModelIndex:
     never one Python object per observation)."""
 
     cameras: list[int] = field(default_factory=list)
-    images: dict[int, tuple[int, str, tuple, int, int]] = field(default_factory=dict)  # id -> camera, name, q+t, points at, count
+    images: dict[int, tuple[int, str, tuple, int, int]] = field(
+        default_factory=dict
+    )  # id -> camera, name, q+t, points at, count
     image_ids: list[int] = field(default_factory=list)
     point_ids: list[int] = field(default_factory=list)
     track_at: list[tuple[int, int]] = field(default_factory=list)  # (offset, length) per point
@@ -126,7 +130,7 @@ def _images(r: _Reader, index: ModelIndex) -> None:
         image_id, *pose, camera_id = r.unpack("I7dI", "an image")
         start = r.pos
         r.name_string("an image name")
-        name = bytes(r.data[start:r.pos - 1]).decode("utf-8", "replace")
+        name = bytes(r.data[start : r.pos - 1]).decode("utf-8", "replace")
         count = r.count("Q", 24, "image points")
         index.images[image_id] = (camera_id, name, tuple(pose), r.pos, count)
         index.image_ids.append(image_id)
@@ -165,8 +169,13 @@ def _frames(r: _Reader, index: ModelIndex) -> None:
         index.frames.append((frame_id, rig_id, tuple(pose), data_ids))
 
 
-_WALKERS = {"cameras.bin": _cameras, "images.bin": _images, "points3D.bin": _points,
-            "rigs.bin": _rigs, "frames.bin": _frames}
+_WALKERS = {
+    "cameras.bin": _cameras,
+    "images.bin": _images,
+    "points3D.bin": _points,
+    "rigs.bin": _rigs,
+    "frames.bin": _frames,
+}
 
 
 def check_binary_model(folder: Path) -> list[str]:
@@ -222,15 +231,21 @@ def _duplicates(ids: list[int], what: str, file: str) -> list[str]:
 
 
 def _references(index: ModelIndex) -> list[str]:
-    problems = (_duplicates(index.cameras, "camera", "cameras.bin") + _duplicates(index.image_ids, "image", "images.bin")
-                + _duplicates(index.point_ids, "3D point", "points3D.bin") + _duplicates(index.rig_ids, "rig", "rigs.bin")
-                + _duplicates([f[0] for f in index.frames], "frame", "frames.bin"))
+    problems = (
+        _duplicates(index.cameras, "camera", "cameras.bin")
+        + _duplicates(index.image_ids, "image", "images.bin")
+        + _duplicates(index.point_ids, "3D point", "points3D.bin")
+        + _duplicates(index.rig_ids, "rig", "rigs.bin")
+        + _duplicates([f[0] for f in index.frames], "frame", "frames.bin")
+    )
     if problems:
         return problems
     cameras = set(index.cameras)
     for image_id, (camera_id, name, *_rest) in index.images.items():
         if camera_id not in cameras:
-            return [f"images.bin: image {image_id} ({name}) refers to camera {camera_id}, which cameras.bin does not hold"]
+            return [
+                f"images.bin: image {image_id} ({name}) refers to camera {camera_id}, which cameras.bin does not hold"
+            ]
     for rig_id, members in index.rigs.items():
         for kind, sensor_id, _ in members:
             if kind == CAMERA_SENSOR and sensor_id not in cameras:
@@ -243,8 +258,10 @@ def _references(index: ModelIndex) -> list[str]:
             if kind != CAMERA_SENSOR:
                 continue
             if sensor_id not in rig_cameras:
-                return [f"frames.bin: frame {frame_id} holds an image of camera {sensor_id}, which its rig "
-                        f"{rig_id} does not have"]
+                return [
+                    f"frames.bin: frame {frame_id} holds an image of camera {sensor_id}, which its rig "
+                    f"{rig_id} does not have"
+                ]
             if data_id not in index.images:
                 return [f"frames.bin: frame {frame_id} refers to image {data_id}, which images.bin does not hold"]
     return _observation_references(index)
@@ -279,8 +296,10 @@ def _observation_references(index: ModelIndex) -> list[str]:
         known = np.isin(real, point_ids)
         if not known.all():
             owner = np.repeat(np.arange(len(ids)), counts)[named != NO_POINT][~known][0]
-            return [f"images.bin: image {ids[owner]} ({infos[owner][1]}) observes 3D point {real[~known][0]}, "
-                    "which points3D.bin does not hold"]
+            return [
+                f"images.bin: image {ids[owner]} ({infos[owner][1]}) observes 3D point {real[~known][0]}, "
+                "which points3D.bin does not hold"
+            ]
     if not index.track_at:
         return []
     t_starts = np.array([a for a, _ in index.track_at], dtype=np.int64)
@@ -292,17 +311,23 @@ def _observation_references(index: ModelIndex) -> list[str]:
     found = (slot < len(ids)) & (ids[np.minimum(slot, len(ids) - 1)] == image)
     if not found.all():
         k = np.flatnonzero(~found)[0]
-        return [f"points3D.bin: 3D point {owner_point[k]}'s track refers to image {image[k]}, which images.bin "
-                "does not hold"]
+        return [
+            f"points3D.bin: 3D point {owner_point[k]}'s track refers to image {image[k]}, which images.bin "
+            "does not hold"
+        ]
     if (keypoint >= counts[slot]).any():
         k = np.flatnonzero(keypoint >= counts[slot])[0]
-        return [f"points3D.bin: 3D point {owner_point[k]}'s track refers to keypoint {keypoint[k]} of image "
-                f"{image[k]} ({infos[slot[k]][1]}), which has {counts[slot[k]]}"]
+        return [
+            f"points3D.bin: 3D point {owner_point[k]}'s track refers to keypoint {keypoint[k]} of image "
+            f"{image[k]} ({infos[slot[k]][1]}), which has {counts[slot[k]]}"
+        ]
     back = _gather(index.images_data, starts[slot] + 24 * keypoint + 16, 8).copy().view("<u8").ravel()
     if (back != owner_point).any():
         k = np.flatnonzero(back != owner_point)[0]
-        return [f"points3D.bin: 3D point {owner_point[k]}'s track names keypoint {keypoint[k]} of image {image[k]}, "
-                f"which images.bin gives to 3D point {back[k] if back[k] != NO_POINT else 'none'}"]
+        return [
+            f"points3D.bin: 3D point {owner_point[k]}'s track names keypoint {keypoint[k]} of image {image[k]}, "
+            f"which images.bin gives to 3D point {back[k] if back[k] != NO_POINT else 'none'}"
+        ]
     return []
 
 
@@ -348,9 +373,11 @@ def pose_copies(folder: Path) -> PoseCopies:
             compared += 1
             scale = max(1.0, float(np.linalg.norm(expected[4:])))
             if angle > POSE_ROTATION_TOL_DEG or shift > POSE_TRANSLATION_TOL * scale:
-                bad.append(f"image {image_id} ({name}): images.bin and frames.bin give poses {angle:.3g} deg and "
-                           f"{shift:.3g} apart (t = ({', '.join(f'{v:.2f}' for v in stored[4:])}) against "
-                           f"({', '.join(f'{v:.2f}' for v in expected[4:])}))")
+                bad.append(
+                    f"image {image_id} ({name}): images.bin and frames.bin give poses {angle:.3g} deg and "
+                    f"{shift:.3g} apart (t = ({', '.join(f'{v:.2f}' for v in stored[4:])}) against "
+                    f"({', '.join(f'{v:.2f}' for v in expected[4:])}))"
+                )
     return PoseCopies(compared, bad)
 
 
@@ -367,8 +394,14 @@ def _pose_problem(pose: tuple) -> str | None:
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:

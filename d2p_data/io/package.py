@@ -65,9 +65,11 @@ def write_tarball(path: Path, top: str, files: dict[str, bytes | Path]) -> None:
     """Write `files` (relative name -> bytes or a file) under the folder `top` in a .tar.gz."""
     dirs = {str(parent) for name in files for parent in PurePosixPath(name).parents if str(parent) != "."}
     entries = sorted([(d, None) for d in dirs] + list(files.items()), key=lambda kv: kv[0])
-    with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0,
-                                                compresslevel=6) as gz, \
-            tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar:
+    with (
+        open(path, "wb") as raw,
+        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
+        tarfile.open(fileobj=gz, mode="w", format=tarfile.PAX_FORMAT) as tar,
+    ):
         tar.addfile(_info(top, 0, True))
         for name, data in entries:
             member = f"{top}/{name}"
@@ -126,9 +128,11 @@ def check_stream(tarball: Path, budget: int) -> tuple[str | None, int]:
     try:
         for m in stream.members():
             if m.isfile() and m.size > budget:
-                return (f"member refused: {m.name} ({m.size} bytes) would take the package past {budget} bytes "
-                        f"unpacked ({MAX_EXPANSION}x the tarball's size, at least {MIN_BUDGET_BYTES >> 20} MiB)",
-                        stream.count)
+                return (
+                    f"member refused: {m.name} ({m.size} bytes) would take the package past {budget} bytes "
+                    f"unpacked ({MAX_EXPANSION}x the tarball's size, at least {MIN_BUDGET_BYTES >> 20} MiB)",
+                    stream.count,
+                )
     except StreamError as exc:
         return str(exc), stream.count
     except OSError as exc:
@@ -136,8 +140,9 @@ def check_stream(tarball: Path, budget: int) -> tuple[str | None, int]:
     return None, stream.count
 
 
-def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES,
-                max_total: int = MAX_TOTAL_BYTES) -> UnpackReport:
+def safe_unpack(
+    tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES, max_total: int = MAX_TOTAL_BYTES
+) -> UnpackReport:
     """Unpack regular files and folders only; every refused member is reported, none written.
 
     The whole file is first read as a stream (io/tar_stream.py): a file that is not one intact
@@ -182,8 +187,10 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
             seen.add(m.name)
             if listed is None:
                 if inner != MANIFEST_FILE or len(parts) != 2:
-                    problems.append(f"the first file is {m.name}, not {MANIFEST_FILE}: the package is "
-                                    "not in the published format; nothing was unpacked")
+                    problems.append(
+                        f"the first file is {m.name}, not {MANIFEST_FILE}: the package is "
+                        "not in the published format; nothing was unpacked"
+                    )
                     break
                 if m.size > MAX_MANIFEST_BYTES:
                     problems.append(f"{MANIFEST_FILE} of {m.size} bytes refused")
@@ -192,14 +199,15 @@ def safe_unpack(tarball: Path, dest: Path, *, max_member: int = MAX_MEMBER_BYTES
                 problems.append(f"member not listed in {MANIFEST_FILE} refused: {m.name}")
                 continue
             if m.size > max_member or written + m.size > budget:
-                problems.append(f"member refused: {m.name} ({m.size} bytes) would take the package past "
-                                f"{budget} bytes unpacked ({MAX_EXPANSION}x the tarball's size, at least "
-                                f"{MIN_BUDGET_BYTES >> 20} MiB)")
+                problems.append(
+                    f"member refused: {m.name} ({m.size} bytes) would take the package past "
+                    f"{budget} bytes unpacked ({MAX_EXPANSION}x the tarball's size, at least "
+                    f"{MIN_BUDGET_BYTES >> 20} MiB)"
+                )
                 break
             free = shutil.disk_usage(dest).free
             if m.size + FREE_SPACE_RESERVE > free:
-                problems.append(f"not enough free space to unpack {m.name} ({m.size} bytes, {free} free "
-                                f"in {dest})")
+                problems.append(f"not enough free space to unpack {m.name} ({m.size} bytes, {free} free in {dest})")
                 break
             if target.exists() or (target.parent.exists() and not target.parent.is_dir()):
                 problems.append(f"member names a folder and a file: {m.name}")

@@ -21,6 +21,7 @@ from pathlib import Path, PureWindowsPath
 
 from ..errors import InputError
 from ..protocol import IMAGES_DIR
+from .fsutil import require_regular_file
 
 CONFIG_FILE = "d2p_benchmark.json"
 POSE_SUFFIXES = ("_R", "_T", "_K", "_size", "_K_orig", "_size_orig")
@@ -126,8 +127,9 @@ def write_matches_h5(path: Path, matches: dict, attrs: dict) -> None:
     """A matches file: float32 rows [x1, y1, x2, y2] per pair, `attrs` in its metadata group."""
     import numpy as np
 
-    _write_h5(path, ((pair_dataset_name(a, b), np.asarray(m).astype(np.float32)) for (a, b), m in matches.items()),
-              attrs)
+    _write_h5(
+        path, ((pair_dataset_name(a, b), np.asarray(m).astype(np.float32)) for (a, b), m in matches.items()), attrs
+    )
 
 
 # No matcher gives more correspondences than this for one pair (D2P uses at most 2048; SIFT at
@@ -140,18 +142,18 @@ def open_h5(path: Path, what: str):
     before open() (it would block or never end), a file that is not HDF5 is one input error."""
     import h5py
 
-    from .fsutil import require_regular_file
-
     require_regular_file(path, what)
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        raise InputError(f"is not a readable HDF5 file ({str(exc).split('(')[0].strip() or exc})", path=path,
-                         hint=f"write the {what} with h5py (docs/eval.md)") from None
+        raise InputError(
+            f"is not a readable HDF5 file ({str(exc).split('(')[0].strip() or exc})",
+            path=path,
+            hint=f"write the {what} with h5py (docs/eval.md)",
+        ) from None
 
 
-def read_matches_h5(path: Path, pairs: list[tuple[str, str]],
-                    sizes: dict[str, tuple[int, int]] | None = None) -> dict:
+def read_matches_h5(path: Path, pairs: list[tuple[str, str]], sizes: dict[str, tuple[int, int]] | None = None) -> dict:
     """(name1, name2) -> (N, 4) float64 [x1, y1, x2, y2] for every pair, whichever key spelling
     and order the file uses (a score column is dropped); an input error for a missing pair, a
     dataset of another shape or size (checked from its header, before it is read) and, with
@@ -163,8 +165,11 @@ def read_matches_h5(path: Path, pairs: list[tuple[str, str]],
         for a, b in pairs:
             dataset, swapped = pair_dataset(fh, a, b)
             if dataset is None:
-                raise InputError(f"holds no matches for pair {a} {b}", path=path,
-                                 hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg")
+                raise InputError(
+                    f"holds no matches for pair {a} {b}",
+                    path=path,
+                    hint="datasets must be named '<key1>-<key2>' with keys like images\\name.jpg",
+                )
             shape = getattr(dataset, "shape", None)
             if shape is None or len(shape) != 2 or shape[1] not in (4, 5):
                 raise InputError(f"matches of {a} {b} have shape {shape}, expected (N, 4) or (N, 5)", path=path)
@@ -172,18 +177,33 @@ def read_matches_h5(path: Path, pairs: list[tuple[str, str]],
             if sizes is not None and a in sizes and b in sizes:
                 limit = min(limit, *(w * h for w, h in (sizes[a], sizes[b])))
             if shape[0] > limit:
-                raise InputError(f"declares {shape[0]} matches for pair {a} {b}, more than the {limit} its images' "
-                                 "pixels (or any matcher) can give", path=path)
+                raise InputError(
+                    f"declares {shape[0]} matches for pair {a} {b}, more than the {limit} its images' "
+                    "pixels (or any matcher) can give",
+                    path=path,
+                )
             m = np.asarray(dataset, dtype=np.float64)
             m = m[:, [2, 3, 0, 1]] if swapped else m[:, :4]
             if sizes is not None and a in sizes and b in sizes and len(m):
                 (w1, h1), (w2, h2) = sizes[a], sizes[b]
-                inside = (np.isfinite(m).all(axis=1) & (m[:, 0] >= 0) & (m[:, 0] <= w1) & (m[:, 1] >= 0)
-                          & (m[:, 1] <= h1) & (m[:, 2] >= 0) & (m[:, 2] <= w2) & (m[:, 3] >= 0) & (m[:, 3] <= h2))
+                inside = (
+                    np.isfinite(m).all(axis=1)
+                    & (m[:, 0] >= 0)
+                    & (m[:, 0] <= w1)
+                    & (m[:, 1] >= 0)
+                    & (m[:, 1] <= h1)
+                    & (m[:, 2] >= 0)
+                    & (m[:, 2] <= w2)
+                    & (m[:, 3] >= 0)
+                    & (m[:, 3] <= h2)
+                )
                 if not inside.all():
                     row = m[np.flatnonzero(~inside)[0]]
-                    raise InputError(f"{int((~inside).sum())} matches of pair {a} {b} lie outside their images "
-                                     f"({w1}x{h1}, {w2}x{h2}), e.g. [{', '.join(f'{v:g}' for v in row)}]", path=path,
-                                     hint="matches are pixel coordinates [x1, y1, x2, y2] in the undistorted images")
+                    raise InputError(
+                        f"{int((~inside).sum())} matches of pair {a} {b} lie outside their images "
+                        f"({w1}x{h1}, {w2}x{h2}), e.g. [{', '.join(f'{v:g}' for v in row)}]",
+                        path=path,
+                        hint="matches are pixel coordinates [x1, y1, x2, y2] in the undistorted images",
+                    )
             out[(a, b)] = m
     return out

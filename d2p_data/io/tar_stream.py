@@ -31,9 +31,13 @@ BLOCK = 512
 _CHUNK = 1 << 20
 GZIP_MAGIC = b"\x1f\x8b\x08"
 # What a file named .tar.gz may really be, by its first bytes.
-_OTHER_FORMATS = ((b"\xfd7zXZ\x00", "xz-compressed"), (b"BZh", "bzip2-compressed"),
-                  (b"\x28\xb5\x2f\xfd", "zstd-compressed"), (b"PK\x03\x04", "a zip file"),
-                  (b"\x1f\x8b", "gzip with an unknown compression method"))
+_OTHER_FORMATS = (
+    (b"\xfd7zXZ\x00", "xz-compressed"),
+    (b"BZh", "bzip2-compressed"),
+    (b"\x28\xb5\x2f\xfd", "zstd-compressed"),
+    (b"PK\x03\x04", "a zip file"),
+    (b"\x1f\x8b", "gzip with an unknown compression method"),
+)
 # A GNU long name or link, or a block of PAX records: real ones are a few hundred bytes.
 MAX_META_BYTES = 64 << 10
 # The published format's names are short and shallow (<scene>/masks/<name>.png).
@@ -68,8 +72,17 @@ class Member:
         return self.kind == "dir"
 
 
-_KINDS = {b"0": "file", b"\0": "file", b"7": "file", b"5": "dir", b"2": "symlink", b"1": "hardlink",
-          b"3": "special", b"4": "special", b"6": "special"}
+_KINDS = {
+    b"0": "file",
+    b"\0": "file",
+    b"7": "file",
+    b"5": "dir",
+    b"2": "symlink",
+    b"1": "hardlink",
+    b"3": "special",
+    b"4": "special",
+    b"6": "special",
+}
 _NO_DATA = ("dir", "symlink", "hardlink")  # POSIX: no data records follow these headers
 _PAX, _LONG_NAME, _LONG_LINK = (b"x", b"X"), b"L", b"K"
 
@@ -89,8 +102,10 @@ class _Gzip:
             if not self._pending:
                 self._pending = self._fh.read(_CHUNK)
                 if not self._pending:
-                    raise StreamError("truncated: the gzip stream is cut short (its CRC and size trailer is "
-                                      "missing); download the package again")
+                    raise StreamError(
+                        "truncated: the gzip stream is cut short (its CRC and size trailer is "
+                        "missing); download the package again"
+                    )
             try:
                 out = self._z.decompress(self._pending, _CHUNK)
             except zlib.error as exc:
@@ -98,8 +113,10 @@ class _Gzip:
             self._pending = self._z.unconsumed_tail
             self.produced += len(out)
             if self.produced > self._limit:
-                raise StreamError(f"unpacks to more than {self._limit} bytes, past what a package of this size "
-                                  "may hold (a decompression bomb?)")
+                raise StreamError(
+                    f"unpacks to more than {self._limit} bytes, past what a package of this size "
+                    "may hold (a decompression bomb?)"
+                )
             self._buf += out
 
     def read(self, n: int) -> bytes:
@@ -167,16 +184,16 @@ def _text(raw: bytes, what: str) -> str:
 def _pax_records(data: bytes) -> dict[str, str]:
     """PAX extended header records, 'LEN KEY=VALUE\\n' each."""
     out, pos = {}, 0
-    while pos < len(data) and data[pos:pos + 1] != b"\0":
+    while pos < len(data) and data[pos : pos + 1] != b"\0":
         space = data.find(b" ", pos, pos + 20)
         try:
             length = int(data[pos:space]) if space > pos else 0
         except ValueError:
             length = 0
-        record = data[pos:pos + length]
+        record = data[pos : pos + length]
         if length <= space - pos + 1 or len(record) < length or not record.endswith(b"\n") or b"=" not in record:
             raise StreamError("a PAX header holds a malformed record")
-        key, _, value = record[space - pos + 1:-1].partition(b"=")
+        key, _, value = record[space - pos + 1 : -1].partition(b"=")
         out[_text(key, "PAX key")] = _text(value, "PAX value")
         pos += length
     return out
@@ -202,12 +219,16 @@ class TarStream:
             self._gz = _Gzip(fh, self.max_bytes)
             yield from self._walk()
             if not self._gz.rest_is_zeros():
-                raise StreamError("data after the tar's end-of-archive blocks (two tars in one stream, or "
-                                  "bytes added): the package format is one tar")
+                raise StreamError(
+                    "data after the tar's end-of-archive blocks (two tars in one stream, or "
+                    "bytes added): the package format is one tar"
+                )
             after = self._gz.trailing_bytes()
             if after:
-                raise StreamError(f"{after} bytes after the end of the gzip stream (a second stream or appended "
-                                  "bytes): the package format is one gzip stream")
+                raise StreamError(
+                    f"{after} bytes after the end of the gzip stream (a second stream or appended "
+                    "bytes): the package format is one gzip stream"
+                )
 
     def read(self, n: int) -> bytes:
         """Up to n bytes of the current member's data."""
@@ -220,8 +241,9 @@ class TarStream:
 
     def _cut(self):
         m = self._current
-        raise StreamError(f"truncated member {m.name}: the tar ends {self._left} bytes before the end of its "
-                          f"{m.size} bytes")
+        raise StreamError(
+            f"truncated member {m.name}: the tar ends {self._left} bytes before the end of its {m.size} bytes"
+        )
 
     def _skip_rest(self) -> None:
         while self._left:
@@ -237,8 +259,11 @@ class TarStream:
             self._skip_rest()
             block = self._gz.read(BLOCK)
             if len(block) < BLOCK:
-                raise StreamError("truncated: the tar ends without its end-of-archive blocks" if not block
-                                  else "truncated: the tar ends inside a member header")
+                raise StreamError(
+                    "truncated: the tar ends without its end-of-archive blocks"
+                    if not block
+                    else "truncated: the tar ends inside a member header"
+                )
             if not any(block):
                 return
             if not _checksum_ok(block):
@@ -274,8 +299,10 @@ class TarStream:
             self._check_name(name)
             self.count += 1
             if self.count > self.max_members:
-                raise StreamError(f"more than {self.max_members} members (files, folders and links together), "
-                                  "more than a package of this size holds; refused before unpacking")
+                raise StreamError(
+                    f"more than {self.max_members} members (files, folders and links together), "
+                    "more than a package of this size holds; refused before unpacking"
+                )
             if kind in _NO_DATA and size:
                 raise StreamError(f"{name}: a {kind} member declaring {size} bytes of data")
             linkname = pax.get("linkpath") or long_link or _text(block[157:257].split(b"\0", 1)[0], "link name")
@@ -297,8 +324,7 @@ class TarStream:
     @staticmethod
     def _check_name(name: str) -> None:
         if len(name.encode()) > MAX_NAME_BYTES:
-            raise StreamError(f"a member name of {len(name.encode())} bytes (at most {MAX_NAME_BYTES}): "
-                              f"{name[:60]}...")
+            raise StreamError(f"a member name of {len(name.encode())} bytes (at most {MAX_NAME_BYTES}): {name[:60]}...")
         if name.count("/") >= MAX_NAME_DEPTH:
             raise StreamError(f"a member {name.count('/')} folders deep (at most {MAX_NAME_DEPTH}): {name[:60]}...")
 

@@ -94,14 +94,24 @@ class DecodedFrame:
         SDR BT.709 (io/colour.py), an untagged stream read with the matrix its size implies."""
         frame = self.frame
         if colour is not None and colour.hdr:
-            signal = frame.reformat(width=width, height=height, format="rgb48le", interpolation="AREA",  # type: ignore[attr-defined]
-                                    src_colorspace=swscale_matrix(colour),
-                                    src_color_range=1 if colour.range_used == "tv" else 2).to_ndarray()
+            signal = frame.reformat(
+                width=width,
+                height=height,
+                format="rgb48le",
+                interpolation="AREA",  # type: ignore[attr-defined]
+                src_colorspace=swscale_matrix(colour),
+                src_color_range=1 if colour.range_used == "tv" else 2,
+            ).to_ndarray()
             return np.ascontiguousarray(hdr_to_sdr(signal, colour)[..., ::-1])
         if colour is not None and colour.matrix == "unknown" and colour.matrix_used != "smpte170m":
             # swscale's default for an untagged stream is BT.601, right for SD only
-            return frame.reformat(width=width, height=height, format="bgr24", interpolation="AREA",  # type: ignore[attr-defined]
-                                  src_colorspace=swscale_matrix(colour)).to_ndarray()
+            return frame.reformat(
+                width=width,
+                height=height,
+                format="bgr24",
+                interpolation="AREA",  # type: ignore[attr-defined]
+                src_colorspace=swscale_matrix(colour),
+            ).to_ndarray()
         if (width, height) == (frame.width, frame.height):  # type: ignore[attr-defined]
             return frame.to_ndarray(format="bgr24")  # type: ignore[attr-defined]
         return frame.reformat(width=width, height=height, format="bgr24", interpolation="AREA").to_ndarray()  # type: ignore[attr-defined]
@@ -115,9 +125,12 @@ RIGHT_ANGLE_TOLERANCE_DEG = 0.5
 def _normalise_rotation(degrees: float, path: Path) -> int:
     quarters = round(degrees / 90.0)
     if abs(degrees - 90.0 * quarters) > RIGHT_ANGLE_TOLERANCE_DEG:
-        raise InputError(f"its display matrix turns the picture by {degrees:g} degrees, not a right angle; only 0, "
-                         "90, 180 and 270 are applied", path=path,
-                         hint="re-encode the video upright (or with a right-angle rotation)")
+        raise InputError(
+            f"its display matrix turns the picture by {degrees:g} degrees, not a right angle; only 0, "
+            "90, 180 and 270 are applied",
+            path=path,
+            hint="re-encode the video upright (or with a right-angle rotation)",
+        )
     return int(quarters) % 4 * 90
 
 
@@ -187,7 +200,9 @@ def _probe(path: Path) -> VideoInfo:
         except av.error.FFmpegError as exc:
             raise InputError(f"video stream cannot be decoded ({exc.strerror or exc})", path=path) from None
         if first is None:
-            raise InputError("video stream holds no decodable frame", path=path, hint="the file is corrupt or truncated")
+            raise InputError(
+                "video stream holds no decodable frame", path=path, hint="the file is corrupt or truncated"
+            )
         rotation = _normalise_rotation(first.rotation or 0, path)
         colour = read_tags(first, stream.codec_context)
         check_supported(colour, has_dolby_vision(first), path)
@@ -213,8 +228,9 @@ def _time_of(pts: int | None, stream) -> float | None:
     return pts * float(stream.time_base) if pts is not None and stream.time_base else None
 
 
-def iter_frames(path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None = None,
-                threads: int | None = None, stop=None) -> Iterator[DecodedFrame]:
+def iter_frames(
+    path: Path, segment: Segment = WHOLE_STREAM, *, t0: float | None = None, threads: int | None = None, stop=None
+) -> Iterator[DecodedFrame]:
     """Decode the frames of `segment` (default: all) in presentation order, each with its time
     (s) relative to t0 (default: the first decoded frame) and its index within the segment.
 
@@ -319,11 +335,11 @@ def _nal_units(data: bytes, codec: str, extradata: bytes | None) -> Iterator[byt
         size = (extradata[where] & 3) + 1
         pos = 0
         while pos + size < len(data):
-            length = int.from_bytes(data[pos:pos + size], "big")
+            length = int.from_bytes(data[pos : pos + size], "big")
             pos += size
             if length == 0 or pos + length > len(data):
                 return
-            yield data[pos:pos + length]
+            yield data[pos : pos + length]
             pos += length
         return
     parts = data.split(b"\x00\x00\x01")
@@ -371,8 +387,13 @@ def split_at_keyframes(path: Path, parts: int) -> list[Segment]:
         for k in range(1, parts):
             container.seek(begin + stream.duration * k // parts, stream=stream, backward=True)
             packet = next(iter(container.demux(stream)), None)
-            if (packet is None or packet.pts is None or not packet.is_keyframe or packet.pts <= begin
-                    or not is_idr_packet(bytes(packet), codec, extradata)):
+            if (
+                packet is None
+                or packet.pts is None
+                or not packet.is_keyframe
+                or packet.pts <= begin
+                or not is_idr_packet(bytes(packet), codec, extradata)
+            ):
                 continue
             if not cuts or packet.pts > cuts[-1]:
                 cuts.append(packet.pts)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..errors import D2PError, InputError
 from ..io.fsutil import atomic_dir, atomic_write_text, check_replaceable_dir, is_inside, mark_owned, private_temp_dir
+from ..io.package import safe_unpack
 from ..log import format_duration, get_logger, progress
 from ..scene import TARBALL_SUFFIXES, SceneDir, find_scene_dirs, path_kind
 from ..stages import STAGE_NAMES
@@ -38,8 +39,11 @@ def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
     root = Path(root)
     folders = [scene.root for scene in find_scene_dirs(root)]
     if not folders:
-        raise InputError("holds no scene folder (<category>/<scene>/scene.json)", path=root,
-                         hint="give a dataset root built by 'd2p-data build' or 'ingest --out'")
+        raise InputError(
+            "holds no scene folder (<category>/<scene>/scene.json)",
+            path=root,
+            hint="give a dataset root built by 'd2p-data build' or 'ingest --out'",
+        )
     rows, costs = [], {}
     for folder in progress(folders, desc="report: scenes", unit="scene"):
         scene = SceneDir(folder)
@@ -52,37 +56,54 @@ def render_dataset(root: Path, *, scenes_too: bool = True) -> Path:
         except Exception as exc:  # noqa: BLE001 - one broken scene is a row, the others are still shown
             log.debug("report: %s could not be read", rel, exc_info=True)
             reason = exc.one_line() if isinstance(exc, D2PError) else f"could not be read: {exc}"
-            rows.append(f"<tr data-scene='{esc(rel)}'><td></td><td>{esc(rel)}</td>{'<td></td>' * 5}"
-                        f"<td><span class='verdict failed'>unreadable</span><div class='muted reason'>"
-                        f"{esc(reason)}</div></td></tr>")
+            rows.append(
+                f"<tr data-scene='{esc(rel)}'><td></td><td>{esc(rel)}</td>{'<td></td>' * 5}"
+                f"<td><span class='verdict failed'>unreadable</span><div class='muted reason'>"
+                f"{esc(reason)}</div></td></tr>"
+            )
             continue
         cover = scene.report_assets_dir / "cover.jpg"
-        img = f"<img src='{asset_url(f'{rel}/report/assets/cover.jpg')}' alt='{esc(facts.name)}'>" if cover.is_file() else ""
+        img = (
+            f"<img src='{asset_url(f'{rel}/report/assets/cover.jpg')}' alt='{esc(facts.name)}'>"
+            if cover.is_file()
+            else ""
+        )
         s = facts.summary
-        figures = [s.get("stats.frames.kept"), s.get("stats.sfm.registered"), s.get("stats.gate.error_after"),
-                   s.get("stats.pairs.pairs"), s.get("anonymisation.applied")]
+        figures = [
+            s.get("stats.frames.kept"),
+            s.get("stats.sfm.registered"),
+            s.get("stats.gate.error_after"),
+            s.get("stats.pairs.pairs"),
+            s.get("anonymisation.applied"),
+        ]
         cells = "".join(f"<td class='num'>{'' if v is None else esc(fmt(v))}</td>" for v in figures)
-        rows.append(f"<tr data-scene='{esc(facts.name)}'><td>{img}</td><td><a href='{asset_url(f'{rel}/report/index.html')}'>"
-                    f"{esc(facts.name)}</a><div class='muted'>{esc(facts.category)}</div></td>{cells}"
-                    f"<td><span class='verdict {esc(facts.verdict_class)}'>{esc(facts.verdict)}</span>"
-                    f"<div class='muted reason'>{esc(facts.verdict_reason)}</div></td></tr>")
+        rows.append(
+            f"<tr data-scene='{esc(facts.name)}'><td>{img}</td><td><a href='{asset_url(f'{rel}/report/index.html')}'>"
+            f"{esc(facts.name)}</a><div class='muted'>{esc(facts.category)}</div></td>{cells}"
+            f"<td><span class='verdict {esc(facts.verdict_class)}'>{esc(facts.verdict)}</span>"
+            f"<div class='muted reason'>{esc(facts.verdict_reason)}</div></td></tr>"
+        )
     done = sum(1 for r in rows if "class='verdict ok'" in r)
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 {GENERATOR_META}
 <title>{esc(root.resolve().name)}: d2p-data dataset</title><style>{STYLE}
-td img {{ width: 160px; border-radius: 4px; display: block; }} .reason {{ max-width: 520px; font-size: 12px; }}</style></head><body>
+td img {{ width: 160px; border-radius: 4px; display: block; }}
+.reason {{ max-width: 520px; font-size: 12px; }}</style></head><body>
 <header><h1>{esc(root.resolve().name)}</h1><span class="muted" data-figure="scenes">{len(rows)} scenes,
 {done} published</span></header>
 <main><section><table><tr><th></th><th>scene</th><th>frames kept</th><th>registered</th>
 <th>error after the gate (px)</th><th>pairs</th><th>people masked</th><th>verdict</th></tr>
-{''.join(rows)}</table></section>
+{"".join(rows)}</table></section>
 {_cost_table(costs)}</main></body></html>
 """
     path = root / DATASET_PAGE
     if path.exists() and not _is_our_page(path):
-        raise InputError(f"holds an {DATASET_PAGE} that d2p-data did not write; it is left as it is", path=path,
-                         hint="move it away to write the dataset page")
+        raise InputError(
+            f"holds an {DATASET_PAGE} that d2p-data did not write; it is left as it is",
+            path=path,
+            hint="move it away to write the dataset page",
+        )
     atomic_write_text(path, page)
     return path
 
@@ -105,24 +126,29 @@ def _cost_table(costs: dict[str, dict]) -> str:
         total = sum(c.seconds for c in scene_costs.values())
         peaks = [c.peak_rss_mb for c in scene_costs.values() if c.peak_rss_mb is not None]
         peak = f"{max(peaks) / 1024:.1f} GB" if peaks else ""
-        rows.append(f"<tr data-costs='{esc(rel)}'><td>{esc(rel)}</td>{''.join(cell(scene_costs.get(s)) for s in stages)}"
-                    f"<td class='num'>{esc(format_duration(total))}</td><td class='num'>{peak}</td></tr>")
+        rows.append(
+            f"<tr data-costs='{esc(rel)}'><td>{esc(rel)}</td>{''.join(cell(scene_costs.get(s)) for s in stages)}"
+            f"<td class='num'>{esc(format_duration(total))}</td><td class='num'>{peak}</td></tr>"
+        )
     sums = [sum(c[s].seconds for c in costs.values() if s in c) for s in stages]
-    rows.append("<tr data-costs='total'><th>all scenes</th>" + "".join(
-        f"<th class='num'>{esc(format_duration(v))}</th>" for v in sums)
-        + f"<th class='num'>{esc(format_duration(sum(sums)))}</th><th></th></tr>")
+    rows.append(
+        "<tr data-costs='total'><th>all scenes</th>"
+        + "".join(f"<th class='num'>{esc(format_duration(v))}</th>" for v in sums)
+        + f"<th class='num'>{esc(format_duration(sum(sums)))}</th><th></th></tr>"
+    )
     head = "".join(f"<th>{esc(s)}</th>" for s in stages)
-    return (f"<section><h2>Time per stage</h2><p class='muted'>Wall time of each stage's last run (under it, "
-            f"the process's peak memory while it ran); a stage skipped as unchanged keeps the time of the run "
-            f"that made its outputs.</p><table><tr><th>scene</th>{head}<th>total</th><th>peak memory</th></tr>"
-            f"{''.join(rows)}</table></section>")
+    return (
+        f"<section><h2>Time per stage</h2><p class='muted'>Wall time of each stage's last run (under it, "
+        f"the process's peak memory while it ran); a stage skipped as unchanged keeps the time of the run "
+        f"that made its outputs.</p><table><tr><th>scene</th>{head}<th>total</th><th>peak memory</th></tr>"
+        f"{''.join(rows)}</table></section>"
+    )
 
 
 def render_tarball(tarball: Path, out: Path) -> Path:
     """Unpack a scene tarball (safely, as validate does) and write its report to `out`: a new
     folder, or one an earlier report of this tool wrote (replaced as a whole); any other
     existing path is refused before anything is unpacked."""
-    from ..io.package import safe_unpack
 
     out = Path(out)
     check_replaceable_dir(out, "report folder")
@@ -131,8 +157,11 @@ def render_tarball(tarball: Path, out: Path) -> Path:
     with private_temp_dir("report") as work:
         unpacked = safe_unpack(Path(tarball), work)
         if unpacked.top is None or unpacked.problems:
-            raise InputError("not a valid scene tarball: " + "; ".join(unpacked.problems[:2] or ["no scene folder"]),
-                             path=tarball, hint="d2p-data validate tells what is wrong with it")
+            raise InputError(
+                "not a valid scene tarball: " + "; ".join(unpacked.problems[:2] or ["no scene folder"]),
+                path=tarball,
+                hint="d2p-data validate tells what is wrong with it",
+            )
         scene = SceneDir(work / unpacked.top)
         render_scene(scene)
         with atomic_dir(out) as tmp:

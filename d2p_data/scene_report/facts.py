@@ -16,18 +16,27 @@ from typing import Any
 import numpy as np
 
 from .. import protocol
+from ..compare import compare_poses
 from ..errors import InputError
+from ..ground_truth import load_ground_truth
+from ..io import colmap
 from ..io.frames_index import read_frames_index
 from ..log import get_logger
 from ..pose_uncertainty import uncertainty_summary
 from ..scene import SceneDir
+from ..stages import STAGE_NAMES
 from ..state import SceneState
 
 log = get_logger(__name__)
 
 # A frame's status in the strip, in pipeline order.
-KEPT, BLURRED, UNREGISTERED, REMOVED, PUBLISHED = "sampled", "dropped: blurred", "not registered", \
-    "removed by the gate", "published"
+KEPT, BLURRED, UNREGISTERED, REMOVED, PUBLISHED = (
+    "sampled",
+    "dropped: blurred",
+    "not registered",
+    "removed by the gate",
+    "published",
+)
 
 
 @dataclass(frozen=True)
@@ -100,7 +109,6 @@ def stage_rows(scene: SceneDir) -> list[StageRow]:
     and the report. A scene folder's state.json says what is current (a stage it does not list
     has not run since something upstream changed); an unpacked package has no state.json, and
     the stats its scene.json publishes tell."""
-    from ..stages import STAGE_NAMES
 
     state = SceneState.load(scene)
     stats = {} if scene.state_path.is_file() else scene.read_meta().get("stats", {})
@@ -110,8 +118,9 @@ def stage_rows(scene: SceneDir) -> list[StageRow]:
         recorded = stats.get(name, {})
         status = entry.get("status") or recorded.get("status") or "not run"
         shown = entry.get("stats") or {k: v for k, v in recorded.items() if k not in ("status", "reason")}
-        rows.append(StageRow(name, status, entry.get("seconds"), entry.get("reason") or recorded.get("reason") or "",
-                             shown))
+        rows.append(
+            StageRow(name, status, entry.get("seconds"), entry.get("reason") or recorded.get("reason") or "", shown)
+        )
     return rows
 
 
@@ -153,19 +162,27 @@ def frame_rows(scene: SceneDir) -> list[FrameRow]:
         else:
             rows.append(FrameRow(name, KEPT, "", image_error=per_image.get(name), **common))
     for record in index.get("dropped_blurred", []):
-        rows.append(FrameRow(record["name"], BLURRED, f"sharpness {record.get('sharpness_rel', 0):.2f} x its window's median",
-                             record.get("time_s"), record.get("sharpness_rel")))
+        rows.append(
+            FrameRow(
+                record["name"],
+                BLURRED,
+                f"sharpness {record.get('sharpness_rel', 0):.2f} x its window's median",
+                record.get("time_s"),
+                record.get("sharpness_rel"),
+            )
+        )
     if not index:  # a packaged scene: its published images are all there is
         rows = [FrameRow(n, PUBLISHED, "") for n in sorted(published)]
     return sorted(rows, key=lambda r: (r.time_s if r.time_s is not None else 0.0, r.name))
 
 
 def model_facts(scene: SceneDir) -> ModelFacts | None:
-    from ..io import colmap
 
-    for label, path in (("published model (sparse/, undistorted)", scene.sparse_dir),
-                        ("gated model (gated/)", scene.gated_model_dir),
-                        ("SfM model before the gate (colmap/model)", scene.sfm_model_dir)):
+    for label, path in (
+        ("published model (sparse/, undistorted)", scene.sparse_dir),
+        ("gated model (gated/)", scene.gated_model_dir),
+        ("SfM model before the gate (colmap/model)", scene.sfm_model_dir),
+    ):
         # a rejected scene keeps its model folders, empty
         if path.is_dir() and any((path / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
             try:
@@ -188,16 +205,22 @@ def model_facts(scene: SceneDir) -> ModelFacts | None:
             covis[i, j] = covis[j, i] = len(ids[i] & ids[j])
         covis[i, i] = len(ids[i])
     return ModelFacts(
-        label, names, np.array([poses[n][1] for n in names]).reshape(-1, 3),
-        np.array([poses[n][0] for n in names]).reshape(-1, 3, 3), xyz, tracks, colmap.triangulation_angles(recon),
+        label,
+        names,
+        np.array([poses[n][1] for n in names]).reshape(-1, 3),
+        np.array([poses[n][0] for n in names]).reshape(-1, 3, 3),
+        xyz,
+        tracks,
+        colmap.triangulation_angles(recon),
         np.concatenate([errors[n] for n in names]) if names else np.zeros(0),
-        {n: float(np.mean(errors[n])) if len(errors[n]) else 0.0 for n in names}, covis)
+        {n: float(np.mean(errors[n])) if len(errors[n]) else 0.0 for n in names},
+        covis,
+    )
 
 
 def distortion_curve(camera: dict, samples: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """How far a camera record's lens moves a point (px), by undistorted radius (px) from the
     principal point out to the farthest corner (colmap.radial_displacement)."""
-    from ..io import colmap
 
     return colmap.radial_displacement(camera, samples)
 
@@ -261,11 +284,13 @@ def anonymisation_facts(scene: SceneDir) -> dict[str, Any] | None:
     if not report:
         return None
     images = report.get("images", [])
-    return {"masked_fraction": {e["image"]: e["masked_fraction"] for e in images},
-            "kept": report.get("kept_for_review", []),
-            "regions": sum(len(e.get("regions", [])) for e in images),
-            "models": report.get("models", []),
-            "contact_sheet": scene.contact_sheet_path.is_file()}
+    return {
+        "masked_fraction": {e["image"]: e["masked_fraction"] for e in images},
+        "kept": report.get("kept_for_review", []),
+        "regions": sum(len(e.get("regions", [])) for e in images),
+        "models": report.get("models", []),
+        "contact_sheet": scene.contact_sheet_path.is_file(),
+    }
 
 
 def pairs_facts(scene: SceneDir) -> dict[str, Any] | None:
@@ -277,17 +302,18 @@ def pairs_facts(scene: SceneDir) -> dict[str, Any] | None:
         return {"pairs": [(a, b) for a, b, *_ in lines], "overlaps": [], "valid_pairs": None, "options": {}}
     rows = data.get("pairs", [])
     with_sigmas = all(isinstance(p.get(f), (int, float)) for p in rows for f in protocol.PAIR_SIGMA_FIELDS)
-    return {"pairs": [(p["image1"], p["image2"]) for p in rows],
-            "overlaps": [p["overlap"] for p in rows],
-            "rotation_sigma": [p["rotation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
-            "translation_sigma": [p["translation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
-            "uncertainty": uncertainty_summary(rows) if rows and with_sigmas else None,
-            "valid_pairs": data.get("valid_pairs"), "options": data.get("options", {})}
+    return {
+        "pairs": [(p["image1"], p["image2"]) for p in rows],
+        "overlaps": [p["overlap"] for p in rows],
+        "rotation_sigma": [p["rotation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
+        "translation_sigma": [p["translation_sigma_deg"] for p in rows] if rows and with_sigmas else [],
+        "uncertainty": uncertainty_summary(rows) if rows and with_sigmas else None,
+        "valid_pairs": data.get("valid_pairs"),
+        "options": data.get("options", {}),
+    }
 
 
 def ground_truth_facts(scene: SceneDir, model: ModelFacts | None, meta: dict) -> dict[str, Any] | None:
-    from ..compare import compare_poses
-    from ..ground_truth import load_ground_truth
 
     path = meta.get("ground_truth")
     if not path or model is None or not Path(path).is_file() or not scene.frames_index_path.is_file():
@@ -298,9 +324,13 @@ def ground_truth_facts(scene: SceneDir, model: ModelFacts | None, meta: dict) ->
         comparison = compare_poses(est, true)
     except Exception as exc:  # noqa: BLE001  (a ground truth that does not fit is a note)
         return {"error": str(exc)}
-    return {"names": list(comparison.names), "rotation_deg": comparison.rotation_error_deg.tolist(),
-            "position_rel": comparison.position_error.tolist(), "summary": comparison.summary(),
-            "file": str(path)}
+    return {
+        "names": list(comparison.names),
+        "rotation_deg": comparison.rotation_error_deg.tolist(),
+        "position_rel": comparison.position_error.tolist(),
+        "summary": comparison.summary(),
+        "file": str(path),
+    }
 
 
 def gather(scene: SceneDir) -> SceneFacts:
@@ -316,8 +346,22 @@ def gather(scene: SceneDir) -> SceneFacts:
     gate = _json(scene.gate_report_path) or {}
     cameras = [dict(c) for c in gate.get("cameras", [])]
     return SceneFacts(
-        name=meta.get("name", scene.name), category=meta.get("category", ""), root=scene.root, meta=meta,
-        verdict=text, verdict_reason=reason, verdict_class=css, stages=rows, summary=summary(meta, rows, frames), frames=frames,
-        model=model, cameras=cameras, published_cameras=meta.get("cameras", []),
-        anonymisation=anonymisation_facts(scene), pairs=pairs_facts(scene),
-        ground_truth=ground_truth_facts(scene, model, meta), notes=notes, crosscheck=_json(scene.crosscheck_path))
+        name=meta.get("name", scene.name),
+        category=meta.get("category", ""),
+        root=scene.root,
+        meta=meta,
+        verdict=text,
+        verdict_reason=reason,
+        verdict_class=css,
+        stages=rows,
+        summary=summary(meta, rows, frames),
+        frames=frames,
+        model=model,
+        cameras=cameras,
+        published_cameras=meta.get("cameras", []),
+        anonymisation=anonymisation_facts(scene),
+        pairs=pairs_facts(scene),
+        ground_truth=ground_truth_facts(scene, model, meta),
+        notes=notes,
+        crosscheck=_json(scene.crosscheck_path),
+    )

@@ -23,9 +23,17 @@ def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1,
     from matplotlib import rc_context
     from matplotlib.figure import Figure
 
-    style = {"svg.hashsalt": "d2p-report", "svg.fonttype": "none", "font.size": 9, "axes.spines.top": False,
-             "axes.spines.right": False, "axes.grid": True, "grid.color": "#e5e7eb", "grid.linewidth": 0.6,
-             "axes.axisbelow": True}
+    style = {
+        "svg.hashsalt": "d2p-report",
+        "svg.fonttype": "none",
+        "font.size": 9,
+        "axes.spines.top": False,
+        "axes.spines.right": False,
+        "axes.grid": True,
+        "grid.color": "#e5e7eb",
+        "grid.linewidth": 0.6,
+        "axes.axisbelow": True,
+    }
     with rc_context(style):
         fig = Figure(figsize=(width, height))
         axes = fig.subplots(1, ncols)
@@ -33,8 +41,9 @@ def _figure(path: Path, width: float = 6.4, height: float = 3.2, ncols: int = 1,
         # fixed margins, in inches: a layout engine measures every label again and again, and
         # took most of the report's time
         # (top: inches above the axes, for their titles and a figure title)
-        fig.subplots_adjust(left=0.85 / width, right=1 - 0.15 / width, bottom=0.55 / height,
-                            top=1 - top / height, wspace=0.28)
+        fig.subplots_adjust(
+            left=0.85 / width, right=1 - 0.15 / width, bottom=0.55 / height, top=1 - top / height, wspace=0.28
+        )
         fig.savefig(path, format="svg", dpi=150, metadata={"Date": None, "Creator": None})
 
 
@@ -91,8 +100,17 @@ def trajectory(model: ModelFacts, path: Path, max_points: int = 4000) -> None:
                 ax.scatter(pu[keep], pv[keep], s=0.6, c=MUTED, alpha=0.5, linewidths=0, rasterized=True)
             cu, cv = cams @ u, cams @ v
             ax.plot(cu, cv, "-", color=ACCENT, linewidth=0.8, alpha=0.6)
-            ax.quiver(cu, cv, looks @ u * arrow, looks @ v * arrow, angles="xy", scale_units="xy", scale=1,
-                      color=ACCENT, width=0.004)
+            ax.quiver(
+                cu,
+                cv,
+                looks @ u * arrow,
+                looks @ v * arrow,
+                angles="xy",
+                scale_units="xy",
+                scale=1,
+                color=ACCENT,
+                width=0.004,
+            )
             ax.scatter(cu, cv, s=10, c=ACCENT, zorder=3)
             for k in range(0, len(labels), step):
                 ax.annotate(labels[k], (cu[k], cv[k]), textcoords="offset points", xytext=(3, 3), fontsize=7)
@@ -105,7 +123,7 @@ def distortion(curves: list[tuple[str, np.ndarray, np.ndarray, float]], path: Pa
     """One curve per camera: (label, undistorted radius px, displacement px, half width px)."""
     with _figure(path, 6.4, 3.0) as (_fig, ax):
         for label, radius, moved, half_width in curves:
-            line, = ax.plot(radius, moved, label=label)
+            (line,) = ax.plot(radius, moved, label=label)
             ax.axvline(half_width, color=line.get_color(), linestyle=":", linewidth=0.8)
         ax.axhline(0.0, color="black", linewidth=0.6)
         ax.set_xlabel("radius from the principal point (px, undistorted; dotted: image edge)")
@@ -192,8 +210,10 @@ def ground_truth(names: list[str], rotation_deg: list[float], position_rel: list
         x = np.arange(len(names))
         labels = _frame_numbers(names)
         step = max(1, int(np.ceil(len(names) / 20)))
-        for ax, values, label in ((axes[0], rotation_deg, "rotation error (deg)"),
-                                  (axes[1], [100 * p for p in position_rel], "position error (% of the extent)")):
+        for ax, values, label in (
+            (axes[0], rotation_deg, "rotation error (deg)"),
+            (axes[1], [100 * p for p in position_rel], "position error (% of the extent)"),
+        ):
             ax.plot(x, values, "o-", color=ACCENT, markersize=3)
             ax.set_xticks(x[::step], labels[::step], fontsize=7)
             ax.set_xlabel("frame")
@@ -201,19 +221,34 @@ def ground_truth(names: list[str], rotation_deg: list[float], position_rel: list
             ax.set_ylim(bottom=0)
 
 
-def pair_sigmas(model: ModelFacts, pairs: list[tuple[str, str]], overlaps: Sequence[float],
-                rotation: Sequence[float], translation: Sequence[float], limit: float, path: Path) -> None:
+def pair_sigmas(
+    model: ModelFacts,
+    pairs: list[tuple[str, str]],
+    overlaps: Sequence[float],
+    rotation: Sequence[float],
+    translation: Sequence[float],
+    limit: float,
+    path: Path,
+) -> None:
     """Each kept pair's reference sigmas (log scale) against its overlap and its baseline (the
     distance of the two camera centres over the cameras' median distance to the scene)."""
     index = {n: k for k, n in enumerate(model.names)}
     centre = np.median(model.points, axis=0) if len(model.points) else model.centres.mean(axis=0)
     scale = float(np.median(np.linalg.norm(model.centres - centre, axis=1))) or 1.0
-    baseline = np.array([np.linalg.norm(model.centres[index[a]] - model.centres[index[b]]) / scale
-                         if a in index and b in index else np.nan for a, b in pairs])
+    baseline = np.array(
+        [
+            np.linalg.norm(model.centres[index[a]] - model.centres[index[b]]) / scale
+            if a in index and b in index
+            else np.nan
+            for a, b in pairs
+        ]
+    )
     rot, trans = np.maximum(np.asarray(rotation, float), 1e-6), np.maximum(np.asarray(translation, float), 1e-6)
     with _figure(path, 9.0, 3.2, ncols=2) as (_fig, axes):
-        for ax, x, label in ((axes[0], np.asarray(overlaps, float), "overlap"),
-                             (axes[1], baseline, "baseline / distance to the scene")):
+        for ax, x, label in (
+            (axes[0], np.asarray(overlaps, float), "overlap"),
+            (axes[1], baseline, "baseline / distance to the scene"),
+        ):
             ax.scatter(x, trans, s=10, c=ACCENT, label="translation direction", alpha=0.8)
             ax.scatter(x, rot, s=10, c=MUTED, marker="^", label="rotation", alpha=0.8)
             ax.axhline(limit, color=BAD, linewidth=1.0)

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import cameras, error_bars, protocol
 from ..gating import ErrorStats, GateOptions, error_stats, gate_model
 from ..io import colmap
 from ..io.frames_index import relative_sharpness
@@ -38,9 +39,7 @@ from ..io.fsutil import atomic_dir, atomic_write_json
 from ..log import get_logger
 from ..pose_uncertainty import uncertainty_summary
 from ..scene import SceneDir
-from .. import cameras, error_bars, protocol
 from .base import StageResult
-from .sfm import intrinsics_fixed
 
 log = get_logger(__name__)
 VERSION = 5  # 5: the principal point refined where the images constrain it, its sigma in the error bars
@@ -57,6 +56,12 @@ def frame_sharpness(scene: SceneDir) -> dict[str, float]:
     return relative_sharpness(scene.frames_index_path)
 
 
+def intrinsics_fixed(sfm_options: dict) -> bool:
+    """Whether sfm held the given intrinsics fixed (scene.json's recorded sfm options): the gate
+    then holds them too."""
+    return sfm_options.get("refine_intrinsics") is False
+
+
 def pose_uncertainty(recon, *, refine_focal: bool, refine_extra: bool) -> dict:
     """How well the model knows its relative poses, over every pair valid under the protocol's
     rule (before any sampling): median sigmas and the share less certain than the first
@@ -68,55 +73,106 @@ def pose_uncertainty(recon, *, refine_focal: bool, refine_extra: bool) -> dict:
     if not names:
         return {"pairs": 0}
     sigmas = colmap.relative_pose_sigmas(recon, names, refine_focal=refine_focal, refine_extra=refine_extra)
-    rows = [{"rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
-            for s in sigmas.pairs.values()]
+    rows = [
+        {"rotation_sigma_deg": s.rotation_deg, "translation_sigma_deg": s.translation_deg}
+        for s in sigmas.pairs.values()
+    ]
     return {**uncertainty_summary(rows), "residual_sigma_px": round(sigmas.residual_sigma_px, 4)}
 
 
 def run(scene: SceneDir, opts: GateOptions) -> StageResult:
     recon = colmap.read_model(scene.sfm_model_dir)
-    fixed = intrinsics_fixed(scene)
     meta = scene.read_meta()
     camera = next(iter(recon.cameras.values()))
     sfm_options = (meta.get("options") or {}).get("sfm") or {}
+    fixed = intrinsics_fixed(sfm_options)
     systematic = error_bars.systematic_deg(sfm_options, (camera.width, camera.height))
     systematic_px = error_bars.systematic_px(systematic, float(camera.mean_focal_length()))
     with colmap.colmap_log(scene.stage_log_path("gate")):
-        outcome = gate_model(recon, opts=opts, fixed=fixed, sharpness_rel=frame_sharpness(scene),
-                             systematic_px=systematic_px, rendered=error_bars.rendered(sfm_options))
-    recon, initial, current, removed, rejected = (outcome.model, outcome.initial, outcome.final, outcome.removed,
-                                                   outcome.rejected)
+        outcome = gate_model(
+            recon,
+            opts=opts,
+            fixed=fixed,
+            sharpness_rel=frame_sharpness(scene),
+            systematic_px=systematic_px,
+            rendered=error_bars.rendered(sfm_options),
+        )
+    recon, initial, current, removed, rejected = (
+        outcome.model,
+        outcome.initial,
+        outcome.final,
+        outcome.removed,
+        outcome.rejected,
+    )
     passed = rejected is None
-    uncertainty = pose_uncertainty(recon, refine_focal=opts.refine_focal and not fixed,
-                                   refine_extra=opts.refine_distortion and not fixed) if passed else None
+    uncertainty = (
+        pose_uncertainty(
+            recon, refine_focal=opts.refine_focal and not fixed, refine_extra=opts.refine_distortion and not fixed
+        )
+        if passed
+        else None
+    )
     checks = {c.camera_id: c.as_dict() for c in cameras.check_cameras(recon)}
-    report = {"passed": passed, "threshold_px": opts.max_mean_error, "error": "undistorted (published) model",
-              "initial": initial.as_dict(), "final": current.as_dict(), "removed": removed, "steps": outcome.steps,
-              "rejected": rejected, "intrinsics_fixed": fixed, "principal_point": outcome.principal_point,
-              "systematic_deg": round(systematic, 8),
-              "pose_uncertainty": uncertainty,
-              # The distorted cameras the published PINHOLE ones are made from, with the rule's
-              # verdict: validate checks the rule again from these parameters.
-              "cameras": [{**c, "check": checks[c["camera_id"]]} for c in colmap.camera_summaries(recon)
-                          if c["camera_id"] in checks],
-              "per_image_error": {k: round(v, 4) for k, v in sorted(current.per_image.items())}}
+    report = {
+        "passed": passed,
+        "threshold_px": opts.max_mean_error,
+        "error": "undistorted (published) model",
+        "initial": initial.as_dict(),
+        "final": current.as_dict(),
+        "removed": removed,
+        "steps": outcome.steps,
+        "rejected": rejected,
+        "intrinsics_fixed": fixed,
+        "principal_point": outcome.principal_point,
+        "systematic_deg": round(systematic, 8),
+        "pose_uncertainty": uncertainty,
+        # The distorted cameras the published PINHOLE ones are made from, with the rule's
+        # verdict: validate checks the rule again from these parameters.
+        "cameras": [
+            {**c, "check": checks[c["camera_id"]]} for c in colmap.camera_summaries(recon) if c["camera_id"] in checks
+        ],
+        "per_image_error": {k: round(v, 4) for k, v in sorted(current.per_image.items())},
+    }
     with atomic_dir(scene.gated_model_dir) as tmp:
         if passed:
             colmap.write_model(recon, tmp)
     atomic_write_json(scene.gate_report_path, report)
-    record = {"gate": {k: report[k] for k in ("passed", "threshold_px", "initial", "final", "removed",
-                                              "rejected", "cameras", "principal_point", "systematic_deg")}}
-    stats = {"passed": passed, "error_before": round(initial.mean, 4), "error_after": round(current.mean, 4),
-             "images_before": initial.images, "images_after": current.images, "images_removed": len(removed),
-             "observations_removed": initial.observations - current.observations}
+    record = {
+        "gate": {
+            k: report[k]
+            for k in (
+                "passed",
+                "threshold_px",
+                "initial",
+                "final",
+                "removed",
+                "rejected",
+                "cameras",
+                "principal_point",
+                "systematic_deg",
+            )
+        }
+    }
+    stats = {
+        "passed": passed,
+        "error_before": round(initial.mean, 4),
+        "error_after": round(current.mean, 4),
+        "images_before": initial.images,
+        "images_after": current.images,
+        "images_removed": len(removed),
+        "observations_removed": initial.observations - current.observations,
+    }
     if outcome.principal_point is not None:
-        stats["principal_point"] = ("refined, moved {:.1f} px".format(float(np.hypot(*outcome.principal_point["shift_px"])))
-                                    if outcome.principal_point["refined"] else "held at the centre")
+        stats["principal_point"] = (
+            "refined, moved {:.1f} px".format(float(np.hypot(*outcome.principal_point["shift_px"])))
+            if outcome.principal_point["refined"]
+            else "held at the centre"
+        )
     if uncertainty and uncertainty["pairs"]:
         stats["share_translation_uncertain"] = uncertainty["share_translation_uncertain"]
     if not passed:
         lens = cameras.wide_lens_hint(recon)
-        return StageResult("rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""),
-                           record)
+        return StageResult(
+            "rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""), record
+        )
     return StageResult("done", stats, record=record)
-

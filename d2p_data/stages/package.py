@@ -42,10 +42,13 @@ def outputs(scene: SceneDir) -> list[Path]:
 def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
     meta = published_meta(scene.read_meta())
     if not protocol.may_publish(meta["anonymisation"]):
-        return StageResult("rejected", {"packaged": False},
-                           "scene is not anonymised: people must be masked before a scene is published "
-                           "(run the anonymise stage; for a scene without people set 'anonymise: false' "
-                           "in its manifest entry or pass --no-anonymise)")
+        return StageResult(
+            "rejected",
+            {"packaged": False},
+            "scene is not anonymised: people must be masked before a scene is published "
+            "(run the anonymise stage; for a scene without people set 'anonymise: false' "
+            "in its manifest entry or pass --no-anonymise)",
+        )
     files = published_files(scene, meta, include_masks=opts.include_masks)
     # The tarball (about the size of its files), and its validation unpacks it once more.
     payload = sum(len(v) if isinstance(v, bytes) else v.stat().st_size for v in files.values())
@@ -64,5 +67,6 @@ def run(scene: SceneDir, opts: PackageOptions) -> StageResult:
         tmp.unlink(missing_ok=True)
     digest = sha256_file(scene.package_path)
     log.info("package: %s (%d members, sha256 %s)", scene.package_path, len(files), digest[:12])
-    return StageResult("done", {"packaged": True, "members": len(files), "sha256": digest,
-                                "bytes": scene.package_path.stat().st_size})
+    return StageResult(
+        "done", {"packaged": True, "members": len(files), "sha256": digest, "bytes": scene.package_path.stat().st_size}
+    )

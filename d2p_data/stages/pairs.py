@@ -37,7 +37,8 @@ class PairsOptions:
     max_pairs: int = protocol.MAX_PAIRS
     """Most pairs per scene (the D2P benchmark uses 250); 0 keeps every valid pair."""
     min_overlap: float = protocol.MIN_OVERLAP
-    """Least visual overlap: bounding-box area of co-visible points over image area, the smaller of the two images (at least the protocol's 0.1)."""
+    """Least visual overlap: bounding-box area of co-visible points over image area, the smaller of the two images
+    (at least the protocol's 0.1)."""
     min_covisible: int = protocol.MIN_COVISIBLE
     """Least number of 3D points seen in both images (at least the protocol's 20)."""
     seed: int = protocol.PAIR_SEED
@@ -54,21 +55,35 @@ class PairsOptions:
         check_sigma_limit(self.max_translation_sigma_deg, "max_translation_sigma_deg")
 
     def select(self, obs: protocol.Observations, on_track_length=None, allowed=None) -> protocol.Selection:
-        return protocol.select_pairs(obs, max_pairs=self.max_pairs, min_overlap=self.min_overlap,
-                                     min_covisible=self.min_covisible, seed=self.seed,
-                                     on_track_length=on_track_length, allowed=allowed)
+        return protocol.select_pairs(
+            obs,
+            max_pairs=self.max_pairs,
+            min_overlap=self.min_overlap,
+            min_covisible=self.min_covisible,
+            seed=self.seed,
+            on_track_length=on_track_length,
+            allowed=allowed,
+        )
 
     def record(self) -> dict:
-        return {"max_pairs": self.max_pairs, "min_overlap": self.min_overlap, "min_covisible": self.min_covisible,
-                "seed": self.seed, "max_translation_sigma_deg": self.max_translation_sigma_deg}
+        return {
+            "max_pairs": self.max_pairs,
+            "min_overlap": self.min_overlap,
+            "min_covisible": self.min_covisible,
+            "seed": self.seed,
+            "max_translation_sigma_deg": self.max_translation_sigma_deg,
+        }
 
 
 def uncertainty_record(sigmas: colmap.PoseSigmas, inputs: error_bars.ErrorBarInputs) -> dict:
-    return {"method": "bundle-adjustment covariance of the published model (points eliminated, focal lengths "
-                      "unknown), scaled by its residual variance; in quadrature the pair's move when every "
-                      "camera tilts by the principal point's standard deviation, and a floor for keypoints "
-                      "displaced together (d2p_data/error_bars.py); RMS angles in degrees",
-            "residual_sigma_px": round(sigmas.residual_sigma_px, 6), **inputs.record()}
+    return {
+        "method": "bundle-adjustment covariance of the published model (points eliminated, focal lengths "
+        "unknown), scaled by its residual variance; in quadrature the pair's move when every "
+        "camera tilts by the principal point's standard deviation, and a floor for keypoints "
+        "displaced together (d2p_data/error_bars.py); RMS angles in degrees",
+        "residual_sigma_px": round(sigmas.residual_sigma_px, 6),
+        **inputs.record(),
+    }
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -85,38 +100,61 @@ def run(scene: SceneDir, opts: PairsOptions) -> StageResult:
     def certain_enough(i, j):  # the valid pairs whose translation direction is known well enough
         names = [(obs.names[a], obs.names[b]) for a, b in zip(i, j)]
         of_valid.append(colmap.published_pair_sigmas(recon, names, *bar_args))
-        return np.array([of_valid[0].pairs[n].translation_deg <= opts.max_translation_sigma_deg for n in names],
-                        dtype=bool)
+        return np.array(
+            [of_valid[0].pairs[n].translation_deg <= opts.max_translation_sigma_deg for n in names], dtype=bool
+        )
 
-    sel = opts.select(obs, lambda lengths: progress(lengths, desc="pairs", unit="track length"),
-                      certain_enough if opts.max_translation_sigma_deg > 0 else None)
+    sel = opts.select(
+        obs,
+        lambda lengths: progress(lengths, desc="pairs", unit="track length"),
+        certain_enough if opts.max_translation_sigma_deg > 0 else None,
+    )
     chosen = sel.names(obs)
     # the drawn pairs are valid ones: the filter's covariance has them (a pair's sigmas do not
     # depend on which other pairs are asked for), so it is estimated once
     sigmas = of_valid[0] if of_valid else None
     if sigmas is None and chosen:
         sigmas = colmap.published_pair_sigmas(recon, chosen, *bar_args)
-    records = [{"image1": a, "image2": b, "covisible": int(c), "overlap": round(float(o), 6),
-                "rotation_sigma_deg": round(sigmas.pairs[(a, b)].rotation_deg, 6),
-                "translation_sigma_deg": round(sigmas.pairs[(a, b)].translation_deg, 6)}
-               for (a, b), c, o in zip(chosen, sel.covisible, sel.overlap)]
+    records = [
+        {
+            "image1": a,
+            "image2": b,
+            "covisible": int(c),
+            "overlap": round(float(o), 6),
+            "rotation_sigma_deg": round(sigmas.pairs[(a, b)].rotation_deg, 6),
+            "translation_sigma_deg": round(sigmas.pairs[(a, b)].translation_deg, 6),
+        }
+        for (a, b), c, o in zip(chosen, sel.covisible, sel.overlap)
+    ]
     pair_lists.write_pairs(scene.pairs_path, chosen)
     document = {"options": opts.record(), "valid_pairs": sel.num_valid, "pairs": records}
     if sigmas is not None:
         document["uncertainty"] = uncertainty_record(sigmas, bar_inputs)
     atomic_write_json(scene.pairs_json_path, document)
-    stats = {"images": len(obs.names), "valid_pairs": sel.num_valid, "pairs": len(records),
-             "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0,
-             "uncertainty": uncertainty_summary(records)}
+    stats = {
+        "images": len(obs.names),
+        "valid_pairs": sel.num_valid,
+        "pairs": len(records),
+        "median_overlap": round(float(np.median(sel.overlap)), 4) if len(records) else 0.0,
+        "uncertainty": uncertainty_summary(records),
+    }
     if opts.max_translation_sigma_deg > 0:
-        stats["dropped_uncertain"] = sum(s.translation_deg > opts.max_translation_sigma_deg
-                                         for v in of_valid for s in v.pairs.values())
+        stats["dropped_uncertain"] = sum(
+            s.translation_deg > opts.max_translation_sigma_deg for v in of_valid for s in v.pairs.values()
+        )
     log.info("pairs: %d valid pairs, kept %d", stats["valid_pairs"], stats["pairs"])
     if not records and stats.get("dropped_uncertain"):
-        return StageResult("rejected", stats, f"every pair with {opts.min_overlap:.0%} overlap has a reference "
-                           f"translation direction less certain than {opts.max_translation_sigma_deg:g} deg "
-                           "(pairs.max_translation_sigma_deg; 0 keeps them)")
+        return StageResult(
+            "rejected",
+            stats,
+            f"every pair with {opts.min_overlap:.0%} overlap has a reference "
+            f"translation direction less certain than {opts.max_translation_sigma_deg:g} deg "
+            "(pairs.max_translation_sigma_deg; 0 keeps them)",
+        )
     if not records:
-        return StageResult("rejected", stats, f"no image pair has {opts.min_overlap:.0%} overlap and "
-                           f"{opts.min_covisible} co-visible points")
+        return StageResult(
+            "rejected",
+            stats,
+            f"no image pair has {opts.min_overlap:.0%} overlap and {opts.min_covisible} co-visible points",
+        )
     return StageResult("done", stats)

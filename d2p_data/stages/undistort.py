@@ -45,8 +45,10 @@ def check_consistent(recon, images_dir: Path) -> None:
     if in_model != on_disk:
         missing = sorted(in_model - on_disk)[:5]
         extra = sorted(on_disk - in_model)[:5]
-        raise StageError(f"undistorted model and images disagree (missing files: {missing}, "
-                         f"files not in the model: {extra})", path=images_dir)
+        raise StageError(
+            f"undistorted model and images disagree (missing files: {missing}, files not in the model: {extra})",
+            path=images_dir,
+        )
     bad = [c for c in colmap.camera_summaries(recon) if c["model"] != "PINHOLE"]
     if bad:
         raise StageError(f"undistorted cameras are not PINHOLE: {bad}", path=images_dir)
@@ -54,8 +56,11 @@ def check_consistent(recon, images_dir: Path) -> None:
 
 def run(scene: SceneDir, opts: UndistortOptions) -> StageResult:
     # Undistorted JPEGs are re-encoded at most a little larger than the frames; the model twice.
-    require_free_space(scene.root, int(1.5 * tree_bytes(scene.frames_dir)) + 2 * tree_bytes(scene.gated_model_dir),
-                       "the undistorted images and model")
+    require_free_space(
+        scene.root,
+        int(1.5 * tree_bytes(scene.frames_dir)) + 2 * tree_bytes(scene.gated_model_dir),
+        "the undistorted images and model",
+    )
     work = temp_sibling(scene.root / "undistort")
     work.mkdir(parents=True)
     try:

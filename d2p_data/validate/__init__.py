@@ -16,8 +16,16 @@ from ..io.fsutil import is_regular_file, private_temp_dir
 from ..io.package import safe_unpack
 from ..log import get_logger
 from ..protocol import MANIFEST_FILE
-from ..scene import (DATASET, PACKAGE_FOLDER, UNKNOWN_FOLDER, WORKING_SCENE, SceneDir, dataset_folders,
-                     folder_form, path_kind)
+from ..scene import (
+    DATASET,
+    PACKAGE_FOLDER,
+    UNKNOWN_FOLDER,
+    WORKING_SCENE,
+    SceneDir,
+    dataset_folders,
+    folder_form,
+    path_kind,
+)
 from .package import check_package_current
 from .report import Check, SceneReport
 from .rules import validate_scene_root
@@ -34,17 +42,31 @@ def validate_tarball(path: Path, deep: bool = False, *, then=None) -> SceneRepor
     report = SceneReport(str(path), "tarball")
     with private_temp_dir("validate") as work:
         unpacked = safe_unpack(path, work)
-        report.add("stream", unpacked.intact, f"one gzip stream of one tar, CRC-32 and size as its trailer says, "
-                   f"nothing after it; {unpacked.members} members within the bounds"
-                   if unpacked.intact else unpacked.problems[0])
+        report.add(
+            "stream",
+            unpacked.intact,
+            f"one gzip stream of one tar, CRC-32 and size as its trailer says, "
+            f"nothing after it; {unpacked.members} members within the bounds"
+            if unpacked.intact
+            else unpacked.problems[0],
+        )
         if not unpacked.intact:  # nothing was unpacked: there is nothing more to check
             return report
-        report.add("tar_members", not unpacked.problems,
-                   "regular files and folders under one folder, listed in the manifest that comes first"
-                   if not unpacked.problems else "; ".join(unpacked.problems[:3]))
+        report.add(
+            "tar_members",
+            not unpacked.problems,
+            "regular files and folders under one folder, listed in the manifest that comes first"
+            if not unpacked.problems
+            else "; ".join(unpacked.problems[:3]),
+        )
         if unpacked.top is None:
-            report.add("scene_folder", False, "the package holds no scene folder" if unpacked.tops == 0
-                       else f"the package holds {unpacked.tops} top-level folders, not one scene folder")
+            report.add(
+                "scene_folder",
+                False,
+                "the package holds no scene folder"
+                if unpacked.tops == 0
+                else f"the package holds {unpacked.tops} top-level folders, not one scene folder",
+            )
             return report
         validate_scene_root(work / unpacked.top, report, packaged=True, deep=deep)
         if then is not None:
@@ -65,14 +87,17 @@ def validate_path(path: Path, deep: bool = False) -> list[SceneReport]:
         return _guarded(lambda p: _validate_folder(p, form, deep), path, form)
     reports: list[SceneReport] = []
     for folder, form in dataset_folders(path):
-        reports.extend(_guarded(lambda p: _validate_folder(p, form, deep), folder, form))
+        reports.extend(_guarded(lambda p, form=form: _validate_folder(p, form, deep), folder, form))
     known = {Path(r.path).resolve() for r in reports}
     for tarball in sorted(path.rglob("*.tar.gz")):
         if tarball.resolve() not in known and is_regular_file(tarball):
             reports.extend(_guarded(lambda p: [validate_tarball(p, deep)], tarball, "tarball"))
     if not reports:
-        raise InputError("holds no scene folder, no unpacked package and no scene tarball", path=path,
-                         hint="give a scene folder, a .tar.gz, or a dataset root built by 'd2p-data build'")
+        raise InputError(
+            "holds no scene folder, no unpacked package and no scene tarball",
+            path=path,
+            hint="give a scene folder, a .tar.gz, or a dataset root built by 'd2p-data build'",
+        )
     return reports
 
 
@@ -84,26 +109,39 @@ def _guarded(check, path: Path, kind: str) -> list[SceneReport]:
     except Exception as exc:  # noqa: BLE001 - reported as that scene's failed check
         log.debug("validate: %s could not be checked", path, exc_info=True)
         report = SceneReport(str(path), kind)
-        report.add("readable", False, exc.one_line() if isinstance(exc, D2PError) else
-                   f"could not be checked: {exc} (rerun with -v for the details)")
+        report.add(
+            "readable",
+            False,
+            exc.one_line()
+            if isinstance(exc, D2PError)
+            else f"could not be checked: {exc} (rerun with -v for the details)",
+        )
         return [report]
 
 
 def _validate_folder(root: Path, form: str, deep: bool) -> list[SceneReport]:
     report = SceneReport(str(root), form)
     if form == UNKNOWN_FOLDER:
-        report.add("form", False, f"holds a scene's files but neither {MANIFEST_FILE} (an unpacked package) nor "
-                   "state.json (a scene folder d2p-data built): which rules apply cannot be told; validate "
-                   "the package's tarball, or the scene folder it was built in")
+        report.add(
+            "form",
+            False,
+            f"holds a scene's files but neither {MANIFEST_FILE} (an unpacked package) nor "
+            "state.json (a scene folder d2p-data built): which rules apply cannot be told; validate "
+            "the package's tarball, or the scene folder it was built in",
+        )
         return [report]
     validate_scene_root(root, report, packaged=form == PACKAGE_FOLDER, deep=deep)
     reports = [report]
     package = SceneDir(root).package_path
     if form == WORKING_SCENE and package.is_file():
-        tarball = validate_tarball(package, deep, then=lambda unpacked, _: check_package_current(
-            SceneDir(root), unpacked, report))
+        tarball = validate_tarball(
+            package, deep, then=lambda unpacked, _: check_package_current(SceneDir(root), unpacked, report)
+        )
         if not any(c.name == "package_current" for c in report.checks):
-            report.add("package_current", False, f"{package.name} could not be compared with this folder: "
-                       "it fails its own checks (below)")
+            report.add(
+                "package_current",
+                False,
+                f"{package.name} could not be compared with this folder: it fails its own checks (below)",
+            )
         reports.append(tarball)
     return reports

@@ -23,8 +23,9 @@ def _entries(root: Path) -> tuple[list[str], list[str]]:
         name = p.relative_to(root).as_posix()
         if p.is_symlink() or not (p.is_file() or p.is_dir()):
             odd.append(name)
-        elif p.is_file() and not any(parent.is_symlink() for parent in p.relative_to(root).parents
-                                     if parent != Path(".")):
+        elif p.is_file() and not any(
+            parent.is_symlink() for parent in p.relative_to(root).parents if parent != Path(".")
+        ):
             files.append(name)
     return files, odd
 
@@ -37,9 +38,15 @@ def check_members(root: PublishedLayout, report: SceneReport) -> None:
         missing.append(f"{protocol.IMAGES_DIR}/*")
     foreign = [m for m in present if not protocol.allowed_member(m)]
     bad = missing or foreign or odd
-    report.add("members", not bad, f"{len(present)} files, all of the published format" if not bad
-               else f"missing {missing[:3]}, not part of the format {foreign[:3]}" if not odd
-               else f"links or special files, which a package never holds: {odd[:3]}")
+    report.add(
+        "members",
+        not bad,
+        f"{len(present)} files, all of the published format"
+        if not bad
+        else f"missing {missing[:3]}, not part of the format {foreign[:3]}"
+        if not odd
+        else f"links or special files, which a package never holds: {odd[:3]}",
+    )
 
 
 def check_manifest(root: PublishedLayout, report: SceneReport) -> None:
@@ -61,8 +68,13 @@ def check_manifest(root: PublishedLayout, report: SceneReport) -> None:
     extra = sorted(present - set(listed))
     changed = sorted(n for n in set(listed) & present if sha256_file(root.root / n) != listed[n])
     ok = not (missing or extra or changed)
-    report.add("manifest", ok, f"{len(listed)} files match their sha256" if ok else
-               f"changed {changed[:3]}, missing {missing[:3]}, not listed {extra[:3]}")
+    report.add(
+        "manifest",
+        ok,
+        f"{len(listed)} files match their sha256"
+        if ok
+        else f"changed {changed[:3]}, missing {missing[:3]}, not listed {extra[:3]}",
+    )
 
 
 def check_package_current(scene: SceneDir, unpacked: Path, report: SceneReport) -> None:
@@ -83,8 +95,13 @@ def check_package_current(scene: SceneDir, unpacked: Path, report: SceneReport) 
     expected = parse_manifest(files[MANIFEST_FILE].decode())
     differ = sorted(n for n in set(expected) | set(listed) if expected.get(n) != listed.get(n))
     package = scene.package_path.relative_to(scene.root).as_posix()
-    report.add("package_current", not differ, f"{package} holds the {len(listed)} files this folder publishes"
-               if not differ else f"package out of date ({_short_list(differ)} differ): run d2p-data package")
+    report.add(
+        "package_current",
+        not differ,
+        f"{package} holds the {len(listed)} files this folder publishes"
+        if not differ
+        else f"package out of date ({_short_list(differ)} differ): run d2p-data package",
+    )
 
 
 def _short_list(names: list[str]) -> str:

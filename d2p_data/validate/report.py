@@ -26,5 +26,4 @@ class SceneReport:
         self.checks.append(Check(name, bool(passed), detail))
 
     def as_dict(self) -> dict:
-        return {"path": self.path, "kind": self.kind, "passed": self.passed,
-                "checks": [asdict(c) for c in self.checks]}
+        return {"path": self.path, "kind": self.kind, "passed": self.passed, "checks": [asdict(c) for c in self.checks]}

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import cameras as camera_rule, error_bars, protocol
+from .. import cameras as camera_rule
+from .. import error_bars, protocol
 from ..errors import D2PError, InputError
 from ..io import colmap, pair_lists
 from ..io.images import decoded_size, list_images, published_image_problems
@@ -29,15 +30,19 @@ def _check_anonymisation(report: SceneReport, root: PublishedLayout, meta: dict,
     if record.get("applied"):
         masks = {p.name for p in list_images(root.masks_dir)} if root.masks_dir.is_dir() else set()
         missing = sorted(n for n in image_names if protocol.mask_name(n) not in masks)
-        report.add("anonymisation", not missing,
-                   f"masks for all {plural(len(image_names), 'image')}" if not missing else f"no mask for {missing[:3]}")
+        report.add(
+            "anonymisation",
+            not missing,
+            f"masks for all {plural(len(image_names), 'image')}" if not missing else f"no mask for {missing[:3]}",
+        )
         if not missing:
             _check_masks_applied(report, root, record, image_names)
     elif record.get("requested") is False and record.get("reason"):
         report.add("anonymisation", True, f"not anonymised by decision: {record['reason']}")
     else:
-        report.add("anonymisation", False, "the scene was not anonymised (set anonymise: false only for "
-                   "scenes without people)")
+        report.add(
+            "anonymisation", False, "the scene was not anonymised (set anonymise: false only for scenes without people)"
+        )
 
 
 # JPEG ringing reaches a few pixels into a solid fill; compare only well inside each mask.
@@ -48,6 +53,7 @@ _MAX_FILL_DEVIATION = 20.0
 def _check_masks_applied(report: SceneReport, root: PublishedLayout, record: dict, image_names: set[str]) -> None:
     """Masks match their images in size and, for a solid fill, the masked pixels hold the fill colour."""
     import cv2
+
     colour = record.get("fill_color")
     bad_size, unfilled = [], []
     kernel = np.ones((2 * _MASK_ERODE_PX + 1,) * 2, np.uint8)
@@ -64,7 +70,9 @@ def _check_masks_applied(report: SceneReport, root: PublishedLayout, record: dic
                 if deviation > _MAX_FILL_DEVIATION:
                     unfilled.append(f"{name} ({deviation:.0f} from the fill colour)")
     if bad_size:
-        report.add("masks_applied", False, f"masks missing, unreadable or of another size than the image: {bad_size[:3]}")
+        report.add(
+            "masks_applied", False, f"masks missing, unreadable or of another size than the image: {bad_size[:3]}"
+        )
     elif unfilled:
         report.add("masks_applied", False, f"masked pixels are not filled in {unfilled[:3]}")
     else:
@@ -84,12 +92,18 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool, de
     except InputError as exc:
         report.add("scene_json", False, exc.message)
         return
-    problems = protocol.scene_json_problems(meta, packaged=packaged, folder_name=Path(folder).name,
-                                            is_safe_name=is_safe)
+    problems = protocol.scene_json_problems(
+        meta, packaged=packaged, folder_name=Path(folder).name, is_safe_name=is_safe
+    )
     if not packaged and isinstance(meta, dict) and not problems and "options" not in meta:
         problems = ["options is missing"]
-    report.add("scene_json", not problems, ("all fields present and of their types" if packaged
-                                            else "working scene.json") if not problems else "; ".join(problems[:3]))
+    report.add(
+        "scene_json",
+        not problems,
+        ("all fields present and of their types" if packaged else "working scene.json")
+        if not problems
+        else "; ".join(problems[:3]),
+    )
     if problems:
         return  # the checks below read its records
     try:
@@ -100,25 +114,40 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool, de
     _check_pose_copies(report, root)
     cameras = colmap.camera_summaries(recon)
     bad = [c["camera_id"] for c in cameras if c["model"] != "PINHOLE"]
-    report.add("cameras_pinhole", not bad, plural(len(cameras), "PINHOLE camera") if not bad else
-               f"cameras {bad} are not PINHOLE")
+    report.add(
+        "cameras_pinhole",
+        not bad,
+        plural(len(cameras), "PINHOLE camera") if not bad else f"cameras {bad} are not PINHOLE",
+    )
     _check_cameras_plausible(report, recon, meta)
     in_model = {recon.image(i).name for i in recon.reg_image_ids()}
     all_images = {img.name for img in recon.images.values()}
-    on_disk = {p.relative_to(root.images_dir).as_posix() for p in list_images(root.images_dir)} \
-        if root.images_dir.is_dir() else set()
+    on_disk = (
+        {p.relative_to(root.images_dir).as_posix() for p in list_images(root.images_dir)}
+        if root.images_dir.is_dir()
+        else set()
+    )
     unregistered = sorted(all_images - in_model)
     missing, extra = sorted(in_model - on_disk), sorted(on_disk - in_model)
     _check_images_decode(report, root, recon)
     unsafe = sorted(n for n in all_images if not is_safe(n))
     clashes = case_collisions(all_images | on_disk)
-    report.add("image_names", not (unsafe or clashes),
-               f"{len(all_images)} names in the safe alphabet (d2p_data/names.py), distinct in any case"
-               if not (unsafe or clashes) else f"names outside the safe alphabet: {unsafe[:3]}" if unsafe
-               else f"names that differ only in case (one file on a case-insensitive disk): {clashes[:3]}")
-    report.add("images_registered", not (missing or extra or unregistered),
-               f"{plural(len(in_model), 'image')}, all registered and present" if not (missing or extra or unregistered)
-               else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}")
+    report.add(
+        "image_names",
+        not (unsafe or clashes),
+        f"{len(all_images)} names in the safe alphabet (d2p_data/names.py), distinct in any case"
+        if not (unsafe or clashes)
+        else f"names outside the safe alphabet: {unsafe[:3]}"
+        if unsafe
+        else f"names that differ only in case (one file on a case-insensitive disk): {clashes[:3]}",
+    )
+    report.add(
+        "images_registered",
+        not (missing or extra or unregistered),
+        f"{plural(len(in_model), 'image')}, all registered and present"
+        if not (missing or extra or unregistered)
+        else f"missing files {missing[:3]}, files not in the model {extra[:3]}, unregistered {unregistered[:3]}",
+    )
     error = protocol.reprojection_check(colmap.reprojection_errors(recon, undistorted=True))
     report.add("reprojection_error", error.passed, error.describe())
     _check_pairs(root, recon, report, meta, deep)
@@ -126,9 +155,13 @@ def validate_scene_root(folder: Path, report: SceneReport, *, packaged: bool, de
     files = [p for folder in (root.images_dir, root.masks_dir) if folder.is_dir() for p in list_images(folder)]
     problems = {p.relative_to(root.root).as_posix(): published_image_problems(p.read_bytes(), p.name) for p in files}
     dirty = {k: v for k, v in problems.items() if v}
-    report.add("image_metadata", not dirty, f"{len(problems)} images and masks of the format their names say, "
-               "without metadata or trailing bytes" if not dirty
-               else f"{len(dirty)} files carry what a published image must not, e.g. {next(iter(dirty.items()))}")
+    report.add(
+        "image_metadata",
+        not dirty,
+        f"{len(problems)} images and masks of the format their names say, without metadata or trailing bytes"
+        if not dirty
+        else f"{len(dirty)} files carry what a published image must not, e.g. {next(iter(dirty.items()))}",
+    )
 
 
 def _check_pose_copies(report: SceneReport, root: PublishedLayout) -> None:
@@ -136,11 +169,18 @@ def _check_pose_copies(report: SceneReport, root: PublishedLayout) -> None:
     which reads only that one): both finite, and the same."""
     copies = pose_copies(root.sparse_dir)
     both = (root.sparse_dir / "frames.bin").is_file()
-    report.add("pose_copies", not copies.problems,
-               (f"images.bin and frames.bin give the same {copies.compared} poses, all finite" if both
-                else "every pose in images.bin finite (no frames.bin)")
-               if not copies.problems else copies.problems[0]
-               + (f" (and {len(copies.problems) - 1} more like it)" if len(copies.problems) > 1 else ""))
+    report.add(
+        "pose_copies",
+        not copies.problems,
+        (
+            f"images.bin and frames.bin give the same {copies.compared} poses, all finite"
+            if both
+            else "every pose in images.bin finite (no frames.bin)"
+        )
+        if not copies.problems
+        else copies.problems[0]
+        + (f" (and {len(copies.problems) - 1} more like it)" if len(copies.problems) > 1 else ""),
+    )
 
 
 def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
@@ -167,12 +207,18 @@ def _check_cameras_plausible(report: SceneReport, recon, meta: dict) -> None:
             problems.append(check.reason())
         size, expected = (published[cid]["width"], published[cid]["height"]), check.undistorted_size
         if size != expected:
-            problems.append(f"camera {cid}: published {size[0]}x{size[1]}, but undistorting its source camera "
-                            f"gives {expected[0]}x{expected[1]}")
-    report.add("cameras_plausible", not problems,
-               f"{len(recorded)} source cameras invertible over the image, undistorted within "
-               f"{camera_rule.MIN_AREA_RATIO:g}-{camera_rule.MAX_AREA_RATIO:g}x of their size"
-               if not problems else "; ".join(problems[:3]))
+            problems.append(
+                f"camera {cid}: published {size[0]}x{size[1]}, but undistorting its source camera "
+                f"gives {expected[0]}x{expected[1]}"
+            )
+    report.add(
+        "cameras_plausible",
+        not problems,
+        f"{len(recorded)} source cameras invertible over the image, undistorted within "
+        f"{camera_rule.MIN_AREA_RATIO:g}-{camera_rule.MAX_AREA_RATIO:g}x of their size"
+        if not problems
+        else "; ".join(problems[:3]),
+    )
 
 
 def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict, deep: bool) -> None:
@@ -191,8 +237,13 @@ def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict, 
     index = {n: k for k, n in enumerate(obs.names)}
     unknown = [p for p in pairs if p[0] not in index or p[1] not in index]
     if unknown or not pairs:
-        report.add("pairs_overlap", False, f"pairs naming images not in the model: {unknown[:3]}" if unknown
-                   else f"{protocol.PAIRS_FILE} lists no pair")
+        report.add(
+            "pairs_overlap",
+            False,
+            f"pairs naming images not in the model: {unknown[:3]}"
+            if unknown
+            else f"{protocol.PAIRS_FILE} lists no pair",
+        )
         return
     repeated = pair_lists.repeated_pairs(pairs)
     if repeated:
@@ -208,9 +259,13 @@ def _check_pairs(root: PublishedLayout, recon, report: SceneReport, meta: dict, 
         worst = min(worst, o)
         if not protocol.pair_passes(c, o, min_overlap, min_cov):
             failing.append(f"{a} {b} ({c} points, {o:.3f})")
-    report.add("pairs_overlap", not failing,
-               f"{plural(len(pairs), 'pair')}, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
-               if not failing else f"{plural(len(failing), 'pair')} below the rule: {failing[:3]}")
+    report.add(
+        "pairs_overlap",
+        not failing,
+        f"{plural(len(pairs), 'pair')}, lowest overlap {worst:.3f} (>= {min_overlap:g}, >= {min_cov} points)"
+        if not failing
+        else f"{plural(len(failing), 'pair')} below the rule: {failing[:3]}",
+    )
     rows = _check_pairs_record(root, report, measured, len(pairs))
     if deep and rows is not None:
         _check_pair_sigmas(recon, report, rows, meta)
@@ -236,8 +291,13 @@ def _check_pair_sigmas(recon, report: SceneReport, rows: list[dict], meta: dict)
         for name, value in (("rotation_sigma_deg", got.rotation_deg), ("translation_sigma_deg", got.translation_deg)):
             if not np.isclose(r[name], value, rtol=protocol.SIGMA_RTOL, atol=protocol.SIGMA_ATOL):
                 wrong.append(f"{pair[0]} {pair[1]} {name} {r[name]:g} (model: {value:.6g})")
-    report.add("pair_sigmas", not wrong, f"{len(rows)} pairs' sigmas recomputed from the model's covariance"
-               if not wrong else f"{len(wrong)} sigmas the model does not give: {wrong[:3]}")
+    report.add(
+        "pair_sigmas",
+        not wrong,
+        f"{len(rows)} pairs' sigmas recomputed from the model's covariance"
+        if not wrong
+        else f"{len(wrong)} sigmas the model does not give: {wrong[:3]}",
+    )
 
 
 def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: dict, listed: int) -> list[dict] | None:
@@ -253,25 +313,36 @@ def _check_pairs_record(root: PublishedLayout, report: SceneReport, measured: di
         rows = record["pairs"]
         order = [(r["image1"], r["image2"]) for r in rows]
         if order != list(measured):
-            problems.append(f"lists other pairs than {protocol.PAIRS_FILE} ({len(order)} against {listed}, "
-                            "or in another order)")
+            problems.append(
+                f"lists other pairs than {protocol.PAIRS_FILE} ({len(order)} against {listed}, or in another order)"
+            )
         else:
-            wrong = [f"{r['image1']} {r['image2']}" for r in rows
-                     if r["covisible"] != measured[(r["image1"], r["image2"])][0]
-                     or abs(r["overlap"] - measured[(r["image1"], r["image2"])][1]) > 1e-5]
+            wrong = [
+                f"{r['image1']} {r['image2']}"
+                for r in rows
+                if r["covisible"] != measured[(r["image1"], r["image2"])][0]
+                or abs(r["overlap"] - measured[(r["image1"], r["image2"])][1]) > 1e-5
+            ]
             if wrong:
                 problems.append(f"co-visible counts or overlaps the model does not give: {wrong[:3]}")
             if record["valid_pairs"] < len(rows):
                 problems.append(f"valid_pairs {record['valid_pairs']} is fewer than the {len(rows)} pairs listed")
-    report.add("pairs_record", not problems, f"{protocol.PAIRS_RECORD_FILE} holds the {listed} pairs with the "
-               "model's counts and overlaps and an error bar each" if not problems else "; ".join(problems[:3]))
+    report.add(
+        "pairs_record",
+        not problems,
+        f"{protocol.PAIRS_RECORD_FILE} holds the {listed} pairs with the "
+        "model's counts and overlaps and an error bar each"
+        if not problems
+        else "; ".join(problems[:3]),
+    )
     return None if problems else record["pairs"]
 
 
 def _check_images_decode(report: SceneReport, root: PublishedLayout, recon) -> None:
     """Every image decodes to its last byte and has its camera's size."""
-    sizes = {recon.image(i).name: (recon.image(i).camera.width, recon.image(i).camera.height)
-             for i in recon.reg_image_ids()}
+    sizes = {
+        recon.image(i).name: (recon.image(i).camera.width, recon.image(i).camera.height) for i in recon.reg_image_ids()
+    }
     bad = []
     for path in list_images(root.images_dir) if root.images_dir.is_dir() else []:
         name = path.relative_to(root.images_dir).as_posix()
@@ -282,5 +353,8 @@ def _check_images_decode(report: SceneReport, root: PublishedLayout, recon) -> N
             continue
         if name in sizes and size != sizes[name]:
             bad.append(f"{name} is {size[0]}x{size[1]}, its camera {sizes[name][0]}x{sizes[name][1]}")
-    report.add("images_decode", not bad, "every image decodes fully and has its camera's size" if not bad
-               else "; ".join(bad[:3]))
+    report.add(
+        "images_decode",
+        not bad,
+        "every image decodes fully and has its camera's size" if not bad else "; ".join(bad[:3]),
+    )

@@ -20,8 +20,11 @@ import torch.nn.functional as F
 from torch import nn
 
 # c1, c2, c3, c4 (= descriptor dim), sampling positions of the descriptor head.
-CONFIGS = {"aliked-n16rot": (16, 32, 64, 128, 16), "aliked-n16": (16, 32, 64, 128, 16),
-           "aliked-n32": (16, 32, 64, 128, 32)}
+CONFIGS = {
+    "aliked-n16rot": (16, 32, 64, 128, 16),
+    "aliked-n16": (16, 32, 64, 128, 16),
+    "aliked-n32": (16, 32, 64, 128, 32),
+}
 NMS_RADIUS = 2
 SOFTMAX_TEMPERATURE = 0.1
 
@@ -114,8 +117,11 @@ class DescriptorHead(nn.Module):
     def __init__(self, dim: int, positions: int) -> None:
         super().__init__()
         self.positions = positions
-        self.offset_conv = nn.Sequential(nn.Conv2d(dim, 2 * positions, 3, bias=True), nn.SELU(),
-                                         nn.Conv2d(2 * positions, 2 * positions, 1, bias=True))
+        self.offset_conv = nn.Sequential(
+            nn.Conv2d(dim, 2 * positions, 3, bias=True),
+            nn.SELU(),
+            nn.Conv2d(2 * positions, 2 * positions, 1, bias=True),
+        )
         self.sf_conv = nn.Conv2d(dim, dim, 1, bias=False)
         self.agg_weights = nn.Parameter(torch.zeros(positions, dim, dim))
 
@@ -170,6 +176,7 @@ def _bilinear_normalised(flat: torch.Tensor, h, w, px: torch.Tensor, py: torch.T
 
 def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
     """ALIKED's NMS: local maxima of a (2r+1)^2 window, re-seeded twice in suppressed areas."""
+
     def max_pool(t):
         return F.max_pool2d(t, kernel_size=2 * radius + 1, stride=1, padding=radius)
 
@@ -197,8 +204,14 @@ class ALIKED(nn.Module):
         self.conv3 = nn.Conv2d(c3, dim // 4, 1, bias=False)
         self.conv4 = nn.Conv2d(dim, dim // 4, 1, bias=False)
         self.score_head = nn.Sequential(
-            nn.Conv2d(dim, 8, 1, bias=False), nn.SELU(), nn.Conv2d(8, 4, 3, padding=1, bias=False), nn.SELU(),
-            nn.Conv2d(4, 4, 3, padding=1, bias=False), nn.SELU(), nn.Conv2d(4, 1, 3, padding=1, bias=False))
+            nn.Conv2d(dim, 8, 1, bias=False),
+            nn.SELU(),
+            nn.Conv2d(8, 4, 3, padding=1, bias=False),
+            nn.SELU(),
+            nn.Conv2d(4, 4, 3, padding=1, bias=False),
+            nn.SELU(),
+            nn.Conv2d(4, 1, 3, padding=1, bias=False),
+        )
         self.desc_head = DescriptorHead(dim, positions)
         self.descriptor_dim = dim
         radius = torch.linspace(-NMS_RADIUS, NMS_RADIUS, 2 * NMS_RADIUS + 1)
@@ -236,7 +249,7 @@ class ALIKED(nn.Module):
         ix = index - iy * wt
         # 5x5 score windows around each peak (peaks are >= r from every edge, so all inside).
         steps = torch.arange(-r, r + 1)
-        window = ((iy.view(-1, 1, 1) + steps.view(1, -1, 1)) * wt + ix.view(-1, 1, 1) + steps.view(1, 1, -1))
+        window = (iy.view(-1, 1, 1) + steps.view(1, -1, 1)) * wt + ix.view(-1, 1, 1) + steps.view(1, 1, -1)
         patch = torch.gather(score_map.reshape(-1), 0, window.reshape(-1)).view(-1, (2 * r + 1) ** 2)
         weights = torch.exp((patch - patch.max(dim=1, keepdim=True).values) / SOFTMAX_TEMPERATURE)
         residual = weights @ self.window_xy / weights.sum(dim=1, keepdim=True)

@@ -20,7 +20,7 @@ import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 
-from ..errors import InputError, MissingDependencyError, StageError
+from ..errors import D2PError, InputError, MissingDependencyError, StageError
 from ..io.fsutil import atomic_write_text
 from ..io.hashing import sha256_file
 from ..log import format_duration
@@ -98,8 +98,11 @@ def _shipped(src: PackageFile) -> Path | None:
         return None
     digest = sha256_file(path)
     if digest != src.sha256:
-        raise InputError(f"{src.distribution} ships {src.path} with sha256 {digest[:12]}…, expected "
-                         f"{src.sha256[:12]}…", path=path, hint=f"reinstall it: {src.install}")
+        raise InputError(
+            f"{src.distribution} ships {src.path} with sha256 {digest[:12]}…, expected {src.sha256[:12]}…",
+            path=path,
+            hint=f"reinstall it: {src.install}",
+        )
     return path
 
 
@@ -117,8 +120,16 @@ def _from_packages(name: str) -> Path | None:
     if found is None:
         return None
     src, path = found
-    cached = install(name, path, {"source": "package", "distribution": src.distribution,
-                                   "version": importlib.metadata.version(src.distribution), "file": src.path})
+    cached = install(
+        name,
+        path,
+        {
+            "source": "package",
+            "distribution": src.distribution,
+            "version": importlib.metadata.version(src.distribution),
+            "file": src.path,
+        },
+    )
     log.info("model %s: copied from the %s package into %s", name, src.distribution, cached)
     return cached
 
@@ -135,8 +146,11 @@ def missing_message(name: str) -> MissingDependencyError:
         elif isinstance(src, Url):
             ways.append(f"`d2p-data models fetch {name}` on a machine with internet")
     ways.append(f"`d2p-data models import {name} PATH`")
-    return MissingDependencyError(f"model {name} ({s.filename}) is not available", path=cached_path(name),
-                                  hint="get it with " + ", or ".join(ways))
+    return MissingDependencyError(
+        f"model {name} ({s.filename}) is not available",
+        path=cached_path(name),
+        hint="get it with " + ", or ".join(ways),
+    )
 
 
 def require(names, *, group: str | None = None, otherwise: str = "") -> None:
@@ -151,9 +165,14 @@ def require(names, *, group: str | None = None, otherwise: str = "") -> None:
     if missing:
         error = all_missing(missing)
         if group is not None:
-            raise MissingDependencyError(error.message, path=error.path, hint=(
-                f"`d2p-data models setup --{group}` provides every model this needs{otherwise}; one by one: "
-                f"{error.hint}"))
+            raise MissingDependencyError(
+                error.message,
+                path=error.path,
+                hint=(
+                    f"`d2p-data models setup --{group}` provides every model this needs{otherwise}; one by one: "
+                    f"{error.hint}"
+                ),
+            )
         raise error
 
 
@@ -161,8 +180,10 @@ def all_missing(errors: list[MissingDependencyError]) -> MissingDependencyError:
     """One error for several missing models: their messages and their commands, in order."""
     if len(errors) == 1:
         return errors[0]
-    return MissingDependencyError("; ".join(e.message for e in errors),
-                                  hint="; ".join(f"{e.message.split(' (')[0]}: {e.hint}" for e in errors if e.hint))
+    return MissingDependencyError(
+        "; ".join(e.message for e in errors),
+        hint="; ".join(f"{e.message.split(' (')[0]}: {e.hint}" for e in errors if e.hint),
+    )
 
 
 def resolve(name: str) -> Path:
@@ -184,20 +205,28 @@ def export(name: str) -> Path:
         if isinstance(src, Export):
             checkpoint = package_file(src.source)
             if checkpoint is None:
-                raise MissingDependencyError(f"the export of {name} needs {src.source.distribution}",
-                                             hint=src.source.install)
+                raise MissingDependencyError(
+                    f"the export of {name} needs {src.source.distribution}", hint=src.source.install
+                )
             if sha256_file(checkpoint) != src.source.sha256:
-                raise InputError("checkpoint sha256 differs from the pinned one", path=checkpoint,
-                                 hint=src.source.install)
-            return _run_export(name, src, checkpoint, {"distribution": src.source.distribution,
-                                                       "version": importlib.metadata.version(src.source.distribution)})
+                raise InputError(
+                    "checkpoint sha256 differs from the pinned one", path=checkpoint, hint=src.source.install
+                )
+            return _run_export(
+                name,
+                src,
+                checkpoint,
+                {
+                    "distribution": src.source.distribution,
+                    "version": importlib.metadata.version(src.source.distribution),
+                },
+            )
     raise InputError(f"model {name} has no export; it is used as shipped", hint=f"d2p-data models fetch {name}")
 
 
 def exporter_main(export: Callable[[list[str]], dict], args: list[str]) -> int:
     """The child side of `_run_export`: run the export, print one JSON line (its record, or the
     error with its hint and exit code) and return the exit code."""
-    from ..errors import D2PError
     try:
         info = export(args)
     except D2PError as exc:
@@ -213,14 +242,19 @@ def _run_export(name: str, src: Export, checkpoint: Path, origin: dict) -> Path:
     a process. The child prints one JSON line: the export record or the error."""
     import subprocess
     import sys
+
     module = src.function.split(":")[0]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / spec(name).filename
         # torch traces and exports on the CPU: 1 to 3 minutes a model on 2 cores (ALIKED 57 s, LightGlue 165 s)
         log.info("model %s: exporting from %s with torch on the CPU (1-3 min)", name, checkpoint)
         started = time.monotonic()
-        done = subprocess.run([sys.executable, "-m", module, *src.args, str(checkpoint), str(out)],
-                              capture_output=True, text=True, timeout=3600)
+        done = subprocess.run(
+            [sys.executable, "-m", module, *src.args, str(checkpoint), str(out)],
+            capture_output=True,
+            text=True,
+            timeout=3600,
+        )
         log.info("model %s: export took %s", name, format_duration(time.monotonic() - started))
         lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
         result = json.loads(lines[-1]) if lines else {}
@@ -228,8 +262,11 @@ def _run_export(name: str, src: Export, checkpoint: Path, origin: dict) -> Path:
             message = result.get("error") or (done.stderr.strip().splitlines() or ["no output"])[-1]
             error = MissingDependencyError if result.get("exit_code") == 3 else StageError
             raise error(f"export of {name} failed: {message}", path=checkpoint, hint=result.get("hint"))
-        return install(name, out, {"source": "export", "from": {**origin, "file": src.source.path,
-                                                                 "sha256": src.source.sha256}, **result})
+        return install(
+            name,
+            out,
+            {"source": "export", "from": {**origin, "file": src.source.path, "sha256": src.source.sha256}, **result},
+        )
 
 
 def fetch(name: str, *, timeout: float = 60.0) -> Path:
@@ -258,5 +295,6 @@ def fetch(name: str, *, timeout: float = 60.0) -> Path:
                 return install(name, target, {"source": "url", "url": src.url})
             exporter = next(x for x in s.sources if isinstance(x, Export))
             return _run_export(name, exporter, target, {"url": src.url})
-    raise MissingDependencyError(f"cannot fetch model {name}: " + "; ".join(errors or ["no source"]),
-                                 hint=missing_message(name).hint)
+    raise MissingDependencyError(
+        f"cannot fetch model {name}: " + "; ".join(errors or ["no source"]), hint=missing_message(name).hint
+    )

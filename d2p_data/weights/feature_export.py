@@ -25,7 +25,11 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from ..backends.lightglue_runner import LightGlueRunner
+from ..backends.onnx_session import session
 from ..errors import MissingDependencyError, StageError
+from . import aliked_net, lightglue_net
+from .cache import exporter_main
 
 OPSET = 19  # ALIKED: DeformConv-19
 LIGHTGLUE_OPSET = 23  # scaled_dot_product_attention -> ONNX Attention (fused on onnxruntime's CPU)
@@ -33,11 +37,15 @@ LIGHTGLUE_OPSET = 23  # scaled_dot_product_attention -> ONNX Attention (fused on
 
 def _torch():
     import importlib.util
+
     for module in ("torch", "onnxscript"):  # onnxscript: torch.onnx's dynamo exporter needs it
         if importlib.util.find_spec(module) is None:
-            raise MissingDependencyError(f"exporting a model needs torch and onnxscript ({module} is missing)",
-                                         hint="pip install torch==2.13.0 && pip install -e '.[export]'")
+            raise MissingDependencyError(
+                f"exporting a model needs torch and onnxscript ({module} is missing)",
+                hint="pip install torch==2.13.0 && pip install -e '.[export]'",
+            )
     import torch
+
     return torch
 
 
@@ -49,9 +57,18 @@ def _onnx_bytes(program) -> bytes:
 
 
 def _export(torch, module, args, input_names, output_names, dynamic_shapes, table=None, opset=OPSET) -> bytes:
-    program = torch.onnx.export(module, args, input_names=input_names, output_names=output_names,
-                                dynamic_shapes=dynamic_shapes, opset_version=opset, dynamo=True,
-                                optimize=True, verbose=False, custom_translation_table=table)
+    program = torch.onnx.export(
+        module,
+        args,
+        input_names=input_names,
+        output_names=output_names,
+        dynamic_shapes=dynamic_shapes,
+        opset_version=opset,
+        dynamo=True,
+        optimize=True,
+        verbose=False,
+        custom_translation_table=table,
+    )
     return _onnx_bytes(program)
 
 
@@ -60,10 +77,18 @@ def _deform_conv_table(torch):
     from onnxscript import opset19 as op
 
     def deform_conv(x, offset, weight):
-        return op.DeformConv(x, weight, offset, kernel_shape=[3, 3], pads=[1, 1, 1, 1], strides=[1, 1],
-                             dilations=[1, 1], group=1, offset_group=1)
+        return op.DeformConv(
+            x,
+            weight,
+            offset,
+            kernel_shape=[3, 3],
+            pads=[1, 1, 1, 1],
+            strides=[1, 1],
+            dilations=[1, 1],
+            group=1,
+            offset_group=1,
+        )
 
-    from . import aliked_net  # noqa: F401  (importing it registers torch.ops.d2p.deform_conv3x3)
     return {torch.ops.d2p.deform_conv3x3.default: deform_conv}
 
 
@@ -72,7 +97,6 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
     import numpy as np
     from torch.export import Dim
 
-    from . import aliked_net
     model = aliked_net.load(checkpoint, model_name)  # the model names are ALIKED's configuration names
     torch.manual_seed(0)  # the example's values reach the graph through data-dependent shapes' hints
     example = (torch.rand(1, 3, 256, 320), torch.tensor(2048), torch.tensor(0.2))
@@ -80,14 +104,19 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
     aliked_net._EXPORT_DEFORM_CONV["enabled"] = deform_conv
     try:
         with torch.no_grad():
-            data = _export(torch, model, example, ["image", "max_keypoints", "min_score"],
-                           ["keypoints", "descriptors", "scores"], dims,
-                           _deform_conv_table(torch) if deform_conv else None)
+            data = _export(
+                torch,
+                model,
+                example,
+                ["image", "max_keypoints", "min_score"],
+                ["keypoints", "descriptors", "scores"],
+                dims,
+                _deform_conv_table(torch) if deform_conv else None,
+            )
     finally:
         aliked_net._EXPORT_DEFORM_CONV["enabled"] = False
     out.write_bytes(data)
     # Check on two sizes other than the example's, on a textured image (peaks everywhere).
-    from ..backends.onnx_session import session
     sess = session(out)
     rng = np.random.default_rng(0)
     worst_kp = worst_desc = 0.0
@@ -96,8 +125,9 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
         image = np.asarray(torch.nn.functional.avg_pool2d(torch.from_numpy(image), 5, 1, 2))
         with torch.no_grad():
             ref = [t.numpy() for t in model(torch.from_numpy(image), torch.tensor(1024), torch.tensor(0.05))]
-        got = sess.run(None, {"image": image, "max_keypoints": np.array(1024, np.int64),
-                              "min_score": np.array(0.05, np.float32)})
+        got = sess.run(
+            None, {"image": image, "max_keypoints": np.array(1024, np.int64), "min_score": np.array(0.05, np.float32)}
+        )
         if got[0].shape != ref[0].shape or ref[0].shape[1] == 0:
             raise StageError(f"ONNX gives {got[0].shape[1]} keypoints, PyTorch {ref[0].shape[1]}", path=out)
         order_r = np.lexsort(ref[0][0].T)
@@ -106,10 +136,16 @@ def export_aliked(model_name: str, checkpoint: Path, out: Path, deform_conv: boo
         worst_kp = max(worst_kp, float(np.abs((ref[0][0][order_r] - got[0][0][order_g]) * scale).max()))
         worst_desc = max(worst_desc, float(np.abs(ref[1][0][order_r] - got[1][0][order_g]).max()))
     if worst_kp > 1e-2 or worst_desc > 1e-3:
-        raise StageError(f"ONNX differs from PyTorch: keypoints {worst_kp:.2g} px, descriptors {worst_desc:.2g}",
-                         path=out)
-    return {"torch": torch.__version__, "opset": OPSET, "deform_conv": "DeformConv" if deform_conv else "GridSample",
-            "max_keypoint_diff_px": worst_kp, "max_descriptor_diff": worst_desc}
+        raise StageError(
+            f"ONNX differs from PyTorch: keypoints {worst_kp:.2g} px, descriptors {worst_desc:.2g}", path=out
+        )
+    return {
+        "torch": torch.__version__,
+        "opset": OPSET,
+        "deform_conv": "DeformConv" if deform_conv else "GridSample",
+        "max_keypoint_diff_px": worst_kp,
+        "max_descriptor_diff": worst_desc,
+    }
 
 
 def export_lightglue(checkpoint: Path, out: Path) -> dict:
@@ -117,15 +153,15 @@ def export_lightglue(checkpoint: Path, out: Path) -> dict:
     torch = _torch()
     from torch.export import Dim
 
-    from . import lightglue_net
     model = lightglue_net.load(checkpoint)
     wrapper = lightglue_net.FixedDepth(model).eval()
     example = _lightglue_example(torch)
     n0, n1 = Dim("num_kpts0", min=2, max=16384), Dim("num_kpts1", min=2, max=16384)
     dims = ({1: n0}, {1: n1}, {1: n0}, {1: n1}, None, None)
     with torch.no_grad():
-        data = _export(torch, wrapper, example, list(lightglue_net.INPUTS), ["matches0", "mscores0"], dims,
-                       opset=LIGHTGLUE_OPSET)
+        data = _export(
+            torch, wrapper, example, list(lightglue_net.INPUTS), ["matches0", "mscores0"], dims, opset=LIGHTGLUE_OPSET
+        )
     out.write_bytes(data)
     diff = _check_lightglue(torch, model, out)
     return {"torch": torch.__version__, "opset": LIGHTGLUE_OPSET, "layers": model.n_layers, **diff}
@@ -137,15 +173,20 @@ def export_lightglue_adaptive(checkpoint: Path, out: Path) -> dict:
     torch = _torch()
     from torch.export import Dim
 
-    from . import lightglue_net
     model = lightglue_net.load(checkpoint)
     n0, n1 = Dim("num_kpts0", min=2, max=16384), Dim("num_kpts1", min=2, max=16384)
     example = _lightglue_example(torch)
     graphs: dict[str, bytes] = {}
     with torch.no_grad():
         graphs["encoder.onnx"] = _export(
-            torch, lightglue_net.Encoder(model), (example[0], example[2], example[4]), ["kpts", "desc", "image_size"],
-            ["desc_out", "encoding"], ({1: n0}, {1: n0}, None), opset=LIGHTGLUE_OPSET)
+            torch,
+            lightglue_net.Encoder(model),
+            (example[0], example[2], example[4]),
+            ["kpts", "desc", "image_size"],
+            ["desc_out", "encoding"],
+            ({1: n0}, {1: n0}, None),
+            opset=LIGHTGLUE_OPSET,
+        )
         x0, enc0 = lightglue_net.Encoder(model)(example[0], example[2], example[4])
         x1, enc1 = lightglue_net.Encoder(model)(example[1], example[3], example[5])
         for i in range(model.n_layers):
@@ -153,16 +194,32 @@ def export_lightglue_adaptive(checkpoint: Path, out: Path) -> dict:
             if i < model.n_layers - 1:  # the last layer needs no stopping or pruning decision
                 outputs += ["confidence0", "confidence1", "matchability0", "matchability1"]
             graphs[f"layer{i}.onnx"] = _export(
-                torch, lightglue_net.Layer(model, i), (x0, x1, enc0, enc1), ["desc0", "desc1", "encoding0", "encoding1"],
-                outputs, ({1: n0}, {1: n1}, {3: n0}, {3: n1}), opset=LIGHTGLUE_OPSET)
+                torch,
+                lightglue_net.Layer(model, i),
+                (x0, x1, enc0, enc1),
+                ["desc0", "desc1", "encoding0", "encoding1"],
+                outputs,
+                ({1: n0}, {1: n1}, {3: n0}, {3: n1}),
+                opset=LIGHTGLUE_OPSET,
+            )
             graphs[f"assign{i}.onnx"] = _export(
-                torch, lightglue_net.Assign(model, i), (x0, x1), ["desc0", "desc1"], ["matches0", "mscores0"],
-                ({1: n0}, {1: n1}), opset=LIGHTGLUE_OPSET)
-    manifest = {"format": "d2p-lightglue-adaptive/1", "layers": model.n_layers,
-                "confidence_thresholds": [float(t) for t in model.confidence_thresholds()],
-                "depth_confidence": lightglue_net.DEPTH_CONFIDENCE,
-                "width_confidence": lightglue_net.WIDTH_CONFIDENCE,
-                "inputs": list(lightglue_net.INPUTS), "outputs": ["matches0", "mscores0"]}
+                torch,
+                lightglue_net.Assign(model, i),
+                (x0, x1),
+                ["desc0", "desc1"],
+                ["matches0", "mscores0"],
+                ({1: n0}, {1: n1}),
+                opset=LIGHTGLUE_OPSET,
+            )
+    manifest = {
+        "format": "d2p-lightglue-adaptive/1",
+        "layers": model.n_layers,
+        "confidence_thresholds": [float(t) for t in model.confidence_thresholds()],
+        "depth_confidence": lightglue_net.DEPTH_CONFIDENCE,
+        "width_confidence": lightglue_net.WIDTH_CONFIDENCE,
+        "inputs": list(lightglue_net.INPUTS),
+        "outputs": ["matches0", "mscores0"],
+    }
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as zf:
         for name in ["manifest.json", *graphs]:
@@ -170,8 +227,13 @@ def export_lightglue_adaptive(checkpoint: Path, out: Path) -> dict:
             zf.writestr(info, json.dumps(manifest, indent=1) if name == "manifest.json" else graphs[name])
     out.write_bytes(buffer.getvalue())
     diff = _check_lightglue(torch, model, out, adaptive=True)
-    return {"torch": torch.__version__, "opset": LIGHTGLUE_OPSET, "layers": model.n_layers, "graphs": len(graphs),
-            **diff}
+    return {
+        "torch": torch.__version__,
+        "opset": LIGHTGLUE_OPSET,
+        "layers": model.n_layers,
+        "graphs": len(graphs),
+        **diff,
+    }
 
 
 def _lightglue_example(torch):
@@ -187,7 +249,6 @@ def _check_lightglue(torch, model, path: Path, adaptive: bool = False) -> dict:
     """Match a synthetic pair (descriptors of the same points, moved) with ONNX and PyTorch."""
     import numpy as np
 
-    from ..backends.lightglue_runner import LightGlueRunner
     g = torch.Generator().manual_seed(1)
     k0 = torch.rand(1, 512, 2, generator=g) * torch.tensor([639.0, 479.0])
     d0 = torch.nn.functional.normalize(torch.randn(1, 512, 128, generator=g), dim=-1)
@@ -198,15 +259,17 @@ def _check_lightglue(torch, model, path: Path, adaptive: bool = False) -> dict:
     with torch.no_grad():
         ref = model.match(k0, k1, d0, d1, size, size, adaptive=adaptive)
     runner = LightGlueRunner(path, adaptive=adaptive)
-    got = runner.match(k0[0].numpy(), k1[0].numpy(), d0[0].numpy(), d1[0].numpy(), (640, 480), (640, 480),
-                       min_score=0.0)
+    got = runner.match(
+        k0[0].numpy(), k1[0].numpy(), d0[0].numpy(), d1[0].numpy(), (640, 480), (640, 480), min_score=0.0
+    )
     ref_pairs = {(int(i), int(j)) for i, j in enumerate(ref[0].tolist()) if j >= 0 and ref[1][i] > 0}
     got_pairs = {(int(i), int(j)) for i, j in got.matches}
     union = ref_pairs | got_pairs
     jaccard = len(ref_pairs & got_pairs) / len(union) if union else 1.0
     if jaccard < 0.99 or len(ref_pairs) < 100:
-        raise StageError(f"ONNX matches differ from PyTorch (Jaccard {jaccard:.3f}, {len(ref_pairs)} reference "
-                         "matches)", path=path)
+        raise StageError(
+            f"ONNX matches differ from PyTorch (Jaccard {jaccard:.3f}, {len(ref_pairs)} reference matches)", path=path
+        )
     common = sorted(ref_pairs & got_pairs)
     ref_scores = ref[1].numpy()[[i for i, _ in common]]
     got_scores = dict(zip(map(tuple, got.matches.tolist()), got.scores.tolist()))
@@ -229,7 +292,6 @@ def _export_from_args(args: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .cache import exporter_main
     return exporter_main(_export_from_args, sys.argv[1:] if argv is None else argv)
 
 

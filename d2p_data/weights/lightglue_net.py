@@ -48,8 +48,9 @@ class FourierEncoding(nn.Module):
 
 
 def _ffn(dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(2 * dim, 2 * dim), nn.LayerNorm(2 * dim, elementwise_affine=True), nn.GELU(),
-                         nn.Linear(2 * dim, dim))
+    return nn.Sequential(
+        nn.Linear(2 * dim, 2 * dim), nn.LayerNorm(2 * dim, elementwise_affine=True), nn.GELU(), nn.Linear(2 * dim, dim)
+    )
 
 
 class SelfBlock(nn.Module):
@@ -112,7 +113,7 @@ class MatchAssignment(nn.Module):
     def log_assignment(self, desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
         """[B, M, N] log assignment scores (the dustbin row and column are never used)."""
         d = desc0.shape[-1]
-        m0, m1 = self.final_proj(desc0) / d ** 0.25, self.final_proj(desc1) / d ** 0.25
+        m0, m1 = self.final_proj(desc0) / d**0.25, self.final_proj(desc1) / d**0.25
         sim = m0 @ m1.transpose(-1, -2)
         z0, z1 = self.matchability(desc0), self.matchability(desc1)
         certainty = F.logsigmoid(z0) + F.logsigmoid(z1).transpose(1, 2)

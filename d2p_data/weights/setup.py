@@ -14,6 +14,8 @@ import importlib.util
 import time
 from dataclasses import dataclass
 
+from ..backends import faces, persons
+from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, AlikedLightGlueOptions
 from ..errors import D2PError, MissingDependencyError
 from . import cache, catalogue
 
@@ -22,11 +24,11 @@ def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
     """The models each kind of scene loads, from the code that loads them: the anonymise
     detectors; the default ALIKED and the matchers in the order the sfm stage tries them (the
     adaptive bundle, export only; else COLMAP's fixed-depth graph, export or URL)."""
-    from ..backends import faces, persons
-    from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, AlikedLightGlueOptions
 
-    return {"people": ((faces.MODEL,), (persons.MODEL,)),
-            "vegetation": ((AlikedLightGlueOptions().extractor,), (MATCHER_ADAPTIVE, MATCHER_FIXED))}
+    return {
+        "people": ((faces.MODEL,), (persons.MODEL,)),
+        "vegetation": ((AlikedLightGlueOptions().extractor,), (MATCHER_ADAPTIVE, MATCHER_FIXED)),
+    }
 
 
 @dataclass(frozen=True)
@@ -43,8 +45,11 @@ class SetupLine:
 
 def _can_export(name: str) -> bool:
     exports = [s for s in catalogue.spec(name).sources if isinstance(s, catalogue.Export)]
-    return bool(exports) and importlib.util.find_spec("torch") is not None and \
-        any(cache.package_file(e.source) is not None for e in exports)
+    return (
+        bool(exports)
+        and importlib.util.find_spec("torch") is not None
+        and any(cache.package_file(e.source) is not None for e in exports)
+    )
 
 
 def _has_url(name: str) -> bool:

@@ -1,4 +1,5 @@
-"""A batch of two-view pose hypotheses (RANSAC models) with depth scale, shifts and focal length, and their residuals."""
+"""A batch of two-view pose hypotheses (RANSAC models) with depth scale, shifts and focal length, and their
+residuals."""
 
 from __future__ import annotations
 
@@ -37,8 +38,14 @@ class Hypotheses:
 
     @staticmethod
     def one(R, t, s=1.0, u=0.0, v=0.0, q=1.0) -> Hypotheses:
-        return Hypotheses(np.asarray(R, float)[None], np.asarray(t, float)[None], np.array([s], float),
-                      np.array([u], float), np.array([v], float), np.array([q], float))
+        return Hypotheses(
+            np.asarray(R, float)[None],
+            np.asarray(t, float)[None],
+            np.array([s], float),
+            np.array([u], float),
+            np.array([v], float),
+            np.array([q], float),
+        )
 
 
 class PairData:
@@ -51,7 +58,10 @@ class PairData:
             X1, X2 = _homogeneous(x1), _homogeneous(x2)
             iu = np.triu_indices(3)
             _derived = {
-                "X1": X1, "X2": X2, "X1d": X1 * d1, "X2d": X2 * d2,
+                "X1": X1,
+                "X2": X2,
+                "X1d": X1 * d1,
+                "X2d": X2 * d2,
                 "outer": (X2[:, None, :] * X1[None, :, :]).reshape(9, -1),  # x2_i x1_j
                 "quad": np.vstack([X1[iu[0]] * X1[iu[1]], X2[iu[0]] * X2[iu[1]]]),  # (12, N)
             }
@@ -68,8 +78,13 @@ class PairData:
         return self.derived[name]
 
     def subset(self, index) -> PairData:
-        return PairData(self.x1[index], self.x2[index], self.d1[index], self.d2[index],
-                        _derived={k: v[:, index] for k, v in self.derived.items() if not k.endswith("32")})
+        return PairData(
+            self.x1[index],
+            self.x2[index],
+            self.d1[index],
+            self.d2[index],
+            _derived={k: v[:, index] for k, v in self.derived.items() if not k.endswith("32")},
+        )
 
 
 def skew(t: np.ndarray) -> np.ndarray:
@@ -125,7 +140,9 @@ def _sampson_terms(models: Hypotheses, data: PairData, single: bool = False) -> 
     i, j = _IU
     c1 = (F[:, 0, i] * F[:, 0, j] + F[:, 1, i] * F[:, 1, j]) * _SYM  # rows 0, 1 of F
     c2 = (F[:, i, 0] * F[:, j, 0] + F[:, i, 1] * F[:, j, 1]) * _SYM  # columns 0, 1
-    outer, quad = (data.single("outer"), data.single("quad")) if single else (data.derived["outer"], data.derived["quad"])
+    outer, quad = (
+        (data.single("outer"), data.single("quad")) if single else (data.derived["outer"], data.derived["quad"])
+    )
     dtype = np.float32 if single else np.float64
     num = F.reshape(B, 9).astype(dtype) @ outer
     den = np.hstack([c1, c2]).astype(dtype) @ quad

@@ -152,8 +152,11 @@ def normal_equations(R, t, s, u, v, q, F, dF, x1, x2, d1, d2, lam, w_s, weights,
                 J[2, col_u] = c * (g1 - py * g2)
             if col_q >= 0:  # dZ1/dq = R (dD/dq) (d1 + u) X1, plus the projection's own q
                 a = -(d1[n] + u) * iq * iq
-                h0, h1, h2 = R[0, 0] * a * X1x + R[0, 1] * a * X1y, R[1, 0] * a * X1x + R[1, 1] * a * X1y, \
-                    R[2, 0] * a * X1x + R[2, 1] * a * X1y
+                h0, h1, h2 = (
+                    R[0, 0] * a * X1x + R[0, 1] * a * X1y,
+                    R[1, 0] * a * X1x + R[1, 1] * a * X1y,
+                    R[2, 0] * a * X1x + R[2, 1] * a * X1y,
+                )
                 J[1, col_q] = c * (h0 - px * h2) + sl * px
                 J[2, col_q] = c * (h1 - py * h2) + sl * py
             _accumulate(H, g, J, r, 1, 3, w1)
@@ -371,8 +374,31 @@ def apply_step(R, t, s, u, v, q, delta, col_u, col_v, col_q):
 
 
 @njit(cache=True)
-def refine(R, t, s, u, v, q, x1, x2, d1, d2, lam, w_s, kind, c2, invalid_cost, P, col_u, col_v, col_q,
-           max_iterations, gradient_tol, step_tol, cost_tol):
+def refine(
+    R,
+    t,
+    s,
+    u,
+    v,
+    q,
+    x1,
+    x2,
+    d1,
+    d2,
+    lam,
+    w_s,
+    kind,
+    c2,
+    invalid_cost,
+    P,
+    col_u,
+    col_v,
+    col_q,
+    max_iterations,
+    gradient_tol,
+    step_tol,
+    cost_tol,
+):
     """The refined model (R, t, s, u, v, q). w_s >= 0 (0: no Sampson block)."""
     n = x1.shape[0]
     sq, valid = np.empty((n, 3)), np.empty((n, 3), np.bool_)
@@ -402,8 +428,9 @@ def refine(R, t, s, u, v, q, x1, x2, d1, d2, lam, w_s, kind, c2, invalid_cost, P
             step_norm = np.sqrt(np.sum(delta * delta))
             R2, t2, s2, u2, v2, q2 = apply_step(R, t, s, u, v, q, delta, col_u, col_v, col_q)
             F2, _ = epipolar(R2, t2, q2, 0, -1)
-            new_cost = hybrid_cost(R2, t2, s2, u2, v2, q2, F2, x1, x2, d1, d2, lam, w_s, kind, c2, invalid_cost,
-                                   new_sq, new_valid)
+            new_cost = hybrid_cost(
+                R2, t2, s2, u2, v2, q2, F2, x1, x2, d1, d2, lam, w_s, kind, c2, invalid_cost, new_sq, new_valid
+            )
             if new_cost < cost:
                 converged = cost - new_cost < cost_tol * cost
                 R, t, s, u, v, q, cost = R2, t2, s2, u2, v2, q2, new_cost

@@ -20,7 +20,7 @@ from .hypotheses import Hypotheses
 def pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.zeros(a.shape[:-1] + (a.shape[-1] + b.shape[-1] - 1,))
     for i in range(a.shape[-1]):
-        out[..., i:i + b.shape[-1]] += a[..., i:i + 1] * b
+        out[..., i : i + b.shape[-1]] += a[..., i : i + 1] * b
     return out
 
 
@@ -28,7 +28,7 @@ def padd(*polys: np.ndarray) -> np.ndarray:
     n = max(p.shape[-1] for p in polys)
     out = np.zeros(polys[0].shape[:-1] + (n,))
     for p in polys:
-        out[..., :p.shape[-1]] += p
+        out[..., : p.shape[-1]] += p
     return out
 
 
@@ -36,7 +36,7 @@ def peval(c: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Evaluate (S, n+1) coefficients at x (S, r) -> (S, r)."""
     out = np.zeros_like(x)
     for k in range(c.shape[-1] - 1, -1, -1):
-        out = out * x + c[..., k:k + 1]
+        out = out * x + c[..., k : k + 1]
     return out
 
 
@@ -53,7 +53,7 @@ def real_roots(c: np.ndarray, *, imag_tol: float = 1e-8) -> np.ndarray:
     lead = c[:, -1]
     lead = np.where(np.abs(lead) < 1e-12, np.where(lead < 0, -1e-12, 1e-12), lead)
     comp = np.zeros((S, n, n))
-    comp[:, 0, :] = -c[:, n - 1::-1] / lead[:, None]
+    comp[:, 0, :] = -c[:, n - 1 :: -1] / lead[:, None]
     if n > 1:
         comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
     comp[~ok] = 0.0
@@ -170,8 +170,9 @@ def solve_ha(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
         v = sv / s2
     ok = good[sample] & _valid(s, u, v, d1s[sample], d2s[sample])
     sample = sample[ok]
-    return _models_from_points(x1[sample], x2[sample], d1s[sample], d2s[sample], 1.0, s[ok], u[ok], v[ok],
-                               a[sample], b[sample], sample)
+    return _models_from_points(
+        x1[sample], x2[sample], d1s[sample], d2s[sample], 1.0, s[ok], u[ok], v[ok], a[sample], b[sample], sample
+    )
 
 
 # ---------------------------------------------------------------- H_f: shared focal, scale only (3PT_s00f)
@@ -201,9 +202,11 @@ def solve_hf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
     Nd = padd(pmul(A12, C), -pmul(padd(A13, -A23), B12))
     Dd = 2.0 * pmul(A12, L)
     inner = padd((e1**2)[:, None] * pmul(A12, Fp1), -pmul(A13, B12))
-    poly = padd(pmul(Fp3, pmul(Nd, Nd)),
-                -4.0 * e1[:, None] * pmul(pmul(A12, Fq13), pmul(L, Nd)),
-                4.0 * pmul(pmul(A12, pmul(L, L)), inner))
+    poly = padd(
+        pmul(Fp3, pmul(Nd, Nd)),
+        -4.0 * e1[:, None] * pmul(pmul(A12, Fq13), pmul(L, Nd)),
+        4.0 * pmul(pmul(A12, pmul(L, L)), inner),
+    )
     F = real_roots(poly)  # (S, 5)
     with np.errstate(invalid="ignore", divide="ignore"):
         delta = peval(Nd, F) / peval(Dd, F)
@@ -217,8 +220,19 @@ def solve_hf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
     zeros = np.zeros_like(s)
     ok = _valid(s, zeros, zeros, d1s[sample], np.where(np.isfinite(d2full), d2full, -1.0), f)
     sample = sample[ok]
-    return _models_from_points(x1[sample], x2[sample], d1s[sample], d2full[ok], f[ok], s[ok], zeros[ok],
-                               zeros[ok], a[sample], b[sample], sample)
+    return _models_from_points(
+        x1[sample],
+        x2[sample],
+        d1s[sample],
+        d2full[ok],
+        f[ok],
+        s[ok],
+        zeros[ok],
+        zeros[ok],
+        a[sample],
+        b[sample],
+        sample,
+    )
 
 
 # ---------------------------------------------------------------- H_a,f: shared focal, scale + shifts (4 points)
@@ -237,10 +251,21 @@ def solve_haf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
         dx1, dx2 = x1[:, i] - x1[:, j], x2[:, i] - x2[:, j]
         D1 = d1s[:, i, None] * x1[:, i] - d1s[:, j, None] * x1[:, j]
         D2 = d2s[:, i, None] * x2[:, i] - d2s[:, j, None] * x2[:, j]
-        rows.append(np.stack([
-            (d1s[:, i] - d1s[:, j]) ** 2, np.sum(dx1 * dx1, -1), 2 * np.sum(D1 * dx1, -1),
-            -(d2s[:, i] - d2s[:, j]) ** 2, -np.sum(dx2 * dx2, -1), -2 * np.sum(D2 * dx2, -1),
-            -np.sum(D2 * D2, -1), np.sum(D1 * D1, -1)], -1))
+        rows.append(
+            np.stack(
+                [
+                    (d1s[:, i] - d1s[:, j]) ** 2,
+                    np.sum(dx1 * dx1, -1),
+                    2 * np.sum(D1 * dx1, -1),
+                    -((d2s[:, i] - d2s[:, j]) ** 2),
+                    -np.sum(dx2 * dx2, -1),
+                    -2 * np.sum(D2 * dx2, -1),
+                    -np.sum(D2 * D2, -1),
+                    np.sum(D1 * D1, -1),
+                ],
+                -1,
+            )
+        )
     A = np.stack(rows, 1)  # (S, 6, 8)
     _, _, Vt = np.linalg.svd(A)
     n1, n2 = Vt[:, -2], Vt[:, -1]
@@ -261,8 +286,9 @@ def solve_haf(x1, x2, d1, d2) -> tuple[Hypotheses, np.ndarray]:
         f = np.sqrt(F)
     ok = (norm[sample, 0] > 1e-20) & _valid(s, u, v, d1s[sample], d2s[sample], f)
     sample = sample[ok]
-    return _models_from_points(x1[sample], x2[sample], d1s[sample], d2s[sample], f[ok], s[ok], u[ok], v[ok],
-                               a[sample], b[sample], sample)
+    return _models_from_points(
+        x1[sample], x2[sample], d1s[sample], d2s[sample], f[ok], s[ok], u[ok], v[ok], a[sample], b[sample], sample
+    )
 
 
 SOLVERS = {"h": (3, solve_h), "ha": (3, solve_ha), "hf": (3, solve_hf), "haf": (4, solve_haf)}

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels, scoring
 from .hypotheses import Hypotheses, PairData, reprojection, sampson_sq
 
 # LM stops when a step lowers the cost by less than this fraction: later steps move the pose by
@@ -77,17 +78,28 @@ def score_models(models: Hypotheses, data: PairData, thr: Thresholds, reprojecti
     scores = np.empty(len(models))
     counts = np.empty(len(models), np.int64)
     if reprojection_scoring:
-        from . import scoring
-
-        scoring.reprojection_scores(models.R, models.t, models.s, models.u, models.v, models.q,
-                                    data.x1, data.x2, data.d1, data.d2, thr.reproj**2, scores, counts)
+        scoring.reprojection_scores(
+            models.R,
+            models.t,
+            models.s,
+            models.u,
+            models.v,
+            models.q,
+            data.x1,
+            data.x2,
+            data.d1,
+            data.d2,
+            thr.reproj**2,
+            scores,
+            counts,
+        )
         return scores, counts
     t2 = np.float32(thr.sampson**2)
     for start in range(0, len(models), SCORE_CHUNK):
-        chunk = models[start:start + SCORE_CHUNK]
+        chunk = models[start : start + SCORE_CHUNK]
         sq = sampson_sq(chunk, data, single=True)
-        scores[start:start + len(chunk)] = np.minimum(sq, t2).sum(1, dtype=np.float64)
-        counts[start:start + len(chunk)] = (sq < t2).sum(1)
+        scores[start : start + len(chunk)] = np.minimum(sq, t2).sum(1, dtype=np.float64)
+        counts[start : start + len(chunk)] = (sq < t2).sum(1)
     return scores, counts
 
 
@@ -137,9 +149,19 @@ def _scalars(model: Hypotheses) -> tuple[float, float, float, float]:
     return float(model.s[0]), float(model.u[0]), float(model.v[0]), float(model.q[0])
 
 
-def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams, *, w_sampson: float,
-           loss: RobustLoss, max_iterations: int, gradient_tol: float = 1e-10, step_tol: float = 1e-8,
-           cost_tol: float | None = None) -> Hypotheses:
+def refine(
+    model: Hypotheses,
+    data: PairData,
+    thr: Thresholds,
+    free: FreeParams,
+    *,
+    w_sampson: float,
+    loss: RobustLoss,
+    max_iterations: int,
+    gradient_tol: float = 1e-10,
+    step_tol: float = 1e-8,
+    cost_tol: float | None = None,
+) -> Hypotheses:
     """Levenberg–Marquardt on the robust hybrid cost (IRLS weights per residual block).
 
     The Jacobian is analytic. Each iteration weighs the blocks by the loss's derivative at the
@@ -150,14 +172,26 @@ def refine(model: Hypotheses, data: PairData, thr: Thresholds, free: FreeParams,
     loop is one compiled call (solvers.kernels.refine)."""
     if len(data) == 0:
         return model
-    from . import kernels
 
     cost_tol = COST_TOL if cost_tol is None else cost_tol
     points = (np.ascontiguousarray(a, float) for a in (data.x1, data.x2, data.d1, data.d2))
     R, t, s, u, v, q = kernels.refine(
-        np.ascontiguousarray(model.R[0], float), np.ascontiguousarray(model.t[0], float), *_scalars(model), *points,
-        thr.lam, max(w_sampson, 0.0), loss.code, loss.c2, loss.invalid_cost, free.count, *free.columns,
-        max_iterations, gradient_tol, step_tol, cost_tol)
+        np.ascontiguousarray(model.R[0], float),
+        np.ascontiguousarray(model.t[0], float),
+        *_scalars(model),
+        *points,
+        thr.lam,
+        max(w_sampson, 0.0),
+        loss.code,
+        loss.c2,
+        loss.invalid_cost,
+        free.count,
+        *free.columns,
+        max_iterations,
+        gradient_tol,
+        step_tol,
+        cost_tol,
+    )
     return Hypotheses.one(R, t, s, u, v, q)
 
 
@@ -193,8 +227,9 @@ def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams,
     lo_loss = RobustLoss("truncated", thr.sampson)
 
     def local_opt(m: Hypotheses) -> Hypotheses:
-        return refine(m, data, thr, free, w_sampson=max(cfg.weight_sampson, 0.0), loss=lo_loss,
-                      max_iterations=cfg.lo_iterations)
+        return refine(
+            m, data, thr, free, w_sampson=max(cfg.weight_sampson, 0.0), loss=lo_loss, max_iterations=cfg.lo_iterations
+        )
 
     best, best_score = None, np.inf
     min_score, min_count = np.inf, 0
@@ -229,8 +264,15 @@ def lo_ransac(data: PairData, solver, k: int, thr: Thresholds, free: FreeParams,
     inl = inlier_mask(best, data, thr, r_scoring)
     if inl.sum() > 3:
         loss = RobustLoss(cfg.final_loss, 0.5 * thr.sampson)
-        best = refine(best, data.subset(inl), thr, free, w_sampson=max(cfg.weight_sampson, 0.0), loss=loss,
-                      max_iterations=cfg.final_iterations)
+        best = refine(
+            best,
+            data.subset(inl),
+            thr,
+            free,
+            w_sampson=max(cfg.weight_sampson, 0.0),
+            loss=loss,
+            max_iterations=cfg.final_iterations,
+        )
         inl = inlier_mask(best, data, thr, r_scoring)
     info.score, info.num_inliers, info.inliers = float(best_score), int(inl.sum()), inl
     return best, info

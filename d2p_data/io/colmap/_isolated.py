@@ -29,21 +29,22 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
+from ... import errors
 from ...errors import D2PError, NoSpaceError, StageError
 from ..fsutil import TMP_MARK
+from ._runtime import _current_log, _pycolmap
 
 _CHILD = "from d2p_data.io.colmap._isolated import child_main; child_main()"
 # What a failed write of COLMAP's says, in its log, when the disk or a file-size limit stopped it.
-_DISK_WORDS = ("disk is full", "disk I/O error", "No space left", "File too large", "database or disk",
-               "Disk quota")
+_DISK_WORDS = ("disk is full", "disk I/O error", "No space left", "File too large", "database or disk", "Disk quota")
 
 
-def run_isolated(target: str, kwargs: dict[str, Any], *, what: str, folder: Path,
-                 on_progress: Callable[[int], None] | None = None) -> Any:
+def run_isolated(
+    target: str, kwargs: dict[str, Any], *, what: str, folder: Path, on_progress: Callable[[int], None] | None = None
+) -> Any:
     """target(**kwargs, on_progress=...) in a child process ("module:function" of this
     package); what it returns, or the error it raised, or the cause of its death, as errors of
     this project naming `folder` (the folder the call writes into)."""
-    from ._runtime import _current_log
 
     log_path = _current_log[-1] if _current_log else None
     payload = pickle.dumps((target, kwargs))
@@ -51,8 +52,13 @@ def run_isolated(target: str, kwargs: dict[str, Any], *, what: str, folder: Path
         log = open(log_path, "ab") if log_path else scratch
         start = log.seek(0, os.SEEK_END)  # the cause is read from what this child appends, not earlier runs
         try:
-            proc = subprocess.Popen([sys.executable, "-c", _CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    stderr=log, env={**os.environ, "PYTHONNOUSERSITE": "1"})
+            proc = subprocess.Popen(
+                [sys.executable, "-c", _CHILD],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log,
+                env={**os.environ, "PYTHONNOUSERSITE": "1"},
+            )
             try:
                 proc.stdin.write(payload)
                 proc.stdin.close()
@@ -82,12 +88,10 @@ def run_isolated(target: str, kwargs: dict[str, Any], *, what: str, folder: Path
 def _rebuilt(error: dict, folder: Path) -> Exception:
     """The child's exception, as the same project error (its class, message, path and hint),
     or a StageError with its message for anything else."""
-    from ... import errors
 
     cls = getattr(errors, error["class"], None)
     message = error["message"]
-    if any(word in message for word in _DISK_WORDS) or error.get("errno") in (errno.ENOSPC, errno.EFBIG,
-                                                                                errno.EDQUOT):
+    if any(word in message for word in _DISK_WORDS) or error.get("errno") in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
         return _no_space(folder, message)
     if isinstance(cls, type) and issubclass(cls, D2PError):
         return cls(message, path=error.get("path"), hint=error.get("hint"))
@@ -95,13 +99,17 @@ def _rebuilt(error: dict, folder: Path) -> Exception:
 
 
 def _death(code: int, tail: str, what: str, folder: Path) -> Exception:
-    said = next((line.split("what():", 1)[1].strip() for line in reversed(tail.splitlines()) if "what():" in line),
-                None)
+    said = next(
+        (line.split("what():", 1)[1].strip() for line in reversed(tail.splitlines()) if "what():" in line), None
+    )
     if any(word in tail for word in _DISK_WORDS) or _out_of_room(folder):
         return _no_space(folder, said)
     how = f"signal {-code}" if code < 0 else f"exit code {code}"
-    return StageError(f"COLMAP stopped during {what} ({how}{': ' + said if said else ''})", path=_visible(folder),
-                      hint="the COLMAP log in the scene's logs/ has the details")
+    return StageError(
+        f"COLMAP stopped during {what} ({how}{': ' + said if said else ''})",
+        path=_visible(folder),
+        hint="the COLMAP log in the scene's logs/ has the details",
+    )
 
 
 def write_failure(folder: Path, what: str, said: str) -> D2PError:
@@ -132,11 +140,16 @@ def _visible(folder: Path) -> Path:
 
 def _no_space(folder: Path, said: str | None) -> NoSpaceError:
     limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-    cause = (f"a file reached the file-size limit of {limit} bytes (ulimit -f)"
-             if limit != resource.RLIM_INFINITY and limit < (1 << 30) else "the disk is full")
-    return NoSpaceError(f"no space left on device: {cause}" + (f" (COLMAP: {said})" if said else ""),
-                        path=_visible(folder),
-                        hint="free some space (or build elsewhere) and rerun; finished stages are kept")
+    cause = (
+        f"a file reached the file-size limit of {limit} bytes (ulimit -f)"
+        if limit != resource.RLIM_INFINITY and limit < (1 << 30)
+        else "the disk is full"
+    )
+    return NoSpaceError(
+        f"no space left on device: {cause}" + (f" (COLMAP: {said})" if said else ""),
+        path=_visible(folder),
+        hint="free some space (or build elsewhere) and rerun; finished stages are kept",
+    )
 
 
 def _tail(source, start: int, size: int = 8192) -> str:
@@ -159,7 +172,6 @@ def child_main() -> None:
     try:  # whatever fails, from reading the call on, goes back to the parent as an error
         target, kwargs = pickle.load(sys.stdin.buffer)
         module_name, _, name = target.partition(":")
-        from ._runtime import _pycolmap
 
         pc = _pycolmap()
         pc.logging.logtostderr = True  # the parent pointed stderr at its COLMAP log
@@ -167,8 +179,12 @@ def child_main() -> None:
         result = function(**kwargs, on_progress=lambda n: print(f"progress {n}", file=answer))
         print("result " + base64.b64encode(pickle.dumps(result)).decode(), file=answer)
     except Exception as exc:  # noqa: BLE001 - every error goes back to the parent, as data
-        record = {"class": type(exc).__name__, "message": exc.message if isinstance(exc, D2PError) else str(exc),
-                  "path": str(exc.path) if getattr(exc, "path", None) else None, "hint": getattr(exc, "hint", None),
-                  "errno": getattr(exc, "errno", None)}
+        record = {
+            "class": type(exc).__name__,
+            "message": exc.message if isinstance(exc, D2PError) else str(exc),
+            "path": str(exc.path) if getattr(exc, "path", None) else None,
+            "hint": getattr(exc, "hint", None),
+            "errno": getattr(exc, "errno", None),
+        }
         print("error " + base64.b64encode(pickle.dumps(record)).decode(), file=answer)
     answer.close()

@@ -8,7 +8,6 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-
 from ...errors import MissingDependencyError
 
 

@@ -34,6 +34,7 @@ import numpy as np
 from ...errors import StageError
 from ...protocol import MAX_SIGMA_DEG
 from ._runtime import _native_stderr_to_log, _pycolmap
+from .model import reprojection_errors
 
 
 @dataclass(frozen=True)
@@ -89,13 +90,12 @@ _ROTATION_TO_RADIANS = np.diag([2.0, 2.0, 2.0, 1.0, 1.0, 1.0])
 
 
 def _residual_sigma(recon, num_free_params: int) -> float:
-    from .model import reprojection_errors
 
     errors = np.concatenate([e for e in reprojection_errors(recon).values()] or [np.zeros(0)])
     dof = 2 * errors.size - num_free_params
     if dof <= 0:
         raise StageError("the model has no residual degrees of freedom left to estimate its noise from")
-    return float(np.sqrt(np.sum(errors ** 2) / dof))
+    return float(np.sqrt(np.sum(errors**2) / dof))
 
 
 def covariance_copy(recon):
@@ -113,8 +113,14 @@ def covariance_copy(recon):
     return recon
 
 
-def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_focal: bool = True,
-                         refine_extra: bool = True, anchor: str | None = None) -> PoseSigmas:
+def relative_pose_sigmas(
+    recon,
+    pairs: Sequence[tuple[str, str]],
+    *,
+    refine_focal: bool = True,
+    refine_extra: bool = True,
+    anchor: str | None = None,
+) -> PoseSigmas:
     """Per pair (image names), the standard deviations of its relative pose in `recon`,
     which is left unchanged. refine_focal / refine_extra: which intrinsics count as unknown
     (as the model's last bundle adjustment had them). anchor: the image whose frame fixes the
@@ -175,7 +181,7 @@ def relative_pose_sigmas(recon, pairs: Sequence[tuple[str, str]], *, refine_foca
         T1, T2 = recon.image(i1).cam_from_world(), recon.image(i2).cam_from_world()
         R1, t1 = T1.rotation.matrix(), np.asarray(T1.translation, dtype=np.float64)
         R2, t2 = T2.rotation.matrix(), np.asarray(T2.translation, dtype=np.float64)
-        rel = relative_pose_covariance(R1, t1, R2, t2, joint) * sigma ** 2
+        rel = relative_pose_covariance(R1, t1, R2, t2, joint) * sigma**2
         out[(name1, name2)] = angular_sigmas(rel, t2 - (R2 @ R1.T) @ t1)
     return PoseSigmas(out, sigma)
 

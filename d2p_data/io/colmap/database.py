@@ -15,6 +15,7 @@ from ...parallel import resolve_threads
 from ..pair_lists import pairs_text, read_pairs, write_pairs
 from ._isolated import run_isolated
 from ._runtime import _BA_THREADS, _pycolmap
+from .model import is_fisheye
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ ITEMS_PER_THREAD = {"images": 4, "pairs": 32}
 
 def _chunks(items: Sequence, threads: int, kind: str) -> list[Sequence]:
     size = max(1, -(-len(items) // CHUNKS), ITEMS_PER_THREAD[kind] * max(1, threads))
-    return [items[k:k + size] for k in range(0, len(items), size)]
+    return [items[k : k + size] for k in range(0, len(items), size)]
 
 
 def sift_device() -> str:
@@ -70,20 +71,30 @@ def _device():
     return pc.Device.cuda if sift_device() == "cuda" else pc.Device.cpu
 
 
-def extract_sift(database: Path, image_dir: Path, names: Sequence[str], s: SiftSettings,
-                 on_progress: Callable[[int], None] | None = None) -> None:
+def extract_sift(
+    database: Path,
+    image_dir: Path,
+    names: Sequence[str],
+    s: SiftSettings,
+    on_progress: Callable[[int], None] | None = None,
+) -> None:
     """SIFT features of the named images; on_progress(n) after every n images."""
     # Images first, one at a time in name order: the threaded extractor would number them in
     # the order its threads finish, and image ids decide the mapper's choices downstream.
     import_images(database, image_dir, names, s.camera)
     # COLMAP writes the features from its worker threads: in a process of its own (_isolated.py)
-    run_isolated("database:_extract_chunks", {"database": database, "image_dir": image_dir, "names": sorted(names),
-                                              "s": s}, what="SIFT extraction", folder=database.parent,
-                 on_progress=on_progress)
+    run_isolated(
+        "database:_extract_chunks",
+        {"database": database, "image_dir": image_dir, "names": sorted(names), "s": s},
+        what="SIFT extraction",
+        folder=database.parent,
+        on_progress=on_progress,
+    )
 
 
-def _extract_chunks(database: Path, image_dir: Path, names: list[str], s: SiftSettings,
-                    on_progress: Callable[[int], None]) -> None:
+def _extract_chunks(
+    database: Path, image_dir: Path, names: list[str], s: SiftSettings, on_progress: Callable[[int], None]
+) -> None:
     pc = _pycolmap()
     options = pc.FeatureExtractionOptions()
     options.max_image_size = s.max_image_size
@@ -91,8 +102,15 @@ def _extract_chunks(database: Path, image_dir: Path, names: list[str], s: SiftSe
     options.sift.max_num_features = s.max_num_features
     reader, mode = _reader(s.camera)
     for chunk in _chunks(names, options.num_threads, "images"):
-        pc.extract_features(database, image_dir, image_names=list(chunk), camera_mode=mode,
-                            reader_options=reader, extraction_options=options, device=_device())
+        pc.extract_features(
+            database,
+            image_dir,
+            image_names=list(chunk),
+            camera_mode=mode,
+            reader_options=reader,
+            extraction_options=options,
+            device=_device(),
+        )
         on_progress(len(chunk))
 
 
@@ -103,8 +121,9 @@ def create_database(database: Path) -> None:
         pass
 
 
-def import_images(database: Path, image_dir: Path, names: Sequence[str],
-                  camera: CameraSettings) -> dict[str, tuple[int, int, int]]:
+def import_images(
+    database: Path, image_dir: Path, names: Sequence[str], camera: CameraSettings
+) -> dict[str, tuple[int, int, int]]:
     """Create the camera(s), frames and images (no features), in name order (so image ids
     follow the names); returns name -> (image_id, width, height) of the images' cameras."""
     pc = _pycolmap()
@@ -124,7 +143,6 @@ FISHEYE_PRIOR_FOV_DEG = 120.0
 
 
 def _fisheye_focal_prior(database: Path) -> None:
-    from .model import is_fisheye
 
     pc = _pycolmap()
     with contextlib.closing(pc.Database.open(database)) as db:
@@ -159,15 +177,15 @@ def set_mapping_cameras(database: Path, model: str, focal_prior: str) -> None:
     """Restart every camera of the database as `model` at the image centre, no distortion, at
     `focal_prior` (FOCAL_PRIORS); only for cameras without given intrinsics (the caller's rule).
     The two-view geometries verified at matching stay as they are."""
-    from .model import is_fisheye
 
     pc = _pycolmap()
     if focal_prior not in FOCAL_PRIORS:
         raise ValueError(f"focal_prior {focal_prior!r} is not one of {FOCAL_PRIORS}")
     with contextlib.closing(pc.Database.open(database)) as db:
         for old in db.read_all_cameras():
-            camera = pc.Camera.create_from_model_name(old.camera_id, model, 1.2 * max(old.width, old.height),
-                                                      old.width, old.height)
+            camera = pc.Camera.create_from_model_name(
+                old.camera_id, model, 1.2 * max(old.width, old.height), old.width, old.height
+            )
             if is_fisheye(camera) and focal_prior == "default":
                 _set_focal_prior(camera, fisheye_focal_prior(camera.width, camera.height))
             db.update_camera(camera)
@@ -178,8 +196,10 @@ def database_images(database: Path) -> dict[str, tuple[int, int, int]]:
     pc = _pycolmap()
     with contextlib.closing(pc.Database.open(database)) as db:
         cameras = {c.camera_id: c for c in db.read_all_cameras()}
-        return {img.name: (img.image_id, cameras[img.camera_id].width, cameras[img.camera_id].height)
-                for img in db.read_all_images()}
+        return {
+            img.name: (img.image_id, cameras[img.camera_id].width, cameras[img.camera_id].height)
+            for img in db.read_all_images()
+        }
 
 
 # sift: descriptors on COLMAP's uint8 scale (0-255, 512 x the unit vector, as its extractor stores them)
@@ -207,8 +227,9 @@ def read_features(database: Path, image_id: int) -> tuple[np.ndarray, np.ndarray
     return keypoints, descriptors
 
 
-def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.ndarray],
-                             names: dict[int, str], pairs_path: Path) -> None:
+def write_matches_and_verify(
+    database: Path, matches: dict[tuple[int, int], np.ndarray], names: dict[int, str], pairs_path: Path
+) -> None:
     """Store raw matches per image pair, then COLMAP's geometric verification of those pairs
     (the same verification the SIFT path runs after matching)."""
     pc = _pycolmap()
@@ -216,8 +237,12 @@ def write_matches_and_verify(database: Path, matches: dict[tuple[int, int], np.n
         for (id0, id1), pair_matches in matches.items():
             db.write_matches(id0, id1, np.ascontiguousarray(pair_matches, dtype=np.uint32))
     write_pairs(pairs_path, [(names[a], names[b]) for a, b in matches])
-    run_isolated("database:_verify", {"database": database, "pairs_path": pairs_path},
-                 what="geometric verification", folder=database.parent)
+    run_isolated(
+        "database:_verify",
+        {"database": database, "pairs_path": pairs_path},
+        what="geometric verification",
+        folder=database.parent,
+    )
 
 
 def _verify(database: Path, pairs_path: Path, on_progress: Callable[[int], None]) -> None:
@@ -242,27 +267,43 @@ def _matching_options(num_threads: int, verify: bool = True):
 def match_exhaustive(database: Path, num_threads: int, on_progress: Callable[[int], None] | None = None) -> None:
     """Every pair of the database's images (in image id order, as COLMAP's exhaustive matcher)."""
     ids = sorted((image_id, name) for name, (image_id, _, _) in database_images(database).items())
-    pairs = [(a[1], b[1]) for k, a in enumerate(ids) for b in ids[k + 1:]]
+    pairs = [(a[1], b[1]) for k, a in enumerate(ids) for b in ids[k + 1 :]]
     _match_pairs(database, pairs, num_threads, on_progress)
 
 
-def match_pairs_file(database: Path, pairs_path: Path, num_threads: int,
-                     on_progress: Callable[[int], None] | None = None, *, verify: bool = True) -> None:
+def match_pairs_file(
+    database: Path,
+    pairs_path: Path,
+    num_threads: int,
+    on_progress: Callable[[int], None] | None = None,
+    *,
+    verify: bool = True,
+) -> None:
     """Match the image pairs listed (one 'name1 name2' per line) in pairs_path. verify=False
     stores the raw matches only (no two-view geometry): for a reader of raw_matches, whose
     matches are the same either way, verification is a RANSAC per pair spent for nothing."""
     _match_pairs(database, read_pairs(Path(pairs_path)), num_threads, on_progress, verify)
 
 
-def _match_pairs(database: Path, pairs: Sequence[tuple[str, str]], num_threads: int,
-                 on_progress: Callable[[int], None] | None, verify: bool = True) -> None:
-    run_isolated("database:_match_chunks", {"database": database, "pairs": list(pairs), "num_threads": num_threads,
-                                            "verify": verify}, what="matching", folder=database.parent,
-                 on_progress=on_progress)
+def _match_pairs(
+    database: Path,
+    pairs: Sequence[tuple[str, str]],
+    num_threads: int,
+    on_progress: Callable[[int], None] | None,
+    verify: bool = True,
+) -> None:
+    run_isolated(
+        "database:_match_chunks",
+        {"database": database, "pairs": list(pairs), "num_threads": num_threads, "verify": verify},
+        what="matching",
+        folder=database.parent,
+        on_progress=on_progress,
+    )
 
 
-def _match_chunks(database: Path, pairs: list[tuple[str, str]], num_threads: int, verify: bool,
-                  on_progress: Callable[[int], None]) -> None:
+def _match_chunks(
+    database: Path, pairs: list[tuple[str, str]], num_threads: int, verify: bool, on_progress: Callable[[int], None]
+) -> None:
     pc = _pycolmap()
     matching, verification = _matching_options(num_threads, verify)
     with tempfile.TemporaryDirectory(prefix="d2p-pairs-") as tmp:
@@ -271,13 +312,19 @@ def _match_chunks(database: Path, pairs: list[tuple[str, str]], num_threads: int
             listed.write_text(pairs_text(chunk), encoding="utf-8")
             pairing = pc.ImportedPairingOptions()
             pairing.match_list_path = listed
-            pc.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                                 verification_options=verification, device=_device())
+            pc.match_image_pairs(
+                database,
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=_device(),
+            )
             on_progress(len(chunk))
 
 
-def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
-                    refine_intrinsics: bool = True, on_image=None) -> dict[int, Any]:
+def map_incremental(
+    database: Path, image_dir: Path, output_dir: Path, *, seed: int, refine_intrinsics: bool = True, on_image=None
+) -> dict[int, Any]:
     pc = _pycolmap()
     pc.set_random_seed(seed)
     options = pc.IncrementalPipelineOptions()
@@ -286,12 +333,12 @@ def map_incremental(database: Path, image_dir: Path, output_dir: Path, *, seed: 
     options.ba_refine_focal_length = refine_intrinsics
     options.ba_refine_extra_params = refine_intrinsics
     options.ba_refine_principal_point = False
-    return pc.incremental_mapping(database, image_dir, output_dir, options=options,
-                                  next_image_callback=on_image)
+    return pc.incremental_mapping(database, image_dir, output_dir, options=options, next_image_callback=on_image)
 
 
-def map_global(database: Path, image_dir: Path, output_dir: Path, *, seed: int,
-               refine_intrinsics: bool = True) -> dict[int, Any]:
+def map_global(
+    database: Path, image_dir: Path, output_dir: Path, *, seed: int, refine_intrinsics: bool = True
+) -> dict[int, Any]:
     pc = _pycolmap()
     pc.set_random_seed(seed)
     options = pc.GlobalPipelineOptions()
@@ -327,8 +374,10 @@ def database_image_stats(database: Path) -> list[DatabaseImageStats]:
             for image_id in pc.pair_id_to_image_pair(pair_id):
                 verified[image_id] += 1
                 best[image_id] = max(best[image_id], n)
-        return [DatabaseImageStats(name, db.num_keypoints_for_image(i), verified[i], best[i])
-                for i, name in sorted(images.items(), key=lambda kv: kv[1])]
+        return [
+            DatabaseImageStats(name, db.num_keypoints_for_image(i), verified[i], best[i])
+            for i, name in sorted(images.items(), key=lambda kv: kv[1])
+        ]
 
 
 def two_view_configurations(database: Path) -> dict[str, int]:
@@ -370,6 +419,10 @@ def raw_matches(database: Path, pairs: Sequence[tuple[str, str]]) -> dict[tuple[
 
         for a, b in pairs:
             ia, ib = ids[a], ids[b]
-            m = np.asarray(db.read_matches(ia, ib)).reshape(-1, 2) if db.exists_matches(ia, ib) else np.zeros((0, 2), int)
+            m = (
+                np.asarray(db.read_matches(ia, ib)).reshape(-1, 2)
+                if db.exists_matches(ia, ib)
+                else np.zeros((0, 2), int)
+            )
             out[(a, b)] = np.hstack([kp(ia)[m[:, 0]], kp(ib)[m[:, 1]]]).astype(np.float64)
     return out

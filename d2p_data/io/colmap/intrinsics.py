@@ -22,6 +22,7 @@ import numpy as np
 from ...errors import StageError
 from ._runtime import _BA_THREADS, _native_stderr_to_log, _pycolmap
 from .covariance import _residual_sigma, covariance_copy
+from .model import change_camera_model
 
 
 @dataclass(frozen=True)
@@ -75,9 +76,12 @@ def principal_point_fit(recon, *, refine_focal: bool, refine_extra: bool) -> Pri
     block = covariance.get_other_params_cov(camera.params) if covariance is not None else None
     if block is None:
         raise StageError("COLMAP could not estimate the covariance of the camera's intrinsics")
-    free = [i for i in range(len(camera.params))
-            if (refine_focal or i not in camera.focal_length_idxs())
-            and (refine_extra or i not in camera.extra_params_idxs())]
+    free = [
+        i
+        for i in range(len(camera.params))
+        if (refine_focal or i not in camera.focal_length_idxs())
+        and (refine_extra or i not in camera.extra_params_idxs())
+    ]
     count = len(free)
     num_free = 6 * (model.num_reg_images() - 1) - 1 + 3 * model.num_points3D() + count
     scale = _residual_sigma(model, num_free) ** 2
@@ -95,7 +99,6 @@ def assumption_variant(recon, *, camera_model: str | None = None, principal_poin
     """A copy of `recon` re-adjusted under another assumption: every camera given `camera_model`
     (its further parameters starting at zero and refined), and its principal point kept where it
     is, moved to the image centre, or refined ("free"). Its focal lengths are refined too."""
-    from .model import change_camera_model
 
     pc = _pycolmap()
     if principal_point not in PRINCIPAL_POINT_CHOICES:
@@ -107,8 +110,9 @@ def assumption_variant(recon, *, camera_model: str | None = None, principal_poin
             camera = model.cameras[camera_id]
         if principal_point == "centre":
             camera.principal_point_x, camera.principal_point_y = camera.width / 2.0, camera.height / 2.0
-    options = _options(refine_focal=True, refine_extra=camera_model is not None,
-                       refine_principal_point=principal_point == "free")
+    options = _options(
+        refine_focal=True, refine_extra=camera_model is not None, refine_principal_point=principal_point == "free"
+    )
     with _native_stderr_to_log():
         pc.create_default_ceres_bundle_adjuster(options, _gauge_config(model), model).solve()
     return model

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ...errors import StageError
+from ..model_files import check_binary_model, has_binary_model
 from ._isolated import write_failure
 from ._runtime import _BA_THREADS, _native_stderr_to_log, _pycolmap
 
@@ -31,14 +32,16 @@ def camera_model_info(model: str) -> CameraModelInfo:
         camera = pc.Camera.create_from_model_name(1, model, 1.0, 2, 2)
     except (ValueError, RuntimeError) as exc:
         raise ValueError(f"unknown COLMAP camera model {model!r}") from exc
-    return CameraModelInfo(tuple(n.strip() for n in camera.params_info.split(",")),
-                           tuple(camera.focal_length_idxs()), tuple(camera.principal_point_idxs()))
+    return CameraModelInfo(
+        tuple(n.strip() for n in camera.params_info.split(",")),
+        tuple(camera.focal_length_idxs()),
+        tuple(camera.principal_point_idxs()),
+    )
 
 
 def read_model(path: Path):
     """A COLMAP model folder; a binary model is checked record by record first
     (io/model_files.py), so a crafted file fails in seconds instead of exhausting memory."""
-    from ..model_files import check_binary_model, has_binary_model
 
     pc = _pycolmap()
     if not path.is_dir():
@@ -64,7 +67,6 @@ def _colmap_words(exc: Exception) -> str:
 def write_model(recon, path: Path) -> None:
     """The model's binary files, read back: COLMAP's writer does not check its streams, so a
     full disk or a file-size limit left a truncated images.bin behind a successful call."""
-    from ..model_files import check_binary_model
 
     path.mkdir(parents=True, exist_ok=True)
     try:
@@ -101,7 +103,7 @@ def shared_observations(recon, max_pairs: int, max_points: int, min_shared: int)
         errors[image_id] = dict(zip((p.point3D_id for p in points), per_image[image.name].tolist()))
     candidates = []
     for k, a in enumerate(ids):
-        for b in ids[k + 1:]:
+        for b in ids[k + 1 :]:
             shared = sorted(observed[a].keys() & observed[b].keys())
             if len(shared) >= min_shared:
                 candidates.append((-len(shared), a, b, shared))
@@ -114,10 +116,12 @@ def shared_observations(recon, max_pairs: int, max_points: int, min_shared: int)
         used_errors.extend(errors[b][p] for p in chosen)
     camera = recon.image(ids[0]).camera if ids else None
     return SharedObservations(
-        pairs, np.array([camera.principal_point_x, camera.principal_point_y]) if camera else np.zeros(2),
+        pairs,
+        np.array([camera.principal_point_x, camera.principal_point_y]) if camera else np.zeros(2),
         float(np.hypot(camera.width, camera.height) / 2) if camera else 1.0,
         float(camera.mean_focal_length()) if camera else 1.0,
-        float(np.median(used_errors)) if used_errors else 0.0)
+        float(np.median(used_errors)) if used_errors else 0.0,
+    )
 
 
 def baseline_to_depth(recon) -> float:
@@ -144,8 +148,11 @@ def point_cloud(recon) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     errors (px), aligned with triangulation_angles."""
     ids = list(recon.point3D_ids())
     xyz = np.array([recon.points3D[p].xyz for p in ids], np.float64).reshape(-1, 3)
-    return (xyz, np.array([recon.points3D[p].track.length() for p in ids], np.int64),
-            np.array([recon.points3D[p].error for p in ids], np.float64))
+    return (
+        xyz,
+        np.array([recon.points3D[p].track.length() for p in ids], np.int64),
+        np.array([recon.points3D[p].error for p in ids], np.float64),
+    )
 
 
 def triangulation_angles(recon) -> np.ndarray:
@@ -180,6 +187,7 @@ def triangulation_angles(recon) -> np.ndarray:
 
 # ---- cameras ------------------------------------------------------------------------------
 
+
 def cameras_in_use(recon) -> list[int]:
     """Ids of the cameras of the registered images, sorted."""
     return sorted({recon.image(i).camera_id for i in recon.reg_image_ids()})
@@ -199,8 +207,14 @@ def project_normalised(camera, rays: np.ndarray) -> np.ndarray:
 
 
 # Lenses wider than a rectilinear model reaches (action cameras' Wide and SuperView modes).
-FISHEYE_MODELS = ("SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE", "THIN_PRISM_FISHEYE",
-                  "RAD_TAN_THIN_PRISM_FISHEYE", "FOV")
+FISHEYE_MODELS = (
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "OPENCV_FISHEYE",
+    "THIN_PRISM_FISHEYE",
+    "RAD_TAN_THIN_PRISM_FISHEYE",
+    "FOV",
+)
 
 
 def is_fisheye(camera) -> bool:
@@ -235,12 +249,21 @@ def undistort_options(camera):
 def field_of_view_deg(camera) -> tuple[float, float]:
     """(horizontal, vertical) angle between the rays through the middles of opposite image
     edges, through the camera's distortion."""
-    edges = np.array([[0, camera.height / 2], [camera.width, camera.height / 2],
-                      [camera.width / 2, 0], [camera.width / 2, camera.height]], np.float64)
+    edges = np.array(
+        [
+            [0, camera.height / 2],
+            [camera.width, camera.height / 2],
+            [camera.width / 2, 0],
+            [camera.width / 2, camera.height],
+        ],
+        np.float64,
+    )
     rays = np.c_[camera.cam_from_img(edges), np.ones(4)]
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    return (float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1, 1)))),
-            float(np.degrees(np.arccos(np.clip(rays[2] @ rays[3], -1, 1)))))
+    return (
+        float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1, 1)))),
+        float(np.degrees(np.arccos(np.clip(rays[2] @ rays[3], -1, 1)))),
+    )
 
 
 def undistorted_camera(camera):
@@ -258,12 +281,15 @@ def undistorted_size(camera) -> tuple[int, int]:
 def camera_from_record(record: dict):
     """A camera from {camera_id, model, width, height, params} (camera_summaries' form)."""
     pc = _pycolmap()
-    camera = pc.Camera.create_from_model_name(int(record["camera_id"]), str(record["model"]), 1.0,
-                                              int(record["width"]), int(record["height"]))
+    camera = pc.Camera.create_from_model_name(
+        int(record["camera_id"]), str(record["model"]), 1.0, int(record["width"]), int(record["height"])
+    )
     params = [float(v) for v in record["params"]]
     if len(params) != len(camera.params):
-        raise ValueError(f"camera {record['camera_id']}: {record['model']} takes {len(camera.params)} "
-                         f"parameters, the record has {len(params)}")
+        raise ValueError(
+            f"camera {record['camera_id']}: {record['model']} takes {len(camera.params)} "
+            f"parameters, the record has {len(params)}"
+        )
     camera.params = params
     return camera
 
@@ -288,8 +314,7 @@ def change_camera_model(recon, camera_id: int, model: str) -> None:
     model it mapped with to the one asked for)."""
     pc = _pycolmap()
     camera = recon.cameras[camera_id]
-    target = pc.Camera.create_from_model_name(camera_id, model, camera.mean_focal_length(),
-                                              camera.width, camera.height)
+    target = pc.Camera.create_from_model_name(camera_id, model, camera.mean_focal_length(), camera.width, camera.height)
     params = np.array(target.params, dtype=np.float64)
     params[list(target.focal_length_idxs())] = camera.mean_focal_length()
     params[list(target.principal_point_idxs())] = [camera.principal_point_x, camera.principal_point_y]
@@ -318,6 +343,7 @@ def as_pinhole(recon) -> list[int]:
 
 # ---- model statistics and editing (gate) ----------------------------------------------
 
+
 def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.ndarray]:
     """Per registered image name: the reprojection error (px) of each of its observations.
 
@@ -328,8 +354,11 @@ def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.nda
     errors: dict[str, np.ndarray] = {}
     points = recon.points3D
     # A camera without distortion is its own undistorted camera: measured as it is.
-    pinhole = {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items()
-               if not camera_is_undistorted(cam)} if undistorted else {}
+    pinhole = (
+        {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items() if not camera_is_undistorted(cam)}
+        if undistorted
+        else {}
+    )
     for image_id in recon.reg_image_ids():
         image = recon.image(image_id)
         obs = [(p.xy, points[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
@@ -341,8 +370,7 @@ def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.nda
         cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
         if image.camera_id in pinhole:
             target = pinhole[image.camera_id]
-            xy = target.img_from_cam(np.c_[image.camera.cam_from_img(xy), np.ones(len(xy))],
-                                     check_cheirality=False)
+            xy = target.img_from_cam(np.c_[image.camera.cam_from_img(xy), np.ones(len(xy))], check_cheirality=False)
             proj = target.img_from_cam(cam, check_cheirality=False)
         else:
             proj = image.camera.img_from_cam(cam, check_cheirality=False)
@@ -379,9 +407,16 @@ def bundle_adjust(recon, *, refine_focal: bool, refine_extra: bool) -> None:
 
 
 def camera_summaries(recon) -> list[dict[str, Any]]:
-    return [{"camera_id": int(cid), "model": cam.model.name, "width": int(cam.width),
-             "height": int(cam.height), "params": [float(v) for v in cam.params]}
-            for cid, cam in sorted(recon.cameras.items())]
+    return [
+        {
+            "camera_id": int(cid),
+            "model": cam.model.name,
+            "width": int(cam.width),
+            "height": int(cam.height),
+            "params": [float(v) for v in cam.params],
+        }
+        for cid, cam in sorted(recon.cameras.items())
+    ]
 
 
 def world_from_cam_poses(recon) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -21,8 +21,12 @@ SQUARE_PIXEL_TOLERANCE = 1e-3
 
 def _one_focal(recon):
     """`recon`, or a copy whose square-pixel PINHOLE cameras are SIMPLE_PINHOLE (one focal)."""
-    square = [cid for cid, cam in recon.cameras.items() if camera_model_name(cam) == "PINHOLE"
-              and abs(cam.focal_length_x - cam.focal_length_y) <= SQUARE_PIXEL_TOLERANCE * cam.mean_focal_length()]
+    square = [
+        cid
+        for cid, cam in recon.cameras.items()
+        if camera_model_name(cam) == "PINHOLE"
+        and abs(cam.focal_length_x - cam.focal_length_y) <= SQUARE_PIXEL_TOLERANCE * cam.mean_focal_length()
+    ]
     if not square:
         return recon
     model = copy_model(recon)
@@ -58,9 +62,13 @@ def tilt_shares(R: np.ndarray, t: np.ndarray, tilt_deg: Sequence[float]) -> tupl
     return float(np.sqrt(rotation)), float(np.sqrt(direction))
 
 
-def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]],
-                          principal_point_tilt_deg: Sequence[float] = (0.0, 0.0), floor_deg: float = 0.0,
-                          square_pixels: bool = False) -> PoseSigmas:
+def published_pair_sigmas(
+    recon,
+    pairs: Sequence[tuple[str, str]],
+    principal_point_tilt_deg: Sequence[float] = (0.0, 0.0),
+    floor_deg: float = 0.0,
+    square_pixels: bool = False,
+) -> PoseSigmas:
     """The published rule for a pair's error bar (d2p_data/error_bars.py), from the published
     (PINHOLE) model and two angles of the scene's record, in quadrature: the covariance (the focal
     length unknown, one per square-pixel camera, even where sfm held given intrinsics fixed: the
@@ -69,8 +77,9 @@ def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]],
     image. square_pixels: one focal length per square-pixel camera (SQUARE_PIXEL_TOLERANCE; scenes
     gated before issue 38 counted fx and fy apart, and are recomputed so). The pairs stage writes
     these, `validate --deep` recomputes them."""
-    sigmas = relative_pose_sigmas(_one_focal(recon) if square_pixels else recon, pairs, refine_focal=True,
-                                  refine_extra=False)
+    sigmas = relative_pose_sigmas(
+        _one_focal(recon) if square_pixels else recon, pairs, refine_focal=True, refine_extra=False
+    )
     if not pairs or (max(principal_point_tilt_deg) <= 0 and floor_deg <= 0):
         return sigmas
     ids = {recon.image(i).name: i for i in recon.reg_image_ids()}
@@ -82,7 +91,7 @@ def published_pair_sigmas(recon, pairs: Sequence[tuple[str, str]],
         t = np.asarray(T2.translation, dtype=np.float64) - R @ np.asarray(T1.translation, dtype=np.float64)
         rot, trans = tilt_shares(R, t / (np.linalg.norm(t) or 1.0), principal_point_tilt_deg)
         own = sigmas.pairs[(a, b)]
-        rotation = float(np.sqrt(own.rotation_deg ** 2 + rot ** 2 + floor_deg ** 2))
-        direction = float(np.sqrt(own.translation_deg ** 2 + trans ** 2 + floor_deg ** 2))
+        rotation = float(np.sqrt(own.rotation_deg**2 + rot**2 + floor_deg**2))
+        direction = float(np.sqrt(own.translation_deg**2 + trans**2 + floor_deg**2))
         out[(a, b)] = PairSigma(min(rotation, MAX_SIGMA_DEG), min(direction, MAX_SIGMA_DEG))
     return PoseSigmas(out, sigmas.residual_sigma_px)

@@ -39,9 +39,12 @@ class PosedImage:
         elif self.camera_model == "OPENCV" and not any(p[4:]):
             fx, fy, cx, cy = p[:4]
         else:
-            raise InputError(f"image {self.name} has a {self.camera_model} camera with distortion; the evaluator "
-                             "needs undistorted (PINHOLE) scenes", path=model_dir,
-                             hint="run 'd2p-data undistort' on the scene")
+            raise InputError(
+                f"image {self.name} has a {self.camera_model} camera with distortion; the evaluator "
+                "needs undistorted (PINHOLE) scenes",
+                path=model_dir,
+                hint="run 'd2p-data undistort' on the scene",
+            )
         return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
@@ -51,9 +54,15 @@ def posed_images(recon) -> dict[str, PosedImage]:
         image = recon.image(image_id)
         cam = image.camera
         pose = image.cam_from_world()
-        out[image.name] = PosedImage(image.name, cam.model.name, tuple(float(v) for v in cam.params),
-                                     int(cam.width), int(cam.height), np.array(pose.rotation.matrix()),
-                                     np.asarray(pose.translation, dtype=np.float64).copy())
+        out[image.name] = PosedImage(
+            image.name,
+            cam.model.name,
+            tuple(float(v) for v in cam.params),
+            int(cam.width),
+            int(cam.height),
+            np.array(pose.rotation.matrix()),
+            np.asarray(pose.translation, dtype=np.float64).copy(),
+        )
     return out
 
 
@@ -96,9 +105,13 @@ def image_points(recon) -> dict[str, ImagePoints]:
             angle.append(a)
             ids.append(p.point3D_id)
             error.append(recon.points3D[p.point3D_id].error)
-        out[image.name] = ImagePoints(np.array(xy, np.float64).reshape(-1, 2), np.array(views, np.int64),
-                                      np.array(angle, np.float64), np.array(ids, np.int64),
-                                      np.array(error, np.float64))
+        out[image.name] = ImagePoints(
+            np.array(xy, np.float64).reshape(-1, 2),
+            np.array(views, np.int64),
+            np.array(angle, np.float64),
+            np.array(ids, np.int64),
+            np.array(error, np.float64),
+        )
     return out
 
 
@@ -118,5 +131,11 @@ def observations(recon) -> Observations:
         img.extend([n] * len(seen))
         pts.extend(seen.keys())
         xy.extend(seen.values())
-    return Observations(names, np.array(sizes, np.float64).reshape(-1, 2), np.array(img, np.int64),
-                        np.array(pts, np.int64), np.array(xy, np.float64).reshape(-1, 2), len(point_index))
+    return Observations(
+        names,
+        np.array(sizes, np.float64).reshape(-1, 2),
+        np.array(img, np.int64),
+        np.array(pts, np.int64),
+        np.array(xy, np.float64).reshape(-1, 2),
+        len(point_index),
+    )

@@ -35,16 +35,19 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError, StageError
+from ...io import colmap
 from ...io.colmap import ImagePoints
 from ...io.fsutil import atomic_dir, atomic_write_json
 from ...io.images import list_images
 from ...log import get_logger, progress
 from ...options import options_to_dict
 from ...scene import SceneDir
+from ...weights import cache
 from ..base import StageResult
 from .detection import Detectors, detect_image, run_external
 from .options import BACKENDS, DETECTOR_MODELS, AnonymiseOptions
 from .regions import SceneImage, apply_fill, decide_scene, final_mask
+from .review import write_contact_sheet
 
 log = get_logger(__name__)
 VERSION = 3
@@ -54,12 +57,14 @@ __all__ = ["BACKENDS", "DETECTOR_MODELS", "VERSION", "AnonymiseOptions", "check_
 
 def check_models(opts: AnonymiseOptions) -> None:
     """The detectors' model files are present (checked before any stage of a run starts)."""
-    from ...weights import cache
     if not opts.enabled:
         return
-    cache.require((model for backend, model in DETECTOR_MODELS.items() if backend in opts.backend_list),
-                  group="people", otherwise=" (a scene with no people needs none: pass --no-anonymise, or set "
-                                            "anonymise: false in its manifest entry)")
+    cache.require(
+        (model for backend, model in DETECTOR_MODELS.items() if backend in opts.backend_list),
+        group="people",
+        otherwise=" (a scene with no people needs none: pass --no-anonymise, or set "
+        "anonymise: false in its manifest entry)",
+    )
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -83,8 +88,9 @@ def _originals(scene: SceneDir) -> Path:
     originals = scene.unmasked_images_dir
     if not originals.is_dir():
         if not scene.images_dir.is_dir():
-            raise StageError("no undistorted images to anonymise", path=scene.images_dir,
-                             hint="run the undistort stage first")
+            raise StageError(
+                "no undistorted images to anonymise", path=scene.images_dir, hint="run the undistort stage first"
+            )
         originals.parent.mkdir(parents=True, exist_ok=True)
         scene.images_dir.rename(originals)
     return originals
@@ -94,11 +100,12 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
     import cv2
 
     if not opts.enabled:
-        record = {"applied": False, "requested": False,
-                  "reason": "anonymise: false recorded for this scene (no people in it)"}
+        record = {
+            "applied": False,
+            "requested": False,
+            "reason": "anonymise: false recorded for this scene (no people in it)",
+        }
         return StageResult("done", {"applied": False}, record={"anonymisation": record})
-    from ...io import colmap
-    from ...review import write_contact_sheet
 
     detectors = Detectors(opts)  # fails closed (exit 3) before anything moves when a model is missing
     originals = _originals(scene)
@@ -108,8 +115,9 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
     names = [p.name for p in paths]
     unknown = sorted(set(opts.overrides) - set(names))
     if unknown:
-        raise InputError(f"anonymise overrides name images the scene does not have: {unknown[:3]}",
-                         hint="use the names in images/")
+        raise InputError(
+            f"anonymise overrides name images the scene does not have: {unknown[:3]}", hint="use the names in images/"
+        )
     external = run_external(opts.external_command, originals, names) if "external" in opts.backend_list else {}
     # Detect in every image first: the statue rule decides per object, across the images.
     images = []
@@ -120,8 +128,15 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
         if ext is not None and ext.shape != (h, w):
             raise StageError(f"external mask is {ext.shape[1]}x{ext.shape[0]}, image {w}x{h}", path=path)
         override = opts.overrides.get(path.name, {})
-        images.append(SceneImage(path.name, detect_image(bgr, detectors, override=override, external=ext),
-                                 points.get(path.name, ImagePoints.empty()), override, (h, w)))
+        images.append(
+            SceneImage(
+                path.name,
+                detect_image(bgr, detectors, override=override, external=ext),
+                points.get(path.name, ImagePoints.empty()),
+                override,
+                (h, w),
+            )
+        )
     decide_scene(images, opts)
     per_image, kept_for_review = [], []
     masked_fraction = []
@@ -132,28 +147,56 @@ def run(scene: SceneDir, opts: AnonymiseOptions) -> StageResult:
             masked_fraction.append(float(mask.mean()))
             cv2.imwrite(str(out_masks / f"{path.stem}.png"), np.where(mask, 0, 255).astype(np.uint8))
             if mask.any():
-                encoded = cv2.imencode(path.suffix, apply_fill(bgr, mask, opts),
-                                       [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else [])[1]
+                encoded = cv2.imencode(
+                    path.suffix,
+                    apply_fill(bgr, mask, opts),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix.lower() in (".jpg", ".jpeg") else [],
+                )[1]
                 (out_images / path.name).write_bytes(encoded.tobytes())
             else:
                 shutil.copyfile(path, out_images / path.name)  # untouched pixels keep their bytes
-            entry = {"image": path.name, "masked_fraction": round(float(mask.mean()), 5),
-                     "regions": [r.record() for r in regions]}
+            entry = {
+                "image": path.name,
+                "masked_fraction": round(float(mask.mean()), 5),
+                "regions": [r.record() for r in regions],
+            }
             per_image.append(entry)
             kept_for_review += [{"image": path.name, **r.record()} for r in regions if r.kept]
     scene.report_dir.mkdir(parents=True, exist_ok=True)
-    report = {"options": options_to_dict(opts), "models": detectors.models, "images": per_image,
-              "kept_for_review": kept_for_review,
-              "polarity": "masks/*.png: 0 = masked (person), 255 = kept, as easy-anon"}
+    report = {
+        "options": options_to_dict(opts),
+        "models": detectors.models,
+        "images": per_image,
+        "kept_for_review": kept_for_review,
+        "polarity": "masks/*.png: 0 = masked (person), 255 = kept, as easy-anon",
+    }
     atomic_write_json(scene.anonymise_report_path, json.loads(json.dumps(report, default=list)))
     write_contact_sheet(scene, originals, per_image)
     with_people = sum(1 for e in per_image if e["masked_fraction"] > 0)
-    record = {"applied": True, "requested": True, "backends": opts.backend_list, "models": detectors.models,
-              "fill": opts.fill, "fill_color": list(opts.fill_color), "images": len(per_image), "images_masked": with_people,
-              "kept_for_review": len(kept_for_review), "mask_polarity": "0 = masked, 255 = kept"}
-    stats = {"images": len(per_image), "images_masked": with_people,
-             "regions": sum(len(e["regions"]) for e in per_image), "kept_for_review": len(kept_for_review),
-             "mean_masked_fraction": round(float(np.mean(masked_fraction)) if masked_fraction else 0.0, 5)}
-    log.info("anonymise: %d/%d images masked, %d detections kept as static structure (review %s)",
-             with_people, len(per_image), len(kept_for_review), scene.contact_sheet_path)
+    record = {
+        "applied": True,
+        "requested": True,
+        "backends": opts.backend_list,
+        "models": detectors.models,
+        "fill": opts.fill,
+        "fill_color": list(opts.fill_color),
+        "images": len(per_image),
+        "images_masked": with_people,
+        "kept_for_review": len(kept_for_review),
+        "mask_polarity": "0 = masked, 255 = kept",
+    }
+    stats = {
+        "images": len(per_image),
+        "images_masked": with_people,
+        "regions": sum(len(e["regions"]) for e in per_image),
+        "kept_for_review": len(kept_for_review),
+        "mean_masked_fraction": round(float(np.mean(masked_fraction)) if masked_fraction else 0.0, 5),
+    }
+    log.info(
+        "anonymise: %d/%d images masked, %d detections kept as static structure (review %s)",
+        with_people,
+        len(per_image),
+        len(kept_for_review),
+        scene.contact_sheet_path,
+    )
     return StageResult("done", stats, record={"anonymisation": record})

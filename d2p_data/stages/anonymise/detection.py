@@ -9,10 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ...backends.faces import CenterFace
+from ...backends.persons import YoloSeg
 from ...errors import InputError, StageError
 from ...io.colmap import ImagePoints
 from ...io.hashing import sha256_file
 from ...log import get_logger
+from ...weights import cache, catalogue
 from .options import DETECTOR_MODELS, AnonymiseOptions
 from .regions import Region, SceneImage, box_int, decide_scene, final_mask, inside_any
 
@@ -23,27 +26,28 @@ class Detectors:
     """The configured backends, loaded once per run (their weights resolved through weights/cache.py)."""
 
     def __init__(self, opts: AnonymiseOptions):
-        from ...weights import cache
         self.opts = opts
         self.faces = self.persons = None
         self.models: list[dict] = []
         if "faces" in opts.backend_list:
-            from ...backends.faces import CenterFace
             path = cache.resolve(DETECTOR_MODELS["faces"])
             self.faces = CenterFace(path, providers=opts.providers)
             self.models.append(self._model_record(DETECTOR_MODELS["faces"], path))
         if "persons" in opts.backend_list:
-            from ...backends.persons import YoloSeg
             path = cache.resolve(DETECTOR_MODELS["persons"])
             self.persons = YoloSeg(path, providers=opts.providers)
             self.models.append(self._model_record(DETECTOR_MODELS["persons"], path))
 
     @staticmethod
     def _model_record(name: str, path: Path) -> dict:
-        from ...weights import cache, catalogue
         rec = cache.record(name) or {}
-        return {"name": name, "file": path.name, "sha256": sha256_file(path), "source": rec.get("source"),
-                "licence": catalogue.spec(name).licence}
+        return {
+            "name": name,
+            "file": path.name,
+            "sha256": sha256_file(path),
+            "source": rec.get("source"),
+            "licence": catalogue.spec(name).licence,
+        }
 
     def regions(self, rgb: np.ndarray) -> list[Region]:
         """Two passes. The first sees the whole image at the smallest of person_sizes, and
@@ -63,8 +67,9 @@ class Detectors:
         sizes = sorted(self.opts.person_sizes)
         # One pass also yields the weak candidates (a fifth of the threshold): where the small
         # size half sees someone, the larger one looks (NMS keeps every strong box first).
-        found, weak = self.persons.detect_with_candidates(rgb, sizes[0], self.opts.person_threshold,
-                                                          self.opts.person_threshold * WEAK_FRACTION)
+        found, weak = self.persons.detect_with_candidates(
+            rgb, sizes[0], self.opts.person_threshold, self.opts.person_threshold * WEAK_FRACTION
+        )
         out += [Region("person", p.box, p.score, f"yolov5s-seg@{sizes[0]}", mask=p.mask) for p in found]
         zoomed: list[tuple[int, int, int, int]] = []
         for size in sizes[1:]:
@@ -75,11 +80,19 @@ class Detectors:
             for x1, y1, x2, y2 in tiles:
                 # the tile at the resolution the whole image would have at `size`
                 tile_size = max(STRIDE_PX, int(round(size * max(x2 - x1, y2 - y1) / max(h, w) / STRIDE_PX)) * STRIDE_PX)
-                for p in self.persons.detect(np.ascontiguousarray(rgb[y1:y2, x1:x2]), tile_size,
-                                             self.opts.person_threshold):
+                for p in self.persons.detect(
+                    np.ascontiguousarray(rgb[y1:y2, x1:x2]), tile_size, self.opts.person_threshold
+                ):
                     bx1, by1, bx2, by2 = p.box
-                    out.append(Region("person", (bx1 + x1, by1 + y1, bx2 + x1, by2 + y1), p.score,
-                                      f"yolov5s-seg@{size}", mask=p.mask))
+                    out.append(
+                        Region(
+                            "person",
+                            (bx1 + x1, by1 + y1, bx2 + x1, by2 + y1),
+                            p.score,
+                            f"yolov5s-seg@{size}",
+                            mask=p.mask,
+                        )
+                    )
             zoomed += [t for t in tiles if t not in zoomed]
         if self.faces and face_scale < 1.0:
             for x1, y1, x2, y2 in zoomed:
@@ -108,8 +121,9 @@ TILE_OVERLAP = 0.25
 STRIDE_PX = 32  # YOLO input sizes are multiples of its stride
 
 
-def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape: tuple[int, int], base: int,
-               zoom: float) -> list[tuple[int, int, int, int]]:
+def zoom_tiles(
+    found: list[Region], weak: list[tuple[int, int, int, int]], shape: tuple[int, int], base: int, zoom: float
+) -> list[tuple[int, int, int, int]]:
     """The tiles of a zoom x zoom grid (overlapping by TILE_OVERLAP) that hold a reason to look
     closer: a small person of the first pass, a weak candidate of it (under the threshold), or
     a face outside every person it found (someone the person pass missed). An image without
@@ -120,8 +134,11 @@ def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape
     persons = [r.box for r in found if r.kind == "person"]
     spots = [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in persons if (b[3] - b[1]) * scale < SMALL_PERSON_PX]
     spots += [((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in weak]
-    spots += [((r.box[0] + r.box[2]) / 2, (r.box[1] + r.box[3]) / 2) for r in found
-              if r.kind == "face" and not inside_any(r.box, persons)]
+    spots += [
+        ((r.box[0] + r.box[2]) / 2, (r.box[1] + r.box[3]) / 2)
+        for r in found
+        if r.kind == "face" and not inside_any(r.box, persons)
+    ]
     if not spots or zoom <= 1:
         return []
     count = int(np.ceil(zoom))
@@ -145,6 +162,7 @@ def zoom_tiles(found: list[Region], weak: list[tuple[int, int, int, int]], shape
 def face_region(box, grow: float, w: int, h: int) -> tuple[tuple[int, int, int, int], np.ndarray]:
     """A face box grown by `grow`, clipped to the image, and the filled ellipse inside it."""
     import cv2
+
     x1, y1, x2, y2 = box
     cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
     ax, ay = max(1.0, (x2 - x1) * grow / 2), max(1.0, (y2 - y1) * grow / 2)
@@ -160,13 +178,16 @@ def run_external(command: str, images: Path, names: list[str]) -> dict[str, np.n
     import shlex
 
     import cv2
+
     with tempfile.TemporaryDirectory(prefix="d2p-external-") as tmp:
         out = Path(tmp)
         argv = [a.replace("{input}", str(images)).replace("{output}", str(out)) for a in shlex.split(command)]
         try:
             done = subprocess.run(argv, capture_output=True, text=True, timeout=24 * 3600)
         except FileNotFoundError:
-            raise InputError(f"external anonymiser not found: {argv[0]}", hint="install it or fix external_command") from None
+            raise InputError(
+                f"external anonymiser not found: {argv[0]}", hint="install it or fix external_command"
+            ) from None
         if done.returncode != 0:
             raise StageError(f"external anonymiser failed ({done.returncode}): {done.stderr.strip()[-300:]}")
         masks = {}
@@ -179,8 +200,9 @@ def run_external(command: str, images: Path, names: list[str]) -> dict[str, np.n
         return masks
 
 
-def detect_image(bgr: np.ndarray, detectors: Detectors, *, override: dict | None = None,
-                 external: np.ndarray | None = None) -> list[Region]:
+def detect_image(
+    bgr: np.ndarray, detectors: Detectors, *, override: dict | None = None, external: np.ndarray | None = None
+) -> list[Region]:
     """Every region of one image: detections, the external tool's mask, manifest mask boxes."""
     h, w = bgr.shape[:2]
     override = override or {}
@@ -192,9 +214,14 @@ def detect_image(bgr: np.ndarray, detectors: Detectors, *, override: dict | None
     return regions
 
 
-def anonymise_image(bgr: np.ndarray, detectors: Detectors, opts: AnonymiseOptions, *,
-                    override: dict | None = None, external: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, list[Region]]:
+def anonymise_image(
+    bgr: np.ndarray,
+    detectors: Detectors,
+    opts: AnonymiseOptions,
+    *,
+    override: dict | None = None,
+    external: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[Region]]:
     """One image on its own: every detection with its decision, and the final mask (True =
     masked). Without other views there is no evidence of static structure: every detection
     outside a manifest keep box is masked (fail closed)."""

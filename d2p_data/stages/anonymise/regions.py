@@ -32,10 +32,20 @@ class Region:
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
     def record(self) -> dict:
-        return {"kind": self.kind, "box": list(self.box), "score": round(self.score, 3), "model": self.model,
-                "sfm_points": self.points, "codetected": round(self.codetected, 3),
-                "views_ratio": round(self.views_ratio, 2), "parallax_ratio": round(self.parallax_ratio, 2),
-                "error_px": round(self.error_px, 3), "object": self.object, "kept": self.kept, "rule": self.rule}
+        return {
+            "kind": self.kind,
+            "box": list(self.box),
+            "score": round(self.score, 3),
+            "model": self.model,
+            "sfm_points": self.points,
+            "codetected": round(self.codetected, 3),
+            "views_ratio": round(self.views_ratio, 2),
+            "parallax_ratio": round(self.parallax_ratio, 2),
+            "error_px": round(self.error_px, 3),
+            "object": self.object,
+            "kept": self.kept,
+            "rule": self.rule,
+        }
 
 
 def box_int(box, w: int, h: int) -> tuple[int, int, int, int]:
@@ -115,9 +125,12 @@ def _measure(images: list[SceneImage], opts: AnonymiseOptions) -> None:
             # the static model like the scene's points do, with parallax. Features on someone
             # moving slowly can still be triangulated, but fit badly (pasted walkers in the
             # test scene: 1.3-1.5 px median error against the statue's 0.5-0.6 px).
-            good = (inside & (im.points.views >= opts.statue_min_views)
-                    & (im.points.error <= _ERROR_FACTOR * scene_error)
-                    & (im.points.parallax >= opts.statue_min_parallax_ratio * scene_parallax))
+            good = (
+                inside
+                & (im.points.views >= opts.statue_min_views)
+                & (im.points.error <= _ERROR_FACTOR * scene_error)
+                & (im.points.parallax >= opts.statue_min_parallax_ratio * scene_parallax)
+            )
             r.point_ids = np.unique(im.points.ids[good])
             r.points = int(r.point_ids.size)
             if inside.any():
@@ -135,8 +148,12 @@ def _objects(images: list[SceneImage], opts: AnonymiseOptions) -> list[list[tupl
     Only a detection with enough points of its own takes part: a few statue points at the
     edge of a passer-by's mask must not make the passer-by part of the statue."""
     least = max(1, opts.statue_min_points)
-    candidates = [(k, r) for k, im in enumerate(images) for r in im.regions
-                  if r.kind == "person" and not r.kept and r.points >= least]
+    candidates = [
+        (k, r)
+        for k, im in enumerate(images)
+        for r in im.regions
+        if r.kind == "person" and not r.kept and r.points >= least
+    ]
     parent = list(range(len(candidates)))
 
     def root(i: int) -> int:
@@ -173,8 +190,10 @@ def _static_object(members: list[tuple[int, Region]], opts: AnonymiseOptions) ->
     views = float(np.average([r.views_ratio for _, r in members], weights=weight))
     parallax = float(np.average([r.parallax_ratio for _, r in members], weights=weight))
     frames = len({k for k, _ in members})
-    evidence = (f"{ids.size} points in {frames} images, {codetected:.0%} of their other views inside detections, "
-                f"track length {views:.2f}x and parallax {parallax:.2f}x the scene's")
+    evidence = (
+        f"{ids.size} points in {frames} images, {codetected:.0%} of their other views inside detections, "
+        f"track length {views:.2f}x and parallax {parallax:.2f}x the scene's"
+    )
     if opts.statue_min_points <= 0:
         return False, "masked: the statue rule is off (statue_min_points 0)"
     failed = []
@@ -183,8 +202,10 @@ def _static_object(members: list[tuple[int, Region]], opts: AnonymiseOptions) ->
     if frames < 2:
         failed.append("seen as a detection in one image only")
     if codetected < opts.statue_min_codetection:
-        failed.append(f"under {opts.statue_min_codetection:.0%} co-detected (a passer-by's points are the "
-                      "background, undetected in other views)")
+        failed.append(
+            f"under {opts.statue_min_codetection:.0%} co-detected (a passer-by's points are the "
+            "background, undetected in other views)"
+        )
     if views < opts.statue_min_track_ratio:
         failed.append(f"tracks under {opts.statue_min_track_ratio:g}x the scene's")
     if parallax < opts.statue_min_parallax_ratio:
@@ -236,10 +257,18 @@ def _covered_and_faces(im: SceneImage) -> None:
                 _paint(area, r)
                 # Covered, and showing the kept structure itself: someone in front of a statue
                 # hides its points, and their own pixels carry (almost) no static-like points.
-                if (area.any() and (area & static).sum() >= _COVERED * area.sum()
-                        and r.points / float(area.sum()) >= 0.5 * static_density):
-                    r.kept, r.rule = "static", (f"static: {_COVERED:.0%} or more covered by regions kept as "
-                                                "static, with SfM points as dense as theirs")
+                if (
+                    area.any()
+                    and (area & static).sum() >= _COVERED * area.sum()
+                    and r.points / float(area.sum()) >= 0.5 * static_density
+                ):
+                    r.kept, r.rule = (
+                        "static",
+                        (
+                            f"static: {_COVERED:.0%} or more covered by regions kept as "
+                            "static, with SfM points as dense as theirs"
+                        ),
+                    )
     kept_people = [r.box for r in im.regions if r.kind == "person" and r.kept]
     masked_people = [r.box for r in im.regions if r.kind == "person" and not r.kept]
     for r in im.regions:
@@ -251,7 +280,8 @@ def _covered_and_faces(im: SceneImage) -> None:
     for r in im.regions:
         if not r.kept and not r.rule:
             r.rule = {"forced": "masked: a manifest mask box", "external": "masked: the external tool's mask"}.get(
-                r.kind, "masked: no SfM evidence of static structure")
+                r.kind, "masked: no SfM evidence of static structure"
+            )
 
 
 def _paint(canvas: np.ndarray, r: Region) -> None:
@@ -265,6 +295,7 @@ def _paint(canvas: np.ndarray, r: Region) -> None:
 def final_mask(regions: list[Region], shape: tuple[int, int], opts: AnonymiseOptions) -> np.ndarray:
     """True where pixels are masked: every region not kept, dilated."""
     import cv2
+
     h, w = shape
     mask = np.zeros(shape, bool)
     for r in regions:
@@ -279,6 +310,7 @@ def final_mask(regions: list[Region], shape: tuple[int, int], opts: AnonymiseOpt
 
 def apply_fill(bgr: np.ndarray, mask: np.ndarray, opts: AnonymiseOptions) -> np.ndarray:
     import cv2
+
     out = bgr.copy()
     if not mask.any():
         return out

@@ -9,14 +9,13 @@ camera_mode per_image. Calibrated cameras give their intrinsics (camera_model,
 camera_params) and may hold them fixed (refine_intrinsics false) through mapping, gate and
 undistortion. A model that registers too few of the frames rejects the scene with the reason
 for each missing frame, instead of passing off a few images as the scene; one without parallax
-is rejected by the rule in d2p_data/parallax.py, a camera that never moves before any matching.
+is rejected by the rule in d2p_data/stages/sfm/parallax.py, a camera that never moves before any matching.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from ... import match_pairs, parallax
 from ...backends import features
 from ...errors import InputError, StageError
 from ...io import colmap, frames_index, pair_lists
@@ -25,15 +24,26 @@ from ...io.fsutil import atomic_dir, atomic_write_json, require_free_space
 from ...log import get_logger
 from ...scene import SceneDir
 from ..base import StageResult
-from . import mapping
+from . import mapping, pair_selection, parallax
 from .options import CameraModel, SfmOptions, matching_mode
-from .summary import header, intrinsics_fixed, stage_result, summarise
+from .summary import header, stage_result, summarise
 
-__all__ = ["VERSION", "CameraModel", "SfmOptions", "check_camera_sizes", "check_models", "database_bytes",
-           "fingerprint", "intrinsics_fixed", "matching_mode", "outputs", "run"]
+__all__ = [
+    "VERSION",
+    "CameraModel",
+    "SfmOptions",
+    "check_camera_sizes",
+    "check_models",
+    "database_bytes",
+    "fingerprint",
+    "matching_mode",
+    "outputs",
+    "run",
+]
 
 log = get_logger(__name__)
 VERSION = 5  # 5: mapping attempts (camera model, mapper, focal prior) compared by what the gate would publish
+
 
 def fingerprint(opts: SfmOptions) -> dict:
     """The model files the backend would load (their sha256): a new model reruns the stage."""
@@ -62,21 +72,27 @@ def check_camera_sizes(sizes: dict[str, tuple[int, int]], opts: SfmOptions, fram
         by_size.setdefault(size, []).append(name)
     if len(by_size) > 1 and (opts.camera_mode == "single" or opts.camera_params.strip()):
         groups = sorted(by_size.items(), key=lambda kv: (-len(kv[1]), kv[0]))
-        listed = "; ".join(f"{w}x{h}: {len(n)} ({', '.join(n[:3])}{', ...' if len(n) > 3 else ''})"
-                           for (w, h), n in groups[:4]) + (f"; {len(groups) - 4} more sizes" if len(groups) > 4 else "")
+        listed = "; ".join(
+            f"{w}x{h}: {len(n)} ({', '.join(n[:3])}{', ...' if len(n) > 3 else ''})" for (w, h), n in groups[:4]
+        ) + (f"; {len(groups) - 4} more sizes" if len(groups) > 4 else "")
         why = "one shared camera" if opts.camera_mode == "single" else "one set of camera_params"
-        raise InputError(f"the images have {len(by_size)} different sizes, but {why} needs one size: {listed}",
-                         path=frames_dir, hint="for photos from several cameras use --set sfm.camera_mode=per_image "
-                         "(without camera_params); for one camera, give images of one size")
+        raise InputError(
+            f"the images have {len(by_size)} different sizes, but {why} needs one size: {listed}",
+            path=frames_dir,
+            hint="for photos from several cameras use --set sfm.camera_mode=per_image "
+            "(without camera_params); for one camera, give images of one size",
+        )
     params = opts.given_params()
     if params:
         info = colmap.camera_model_info(opts.camera_model)
-        (w, h), = by_size
+        ((w, h),) = by_size
         cx, cy = (params[i] for i in info.principal_point)
         if not (0 < cx < w and 0 < cy < h):
-            raise InputError(f"camera_params put the principal point at ({cx:g}, {cy:g}), outside the "
-                             f"{w}x{h} images", path=frames_dir,
-                             hint=f"{opts.camera_model} takes {', '.join(info.names)} in pixels of these images")
+            raise InputError(
+                f"camera_params put the principal point at ({cx:g}, {cy:g}), outside the {w}x{h} images",
+                path=frames_dir,
+                hint=f"{opts.camera_model} takes {', '.join(info.names)} in pixels of these images",
+            )
 
 
 def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
@@ -88,8 +104,11 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     motion = None
     if opts.motion_check and opts.camera_mode == "single" and len(names) > 1:
         motion = parallax.frame_motion([scene.frames_dir / n for n in names], opts.min_triangulation_angle)
-        log.info("sfm: features move at most %.2f%% of the image between frames (static below %.2f%%)",
-                 100 * motion.max_median_displacement, 100 * motion.static_limit)
+        log.info(
+            "sfm: features move at most %.2f%% of the image between frames (static below %.2f%%)",
+            100 * motion.max_median_displacement,
+            100 * motion.static_limit,
+        )
         if motion.static:
             return _reject_early(scene, names, mode, motion, opts)
     camera = opts.camera()
@@ -97,11 +116,18 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     with atomic_dir(scene.colmap_dir) as work, colmap.colmap_log(scene.stage_log_path("sfm")):
         database = work / scene.database_path.name
         job = features.FeatureJob(
-            database=database, image_dir=scene.frames_dir, names=names, camera=camera,
+            database=database,
+            image_dir=scene.frames_dir,
+            names=names,
+            camera=camera,
             max_image_size=opts.max_image_size,
-            max_num_features=opts.max_num_features, num_threads=opts.num_threads, learned=opts.aliked_lightglue,
+            max_num_features=opts.max_num_features,
+            num_threads=opts.num_threads,
+            learned=opts.aliked_lightglue,
             matched_pairs_path=work / scene.matched_pairs_path.name,
-            features_h5=work / scene.features_h5_path.name, matches_h5=work / scene.matches_h5_path.name)
+            features_h5=work / scene.features_h5_path.name,
+            matches_h5=work / scene.matches_h5_path.name,
+        )
         backend.check(job)
         log.info("sfm: %s features on %d frames", backend.name, len(names))
         feature_stats = backend.extract(job)
@@ -109,14 +135,18 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
         pairs_path, selection = None, {"mode": mode, "pairs": len(names) * (len(names) - 1) // 2}
         if mode in ("sequential", "retrieval"):
             if mode == "sequential":
-                pairs = match_pairs.sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
+                pairs = pair_selection.sequential_pairs(names, opts.sequential_overlap, opts.loop_closure_stride)
             else:
-                selected = match_pairs.retrieval_pairs(database, names, opts.retrieval_neighbours,
-                                                        opts.retrieval_candidates, opts.retrieval_keypoints)
+                selected = pair_selection.retrieval_pairs(
+                    database, names, opts.retrieval_neighbours, opts.retrieval_candidates, opts.retrieval_keypoints
+                )
                 pairs = [(p.first, p.second) for p in selected]
-                selection.update(neighbours=opts.retrieval_neighbours, candidates=opts.retrieval_candidates,
-                                 keypoints=opts.retrieval_keypoints,
-                                 matched=[p.as_row() for p in selected])  # [first, second, reason, mutual NN]
+                selection.update(
+                    neighbours=opts.retrieval_neighbours,
+                    candidates=opts.retrieval_candidates,
+                    keypoints=opts.retrieval_keypoints,
+                    matched=[p.as_row() for p in selected],
+                )  # [first, second, reason, mutual NN]
             selection["pairs"] = len(pairs)
             pairs_path = work / scene.match_pairs_path.name
             pair_lists.write_pairs(pairs_path, pairs)
@@ -134,8 +164,9 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
     return stage_result(summary)
 
 
-def _map_until_registered(scene: SceneDir, work: Path, database: Path, names: list[str], mode: str,
-                          opts: SfmOptions) -> tuple[dict, list]:
+def _map_until_registered(
+    scene: SceneDir, work: Path, database: Path, names: list[str], mode: str, opts: SfmOptions
+) -> tuple[dict, list]:
     """Mapping attempts until one registers every frame; the kept one's summary (with every
     attempt in `mappers`) and models (stages/sfm/mapping.py)."""
     tried: list[mapping.Mapped] = []
@@ -143,8 +174,13 @@ def _map_until_registered(scene: SceneDir, work: Path, database: Path, names: li
     for k, attempt in enumerate(mapping.attempts(opts)):
         if tried:
             last = tried[-1].summary
-            log.info("sfm: the %s registered %d/%d frames; trying the %s", tried[-1].attempt.describe(),
-                     last["registered"], last["total"], attempt.describe())
+            log.info(
+                "sfm: the %s registered %d/%d frames; trying the %s",
+                tried[-1].attempt.describe(),
+                last["registered"],
+                last["total"],
+                attempt.describe(),
+            )
         out = work / (scene.sfm_models_dir.name if k == 0 else scene.sfm_attempt_models_dir(k).name)
         models = mapping.map_attempt(attempt, database, scene.frames_dir, out, len(names), opts)
         summary = summarise(database, models, names, mode, attempt.mapper, opts, image_stats)
@@ -175,19 +211,31 @@ def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
     elif mode == "retrieval":
         pairs = num_images * (opts.retrieval_neighbours + opts.retrieval_candidates)
     else:
-        pairs = num_images * (opts.sequential_overlap + (num_images // opts.loop_closure_stride
-                                                         if opts.loop_closure_stride else 0))
+        pairs = num_images * (
+            opts.sequential_overlap + (num_images // opts.loop_closure_stride if opts.loop_closure_stride else 0)
+        )
     return num_images * keypoints * (24 + (128 if sift else 512)) + pairs * 2000 * 16
 
 
-def _reject_early(scene: SceneDir, names: list[str], mode: str, motion: parallax.FrameMotion,
-                  opts: SfmOptions) -> StageResult:
+def _reject_early(
+    scene: SceneDir, names: list[str], mode: str, motion: parallax.FrameMotion, opts: SfmOptions
+) -> StageResult:
     """A camera that never moves: rejected before features go into a database."""
-    summary = {**header(mode, opts.mapper, opts), "total": len(names), "registered": 0, "num_models": 0,
-               "model_sizes": [], "model_index": None, "mean_reprojection_error": None,
-               "median_triangulation_angle_deg": None, "parallax": None, "features": None,
-               "frame_motion": motion.as_dict(),
-               "unregistered": {}, "rejected": motion.reason()}
+    summary = {
+        **header(mode, opts.mapper, opts),
+        "total": len(names),
+        "registered": 0,
+        "num_models": 0,
+        "model_sizes": [],
+        "model_index": None,
+        "mean_reprojection_error": None,
+        "median_triangulation_angle_deg": None,
+        "parallax": None,
+        "features": None,
+        "frame_motion": motion.as_dict(),
+        "unregistered": {},
+        "rejected": motion.reason(),
+    }
     with atomic_dir(scene.colmap_dir) as work:
         atomic_write_json(work / scene.sfm_summary_path.name, summary)
         (work / scene.sfm_model_dir.name).mkdir()
@@ -199,7 +247,8 @@ def _check_all_imported(database: Path, names: list[str], frames_dir: Path) -> N
     """COLMAP's image reader skips an image it cannot read or size: never lose one silently."""
     missing = sorted(set(names) - set(colmap.database_images(database)))
     if missing:
-        raise StageError(f"COLMAP did not import {len(missing)} of {len(names)} frames: {', '.join(missing[:5])}",
-                         path=frames_dir, hint="see logs/sfm.log for COLMAP's reason")
-
-
+        raise StageError(
+            f"COLMAP did not import {len(missing)} of {len(names)} frames: {', '.join(missing[:5])}",
+            path=frames_dir,
+            hint="see logs/sfm.log for COLMAP's reason",
+        )

@@ -36,8 +36,13 @@ from .options import SfmOptions
 
 log = get_logger(__name__)
 
-MAPPING_MODEL = {"RADIAL": "SIMPLE_RADIAL", "OPENCV": "SIMPLE_RADIAL", "FULL_OPENCV": "SIMPLE_RADIAL",
-                 "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE", "OPENCV_FISHEYE": "SIMPLE_RADIAL_FISHEYE"}
+MAPPING_MODEL = {
+    "RADIAL": "SIMPLE_RADIAL",
+    "OPENCV": "SIMPLE_RADIAL",
+    "FULL_OPENCV": "SIMPLE_RADIAL",
+    "RADIAL_FISHEYE": "SIMPLE_RADIAL_FISHEYE",
+    "OPENCV_FISHEYE": "SIMPLE_RADIAL_FISHEYE",
+}
 
 
 @dataclass(frozen=True)
@@ -59,8 +64,9 @@ def attempts(opts: SfmOptions) -> list[Attempt]:
     else:
         found = [Attempt(opts.mapper, MAPPING_MODEL.get(asked, asked), "default")]
     if opts.global_fallback:
-        found.append(Attempt("global" if opts.mapper == "incremental" else "incremental", found[0].camera_model,
-                             "default"))
+        found.append(
+            Attempt("global" if opts.mapper == "incremental" else "incremental", found[0].camera_model, "default")
+        )
     if not opts.camera_params.strip():
         if found[0].camera_model != asked:
             found.append(Attempt(opts.mapper, asked, "default"))
@@ -90,8 +96,14 @@ def map_attempt(attempt: Attempt, database: Path, image_dir: Path, out: Path, to
         found = colmap.map_global(database, image_dir, out, seed=opts.seed, refine_intrinsics=opts.refine_intrinsics)
     else:
         with progress_bar(desc="sfm mapping", total=total, unit="image") as bar:
-            found = colmap.map_incremental(database, image_dir, out, seed=opts.seed,
-                                           refine_intrinsics=opts.refine_intrinsics, on_image=lambda: bar.update(1))
+            found = colmap.map_incremental(
+                database,
+                image_dir,
+                out,
+                seed=opts.seed,
+                refine_intrinsics=opts.refine_intrinsics,
+                on_image=lambda: bar.update(1),
+            )
     models = sorted(found.values(), key=lambda r: r.num_reg_images(), reverse=True)  # stable: ties in COLMAP's order
     asked = opts.resolved_camera_model
     if models and attempt.camera_model != asked:
@@ -116,10 +128,14 @@ def gate_trial(mapped: Mapped, opts: gating.GateOptions, *, fixed: bool, sharpne
     """What the gate would publish of this attempt's model (on a copy)."""
     if mapped.best is None:
         return {"published": 0, "gate_passed": False, "gate_error": None}
-    outcome = gating.gate_model(colmap.copy_model(mapped.best), opts=opts, fixed=fixed, sharpness_rel=sharpness,
-                                decide_principal_point=False)
-    return {"published": outcome.final.images if outcome.passed else 0, "gate_passed": outcome.passed,
-            "gate_error": round(outcome.final.mean, 4)}
+    outcome = gating.gate_model(
+        colmap.copy_model(mapped.best), opts=opts, fixed=fixed, sharpness_rel=sharpness, decide_principal_point=False
+    )
+    return {
+        "published": outcome.final.images if outcome.passed else 0,
+        "gate_passed": outcome.passed,
+        "gate_error": round(outcome.final.mean, 4),
+    }
 
 
 def key(mapped: Mapped) -> tuple:
@@ -127,9 +143,14 @@ def key(mapped: Mapped) -> tuple:
     summary, gate = mapped.summary, mapped.gate
     error = summary["mean_reprojection_error"]
     gate_error = gate.get("gate_error")
-    return (summary["rejected"] is None, bool(gate.get("gate_passed", True)), gate.get("published", 0),
-            summary["registered"], -(gate_error if gate_error is not None else math.inf),
-            -(error if error is not None else math.inf))
+    return (
+        summary["rejected"] is None,
+        bool(gate.get("gate_passed", True)),
+        gate.get("published", 0),
+        summary["registered"],
+        -(gate_error if gate_error is not None else math.inf),
+        -(error if error is not None else math.inf),
+    )
 
 
 def choose(tried: list[Mapped]) -> int:
@@ -143,7 +164,13 @@ def choose(tried: list[Mapped]) -> int:
 
 def record(mapped: Mapped, kept: bool) -> dict:
     summary = mapped.summary
-    return {"mapper": mapped.attempt.mapper, "camera_model": mapped.attempt.camera_model,
-            "focal_prior": mapped.attempt.focal_prior, "registered": summary["registered"],
-            "total": summary["total"], "mean_reprojection_error": summary["mean_reprojection_error"],
-            **mapped.gate, "kept": kept}
+    return {
+        "mapper": mapped.attempt.mapper,
+        "camera_model": mapped.attempt.camera_model,
+        "focal_prior": mapped.attempt.focal_prior,
+        "registered": summary["registered"],
+        "total": summary["total"],
+        "mean_reprojection_error": summary["mean_reprojection_error"],
+        **mapped.gate,
+        "kept": kept,
+    }

@@ -13,37 +13,56 @@ from ...parallel import check_thread_option
 
 # FULL_OPENCV for wide rectilinear lenses; the fisheye models for action cameras' wide modes
 # (GoPro Wide, SuperView: 120-150 deg), which RADIAL's two coefficients cannot follow.
-CameraModel = Literal["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV",
-                      "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "OPENCV_FISHEYE"]
+CameraModel = Literal[
+    "auto",
+    "SIMPLE_PINHOLE",
+    "PINHOLE",
+    "SIMPLE_RADIAL",
+    "RADIAL",
+    "OPENCV",
+    "FULL_OPENCV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "OPENCV_FISHEYE",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
 class SfmOptions:
     # Options of earlier versions, and where their values go now (named in the error).
     RENAMED: ClassVar[dict[str, str]] = {
-        "aliked_model": "aliked_lightglue.extractor", "aliked_max_image_size": "aliked_lightglue.max_image_size",
-        "aliked_max_keypoints": "aliked_lightglue.max_keypoints", "aliked_min_score": "aliked_lightglue.min_score",
-        "lightglue_min_score": "aliked_lightglue.matcher_min_score", "lightglue_adaptive": "aliked_lightglue.adaptive",
-        "onnx_device": "aliked_lightglue.device"}
+        "aliked_model": "aliked_lightglue.extractor",
+        "aliked_max_image_size": "aliked_lightglue.max_image_size",
+        "aliked_max_keypoints": "aliked_lightglue.max_keypoints",
+        "aliked_min_score": "aliked_lightglue.min_score",
+        "lightglue_min_score": "aliked_lightglue.matcher_min_score",
+        "lightglue_adaptive": "aliked_lightglue.adaptive",
+        "onnx_device": "aliked_lightglue.device",
+    }
 
     feature_backend: features.BackendName = "sift"
-    """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue (ALIKED + LightGlue through onnxruntime)."""
+    """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue (ALIKED + LightGlue through
+    onnxruntime)."""
     camera_model: CameraModel = "auto"
     """COLMAP camera model; auto: RADIAL for one shared camera, SIMPLE_RADIAL (one distortion parameter) per image."""
     camera_mode: Literal["single", "per_image"] = "single"
     """single: one shared camera per scene (videos); per_image: a camera per image (photo collections)."""
     camera_params: str = ""
-    """Known intrinsics, comma-separated in COLMAP's order for camera_model (PINHOLE: fx,fy,cx,cy; RADIAL: f,cx,cy,k1,k2); empty: estimated."""
+    """Known intrinsics, comma-separated in COLMAP's order for camera_model (PINHOLE: fx,fy,cx,cy; RADIAL:
+    f,cx,cy,k1,k2); empty: estimated."""
     refine_intrinsics: bool = True
     """false holds the given camera_params fixed through mapping, gate and undistortion (a calibrated camera)."""
     rendered: bool = False
-    """true: the images were rendered by an ideal camera of camera_model (a synthetic scene): the gate holds the principal point at the image centre exactly, where a renderer puts it, and the error bars carry no principal point term (docs/stages.md, "Error bars")."""
+    """true: the images were rendered by an ideal camera of camera_model (a synthetic scene): the gate holds the
+    principal point at the image centre exactly, where a renderer puts it, and the error bars carry no principal
+    point term (docs/stages.md, "Error bars")."""
     max_image_size: int = 1600
     """Longest image side used for feature extraction."""
     max_num_features: int = 8192
     """Most SIFT keypoints per image."""
     aliked_lightglue: features.AlikedLightGlueOptions = features.AlikedLightGlueOptions()
-    """aliked_lightglue: the ALIKED + LightGlue backend's settings, a mapping of extractor, max_image_size, max_keypoints, min_score, matcher_min_score, adaptive, device."""
+    """aliked_lightglue: the ALIKED + LightGlue backend's settings, a mapping of extractor, max_image_size,
+    max_keypoints, min_score, matcher_min_score, adaptive, device."""
     matching: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
     """exhaustive: every pair; sequential: neighbours in time; retrieval: neighbours plus the most alike
     frames (loop closure); auto: exhaustive up to exhaustive_max_images, sequential above."""
@@ -62,7 +81,9 @@ class SfmOptions:
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP incremental mapper, or the global mapper (GLOMAP)."""
     global_fallback: bool = True
-    """When the mapper leaves frames unregistered, also run the other one (global for incremental, incremental for global) as a further mapping attempt; of the attempts made, the model the gate would publish most frames of is kept."""
+    """When the mapper leaves frames unregistered, also run the other one (global for incremental, incremental for
+    global) as a further mapping attempt; of the attempts made, the model the gate would publish most frames of is
+    kept."""
     min_triangulation_angle: float = 3.0
     """Reject a model whose median triangulation angle (deg) is smaller: too little parallax for reliable poses."""
     motion_check: bool = True
@@ -77,9 +98,17 @@ class SfmOptions:
     """Random seed of COLMAP's RANSAC and mapper."""
 
     def __post_init__(self) -> None:
-        check_bounds(self, {"max_num_features": (1, 1 << 20), "seed": (0, 2**31 - 1),
-                            "exhaustive_max_images": (2, 1 << 20), "min_triangulation_angle": (0, 90),
-                            "min_registered_images": (2, 1 << 20), "max_image_size": (64, 1 << 15)})
+        check_bounds(
+            self,
+            {
+                "max_num_features": (1, 1 << 20),
+                "seed": (0, 2**31 - 1),
+                "exhaustive_max_images": (2, 1 << 20),
+                "min_triangulation_angle": (0, 90),
+                "min_registered_images": (2, 1 << 20),
+                "max_image_size": (64, 1 << 15),
+            },
+        )
         check_thread_option(self.num_threads)
         if not 0 < self.min_registered_fraction <= 1:
             raise ValueError("min_registered_fraction must be in (0, 1]")
@@ -103,18 +132,21 @@ class SfmOptions:
         if not self.camera_params.strip():
             return None
         if self.camera_model == "auto":
-            raise ValueError("camera_params need the camera_model they are for (e.g. camera_model PINHOLE "
-                             "with fx,fy,cx,cy)")
+            raise ValueError(
+                "camera_params need the camera_model they are for (e.g. camera_model PINHOLE with fx,fy,cx,cy)"
+            )
         info = colmap.camera_model_info(self.camera_model)
         names = ", ".join(info.names)
         try:
             values = tuple(float(v) for v in self.camera_params.split(","))
         except ValueError:
-            raise ValueError(f"camera_params {self.camera_params!r} are not comma-separated numbers "
-                             f"({self.camera_model}: {names})") from None
+            raise ValueError(
+                f"camera_params {self.camera_params!r} are not comma-separated numbers ({self.camera_model}: {names})"
+            ) from None
         if len(values) != len(info.names):
-            raise ValueError(f"camera_model {self.camera_model} takes {len(info.names)} camera_params "
-                             f"({names}), got {len(values)}")
+            raise ValueError(
+                f"camera_model {self.camera_model} takes {len(info.names)} camera_params ({names}), got {len(values)}"
+            )
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"camera_params must be finite numbers, got {self.camera_params!r}")
         if any(values[i] <= 0 for i in info.focal):
@@ -123,8 +155,11 @@ class SfmOptions:
 
     def camera(self) -> colmap.CameraSettings:
         params = self.given_params()
-        return colmap.CameraSettings(self.resolved_camera_model, self.camera_mode == "single",
-                                     ",".join(repr(v) for v in params) if params else "")
+        return colmap.CameraSettings(
+            self.resolved_camera_model,
+            self.camera_mode == "single",
+            ",".join(repr(v) for v in params) if params else "",
+        )
 
     @property
     def backend(self) -> features.FeatureBackend:
@@ -136,5 +171,3 @@ def matching_mode(num_images: int, opts: SfmOptions) -> str:
     if opts.matching != "auto":
         return opts.matching
     return "exhaustive" if num_images <= opts.exhaustive_max_images else "sequential"
-
-

@@ -12,8 +12,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import D2PError
-from .manifest import SceneSpec
+from ..errors import D2PError
+from ..ingest import ingest
+from ..manifest import SceneSpec
 
 
 @dataclass(frozen=True)
@@ -51,10 +52,10 @@ def time_limit(seconds: float | None) -> Iterator[None]:
         signal.signal(signal.SIGALRM, previous)
 
 
-def build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force: bool,
-              timeout: float | None = None) -> SceneOutcome:
+def build_one(
+    spec: SceneSpec, out: Path, categories: dict, threads: int, force: bool, timeout: float | None = None
+) -> SceneOutcome:
     """One scene of a build, as every executor runs it: never raises for the scene's own faults."""
-    from .ingest import ingest
 
     host = socket.gethostname()
     start = time.perf_counter()
@@ -68,11 +69,19 @@ def build_one(spec: SceneSpec, out: Path, categories: dict, threads: int, force:
     except D2PError as exc:
         return SceneOutcome(spec.name, spec.category, "failed", "-", exc.one_line(), time.perf_counter() - start, host)
     except SceneTimeout as exc:
-        return SceneOutcome(spec.name, spec.category, "failed", "-", f"{exc}; rerun the build to resume it",
-                            time.perf_counter() - start, host)
+        return SceneOutcome(
+            spec.name,
+            spec.category,
+            "failed",
+            "-",
+            f"{exc}; rerun the build to resume it",
+            time.perf_counter() - start,
+            host,
+        )
     except Exception as exc:  # one broken scene must not stop the others
-        return SceneOutcome(spec.name, spec.category, "failed", "-", f"{type(exc).__name__}: {exc}",
-                            time.perf_counter() - start, host)
+        return SceneOutcome(
+            spec.name, spec.category, "failed", "-", f"{type(exc).__name__}: {exc}", time.perf_counter() - start, host
+        )
     last = result.outcomes[-1]
     seconds = time.perf_counter() - start
     if result.rejected:

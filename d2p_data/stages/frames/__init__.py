@@ -13,7 +13,7 @@ Images of a folder keep their names where d2p_data/names.py's alphabet allows, a
 nearest safe name otherwise (the source's own name is recorded as `source_name`).
 
 On several cores an H.264 / HEVC video is decoded as segments cut at IDR keyframes, side by
-side, with the same frames chosen as one decoder's (frame_windows.py).
+side, with the same frames chosen as one decoder's (windows.py).
 """
 
 from __future__ import annotations
@@ -26,20 +26,19 @@ from typing import Literal
 
 import numpy as np
 
-from ..errors import InputError
-from ..io.colour import sdr_luma_lut
-from ..io.frames_index import write_frames_index
-from ..io.fsutil import atomic_dir, require_free_space
-from ..io.images import (check_no_unread_photos, decoded_size, fit_size, list_images, read_bgr, rotate_ccw,
-                         write_image)
-from ..io.previews import write_preview
-from ..io.video import UnsplittableStream, probe_video
-from ..log import get_logger, progress_bar
-from ..names import safe_stems
-from ..options import check_bounds
-from ..scene import SceneDir
-from .base import StageResult
-from .frame_windows import select_frames
+from ...errors import InputError
+from ...io.colour import sdr_luma_lut
+from ...io.frames_index import write_frames_index
+from ...io.fsutil import atomic_dir, require_free_space
+from ...io.images import check_no_unread_photos, decoded_size, fit_size, list_images, read_bgr, rotate_ccw, write_image
+from ...io.previews import write_preview
+from ...io.video import UnsplittableStream, probe_video
+from ...log import get_logger, progress_bar
+from ...names import safe_stems
+from ...options import check_bounds
+from ...scene import SceneDir
+from ..base import StageResult
+from .windows import select_frames
 
 log = get_logger(__name__)
 VERSION = 4  # 4: HDR converted to SDR, untagged HD read as BT.709 (io/colour.py)
@@ -76,8 +75,16 @@ class FramesOptions:
             raise ValueError("max_size must be >= 0, sharpness_size >= 16 and min_frames >= 1")
         if not 0 <= self.blur_threshold < 1:
             raise ValueError(f"blur_threshold must be in [0, 1), got {self.blur_threshold}")
-        check_bounds(self, {"fps": (1e-3, 1000), "max_size": (0, 1 << 15), "sharpness_size": (16, 1 << 15),
-                            "min_frames": (1, 1 << 20), "min_sharpness": (0, 1e9)})
+        check_bounds(
+            self,
+            {
+                "fps": (1e-3, 1000),
+                "max_size": (0, 1 << 15),
+                "sharpness_size": (16, 1 << 15),
+                "min_frames": (1, 1 << 20),
+                "min_sharpness": (0, 1e9),
+            },
+        )
 
 
 def sharpness(gray: np.ndarray, size: int, lut: np.ndarray | None = None) -> float:
@@ -93,7 +100,7 @@ def sharpness(gray: np.ndarray, size: int, lut: np.ndarray | None = None) -> flo
     if (tw, th) == (w, h):
         small = gray
     elif steps := _nearest_steps(w, h, tw, th):
-        small = np.ascontiguousarray(gray[::steps[1], ::steps[0]])
+        small = np.ascontiguousarray(gray[:: steps[1], :: steps[0]])
     else:
         small = cv2.resize(gray, (tw, th), interpolation=cv2.INTER_NEAREST)
     if small.dtype == np.uint16:  # 10-bit luma in 16-bit words (HDR video): its top 8 bits
@@ -179,8 +186,11 @@ _FRAME_COUNT_TOLERANCE = 0.02
 def check_frame_count(source: Path, decoded: int, declared: int | None) -> None:
     """A video that decodes fewer frames than its container declares is truncated."""
     if declared and decoded < (1 - _FRAME_COUNT_TOLERANCE) * declared - 1:
-        raise InputError(f"video decodes {decoded} of the {declared} frames its container declares",
-                         path=source, hint="the file is truncated; re-copy or re-export it")
+        raise InputError(
+            f"video decodes {decoded} of the {declared} frames its container declares",
+            path=source,
+            hint="the file is truncated; re-copy or re-export it",
+        )
 
 
 def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResult:
@@ -192,8 +202,9 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         # A JPEG at quality 95 took 0.26-0.43 bytes a pixel (the orbit demo, 1080p park
         # footage); a PNG takes under three.
         per_pixel = 0.6 if opts.image_format == "jpg" else 3.0
-        require_free_space(scene.root, int(math.ceil(info.duration_s * opts.fps) * out_w * out_h * per_pixel),
-                           "the frames")
+        require_free_space(
+            scene.root, int(math.ceil(info.duration_s * opts.fps) * out_w * out_h * per_pixel), "the frames"
+        )
 
     with atomic_dir(scene.frames_dir) as tmp, atomic_dir(scene.previews_dir) as previews:
         total = int(info.duration_s * info.average_fps) if info.duration_s and info.average_fps else None
@@ -209,8 +220,13 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
             name = _frame_name(win, opts)
             write_image(tmp / name, image, opts.jpeg_quality)
             write_preview(previews / scene.preview_path(name).name, image)
-            return segment, {"name": name, "window": win, "time_s": round(dec.time_s, 6),
-                             "source_frame": dec.index, "sharpness": round(value, 4)}
+            return segment, {
+                "name": name,
+                "window": win,
+                "time_s": round(dec.time_s, 6),
+                "source_frame": dec.index,
+                "sharpness": round(value, 4),
+            }
 
         with progress_bar(desc=f"frames {source.name}", total=total, unit="frame") as bar:
             try:
@@ -231,10 +247,16 @@ def _run_video(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResul
         kept, dropped = _drop_blurred(tmp, windows, opts)
         _check_enough(source, kept, dropped, opts)
         index = {
-            "source": str(source), "kind": "video", "fps": opts.fps, "decoded": decoded,
-            "duration_s": round(last_time, 6), "rotation": rotation,
-            "source_size": [info.width, info.height], "frame_size": list(_rotated(out_w, out_h, rotation)),
-            "kept": kept, "dropped_blurred": dropped,
+            "source": str(source),
+            "kind": "video",
+            "fps": opts.fps,
+            "decoded": decoded,
+            "duration_s": round(last_time, 6),
+            "rotation": rotation,
+            "source_size": [info.width, info.height],
+            "frame_size": list(_rotated(out_w, out_h, rotation)),
+            "kept": kept,
+            "dropped_blurred": dropped,
             "colour": info.colour.record() if info.colour else None,
         }
     write_frames_index(scene.frames_index_path, index)
@@ -251,9 +273,7 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
         dup = next(s for s in stems if stems.count(s) > 1)
         raise InputError(f"two images share the name {dup!r} with different extensions", path=source)
     if len(paths) < opts.min_frames:
-        raise InputError(
-            f"folder holds {len(paths)} images, at least {opts.min_frames} are needed", path=source
-        )
+        raise InputError(f"folder holds {len(paths)} images, at least {opts.min_frames} are needed", path=source)
     records = []
     published = safe_stems(stems)  # the source's names may hold commas, spaces, a leading dash
     with atomic_dir(scene.frames_dir) as tmp, atomic_dir(scene.previews_dir) as previews:
@@ -271,13 +291,25 @@ def _run_images(scene: SceneDir, source: Path, opts: FramesOptions) -> StageResu
                 name = f"{stem}.{opts.image_format}"
                 write_image(tmp / name, image, opts.jpeg_quality)
                 write_preview(previews / scene.preview_path(name).name, image)
-                records.append({"name": name, "window": i, "source_name": path.name,
-                                "size": [tw, th], "sharpness": round(score, 4)})
+                records.append(
+                    {
+                        "name": name,
+                        "window": i,
+                        "source_name": path.name,
+                        "size": [tw, th],
+                        "sharpness": round(score, 4),
+                    }
+                )
                 bar.update(1)
         kept, dropped = _drop_blurred(tmp, records, opts)
         _check_enough(source, kept, dropped, opts)
-        index = {"source": str(source), "kind": "images", "decoded": len(paths),
-                 "kept": kept, "dropped_blurred": dropped}
+        index = {
+            "source": str(source),
+            "kind": "images",
+            "decoded": len(paths),
+            "kept": kept,
+            "dropped_blurred": dropped,
+        }
     write_frames_index(scene.frames_index_path, index)
     return _result(index)
 
@@ -300,8 +332,7 @@ def _drop_blurred(folder: Path, records: list[dict], opts: FramesOptions) -> tup
 def _check_enough(source: Path, kept: list, dropped: list, opts: FramesOptions) -> None:
     if len(kept) < opts.min_frames:
         raise InputError(
-            f"only {len(kept)} sharp frames ({len(dropped)} dropped as blurred), at least "
-            f"{opts.min_frames} are needed",
+            f"only {len(kept)} sharp frames ({len(dropped)} dropped as blurred), at least {opts.min_frames} are needed",
             path=source,
             hint="use a longer or steadier video, or lower --blur-threshold",
         )
@@ -312,8 +343,8 @@ def _rotated(w: int, h: int, rotation: int) -> tuple[int, int]:
 
 
 def _result(index: dict) -> StageResult:
-    stats = {"decoded": index["decoded"], "kept": len(index["kept"]),
-             "dropped_blurred": len(index["dropped_blurred"])}
-    log.info("frames: decoded %d, kept %d, dropped %d as blurred", stats["decoded"], stats["kept"],
-             stats["dropped_blurred"])
+    stats = {"decoded": index["decoded"], "kept": len(index["kept"]), "dropped_blurred": len(index["dropped_blurred"])}
+    log.info(
+        "frames: decoded %d, kept %d, dropped %d as blurred", stats["decoded"], stats["kept"], stats["dropped_blurred"]
+    )
     return StageResult("done", stats)

@@ -6,20 +6,30 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from .errors import InputError
-from .build_progress import BuildProgress
-from .log import get_logger
-from .io.fsutil import ensure_writable_dir
-from .manifest import Manifest, SceneSpec
-from .parallel import available_cores
-from .build_scene import SceneOutcome, build_one
+from .progress import BuildProgress
+from .scene import SceneOutcome, build_one
+from ..errors import InputError
+from ..io.fsutil import ensure_writable_dir
+from ..log import get_logger
+from ..manifest import Manifest, SceneSpec
+from ..parallel import available_cores
+from .ray import build_on_ray
+from ..scene_report import render_dataset
 
 log = get_logger(__name__)
 
 
-def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[str] | None = None,
-                  force: bool = False, executor: str = "local", address: str | None = None,
-                  scene_timeout: float | None = None) -> list[SceneOutcome]:
+def build_dataset(
+    manifest: Manifest,
+    out: Path,
+    *,
+    jobs: int = 1,
+    scenes: list[str] | None = None,
+    force: bool = False,
+    executor: str = "local",
+    address: str | None = None,
+    scene_timeout: float | None = None,
+) -> list[SceneOutcome]:
     """Every scene of the manifest (or the named ones), resumed, past failures; executor local
     (this machine's processes, `jobs` at a time) or ray (a task per scene on a Ray cluster)."""
     if executor not in ("local", "ray"):
@@ -27,10 +37,9 @@ def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[
     ensure_writable_dir(Path(out))  # one line and exit 2 before any scene starts
     specs = [manifest.scene(name) for name in scenes] if scenes else manifest.scenes
     if executor == "ray":
-        from .ray_build import build_on_ray
-
-        outcomes = build_on_ray(specs, Path(out), manifest.categories, force=force, address=address,
-                                timeout=scene_timeout)
+        outcomes = build_on_ray(
+            specs, Path(out), manifest.categories, force=force, address=address, timeout=scene_timeout
+        )
     else:
         outcomes = _build_local(specs, Path(out), manifest.categories, jobs, force, scene_timeout)
     order = {spec.name: k for k, spec in enumerate(specs)}
@@ -38,8 +47,9 @@ def build_dataset(manifest: Manifest, out: Path, *, jobs: int = 1, scenes: list[
     return sorted(outcomes, key=lambda o: order[o.scene])
 
 
-def _build_local(specs: list[SceneSpec], out: Path, categories: dict, jobs: int, force: bool,
-                 timeout: float | None) -> list[SceneOutcome]:
+def _build_local(
+    specs: list[SceneSpec], out: Path, categories: dict, jobs: int, force: bool, timeout: float | None
+) -> list[SceneOutcome]:
     threads = max(1, available_cores() // max(1, jobs))
     outcomes: list[SceneOutcome] = []
     with BuildProgress(specs, out, parallel=jobs) as progress:
@@ -51,8 +61,7 @@ def _build_local(specs: list[SceneSpec], out: Path, categories: dict, jobs: int,
         else:
             # spawn, not fork: forking a process that already runs COLMAP/FFmpeg threads deadlocks.
             with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(build_one, spec, out, categories, threads, force, timeout)
-                           for spec in specs]
+                futures = [pool.submit(build_one, spec, out, categories, threads, force, timeout) for spec in specs]
                 # the pool starts scenes in the order given, one as each worker frees: the first
                 # `jobs` now, then the next one each time a scene ends
                 waiting = list(specs)
@@ -69,7 +78,6 @@ def _build_local(specs: list[SceneSpec], out: Path, categories: dict, jobs: int,
 
 def write_dataset_report(out: Path) -> Path | None:
     """<out>/index.html over every scene there (each scene's own report is written by its ingest)."""
-    from .scene_report import render_dataset
 
     try:
         path = render_dataset(out, scenes_too=False)

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io.fsutil import atomic_dir, atomic_write_text
-from .scene import SceneDir
+from ...io.fsutil import atomic_dir, atomic_write_text
+from ...scene import SceneDir
 
 THUMB_SIDE = 480
 COLOURS = {"static": (60, 200, 60), "manifest": (220, 200, 0), "forced": (220, 80, 0)}  # BGR
@@ -22,6 +22,7 @@ COLOURS = {"static": (60, 200, 60), "manifest": (220, 200, 0), "forced": (220, 8
 
 def _thumbnail(original: Path, mask_png: Path, regions: list[dict]) -> np.ndarray:
     import cv2
+
     bgr = cv2.imread(str(original), cv2.IMREAD_COLOR)
     mask = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE) < 128
     vis = bgr.copy()
@@ -38,10 +39,12 @@ def _thumbnail(original: Path, mask_png: Path, regions: list[dict]) -> np.ndarra
 
 def write_contact_sheet(scene: SceneDir, originals: Path, per_image: list[dict]) -> Path:
     import cv2
+
     # The largest masks first (a false alarm on an object shows as a big mask in a scene without
     # people), then the images with detections kept unmasked (a statue, or a person kept wrongly).
-    order = sorted(per_image, key=lambda e: (-e["masked_fraction"], -sum(1 for r in e["regions"] if r["kept"]),
-                                             e["image"]))
+    order = sorted(
+        per_image, key=lambda e: (-e["masked_fraction"], -sum(1 for r in e["regions"] if r["kept"]), e["image"])
+    )
     cards = []
     with atomic_dir(scene.contact_sheet_dir) as thumbs:
         for entry in order:
@@ -54,12 +57,18 @@ def write_contact_sheet(scene: SceneDir, originals: Path, per_image: list[dict])
             notes = f"<li>{entry['masked_fraction']:.1%} of the image masked</li>"
             notes += "".join(
                 f"<li class='kept'>kept ({html.escape(r['kept'])}): {html.escape(r['kind'])} {r['box']} "
-                f"score {r['score']}, {r['sfm_points']} SfM points; {html.escape(r.get('rule', ''))}</li>" for r in kept)
+                f"score {r['score']}, {r['sfm_points']} SfM points; {html.escape(r.get('rule', ''))}</li>"
+                for r in kept
+            )
             notes += "".join(
                 f"<li>masked: {html.escape(r['kind'])} <code>{r['box']}</code> score {r['score']}; "
-                f"{html.escape(r.get('rule', ''))}</li>" for r in found)
-            cards.append(f"<figure><img src='anonymise/{html.escape(thumb_name)}' alt='{html.escape(name)}'>"
-                         f"<figcaption><b>{html.escape(name)}</b><ul>{notes}</ul></figcaption></figure>")
+                f"{html.escape(r.get('rule', ''))}</li>"
+                for r in found
+            )
+            cards.append(
+                f"<figure><img src='anonymise/{html.escape(thumb_name)}' alt='{html.escape(name)}'>"
+                f"<figcaption><b>{html.escape(name)}</b><ul>{notes}</ul></figcaption></figure>"
+            )
     page = f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>{html.escape(scene.name)}: anonymisation review</title>
 <style>
@@ -78,7 +87,7 @@ detections. A mask on something that is not a person (an object, a poster): rele
 <code>anonymise.overrides</code> in the manifest (<code>{{image: {{keep: [[x1, y1, x2, y2]]}}}}</code>, the
 boxes are listed under each image). A kept detection that is a person: add a <code>mask</code> box
 there instead.</p>
-{''.join(cards)}
+{"".join(cards)}
 </body></html>
 """
     atomic_write_text(scene.contact_sheet_path, page)

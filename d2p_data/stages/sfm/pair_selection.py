@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...io import colmap
+
 
 @dataclass(frozen=True)
 class SelectedPair:
@@ -50,12 +52,12 @@ def mutual_neighbour_counts(samples: list[np.ndarray]) -> np.ndarray:
     offsets = np.r_[0, np.cumsum(sizes)]
     everything = np.concatenate(samples)
     for i in range(n - 1):
-        rest = everything[offsets[i + 1]:]
+        rest = everything[offsets[i + 1] :]
         if not len(samples[i]) or not len(rest):
             continue
         sim = samples[i] @ rest.T  # (k_i, sum of the later frames' k)
         for j in range(i + 1, n):
-            block = sim[:, offsets[j] - offsets[i + 1]:offsets[j + 1] - offsets[i + 1]]
+            block = sim[:, offsets[j] - offsets[i + 1] : offsets[j + 1] - offsets[i + 1]]
             if not block.size:
                 continue
             forward = block.argmax(axis=1)
@@ -97,7 +99,6 @@ def sequential_pairs(names: list[str], overlap: int, loop_stride: int) -> list[t
 def retrieval_pairs(database, names: list[str], neighbours: int, candidates: int, keypoints: int) -> list[SelectedPair]:
     """Neighbours and look-alike frames from the descriptors already in a COLMAP database, a
     sample of `keypoints` descriptors per frame."""
-    from .io import colmap
 
     images = colmap.database_images(database)
     samples = [descriptor_sample(colmap.read_features(database, images[n][0])[1], keypoints) for n in names]

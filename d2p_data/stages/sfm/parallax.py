@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import colmap
+from ...io import colmap
 
 # Frames are compared at this longest side: plenty for a few hundred features, and the
 # displacement limit below is relative to the image size anyway.
@@ -55,15 +55,21 @@ class FrameMotion:
     static: bool
 
     def as_dict(self) -> dict:
-        return {"pairs": self.pairs, "matched_pairs": self.matched_pairs,
-                "max_median_displacement": round(self.max_median_displacement, 5),
-                "static_limit": round(self.static_limit, 5), "static": self.static}
+        return {
+            "pairs": self.pairs,
+            "matched_pairs": self.matched_pairs,
+            "max_median_displacement": round(self.max_median_displacement, 5),
+            "static_limit": round(self.static_limit, 5),
+            "static": self.static,
+        }
 
     def reason(self) -> str:
-        return (f"the camera does not move: over {self.pairs} pairs of frames spread through the video, "
-                f"features move at most {self.max_median_displacement:.2%} of the image size (median per pair), "
-                f"below the {self.static_limit:.2%} that even the smallest accepted parallax would need; "
-                "a pose benchmark needs the camera to move around the scene")
+        return (
+            f"the camera does not move: over {self.pairs} pairs of frames spread through the video, "
+            f"features move at most {self.max_median_displacement:.2%} of the image size (median per pair), "
+            f"below the {self.static_limit:.2%} that even the smallest accepted parallax would need; "
+            "a pose benchmark needs the camera to move around the scene"
+        )
 
 
 def static_limit(min_triangulation_angle_deg: float) -> float:
@@ -152,9 +158,14 @@ class RotationFit:
     only_rotates: bool
 
     def as_dict(self) -> dict:
-        return {"pairs": self.pairs, "focal_px": round(self.focal, 2), "division": round(self.division, 4),
-                "residual_px_p90": round(self.residual_px, 4), "model_error_px": round(self.model_error_px, 4),
-                "only_rotates": self.only_rotates}
+        return {
+            "pairs": self.pairs,
+            "focal_px": round(self.focal, 2),
+            "division": round(self.division, 4),
+            "residual_px_p90": round(self.residual_px, 4),
+            "model_error_px": round(self.model_error_px, 4),
+            "only_rotates": self.only_rotates,
+        }
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -168,8 +179,13 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return v @ d @ np.transpose(u, (0, 2, 1))
 
 
-def rotation_fit(pairs: list[tuple[np.ndarray, np.ndarray]], principal_point: np.ndarray, half_diagonal: float,
-                 focal0: float, model_error_px: float) -> RotationFit:
+def rotation_fit(
+    pairs: list[tuple[np.ndarray, np.ndarray]],
+    principal_point: np.ndarray,
+    half_diagonal: float,
+    focal0: float,
+    model_error_px: float,
+) -> RotationFit:
     """pairs: (N, 2) pixel observations of the same points in two images."""
     count = len(pairs)
     if not count:
@@ -205,13 +221,20 @@ def rotation_fit(pairs: list[tuple[np.ndarray, np.ndarray]], principal_point: np
         return float(np.median(residuals(focal, division)))
 
     # A coarse grid, then a pattern search around the best: deterministic, no optimiser to install.
-    grid = [(f, k) for f in np.exp(np.linspace(np.log(low), np.log(high), 21))
-            for k in np.linspace(-max_division, max_division, 9)]
+    grid = [
+        (f, k)
+        for f in np.exp(np.linspace(np.log(low), np.log(high), 21))
+        for k in np.linspace(-max_division, max_division, 9)
+    ]
     best = min(grid, key=score)
     best_score, step_f, step_k = score(best), 1.06, 0.05
     for _ in range(60):
-        moves = [(best[0] * step_f, best[1]), (best[0] / step_f, best[1]),
-                 (best[0], best[1] + step_k), (best[0], best[1] - step_k)]
+        moves = [
+            (best[0] * step_f, best[1]),
+            (best[0] / step_f, best[1]),
+            (best[0], best[1] + step_k),
+            (best[0], best[1] - step_k),
+        ]
         scored = [(score(m), m) for m in moves]
         top_score, top = min(scored)
         if top_score < best_score:
@@ -221,8 +244,9 @@ def rotation_fit(pairs: list[tuple[np.ndarray, np.ndarray]], principal_point: np
             if step_k < 1e-4:
                 break
     residual = float(np.percentile(residuals(*best), 90))
-    return RotationFit(count, float(best[0]), float(best[1]), residual, model_error_px,
-                       residual <= _ROTATION_MARGIN * model_error_px)
+    return RotationFit(
+        count, float(best[0]), float(best[1]), residual, model_error_px, residual <= _ROTATION_MARGIN * model_error_px
+    )
 
 
 @dataclass(frozen=True)
@@ -235,12 +259,14 @@ class ModelParallax:
     rotation: RotationFit | None  # None with a camera per image
 
     def as_dict(self) -> dict:
-        return {"median_triangulation_angle_deg": round(self.median_angle_deg, 3),
-                "triangulation_angle_quartiles_deg": [round(a, 3) for a in self.quartile_angles_deg],
-                "images_with_parallax": round(self.images_with_parallax, 4),
-                "baseline_to_depth": round(self.baseline_to_depth, 4),
-                "two_view_configurations": self.two_view_configurations,
-                "rotation_only_fit": self.rotation.as_dict() if self.rotation else None}
+        return {
+            "median_triangulation_angle_deg": round(self.median_angle_deg, 3),
+            "triangulation_angle_quartiles_deg": [round(a, 3) for a in self.quartile_angles_deg],
+            "images_with_parallax": round(self.images_with_parallax, 4),
+            "baseline_to_depth": round(self.baseline_to_depth, 4),
+            "two_view_configurations": self.two_view_configurations,
+            "rotation_only_fit": self.rotation.as_dict() if self.rotation else None,
+        }
 
 
 def model_parallax(recon, database: Path, min_angle_deg: float, *, shared_camera: bool) -> ModelParallax:
@@ -251,15 +277,17 @@ def model_parallax(recon, database: Path, min_angle_deg: float, *, shared_camera
     rotation = None
     if shared_camera:
         tracks = colmap.shared_observations(recon, _ROTATION_PAIRS, _ROTATION_POINTS, _ROTATION_MIN_SHARED)
-        rotation = rotation_fit(tracks.pairs, tracks.principal_point, tracks.half_diagonal, tracks.focal,
-                                tracks.median_error)
+        rotation = rotation_fit(
+            tracks.pairs, tracks.principal_point, tracks.half_diagonal, tracks.focal, tracks.median_error
+        )
     return ModelParallax(
         median_angle_deg=float(np.median(angles)) if angles.size else 0.0,
         quartile_angles_deg=quartiles,
         images_with_parallax=sum(m >= min_angle_deg for m in medians) / len(medians) if medians else 0.0,
         baseline_to_depth=colmap.baseline_to_depth(recon),
         two_view_configurations=colmap.two_view_configurations(database),
-        rotation=rotation)
+        rotation=rotation,
+    )
 
 
 def rejection(evidence: ModelParallax, min_angle_deg: float) -> str | None:
@@ -268,11 +296,15 @@ def rejection(evidence: ModelParallax, min_angle_deg: float) -> str | None:
     if rotation is not None and rotation.only_rotates:
         # The model's own angles are then made up: a pan over a plane has a second,
         # translating solution that COLMAP may pick (a synthetic pan came out at 18 deg).
-        return (f"the camera only turns: one camera rotating in place explains {rotation.pairs} image pairs "
-                f"within {rotation.residual_px:.2f} px (the model's own error is {rotation.model_error_px:.2f} px), "
-                "so the poses have no parallax to rest on; move the camera around the object, do not only turn it")
+        return (
+            f"the camera only turns: one camera rotating in place explains {rotation.pairs} image pairs "
+            f"within {rotation.residual_px:.2f} px (the model's own error is {rotation.model_error_px:.2f} px), "
+            "so the poses have no parallax to rest on; move the camera around the object, do not only turn it"
+        )
     if evidence.median_angle_deg >= min_angle_deg:
         return None
-    return (f"median triangulation angle {evidence.median_angle_deg:.2f} deg < {min_angle_deg:g} deg "
-            f"(camera centres spread over {evidence.baseline_to_depth:.3f} of the scene depth): too little "
-            "parallax; move the camera around the object, do not only turn it")
+    return (
+        f"median triangulation angle {evidence.median_angle_deg:.2f} deg < {min_angle_deg:g} deg "
+        f"(camera centres spread over {evidence.baseline_to_depth:.3f} of the scene depth): too little "
+        "parallax; move the camera around the object, do not only turn it"
+    )

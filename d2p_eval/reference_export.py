@@ -1,4 +1,5 @@
-"""Export built scenes in the layout and files the D2P reference evaluator reads, unchanged.
+"""Export built scenes in the layout and files the D2P reference evaluator reads, unchanged
+(`d2p-eval export`: the evaluator owns it, as the matches it writes are its own).
 
 The layout and its names are io/reference_layout.py's (../shared/docs/formats.md has the
 reference's conventions); this module fills it from built scenes.
@@ -28,15 +29,17 @@ import json
 import shutil
 from pathlib import Path
 
-from . import protocol
-from ._version import __version__
-from .errors import InputError
-from .io import colmap, pair_lists
-from .io import reference_layout as layout
-from .io.fsutil import atomic_write_json, atomic_write_text, is_inside, is_regular_file, remove_path
-from .io.hashing import sha256_file
-from .protocol import PublishedLayout
-from .scene import SceneDir, check_name, find_scene_dirs, read_json_file
+from d2p_data import protocol
+from d2p_data._version import __version__
+from d2p_data.errors import InputError
+from d2p_data.io import colmap, pair_lists
+from d2p_data.io import reference_layout as layout
+from d2p_data.io.fsutil import atomic_write_json, atomic_write_text, is_inside, is_regular_file, remove_path
+from d2p_data.io.hashing import sha256_file
+from d2p_data.protocol import PublishedLayout
+from d2p_data.scene import SceneDir, check_name, find_scene_dirs, read_json_file
+
+from .reference_matches import MatchesSource
 
 RECORD_FILE = ".d2p-export.json"
 RECORD_SCHEMA = 1
@@ -75,15 +78,20 @@ def export_scene(scene: SceneDir, data_dir: Path, work_dir: Path, pairs: list[tu
     posed = dict(sorted(colmap.posed_images(recon).items()))
     work_dir.mkdir(parents=True, exist_ok=True)
     cameras = {n: (img.pinhole_K(scene.sparse_dir), (img.width, img.height), img.R, img.t) for n, img in posed.items()}
-    layout.write_poses_h5(work_dir / layout.poses_h5_name(name), cameras,
-                          {"tool": f"d2p-data {__version__}", "scene": name})
+    layout.write_poses_h5(
+        work_dir / layout.poses_h5_name(name), cameras, {"tool": f"d2p-data {__version__}", "scene": name}
+    )
     image_list = "".join(f"{layout.image_key(n)}\n" for n in posed)
     pair_list = pair_lists.reference_pairs_text(pairs)
     for folder in (work_dir, data_dir):
         atomic_write_text(folder / layout.image_list_name(name), image_list)
         atomic_write_text(folder / layout.image_pairs_name(name), pair_list)
-    return {"name": name, "images": len(posed), "pairs": len(pairs),
-            "cameras": "shared" if len(recon.cameras) == 1 else "varying"}
+    return {
+        "name": name,
+        "images": len(posed),
+        "pairs": len(pairs),
+        "cameras": "shared" if len(recon.cameras) == 1 else "varying",
+    }
 
 
 def _check_complete(scene: SceneDir) -> None:
@@ -91,28 +99,44 @@ def _check_complete(scene: SceneDir) -> None:
     written: a FIFO among the images would block the copy, a link would copy what it points to."""
     for needed in (scene.images_dir, scene.sparse_dir, scene.pairs_path):
         if not needed.exists():
-            raise InputError(f"scene is not complete: {needed.name} is missing", path=scene.root,
-                             hint="run the pairs stage (ingest) first")
+            raise InputError(
+                f"scene is not complete: {needed.name} is missing",
+                path=scene.root,
+                hint="run the pairs stage (ingest) first",
+            )
     entries = [p for folder in (scene.images_dir, scene.sparse_dir) for p in sorted(folder.rglob("*"))]
     for path in [*entries, scene.pairs_path]:
         if path.is_symlink() or not (path.is_dir() or is_regular_file(path)):
-            raise InputError("is not a regular file (a link, FIFO, socket or device): the export copies only a "
-                             "scene's own files", path=path, hint="replace it with the file it stands for, or "
-                             "rebuild the scene")
+            raise InputError(
+                "is not a regular file (a link, FIFO, socket or device): the export copies only a scene's own files",
+                path=path,
+                hint="replace it with the file it stands for, or rebuild the scene",
+            )
 
 
 def _check_out(out: Path, dataset: Path, scenes: list[SceneDir]) -> None:
     """OUT is neither the dataset, nor inside it or one of its scenes, nor around them."""
     for place in [dataset, *(s.root for s in scenes)]:
         if is_inside(out, place) or is_inside(place, out):
-            raise InputError(f"--out {out} and the dataset {place} overlap: the export would write into "
-                             "(or replace) the built scenes", path=out, hint="export into a folder of its own")
+            raise InputError(
+                f"--out {out} and the dataset {place} overlap: the export would write into "
+                "(or replace) the built scenes",
+                path=out,
+                hint="export into a folder of its own",
+            )
     if out.exists() and not out.is_dir():
         raise InputError("--out exists and is not a folder", path=out)
-    if out.is_dir() and any(out.iterdir()) and not (out / RECORD_FILE).is_file() \
-            and not (out / layout.CONFIG_FILE).is_file():
-        raise InputError("--out is a folder that holds no export of d2p-data; it is left as it is", path=out,
-                         hint="give a new or empty folder, or an earlier export")
+    if (
+        out.is_dir()
+        and any(out.iterdir())
+        and not (out / RECORD_FILE).is_file()
+        and not (out / layout.CONFIG_FILE).is_file()
+    ):
+        raise InputError(
+            "--out is a folder that holds no export of d2p-data; it is left as it is",
+            path=out,
+            hint="give a new or empty folder, or an earlier export",
+        )
 
 
 def _read_record(out: Path) -> dict[str, dict]:
@@ -122,8 +146,9 @@ def _read_record(out: Path) -> dict[str, dict]:
     data = read_json_file(path, "export record", hint="move it away, or export into another --out")
     scenes = data.get("scenes") if isinstance(data, dict) else None
     if not isinstance(scenes, dict) or not all(isinstance(v, dict) for v in scenes.values()):
-        raise InputError("the export record is not a mapping of scenes", path=path,
-                         hint="move it away, or export into another --out")
+        raise InputError(
+            "the export record is not a mapping of scenes", path=path, hint="move it away, or export into another --out"
+        )
     return scenes
 
 
@@ -132,21 +157,33 @@ def _plan(scenes: list[SceneDir], group: str | None, record: dict, config: dict)
     planned: dict[str, SceneDir] = {}
     for scene in scenes:
         check_name("scene", scene.name)
-        name_of_group = check_name("group", group) if group is not None else \
-            check_name("category", scene.read_meta().get("category") or "d2p")
+        name_of_group = (
+            check_name("group", group)
+            if group is not None
+            else check_name("category", scene.read_meta().get("category") or "d2p")
+        )
         key = f"{name_of_group}/{scene.name}"
         if key in planned:
-            raise InputError(f"two scenes named {scene.name} would both be group {name_of_group}'s "
-                             f"({planned[key].root} and {scene.root})", path=scene.root,
-                             hint="export them in separate groups (leave --group out: each scene's category)")
+            raise InputError(
+                f"two scenes named {scene.name} would both be group {name_of_group}'s "
+                f"({planned[key].root} and {scene.root})",
+                path=scene.root,
+                hint="export them in separate groups (leave --group out: each scene's category)",
+            )
         source = str(scene.root.resolve())
         owner = record.get(key, {}).get("source")
         if owner is not None and owner != source:
-            raise InputError(f"the export already holds {key}, exported from {owner}", path=scene.root,
-                             hint="export this scene into another --out or --group")
+            raise InputError(
+                f"the export already holds {key}, exported from {owner}",
+                path=scene.root,
+                hint="export this scene into another --out or --group",
+            )
         if owner is None and scene.name in (config.get(name_of_group) or {}).get("subsets", {}):
-            raise InputError(f"the benchmark config already lists {key}, and the export record does not say "
-                             "d2p-data wrote it", path=scene.root, hint="export into another --out")
+            raise InputError(
+                f"the benchmark config already lists {key}, and the export record does not say d2p-data wrote it",
+                path=scene.root,
+                hint="export into another --out",
+            )
         planned[key] = scene
     return planned
 
@@ -174,14 +211,13 @@ def _clear_derived(work_dir: Path, name: str) -> int:
     return len(stale)
 
 
-def export_reference(dataset: Path, out: Path, *, group: str | None = None, max_pairs: int | None = None,
-                     matches: str | None = None) -> list[str]:
+def export_reference(
+    dataset: Path, out: Path, *, group: str | None = None, max_pairs: int | None = None, matches: str | None = None
+) -> list[str]:
     """Export every scene under its category's group (or `group` for all), merging into an
     existing OUT/d2p_benchmark.json. `matches`: a matcher of d2p-eval (computed, or reused from
     its cache under OUT) or a d2p-eval run folder whose matches are copied; either way each
     scene's work folder gets `<scene>_<matcher>.h5`, as the reference's `--matches` expects."""
-    from .reference_matches import MatchesSource
-
     dataset, out = Path(dataset), Path(out)
     scenes = _scene_dirs(dataset)
     _check_out(out, dataset, scenes)
@@ -205,8 +241,12 @@ def export_reference(dataset: Path, out: Path, *, group: str | None = None, max_
 
 def _new_paths(out: Path, planned: dict[str, SceneDir]) -> list[Path]:
     """The folders an export would make that are not there yet, outermost first."""
-    candidates = [out] + [folder for key in planned for scene_dir in layout.scene_paths(out, *key.split("/"))
-                          for folder in (scene_dir.parent.parent, scene_dir.parent, scene_dir)]
+    candidates = [out] + [
+        folder
+        for key in planned
+        for scene_dir in layout.scene_paths(out, *key.split("/"))
+        for folder in (scene_dir.parent.parent, scene_dir.parent, scene_dir)
+    ]
     made: list[Path] = []
     for path in candidates:
         if not path.exists() and path not in made and not any(is_inside(path, m) for m in made):
@@ -214,8 +254,15 @@ def _new_paths(out: Path, planned: dict[str, SceneDir]) -> list[Path]:
     return made
 
 
-def _export_planned(out: Path, planned: dict[str, SceneDir], record: dict, config: dict, config_path: Path,
-                    max_pairs: int | None, matches_source) -> list[str]:
+def _export_planned(
+    out: Path,
+    planned: dict[str, SceneDir],
+    record: dict,
+    config: dict,
+    config_path: Path,
+    max_pairs: int | None,
+    matches_source,
+) -> list[str]:
     lines = []
     sources = {str(s.root.resolve()): key for key, s in planned.items()}
     for key in [k for k, v in record.items() if v.get("source") in sources and k not in planned]:
@@ -225,31 +272,39 @@ def _export_planned(out: Path, planned: dict[str, SceneDir], record: dict, confi
         name_of_group = key.split("/")[0]
         data_dir, work_dir = layout.scene_paths(out, name_of_group, scene.name)
         if key not in record and (data_dir.exists() or work_dir.exists()):
-            raise InputError(f"{data_dir if data_dir.exists() else work_dir} exists, and the export record does "
-                             "not say d2p-data wrote it; it is left as it is", path=out,
-                             hint="export into another --out")
+            raise InputError(
+                f"{data_dir if data_dir.exists() else work_dir} exists, and the export record does "
+                "not say d2p-data wrote it; it is left as it is",
+                path=out,
+                hint="export into another --out",
+            )
         digest = content_digest(scene)
         previous = record.get(key, {}).get("content_sha256")
         if previous is not None and previous != digest:
             removed = _clear_derived(work_dir, scene.name)
-            lines.append(f"{key}: the scene changed since it was exported; removed {removed} derived files "
-                         "(matches, depth, results) from its work folder")
+            lines.append(
+                f"{key}: the scene changed since it was exported; removed {removed} derived files "
+                "(matches, depth, results) from its work folder"
+            )
         info = export_scene(scene, data_dir, work_dir, exported_pairs(scene, max_pairs))
         if matches_source is not None:
             written = matches_source.write(scene, work_dir)
             lines.append(f"{key}: matches {written.name}")
         record[key] = {"source": str(scene.root.resolve()), "content_sha256": digest}
         entry = config.setdefault(name_of_group, {})
-        entry.update({"single_scene_subsets": True, "path": f"data/{name_of_group}",
-                      "work_path": f"work/{name_of_group}"})
+        entry.update(
+            {"single_scene_subsets": True, "path": f"data/{name_of_group}", "work_path": f"work/{name_of_group}"}
+        )
         # the list written is the one to evaluate: the reference takes it whole
         entry.setdefault("subsets", {})[info["name"]] = {"max_pairs": info["pairs"], "cameras": info["cameras"]}
         lines.append(f"{key}: {info['images']} images, {info['pairs']} pairs, {info['cameras']} camera")
     for entry in config.values():
         entry["subsets"] = dict(sorted(entry.get("subsets", {}).items()))
     atomic_write_text(config_path, json.dumps(dict(sorted(config.items())), indent=2) + "\n")
-    atomic_write_json(out / RECORD_FILE, {"schema": RECORD_SCHEMA, "tool": f"d2p-data {__version__}",
-                                          "scenes": dict(sorted(record.items()))})
+    atomic_write_json(
+        out / RECORD_FILE,
+        {"schema": RECORD_SCHEMA, "tool": f"d2p-data {__version__}", "scenes": dict(sorted(record.items()))},
+    )
     lines.append(f"benchmark config: {config_path} (paths relative to {out})")
     return lines
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .build_scene import SceneOutcome
-from .log import format_duration, get_logger, progress_bar
-from .manifest import SceneSpec
+from .scene import SceneOutcome
+from ..log import format_duration, get_logger, progress_bar
+from ..manifest import SceneSpec
+from ..scene import SceneDir
+from ..state import SceneState, stage_costs
 
 log = get_logger("d2p_data.build")
 
@@ -54,15 +56,20 @@ class BuildProgress:
             self.finished_times.append((outcome.category, outcome.seconds))
         eta = estimate_remaining(self.finished_times, [c for c, _ in sorted(self.pending)], self.parallel)
         left = f"; about {format_duration(eta)} left" if eta is not None and self.pending else ""
-        log.info("build: %s/%s %s in %s (%s)%s", outcome.category, outcome.scene, outcome.status,
-                 format_duration(outcome.seconds), self._stage_line(outcome), left)
+        log.info(
+            "build: %s/%s %s in %s (%s)%s",
+            outcome.category,
+            outcome.scene,
+            outcome.status,
+            format_duration(outcome.seconds),
+            self._stage_line(outcome),
+            left,
+        )
         self.bar.update(1)
         if eta is not None:
             self.bar.set_postfix_str(f"ETA {format_duration(eta)}" if self.pending else "")
 
     def _stage_line(self, outcome: SceneOutcome) -> str:
-        from .scene import SceneDir
-        from .state import SceneState, stage_costs
 
         try:
             costs = stage_costs(SceneState.load(SceneDir.create(self.out, outcome.category, outcome.scene)))

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.video import WHOLE_STREAM, Segment, VideoInfo, iter_frames, split_at_keyframes
-from ..parallel import available_cores
+from ...io.video import WHOLE_STREAM, Segment, VideoInfo, iter_frames, split_at_keyframes
+from ...parallel import available_cores
 
 
 def window_of(time_s: float, fps: float) -> int:
@@ -59,8 +59,18 @@ class _Scan:
     shared: list = field(default_factory=list)
 
 
-def _scan_segment(source: Path, segment: Segment, fps: float, score, *, t0: float | None, threads: int,
-                  submit, bar, stop: threading.Event) -> _Scan:
+def _scan_segment(
+    source: Path,
+    segment: Segment,
+    fps: float,
+    score,
+    *,
+    t0: float | None,
+    threads: int,
+    submit,
+    bar,
+    stop: threading.Event,
+) -> _Scan:
     scan = _Scan()
     selector = WindowSelector(fps)
     # A segment after the first may share its first window with the one before, and one before
@@ -119,8 +129,9 @@ class SharedWindows:
         return decided
 
 
-def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, *,
-                  split: bool = True) -> tuple[list[dict], int, float]:
+def select_frames(
+    source: Path, info: VideoInfo, fps: float, score, write, bar, *, split: bool = True
+) -> tuple[list[dict], int, float]:
     """Decode the video, score every frame's luma plane (`score`), and hand the best of each
     window of 1/fps seconds to `write(window, score, frame, segment)`, which returns
     (segment, record) with the frame's index within its segment as `source_frame`.
@@ -136,11 +147,13 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
     # every core busy to the end; taken in time order, so that a window cut by a boundary is
     # decided soon after its frames are decoded and few candidate frames wait at a time.
     segments = split_at_keyframes(source, 4 * cores) if split else [WHOLE_STREAM]
+
     # One thread a decoder while the segments outnumber the cores. The last segment is the
     # one left running alone at the end: it gets FFmpeg's frame threads on every core, which
     # take over the cores the other decoders leave (frame threads give the same pixels).
     def threads(k: int) -> int:
         return cores if k == len(segments) - 1 else max(1, cores // len(segments))
+
     shared = SharedWindows(segments, t0 or 0.0, fps)
     # Converting and encoding the kept frames runs on a worker thread (OpenCV and FFmpeg's
     # scaler release the GIL) while the decoders go on. The decoders wait while 2 x cores
@@ -151,8 +164,11 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
     writes: list = []
     scans: dict[int, _Scan] = {}
     pending = threading.BoundedSemaphore(2 * cores)
-    with ThreadPoolExecutor(max_workers=1) as writer, \
-            ThreadPoolExecutor(max_workers=min(cores, len(segments))) as decoders:
+    with (
+        ThreadPoolExecutor(max_workers=1) as writer,
+        ThreadPoolExecutor(max_workers=min(cores, len(segments))) as decoders,
+    ):
+
         def submit_write(win: int, value: float, dec, k: int):
             pending.acquire()
             future = writer.submit(write, win, value, dec, k)
@@ -160,8 +176,17 @@ def select_frames(source: Path, info: VideoInfo, fps: float, score, write, bar, 
             return future
 
         def scan(k: int) -> _Scan:
-            return _scan_segment(source, segments[k], fps, score, t0=t0, threads=threads(k), bar=bar, stop=stop,
-                                 submit=lambda win, value, dec: submit_write(win, value, dec, k))
+            return _scan_segment(
+                source,
+                segments[k],
+                fps,
+                score,
+                t0=t0,
+                threads=threads(k),
+                bar=bar,
+                stop=stop,
+                submit=lambda win, value, dec: submit_write(win, value, dec, k),
+            )
 
         futures = {decoders.submit(scan, k): k for k in range(len(segments))}
         try:

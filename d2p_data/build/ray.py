@@ -19,10 +19,11 @@ import socket
 import uuid
 from pathlib import Path
 
-from .build_progress import BuildProgress
-from .build_scene import SceneOutcome, build_one
-from .log import get_logger
-from .ray_executor import MAX_RETRIES, ray_session
+from .progress import BuildProgress
+from .scene import SceneOutcome, build_one
+from ..ingest import resolve_options
+from ..log import get_logger
+from ..ray_executor import MAX_RETRIES, ray_session
 
 log = get_logger(__name__)
 
@@ -34,27 +35,34 @@ TOKEN_PREFIX = ".d2p-build-"
 def scene_resources(spec, categories: dict) -> dict[str, float]:
     """What a scene's task asks Ray for: its sfm thread count in CPUs, a GPU when its options
     run ONNX models on CUDA."""
-    from .ingest import resolve_options
 
     options = resolve_options(spec.category, manifest_categories=categories, scene_options=spec.options)
     threads = options["sfm"].num_threads
     cpus = float(threads if threads and threads > 0 else DEFAULT_SCENE_CPUS)
     gpu = options["sfm"].aliked_lightglue.device == "cuda" or (
-        spec.anonymise and "CUDAExecutionProvider" in options["anonymise"].providers)
+        spec.anonymise and "CUDAExecutionProvider" in options["anonymise"].providers
+    )
     return {"num_cpus": cpus, "num_gpus": 1.0 if gpu else 0.0}
 
 
-def _scene_task(spec, out: Path, categories: dict, threads: int, force: bool, timeout: float | None,
-                token: str):
+def _scene_task(spec, out: Path, categories: dict, threads: int, force: bool, timeout: float | None, token: str):
     if not (Path(out) / token).is_file():
-        return SceneOutcome(spec.name, spec.category, "failed", "-",
-                            f"{out} is not the build's output folder on {socket.gethostname()}: put --out on "
-                            "storage every node sees (a shared file system)", 0.0, socket.gethostname())
+        return SceneOutcome(
+            spec.name,
+            spec.category,
+            "failed",
+            "-",
+            f"{out} is not the build's output folder on {socket.gethostname()}: put --out on "
+            "storage every node sees (a shared file system)",
+            0.0,
+            socket.gethostname(),
+        )
     return build_one(spec, out, categories, threads, force, timeout)
 
 
-def build_on_ray(specs: list, out: Path, categories: dict, *, force: bool, address: str | None,
-                 timeout: float | None) -> list:
+def build_on_ray(
+    specs: list, out: Path, categories: dict, *, force: bool, address: str | None, timeout: float | None
+) -> list:
     """Every scene as a Ray task; outcomes in the order the scenes finish."""
     token = f"{TOKEN_PREFIX}{uuid.uuid4().hex}"
     (Path(out) / token).write_text(f"{socket.gethostname()} {os.getpid()}\n", encoding="utf-8")
@@ -65,10 +73,16 @@ def build_on_ray(specs: list, out: Path, categories: dict, *, force: bool, addre
             for spec in specs:
                 res = scene_resources(spec, categories)
                 cpus.append(res["num_cpus"])
-                refs[task.options(name=f"d2p-build:{spec.category}/{spec.name}", **res).remote(
-                    spec, Path(out), categories, int(res["num_cpus"]), force, timeout, token)] = spec
-            log.info("build: %d scenes submitted to Ray (%s)", len(refs), ", ".join(
-                f"{k}={v:g}" for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")))
+                refs[
+                    task.options(name=f"d2p-build:{spec.category}/{spec.name}", **res).remote(
+                        spec, Path(out), categories, int(res["num_cpus"]), force, timeout, token
+                    )
+                ] = spec
+            log.info(
+                "build: %d scenes submitted to Ray (%s)",
+                len(refs),
+                ", ".join(f"{k}={v:g}" for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")),
+            )
             outcomes, pending = [], list(refs)
             try:
                 # scenes at a time, for the ETA: the cluster's CPUs over a scene's ask
@@ -81,9 +95,17 @@ def build_on_ray(specs: list, out: Path, categories: dict, *, force: bool, addre
                             try:
                                 outcomes.append(ray.get(ref))
                             except ray.exceptions.RayError as exc:  # retries spent, or the task could not run
-                                outcomes.append(SceneOutcome(spec.name, spec.category, "failed", "-",
-                                                             f"{type(exc).__name__}: {str(exc).splitlines()[0]}",
-                                                             0.0, "?"))
+                                outcomes.append(
+                                    SceneOutcome(
+                                        spec.name,
+                                        spec.category,
+                                        "failed",
+                                        "-",
+                                        f"{type(exc).__name__}: {str(exc).splitlines()[0]}",
+                                        0.0,
+                                        "?",
+                                    )
+                                )
                             progress.finished(outcomes[-1])
             except KeyboardInterrupt:
                 for ref in pending:
