@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import protocol
+from .backends import features
 from .categories import CATEGORY_DEFAULTS
 from .compare import compare_poses, relative_pose_errors
 from .errors import InputError
@@ -68,13 +69,16 @@ class CrosscheckResult:
 
 
 def other_backend(sfm_options: dict) -> str:
-    return "sift" if sfm_options.get("feature_backend", "sift") != "sift" else "aliked_lightglue"
+    """The backend a crosscheck reconstructs with by default: the published one's partner."""
+    return features.get(sfm_options.get("feature_backend", "sift")).crosscheck_partner
 
 
-def preset_for(backend: str) -> str:
-    """The built-in category whose preset uses `backend` (statues: SIFT, vegetation: ALIKED + LightGlue)."""
+def preset_for(backend: str, fallback: str) -> str:
+    """The built-in category whose preset uses `backend` (statues: SIFT, vegetation: ALIKED +
+    LightGlue); for a backend no preset uses, `fallback` (the scene's own category)."""
     return next(
-        name for name, preset in CATEGORY_DEFAULTS.items() if preset.get("sfm", {}).get("feature_backend") == backend
+        (name for name, preset in CATEGORY_DEFAULTS.items() if preset.get("sfm", {}).get("feature_backend") == backend),
+        fallback,
     )
 
 
@@ -114,7 +118,9 @@ def sensitivity(published, pairs: list[tuple[str, str]], meta: dict) -> list[dic
     return rows
 
 
-def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResult:
+def run_crosscheck(scene: SceneDir, *, num_threads: int = -1, backend: str | None = None) -> CrosscheckResult:
+    """Reconstruct the published images again (with `backend`, default the published backend's
+    partner) and compare; the record goes to report/crosscheck.json."""
 
     if (
         not scene.exists()
@@ -129,8 +135,10 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
         )
     meta = scene.read_meta()
     sfm = (meta.get("options") or {}).get("sfm") or {}
-    backend = other_backend(sfm)
-    category = preset_for(backend)
+    if backend is None:
+        backend = other_backend(sfm)
+    features.get(backend)  # an unknown name is an input error before anything is written
+    category = preset_for(backend, meta.get("category", "statues"))
     second = SceneDir(scene.crosscheck_dir)
     with exclusive_lock(scene.lock_path, f"scene {scene.name}"):
         published = colmap.read_model(scene.sparse_dir)
@@ -142,7 +150,11 @@ def run_crosscheck(scene: SceneDir, *, num_threads: int = -1) -> CrosscheckResul
         largest = max(max(c["width"], c["height"]) for c in colmap.camera_summaries(published))
         overrides = {
             "frames": {"max_size": largest, "blur_threshold": 0.0},
-            "sfm": {"camera_mode": sfm.get("camera_mode", "single"), "num_threads": num_threads},
+            "sfm": {
+                "camera_mode": sfm.get("camera_mode", "single"),
+                "num_threads": num_threads,
+                "feature_backend": backend,
+            },
         }
         spec = SceneSpec(
             name=scene.name,

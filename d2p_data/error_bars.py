@@ -12,8 +12,8 @@ A pair's bar (io/colmap/published_sigmas.py) adds in quadrature:
 3. a floor for what no residual shows: keypoints displaced together, per image (a lens model
    that is nearly right, the detector's bias, rolling shutter, the camera turning while the
    shutter is open). A shared displacement turns a camera by an angle s; two cameras give a pair
-   sqrt(2) s, for its rotation and for its direction alike. s is SYSTEMATIC_DEG of the feature
-   backend, an angle whatever the lens: measured, the angle is what holds across focal lengths
+   sqrt(2) s, for its rotation and for its direction alike. s is the feature backend's systematic_deg
+   (backends/), an angle whatever the lens: measured, the angle is what holds across focal lengths
    (a calibrated 1379 px camera, rendered 560 px and 300 px fisheye lenses, docs/stages.md), where
    a fixed count of pixels made a wide lens's bars five times too wide. A learned detector run on
    a downscaled image (1024 px of a 1536 px image) displaces by the downscale as many more.
@@ -31,7 +31,7 @@ Images that declare they were rendered by an ideal camera (`sfm.rendered`, a syn
 have their principal point at the centre exactly, so no principal point term; the floor stays,
 as a rendered video still displaces keypoints (compression, blur, the detector).
 
-SYSTEMATIC_DEG was calibrated on real scenes whose poses were measured without SfM, and checked
+systematic_deg was calibrated on real scenes whose poses were measured without SfM, and checked
 on others (cross-validated: fitted on one, scored on the rest; docs/stages.md, "Error bars",
 holds the table): SIFT on Herz-Jesu-P8 (1.0 px at its 1379 px focal length, 0.04 deg), checked
 on fountain-P11 and the rendered scenes; ALIKED + LightGlue on Herz-Jesu-P8 (1.5 px, 0.06 deg),
@@ -44,9 +44,9 @@ import math
 from dataclasses import dataclass
 
 from . import principal_point
+from .backends import features
 from .io import colmap
 
-SYSTEMATIC_DEG = {"sift": 0.04, "aliked_lightglue": 0.06}
 MAX_SYSTEMATIC_DEG = 10.0
 # The floor as it was first published: pixels of the keypoint image, whatever the focal length.
 LEGACY_SYSTEMATIC_PX = {"sift": 1.0, "aliked_lightglue": 1.5}
@@ -70,12 +70,17 @@ class ErrorBarInputs:
         return self.principal_point_tilt_deg, self.floor_deg, self.square_pixels
 
 
+def _backend(sfm_options: dict):
+    """The recorded feature backend; ValueError (validate reports it) for one not registered."""
+    name = sfm_options.get("feature_backend")
+    if not isinstance(name, str) or name not in features.REGISTRY:
+        raise ValueError(f"scene.json's options.sfm name no known feature backend ({name!r})")
+    return features.get(name)
+
+
 def keypoint_image_side(sfm_options: dict) -> int | None:
     """The longest side of the image the backend found keypoints on (its max_image_size)."""
-    backend = sfm_options.get("feature_backend")
-    if backend == "sift":
-        return sfm_options.get("max_image_size")
-    return (sfm_options.get("aliked_lightglue") or {}).get("max_image_size")
+    return _backend(sfm_options).recorded_keypoint_side(sfm_options)
 
 
 def rendered(sfm_options: dict) -> bool:
@@ -83,11 +88,12 @@ def rendered(sfm_options: dict) -> bool:
     return sfm_options.get("rendered") is True
 
 
-def _per_backend(table: dict, sfm_options: dict, image_size: tuple[int, int]) -> float:
-    """table's value for the recorded backend, times the downscale of the image its keypoints
+def _per_backend(value, sfm_options: dict, image_size: tuple[int, int]) -> float:
+    """The backend's value (value(backend)), times the downscale of the image its keypoints
     were found on. ValueError where the options name no known backend and image size."""
-    per_keypoint = table.get(sfm_options.get("feature_backend"))
-    side = keypoint_image_side(sfm_options)
+    backend = _backend(sfm_options)
+    per_keypoint = value(backend)
+    side = backend.recorded_keypoint_side(sfm_options)
     if per_keypoint is None or not isinstance(side, int) or isinstance(side, bool) or side <= 0:
         raise ValueError(
             f"scene.json's options.sfm name no known feature backend and image size "
@@ -100,7 +106,7 @@ def _per_backend(table: dict, sfm_options: dict, image_size: tuple[int, int]) ->
 def systematic_deg(sfm_options: dict, image_size: tuple[int, int]) -> float:
     """The floor's shared displacement s (deg) of a published image of `image_size`, for the
     feature backend and keypoint image size the recorded sfm options name."""
-    value = _per_backend(SYSTEMATIC_DEG, sfm_options, image_size)
+    value = _per_backend(lambda backend: backend.systematic_deg, sfm_options, image_size)
     if not (math.isfinite(value) and 0 <= value <= MAX_SYSTEMATIC_DEG):
         raise ValueError(f"a systematic keypoint error of {value!r} deg")
     return value
@@ -144,7 +150,7 @@ def inputs(meta: dict) -> ErrorBarInputs:
     focal, width, height = _adjusted_camera(meta)
     sfm_options = (meta.get("options") or {}).get("sfm") or {}
     if "systematic_deg" not in gate:  # gated when the floor was pixels
-        legacy = _per_backend(LEGACY_SYSTEMATIC_PX, sfm_options, (width, height))
+        legacy = _per_backend(lambda backend: LEGACY_SYSTEMATIC_PX.get(backend.name), sfm_options, (width, height))
         return ErrorBarInputs(
             tuple(math.degrees(v / focal) for v in sigma), math.degrees(math.sqrt(2.0) * legacy / focal)
         )

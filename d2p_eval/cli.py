@@ -71,8 +71,8 @@ def run(
     matcher: Annotated[
         str,
         typer.Option(
-            help="Matcher when --matches is not given, cached under OUT/matches: sift (COLMAP SIFT) or "
-            "aliked_lightglue (the sfm backend's ALIKED + LightGlue; `d2p-data models setup --vegetation`)."
+            help="Matcher when --matches is not given, cached under OUT/matches: a feature backend, sift (COLMAP "
+            "SIFT) or aliked_lightglue (ALIKED + LightGlue; `d2p-data models setup --vegetation`)."
         ),
     ] = "sift",
     iterations: Annotated[int, typer.Option(help="RANSAC iterations (exactly this many, as the paper).")] = 1000,

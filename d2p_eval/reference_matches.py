@@ -19,7 +19,7 @@ from d2p_data.io.reference_layout import read_matches_h5
 from d2p_data.scene import SceneDir
 
 from .dataset import load_scene
-from .matches import MATCHERS, cached_matches_path, check_matcher, compute_matches, scene_content
+from .matches import cached_matches_path, check_matcher, compute_matches, matcher_names, scene_content
 
 CACHE_DIR = Path(".d2p-cache") / "matches"
 
@@ -32,14 +32,14 @@ class MatchesSource:
 
     @classmethod
     def parse(cls, value: str, out: Path) -> MatchesSource:
-        if value in MATCHERS:
+        if value in matcher_names():
             check_matcher(value)  # its models, before any scene is exported
             return cls(value, None, Path(out) / CACHE_DIR)
         path = Path(value)
         if path.is_dir():
             return cls(None, path / "matches" if (path / "matches").is_dir() else path, None)
         raise InputError(
-            f"--matches {value!r} is neither a matcher ({', '.join(MATCHERS)}) nor the folder of a d2p-eval run",
+            f"--matches {value!r} is neither a matcher ({', '.join(matcher_names())}) nor the folder of a d2p-eval run",
             hint="e.g. --matches sift, or --matches res (the --out of d2p-eval run)",
         )
 
@@ -63,7 +63,7 @@ class MatchesSource:
     def _find(self, evaluated) -> tuple[Path, str]:
         import h5py
 
-        found = [(cached_matches_path(evaluated, m, self.folder), m) for m in MATCHERS]
+        found = [(cached_matches_path(evaluated, m, self.folder), m) for m in matcher_names()]
         found = [(path, m) for path, m in found if path.is_file()]
         if not found:
             raise InputError(

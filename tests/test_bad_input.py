@@ -155,7 +155,7 @@ def test_feature_backend_typo_and_a_renamed_option(tmp_path, cli, good_video):
     out = tmp_path / "runs"
     _check_error(
         cli("ingest", good_video, "--out", out, "--set", "sfm.feature_backend=aliked"),
-        "sfm.feature_backend",
+        "sfm: feature_backend: expected one of",
         "'sift'",
         "'aliked_lightglue'",
     )

@@ -110,7 +110,11 @@ def test_the_flag_needs_both_three_sigma_and_half_a_degree():
     assert crosscheck.flag(0.6, 0.1) and not crosscheck.flag(0.4, 0.01) and not crosscheck.flag(0.9, 0.35)
     assert crosscheck.other_backend({"feature_backend": "sift"}) == "aliked_lightglue"
     assert crosscheck.other_backend({"feature_backend": "aliked_lightglue"}) == "sift"
-    assert crosscheck.preset_for("sift") == "statues" and crosscheck.preset_for("aliked_lightglue") == "vegetation"
+    assert (
+        crosscheck.preset_for("sift", "x") == "statues"
+        and crosscheck.preset_for("aliked_lightglue", "x") == "vegetation"
+    )
+    assert crosscheck.preset_for("a_backend_no_preset_uses", "trees") == "trees"
 
 
 def test_a_second_scene_that_stopped_compares_nothing(tmp_path, orbit_scene):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from d2p_eval.matches import unique_rows
+from d2p_data.backends.sift import unique_rows
 
 
 def test_a_match_repeated_at_one_location_is_kept_once_in_order():
@@ -18,10 +18,10 @@ def test_every_co_visible_pair_of_the_demo_gets_matches_and_none_twice(orbit_sce
     """5 of the demo's 129 pairs got no match although the model has 25-28 co-visible points for
     them: COLMAP's matcher drops a pair under 15 matches even when it verifies nothing."""
     from d2p_eval.dataset import load_scene
-    from d2p_eval.matches import sift_matches
+    from d2p_eval.matches import compute_matches
 
     scene = load_scene(orbit_scene.root)
-    matches = sift_matches(scene, tmp_path)
+    matches = compute_matches(scene, "sift", tmp_path)
     assert set(matches) == set(scene.pairs)
     assert min(len(m) for m in matches.values()) > 0, sorted(len(m) for m in matches.values())[:5]
     assert all(len(np.unique(m, axis=0)) == len(m) for m in matches.values())

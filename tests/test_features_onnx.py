@@ -201,13 +201,11 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
         image_dir=tmp_path / "frames",
         names=names,
         camera=colmap.CameraSettings("RADIAL", True),
-        max_image_size=1600,
-        max_num_features=8192,
         num_threads=1,
         matched_pairs_path=tmp_path / "colmap" / "matched.txt",
         features_h5=tmp_path / "colmap" / "features.h5",
         matches_h5=tmp_path / "colmap" / "matches.h5",
-        learned=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False),
+        settings=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False),
     )
     backend = features.get("aliked_lightglue")
     backend.check(job)
@@ -254,11 +252,9 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
         image_dir=tmp_path / "frames",
         names=names,
         camera=colmap.CameraSettings("RADIAL", True),
-        max_image_size=1600,
-        max_num_features=8192,
         num_threads=1,
         matched_pairs_path=tmp_path / "colmap" / "matched.txt",
-        learned=al.AlikedLightGlueOptions(matcher_min_score=0.0),
+        settings=al.AlikedLightGlueOptions(matcher_min_score=0.0),
     )
     backend = features.get("aliked_lightglue")
     backend.extract(job)
@@ -275,9 +271,8 @@ def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path,
         image_dir=tmp_path,
         names=[],
         camera=colmap.CameraSettings("RADIAL", True),
-        max_image_size=1600,
-        max_num_features=10,
         num_threads=1,
+        settings=al.AlikedLightGlueOptions(),
     )
     with pytest.raises(MissingDependencyError) as info:
         features.get("aliked_lightglue").check(job)

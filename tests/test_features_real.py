@@ -218,7 +218,7 @@ def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data,
     from d2p_eval.dataset import EvalImage, EvalScene
     from d2p_eval.estimators import EstimatorSettings, PairInput, make_estimator
     from d2p_eval.geometry import relative_pose, rotation_error_deg
-    from d2p_eval.matches import aliked_lightglue_matches
+    from d2p_eval.matches import compute_matches
 
     folder = shared_data / "sfm" / "sacre_coeur"
     images = {}
@@ -237,7 +237,7 @@ def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data,
     pairs = [(names[0], names[1]), (names[0], names[2]), (names[1], names[3])]
     scene = EvalScene("sacre_coeur", "statues", folder, images, pairs, "test")
     cache = tmp_path / "matches"
-    matches = aliked_lightglue_matches(scene, cache)
+    matches = compute_matches(scene, "aliked_lightglue", cache)
     errors = []
     for a, b in pairs:
         m = matches[(a, b)]
@@ -251,7 +251,7 @@ def test_d2p_eval_aliked_lightglue_matches_give_the_reference_poses(shared_data,
     assert max(errors) < 2.0
     cached = cache / "statues" / "sacre_coeur_aliked_lightglue.h5"  # a folder per category
     stamp = cached.stat().st_mtime_ns
-    again = aliked_lightglue_matches(scene, cache)
+    again = compute_matches(scene, "aliked_lightglue", cache)
     assert cached.stat().st_mtime_ns == stamp and all(np.array_equal(again[p], matches[p]) for p in pairs)
-    fewer = aliked_lightglue_matches(scene, cache, al.AlikedLightGlueOptions(max_keypoints=512))
+    fewer = compute_matches(scene, "aliked_lightglue", cache, settings=al.AlikedLightGlueOptions(max_keypoints=512))
     assert cached.stat().st_mtime_ns != stamp and len(fewer[pairs[0]]) < len(matches[pairs[0]])

@@ -192,6 +192,8 @@ def test_backend_settings_are_one_nested_mapping(tmp_path):
         "scenes:\n  - name: a\n    category: vegetation\n    source: clip.mp4\n    options:\n"
         "      sfm: {feature_backend: aliked_light}\n",
     )
-    with pytest.raises(ManifestError, match="expected one of 'sift', 'aliked_lightglue'") as info:
+    with pytest.raises(
+        ManifestError, match="feature_backend: expected one of 'aliked_lightglue', 'sift', got 'aliked_light'"
+    ) as info:
         load_manifest(path)
     assert f"{path}:6" in info.value.one_line()

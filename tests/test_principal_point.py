@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from d2p_data import error_bars, principal_point
+from d2p_data.backends import features
 from d2p_data.compare import relative_pose_errors
 from d2p_data.io import colmap
 
@@ -95,8 +96,8 @@ def test_a_rendered_scene_holds_the_point_at_the_centre_and_its_bars_are_the_cov
         "gate": {"principal_point": record, "cameras": [camera]},
         "options": {"sfm": {**real["options"]["sfm"], "rendered": True}},
     }
-    real["gate"]["systematic_deg"] = rendered["gate"]["systematic_deg"] = error_bars.SYSTEMATIC_DEG["sift"]
-    floor = error_bars.floor_deg(error_bars.SYSTEMATIC_DEG["sift"])
+    real["gate"]["systematic_deg"] = rendered["gate"]["systematic_deg"] = features.get("sift").systematic_deg
+    floor = error_bars.floor_deg(features.get("sift").systematic_deg)
     assert error_bars.inputs(real).principal_point_tilt_deg[0] == pytest.approx(math.degrees(3.2 / 300))
     # a renderer's principal point is exact; its video still displaces keypoints: the floor stays
     assert error_bars.inputs(rendered) == error_bars.ErrorBarInputs((0.0, 0.0), floor, True)
@@ -130,7 +131,7 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
     }
     inputs = error_bars.inputs(meta)
     assert inputs.principal_point_tilt_deg == pytest.approx((math.degrees(5e-3), math.degrees(2.5e-3)))
-    assert inputs.floor_deg == pytest.approx(math.sqrt(2) * error_bars.SYSTEMATIC_DEG["sift"])
+    assert inputs.floor_deg == pytest.approx(math.sqrt(2) * features.get("sift").systematic_deg)
     # the floor is an angle: a shorter lens does not widen it
     short = {**meta, "gate": {**meta["gate"], "cameras": [{**record, "params": [300.0, *record["params"][1:]]}]}}
     assert error_bars.inputs(short).floor_deg == inputs.floor_deg
@@ -144,7 +145,7 @@ def test_the_error_bar_grows_with_each_term_and_is_recomputed_from_the_record():
         "gate": {**meta["gate"], "systematic_deg": 0.12, "cameras": [{**record, "width": 2048, "height": 1536}]},
     }
     assert error_bars.inputs(wide).floor_deg == pytest.approx(
-        error_bars.floor_deg(2 * error_bars.SYSTEMATIC_DEG["aliked_lightglue"])
+        error_bars.floor_deg(2 * features.get("aliked_lightglue").systematic_deg)
     )
     # a record that disagrees with the rule is refused (validate reports it)
     with pytest.raises(ValueError, match="systematic_deg"):

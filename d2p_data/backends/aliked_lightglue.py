@@ -27,7 +27,7 @@ from ..io.pair_lists import read_pairs
 from ..log import get_logger, progress_bar
 from ..weights import cache
 from .lightglue_runner import LightGlueRunner
-from .onnx_session import session
+from .onnx_session import device_in_use, session
 
 log = get_logger(__name__)
 PAD_MULTIPLE = 32
@@ -168,14 +168,31 @@ def resolve_matcher(adaptive: bool, quiet: bool = False) -> tuple[str, Path]:
 
 class AlikedLightGlueBackend:
     name = "aliked_lightglue"
+    descriptor_bytes = 512
+    # fitted on Herz-Jesu-P8 (1.5 px at its 1379 px focal length), checked on fountain-P11
+    # (d2p_data/error_bars.py, docs/stages.md)
+    systematic_deg = 0.06
+    crosscheck_partner = "sift"
+
+    def settings(self, sfm_options) -> AlikedLightGlueOptions:
+        return AlikedLightGlueOptions() if sfm_options is None else sfm_options.aliked_lightglue
+
+    def recorded_keypoint_side(self, sfm_options: dict) -> int | None:
+        return (sfm_options.get("aliked_lightglue") or {}).get("max_image_size")
+
+    def max_keypoints(self, settings: AlikedLightGlueOptions) -> int:
+        return settings.max_keypoints
+
+    def device(self, settings: AlikedLightGlueOptions) -> str:
+        return device_in_use(settings.providers)
 
     def __init__(self) -> None:
         self._matcher: tuple[str, Path] | None = None
 
     def check(self, job) -> None:
         """Resolve every model before any work, so a missing one fails in seconds, not after extraction."""
-        self.check_models(job.learned)
-        self._matcher = resolve_matcher(job.learned.adaptive)
+        self.check_models(job.settings)
+        self._matcher = resolve_matcher(job.settings.adaptive)
 
     def check_models(self, settings: AlikedLightGlueOptions) -> None:
         """Both models, or one error that names them all and the one command that provides them."""
@@ -206,7 +223,7 @@ class AlikedLightGlueBackend:
             return {"models": "missing"}  # the stage runs, and check() names the command that provides them
 
     def extract(self, job) -> dict:
-        s: AlikedLightGlueOptions = job.learned
+        s: AlikedLightGlueOptions = job.settings
         extractor_path = cache.resolve(s.extractor)
         extractor = AlikedExtractor(extractor_path, threads=job.num_threads, providers=s.providers)
         images = colmap.import_images(job.database, job.image_dir, job.names, job.camera)
@@ -252,7 +269,7 @@ class AlikedLightGlueBackend:
         }
 
     def match(self, job, pairs_path: Path | None) -> dict:
-        s: AlikedLightGlueOptions = job.learned
+        s: AlikedLightGlueOptions = job.settings
         matcher_name, matcher_path = self._matcher or resolve_matcher(s.adaptive)
         runner = LightGlueRunner(matcher_path, adaptive=s.adaptive, threads=job.num_threads, providers=s.providers)
         images = colmap.database_images(job.database)  # name -> (image_id, width, height)
@@ -301,6 +318,59 @@ class AlikedLightGlueBackend:
             "mean_stop_layer": round(float(np.mean(stops)), 2) if stops else None,
             "match_seconds": round(seconds, 2),
         }
+
+    def match_key(self, settings: AlikedLightGlueOptions) -> dict:
+        s = settings
+        matcher_name, matcher_path = resolve_matcher(s.adaptive)
+        return {
+            "extractor": s.extractor,
+            "extractor_sha256": sha256_file(cache.resolve(s.extractor)),
+            "lightglue": matcher_name,
+            "lightglue_sha256": sha256_file(matcher_path),
+            "max_image_size": s.max_image_size,
+            "max_keypoints": s.max_keypoints,
+            "min_score": s.min_score,
+            "matcher_min_score": s.matcher_min_score,
+            "device": device_in_use(s.providers),
+        }
+
+    def pair_matches(
+        self,
+        image_dir: Path,
+        pairs: list[tuple[str, str]],
+        settings: AlikedLightGlueOptions,
+        *,
+        work_dir: Path,
+        label: str,
+        num_threads: int,
+    ) -> dict[tuple[str, str], np.ndarray]:
+        """ALIKED keypoints and LightGlue matches of every pair with the sfm stage's models;
+        keypoints in COLMAP coordinates as SIFT's (the first pixel spans [0, 1))."""
+        s = settings
+        extractor = AlikedExtractor(cache.resolve(s.extractor), threads=num_threads, providers=s.providers)
+        features: dict[str, tuple[np.ndarray, np.ndarray, tuple[int, int]]] = {}
+        names = sorted({n for pair in pairs for n in pair})
+        with progress_bar(desc=f"{label}: ALIKED", total=len(names), unit="image") as bar:
+            for name in names:
+                rgb = read_rgb(image_dir / name)
+                points, descriptors, _ = extractor.extract(
+                    rgb, max_side=s.max_image_size, max_keypoints=s.max_keypoints, min_score=s.min_score
+                )
+                features[name] = (points.astype(np.float64), descriptors, (rgb.shape[1], rgb.shape[0]))
+                bar.update(1)
+        runner = LightGlueRunner(
+            resolve_matcher(s.adaptive)[1], adaptive=s.adaptive, threads=num_threads, providers=s.providers
+        )
+        matches = {}
+        with progress_bar(desc=f"{label}: LightGlue", total=len(pairs), unit="pair") as bar:
+            for a, b in pairs:
+                (k0, d0, size0), (k1, d1, size1) = features[a], features[b]
+                # LightGlue takes pixel centres at integers; the matches keep COLMAP's coordinates
+                result = runner.match(k0 - 0.5, k1 - 0.5, d0, d1, size0, size1, min_score=s.matcher_min_score)
+                index = result.matches
+                matches[(a, b)] = np.hstack([k0[index[:, 0]], k1[index[:, 1]]]) if len(index) else np.zeros((0, 4))
+                bar.update(1)
+        return matches
 
 
 def _write_h5(

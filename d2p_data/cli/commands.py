@@ -165,11 +165,17 @@ def crosscheck(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print report/crosscheck.json instead of the summary.")
     ] = False,
+    backend: Annotated[
+        Optional[str],
+        typer.Option(
+            help="Feature backend of the second reconstruction (default: the other one of sift and aliked_lightglue)."
+        ),
+    ] = None,
 ) -> None:
     """Reconstruct the published images again with the other feature backend and report, per image and pair, where
     the two references differ (report/crosscheck.json; flagged: beyond 3 sigma and 0.5 deg)."""
 
-    result = run_crosscheck(SceneDir(scene))
+    result = run_crosscheck(SceneDir(scene), backend=backend)
     if json_out:
         typer.echo(json_text(result.record))
         return

@@ -47,12 +47,12 @@ VERSION = 5  # 5: mapping attempts (camera model, mapper, focal prior) compared 
 
 def fingerprint(opts: SfmOptions) -> dict:
     """The model files the backend would load (their sha256): a new model reruns the stage."""
-    return opts.backend.fingerprint(opts.aliked_lightglue)
+    return opts.backend.fingerprint(opts.backend_settings)
 
 
 def check_models(opts: SfmOptions) -> None:
     """The feature backend's model files are present (checked before any stage of a run starts)."""
-    opts.backend.check_models(opts.aliked_lightglue)
+    opts.backend.check_models(opts.backend_settings)
 
 
 def outputs(scene: SceneDir) -> list[Path]:
@@ -120,10 +120,8 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
             image_dir=scene.frames_dir,
             names=names,
             camera=camera,
-            max_image_size=opts.max_image_size,
-            max_num_features=opts.max_num_features,
             num_threads=opts.num_threads,
-            learned=opts.aliked_lightglue,
+            settings=opts.backend_settings,
             matched_pairs_path=work / scene.matched_pairs_path.name,
             features_h5=work / scene.features_h5_path.name,
             matches_h5=work / scene.matches_h5_path.name,
@@ -201,11 +199,11 @@ def _map_until_registered(
 
 
 def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
-    """About what the database will hold: keypoints (24 B) and descriptors (SIFT 128 B, ALIKED 512 B)
+    """About what the database will hold: keypoints (24 B) and descriptors (the backend's: SIFT 128 B, ALIKED 512 B)
     of every image, matches and inliers (16 B a match, ~2000 a pair) of every matched pair. COLMAP
     aborts the process when SQLite meets a full disk, so this is checked first."""
-    sift = opts.feature_backend == "sift"
-    keypoints = opts.max_num_features if sift else opts.aliked_lightglue.max_keypoints
+    backend = opts.backend
+    keypoints = backend.max_keypoints(opts.backend_settings)
     if mode == "exhaustive":
         pairs = num_images * (num_images - 1) // 2
     elif mode == "retrieval":
@@ -214,7 +212,7 @@ def database_bytes(num_images: int, mode: str, opts: SfmOptions) -> int:
         pairs = num_images * (
             opts.sequential_overlap + (num_images // opts.loop_closure_stride if opts.loop_closure_stride else 0)
         )
-    return num_images * keypoints * (24 + (128 if sift else 512)) + pairs * 2000 * 16
+    return num_images * keypoints * (24 + backend.descriptor_bytes) + pairs * 2000 * 16
 
 
 def _reject_early(

@@ -6,7 +6,8 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
-from ...backends import features
+from ...backends import features, sift
+from ...backends.aliked_lightglue import AlikedLightGlueOptions
 from ...io import colmap
 from ...options import check_bounds, runtime_option
 from ...parallel import check_thread_option
@@ -40,9 +41,9 @@ class SfmOptions:
         "onnx_device": "aliked_lightglue.device",
     }
 
-    feature_backend: features.BackendName = "sift"
-    """Feature backend: sift (COLMAP SIFT + brute-force matching) or aliked_lightglue (ALIKED + LightGlue through
-    onnxruntime)."""
+    feature_backend: str = "sift"
+    """Feature backend: sift (COLMAP SIFT + brute-force matching), aliked_lightglue (ALIKED + LightGlue through
+    onnxruntime), or another registered in d2p_data/backends/features.py."""
     camera_model: CameraModel = "auto"
     """COLMAP camera model; auto: RADIAL for one shared camera, SIMPLE_RADIAL (one distortion parameter) per image."""
     camera_mode: Literal["single", "per_image"] = "single"
@@ -56,11 +57,11 @@ class SfmOptions:
     """true: the images were rendered by an ideal camera of camera_model (a synthetic scene): the gate holds the
     principal point at the image centre exactly, where a renderer puts it, and the error bars carry no principal
     point term (docs/stages.md, "Error bars")."""
-    max_image_size: int = 1600
+    max_image_size: int = sift.DEFAULTS.max_image_size
     """Longest image side used for feature extraction."""
-    max_num_features: int = 8192
+    max_num_features: int = sift.DEFAULTS.max_num_features
     """Most SIFT keypoints per image."""
-    aliked_lightglue: features.AlikedLightGlueOptions = features.AlikedLightGlueOptions()
+    aliked_lightglue: AlikedLightGlueOptions = AlikedLightGlueOptions()
     """aliked_lightglue: the ALIKED + LightGlue backend's settings, a mapping of extractor, max_image_size,
     max_keypoints, min_score, matcher_min_score, adaptive, device."""
     matching: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
@@ -110,6 +111,7 @@ class SfmOptions:
             },
         )
         check_thread_option(self.num_threads)
+        features.check_name(self.feature_backend)
         if not 0 < self.min_registered_fraction <= 1:
             raise ValueError("min_registered_fraction must be in (0, 1]")
         if self.sequential_overlap < 1 or self.loop_closure_stride < 0 or self.max_image_size < 64:
@@ -165,6 +167,11 @@ class SfmOptions:
     def backend(self) -> features.FeatureBackend:
         """The feature backend these options name (the one lookup of it)."""
         return features.get(self.feature_backend)
+
+    @property
+    def backend_settings(self):
+        """The feature backend's own settings out of these options (SIFT's sizes, ALIKED's mapping)."""
+        return self.backend.settings(self)
 
 
 def matching_mode(num_images: int, opts: SfmOptions) -> str:

@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 from ... import cameras
-from ...backends.onnx_session import device_in_use
 from ...io import colmap
 from ...log import get_logger
 from ...readable import quantity
@@ -19,10 +18,8 @@ log = get_logger(__name__)
 
 
 def header(mode: str, mapper: str, opts: SfmOptions) -> dict:
-    if opts.feature_backend == "sift":
-        device = colmap.sift_device()
-    else:  # what runs, not what was asked: the CUDA provider only where onnxruntime has it
-        device = device_in_use(opts.aliked_lightglue.providers)
+    # what runs, not what was asked: the CUDA provider only where onnxruntime has it
+    device = opts.backend.device(opts.backend_settings)
     return {
         "pycolmap": colmap.version(),
         "feature_backend": opts.feature_backend,
