@@ -89,7 +89,8 @@ def worker_torch(keypoints: int, repeats: int) -> dict:
     import torch
 
     from d2p_data.backends.aliked_lightglue import prepare
-    from d2p_data.weights import aliked_net, cache, catalogue, lightglue_net
+    from d2p_data.model_setup import aliked_net, lightglue_net
+    from d2p_data.weights import cache, catalogue
 
     torch.set_num_threads(THREADS)
     weights = {

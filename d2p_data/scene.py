@@ -95,12 +95,12 @@ class SceneDir:
         return self.colmap_dir / "database.db"
 
     @property
-    def match_pairs_path(self) -> Path:
+    def pairs_to_match_path(self) -> Path:
         """Image pairs handed to the matcher (sequential + loop-closure mode)."""
         return self.colmap_dir / "match_pairs.txt"
 
     @property
-    def matched_pairs_path(self) -> Path:
+    def pairs_to_verify_path(self) -> Path:
         """Image pairs that have raw matches, given to COLMAP's verification (learned backends)."""
         return self.colmap_dir / "matched_pairs.txt"
 

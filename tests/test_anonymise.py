@@ -265,7 +265,8 @@ def models_dir(tmp_path, monkeypatch):
 
 
 def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path):
-    from d2p_data.weights import cache, verify
+    from d2p_data.model_setup import verify
+    from d2p_data.weights import cache
 
     good = _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"])
     path = verify.import_file("yolov5s-seg", good)
@@ -282,7 +283,7 @@ def test_import_checks_the_signature_and_records_the_source(models_dir, tmp_path
 
 
 def test_verify_catches_a_changed_file(models_dir, tmp_path):
-    from d2p_data.weights import verify
+    from d2p_data.model_setup import verify
 
     verify.import_file("yolov5s-seg", _tiny_model(tmp_path / "y.onnx", ["images"], ["output0", "output1"]))
     cached = models_dir / "yolov5s-seg.onnx"
@@ -452,7 +453,8 @@ def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(mode
 
 
 def test_models_setup_takes_each_model_the_best_way_there_is(models_dir, monkeypatch, tmp_path):
-    from d2p_data.weights import cache, setup, verify
+    from d2p_data.model_setup import setup, verify
+    from d2p_data.weights import cache
 
     monkeypatch.setattr(cache, "package_file", lambda src: None)  # no model wheel installed
     exported, fetched = [], []
@@ -477,7 +479,8 @@ def test_models_setup_takes_each_model_the_best_way_there_is(models_dir, monkeyp
 
 
 def test_models_setup_cli_exits_3_naming_what_is_missing(models_dir, monkeypatch, cli):
-    from d2p_data.weights import cache, setup
+    from d2p_data.model_setup import setup
+    from d2p_data.weights import cache
 
     monkeypatch.setattr(cache, "package_file", lambda src: None)
     monkeypatch.setattr(setup, "_can_export", lambda name: False)

@@ -102,7 +102,7 @@ class ToyBackend:
         found = {n: _detect(job.image_dir / n) for n in names}
         matches = {(images[a][0], images[b][0]): _match(found[a][1], found[b][1]) for a, b in pairs}
         ids = {image_id: name for name, (image_id, _, _) in images.items()}
-        colmap.write_matches_and_verify(job.database, matches, ids, job.matched_pairs_path)
+        colmap.write_matches_and_verify(job.database, matches, ids, job.pairs_to_verify_path)
         return {"pairs_matched": len(pairs)}
 
     def match_key(self, settings) -> dict:

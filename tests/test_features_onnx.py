@@ -157,7 +157,7 @@ def test_a_zip_without_a_manifest_is_not_a_lightglue_bundle(tmp_path):
 @pytest.fixture()
 def tiny_models(graphs, tmp_path, monkeypatch):
     """The tiny graphs imported into an empty model cache (through the signature check)."""
-    from d2p_data.weights import verify
+    from d2p_data.model_setup import verify
 
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-n16rot", graphs["aliked"])
@@ -202,7 +202,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
         names=names,
         camera=colmap.CameraSettings("RADIAL", True),
         num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt",
+        pairs_to_verify_path=tmp_path / "colmap" / "matched.txt",
         features_h5=tmp_path / "colmap" / "features.h5",
         matches_h5=tmp_path / "colmap" / "matches.h5",
         settings=al.AlikedLightGlueOptions(matcher_min_score=0.0, adaptive=False),
@@ -228,7 +228,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
         # then clears the raw matches; tests/test_features_real.py checks them on real images)
         for a, b in written:
             assert db.exists_two_view_geometry(images[a], images[b])
-    assert job.matched_pairs_path.read_text().splitlines() == ["a.png b.png", "a.png c.png", "b.png c.png"]
+    assert job.pairs_to_verify_path.read_text().splitlines() == ["a.png b.png", "a.png c.png", "b.png c.png"]
     # the scores COLMAP's database has no place for
     import h5py
 
@@ -253,7 +253,7 @@ def test_backend_matches_only_the_listed_pairs(tiny_models, tmp_path):
         names=names,
         camera=colmap.CameraSettings("RADIAL", True),
         num_threads=1,
-        matched_pairs_path=tmp_path / "colmap" / "matched.txt",
+        pairs_to_verify_path=tmp_path / "colmap" / "matched.txt",
         settings=al.AlikedLightGlueOptions(matcher_min_score=0.0),
     )
     backend = features.get("aliked_lightglue")
@@ -282,7 +282,7 @@ def test_a_missing_model_fails_before_any_work_naming_export_and_fetch(tmp_path,
 
 
 def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, graphs):
-    from d2p_data.weights import verify
+    from d2p_data.model_setup import verify
 
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-n16rot", graphs["aliked"])
@@ -293,7 +293,7 @@ def test_missing_matcher_names_both_lightglue_models(tmp_path, monkeypatch, grap
 
 
 def test_fixed_matcher_is_used_when_the_adaptive_bundle_is_missing(tmp_path, monkeypatch, graphs, caplog):
-    from d2p_data.weights import verify
+    from d2p_data.model_setup import verify
 
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     verify.import_file("aliked-lightglue", graphs["lightglue"])
@@ -303,7 +303,8 @@ def test_fixed_matcher_is_used_when_the_adaptive_bundle_is_missing(tmp_path, mon
 
 
 def test_import_checks_the_signature_of_learned_models(graphs, tmp_path, monkeypatch):
-    from d2p_data.weights import cache, verify
+    from d2p_data.model_setup import verify
+    from d2p_data.weights import cache
 
     monkeypatch.setenv("D2P_MODELS_DIR", str(tmp_path / "models"))
     with pytest.raises(InputError, match="needs inputs"):

@@ -295,7 +295,7 @@ class AlikedLightGlueBackend:
                 bar.update(1)
         seconds = time.perf_counter() - start
         names = {image_id: name for name, (image_id, _, _) in images.items()}
-        colmap.write_matches_and_verify(job.database, matches, names, job.matched_pairs_path)
+        colmap.write_matches_and_verify(job.database, matches, names, job.pairs_to_verify_path)
         if job.matches_h5 is not None:
             _write_h5(
                 job.matches_h5,

@@ -43,7 +43,7 @@ class FeatureJob:
     camera: colmap.CameraSettings
     num_threads: int
     settings: Any  # the backend's own settings (FeatureBackend.settings)
-    matched_pairs_path: Path | None = None  # where a backend that matches itself lists the pairs to verify
+    pairs_to_verify_path: Path | None = None  # where a backend that matches itself lists the pairs to verify
     features_h5: Path | None = None  # where a learned backend keeps keypoint scores
     matches_h5: Path | None = None  # ... and match scores
 

@@ -1,6 +1,6 @@
 """Whole persons: YOLOv5s-seg instance segmentation (COCO class 0) run with onnxruntime.
 
-The exported graph (d2p_data/weights/yolo_export.py) takes any input size that is a multiple of
+The exported graph (d2p_data/model_setup/yolo_export.py) takes any input size that is a multiple of
 32. An image is letterboxed to a long side of `size` (grey 114 padding to the next multiple of
 32), RGB / 255, NCHW. `output0` rows are [cx, cy, w, h, objectness, 80 class scores, 32 mask
 coefficients] in letterboxed pixels; `output1` holds 32 prototype masks at 1/4 resolution. A

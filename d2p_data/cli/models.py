@@ -8,8 +8,9 @@ from typing import Annotated
 import typer
 
 from ..log import progress
-from ..weights import cache, catalogue, verify
-from ..weights.setup import setup
+from ..model_setup import verify
+from ..model_setup.setup import setup
+from ..weights import cache, catalogue
 from .common import exit_codes
 from .output import handle_errors, log
 

@@ -27,12 +27,13 @@ such pairs (pairs.max_translation_sigma_deg).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .. import cameras, error_bars, protocol
-from ..gating import ErrorStats, GateOptions, error_stats, gate_model
+from ..gating import ErrorStats, GateOptions, GateOutcome, error_stats, gate_model
 from ..io import colmap
 from ..io.frames_index import relative_sharpness
 from ..io.fsutil import atomic_dir, atomic_write_json
@@ -80,99 +81,119 @@ def pose_uncertainty(recon, *, refine_focal: bool, refine_extra: bool) -> dict:
     return {**uncertainty_summary(rows), "residual_sigma_px": round(sigmas.residual_sigma_px, 4)}
 
 
-def run(scene: SceneDir, opts: GateOptions) -> StageResult:
-    recon = colmap.read_model(scene.sfm_model_dir)
-    meta = scene.read_meta()
-    camera = next(iter(recon.cameras.values()))
-    sfm_options = (meta.get("options") or {}).get("sfm") or {}
-    fixed = intrinsics_fixed(sfm_options)
-    systematic = error_bars.systematic_deg(sfm_options, (camera.width, camera.height))
-    systematic_px = error_bars.systematic_px(systematic, float(camera.mean_focal_length()))
-    with colmap.colmap_log(scene.stage_log_path("gate")):
-        outcome = gate_model(
-            recon,
-            opts=opts,
-            fixed=fixed,
-            sharpness_rel=frame_sharpness(scene),
-            systematic_px=systematic_px,
-            rendered=error_bars.rendered(sfm_options),
+# What scene.json's gate section keeps of the report (the gate owns the section).
+RECORDED = (
+    "passed",
+    "threshold_px",
+    "initial",
+    "final",
+    "removed",
+    "rejected",
+    "cameras",
+    "principal_point",
+    "systematic_deg",
+)
+
+
+@dataclass(frozen=True)
+class GateInputs:
+    """What the gate takes from the scene's record besides the model: whether sfm held the
+    intrinsics, the error bars' systematic displacement, whether the images were rendered."""
+
+    fixed: bool
+    systematic_deg: float
+    systematic_px: float  # the same, as pixels of the mapped camera (the principal point's decision)
+    rendered: bool
+
+    @classmethod
+    def of(cls, meta: dict, camera) -> GateInputs:
+        sfm_options = (meta.get("options") or {}).get("sfm") or {}
+        systematic = error_bars.systematic_deg(sfm_options, (camera.width, camera.height))
+        return cls(
+            intrinsics_fixed(sfm_options),
+            systematic,
+            error_bars.systematic_px(systematic, float(camera.mean_focal_length())),
+            error_bars.rendered(sfm_options),
         )
-    recon, initial, current, removed, rejected = (
-        outcome.model,
-        outcome.initial,
-        outcome.final,
-        outcome.removed,
-        outcome.rejected,
-    )
-    passed = rejected is None
-    uncertainty = (
-        pose_uncertainty(
-            recon, refine_focal=opts.refine_focal and not fixed, refine_extra=opts.refine_distortion and not fixed
-        )
-        if passed
-        else None
-    )
+
+
+def gate_report(outcome: GateOutcome, opts: GateOptions, inputs: GateInputs, uncertainty: dict | None) -> dict:
+    """gate.json: the procedure's outcome, the distorted cameras with the plausibility rule's
+    verdict (validate checks the rule again from these parameters), per-image errors."""
+    recon, current = outcome.model, outcome.final
     checks = {c.camera_id: c.as_dict() for c in cameras.check_cameras(recon)}
-    report = {
-        "passed": passed,
+    return {
+        "passed": outcome.passed,
         "threshold_px": opts.max_mean_error,
         "error": "undistorted (published) model",
-        "initial": initial.as_dict(),
+        "initial": outcome.initial.as_dict(),
         "final": current.as_dict(),
-        "removed": removed,
+        "removed": outcome.removed,
         "steps": outcome.steps,
-        "rejected": rejected,
-        "intrinsics_fixed": fixed,
+        "rejected": outcome.rejected,
+        "intrinsics_fixed": inputs.fixed,
         "principal_point": outcome.principal_point,
-        "systematic_deg": round(systematic, 8),
+        "systematic_deg": round(inputs.systematic_deg, 8),
         "pose_uncertainty": uncertainty,
-        # The distorted cameras the published PINHOLE ones are made from, with the rule's
-        # verdict: validate checks the rule again from these parameters.
         "cameras": [
             {**c, "check": checks[c["camera_id"]]} for c in colmap.camera_summaries(recon) if c["camera_id"] in checks
         ],
         "per_image_error": {k: round(v, 4) for k, v in sorted(current.per_image.items())},
     }
-    with atomic_dir(scene.gated_model_dir) as tmp:
-        if passed:
-            colmap.write_model(recon, tmp)
-    atomic_write_json(scene.gate_report_path, report)
-    record = {
-        "gate": {
-            k: report[k]
-            for k in (
-                "passed",
-                "threshold_px",
-                "initial",
-                "final",
-                "removed",
-                "rejected",
-                "cameras",
-                "principal_point",
-                "systematic_deg",
-            )
-        }
-    }
+
+
+def stage_stats(outcome: GateOutcome, uncertainty: dict | None) -> dict:
+    initial, current = outcome.initial, outcome.final
     stats = {
-        "passed": passed,
+        "passed": outcome.passed,
         "error_before": round(initial.mean, 4),
         "error_after": round(current.mean, 4),
         "images_before": initial.images,
         "images_after": current.images,
-        "images_removed": len(removed),
+        "images_removed": len(outcome.removed),
         "observations_removed": initial.observations - current.observations,
     }
-    if outcome.principal_point is not None:
+    point = outcome.principal_point
+    if point is not None:
         stats["principal_point"] = (
-            "refined, moved {:.1f} px".format(float(np.hypot(*outcome.principal_point["shift_px"])))
-            if outcome.principal_point["refined"]
+            "refined, moved {:.1f} px".format(float(np.hypot(*point["shift_px"])))
+            if point["refined"]
             else "held at the centre"
         )
     if uncertainty and uncertainty["pairs"]:
         stats["share_translation_uncertain"] = uncertainty["share_translation_uncertain"]
-    if not passed:
-        lens = cameras.wide_lens_hint(recon)
-        return StageResult(
-            "rejected", stats, f"reprojection gate failed: {rejected}" + (f"; {lens}" if lens else ""), record
+    return stats
+
+
+def run(scene: SceneDir, opts: GateOptions) -> StageResult:
+    recon = colmap.read_model(scene.sfm_model_dir)
+    inputs = GateInputs.of(scene.read_meta(), next(iter(recon.cameras.values())))
+    with colmap.colmap_log(scene.stage_log_path("gate")):
+        outcome = gate_model(
+            recon,
+            opts=opts,
+            fixed=inputs.fixed,
+            sharpness_rel=frame_sharpness(scene),
+            systematic_px=inputs.systematic_px,
+            rendered=inputs.rendered,
         )
+    refine = not inputs.fixed
+    uncertainty = (
+        pose_uncertainty(
+            outcome.model, refine_focal=opts.refine_focal and refine, refine_extra=opts.refine_distortion and refine
+        )
+        if outcome.passed
+        else None
+    )
+    report = gate_report(outcome, opts, inputs, uncertainty)
+    with atomic_dir(scene.gated_model_dir) as tmp:
+        if outcome.passed:
+            colmap.write_model(outcome.model, tmp)
+    atomic_write_json(scene.gate_report_path, report)
+    record = {"gate": {k: report[k] for k in RECORDED}}
+    stats = stage_stats(outcome, uncertainty)
+    if not outcome.passed:
+        lens = cameras.wide_lens_hint(outcome.model)
+        reason = f"reprojection gate failed: {outcome.rejected}" + (f"; {lens}" if lens else "")
+        return StageResult("rejected", stats, reason, record)
     return StageResult("done", stats, record=record)

@@ -1,7 +1,7 @@
 """sfm: frames -> COLMAP model (features, matching, mapping); the largest model is kept.
 
 Reads: frames_dir, frames_index_path. Writes: colmap_dir (database_path, sfm_models_dir,
-sfm_model_dir, sfm_summary_path, match_pairs_path).
+sfm_model_dir, sfm_summary_path, pairs_to_match_path).
 
 One shared camera with a radial distortion model per scene (the D2P capture protocol: a
 video has one fixed focal length); image folders shot with several cameras use
@@ -122,7 +122,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
             camera=camera,
             num_threads=opts.num_threads,
             settings=opts.backend_settings,
-            matched_pairs_path=work / scene.matched_pairs_path.name,
+            pairs_to_verify_path=work / scene.pairs_to_verify_path.name,
             features_h5=work / scene.features_h5_path.name,
             matches_h5=work / scene.matches_h5_path.name,
         )
@@ -146,7 +146,7 @@ def run(scene: SceneDir, opts: SfmOptions) -> StageResult:
                     matched=[p.as_row() for p in selected],
                 )  # [first, second, reason, mutual NN]
             selection["pairs"] = len(pairs)
-            pairs_path = work / scene.match_pairs_path.name
+            pairs_path = work / scene.pairs_to_match_path.name
             pair_lists.write_pairs(pairs_path, pairs)
         log.info("sfm: %s matching of %d pairs", mode, selection["pairs"])
         feature_stats.update(backend.match(job, pairs_path))

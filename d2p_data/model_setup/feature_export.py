@@ -12,7 +12,7 @@ The adaptive LightGlue (early stopping and point pruning) cannot live in one sta
 is exported as a zip of per-stage graphs that `d2p_data.backends.lightglue_runner` replays.
 Every export is checked against the eager PyTorch model before it is accepted.
 
-Run as `python -m d2p_data.weights.feature_export MODEL CHECKPOINT OUT` (a process of its own:
+Run as `python -m d2p_data.model_setup.feature_export MODEL CHECKPOINT OUT` (a process of its own:
 torch's and onnxruntime's thread pools must not share one), printing one JSON line.
 """
 
@@ -28,8 +28,8 @@ from pathlib import Path
 from ..backends.lightglue_runner import LightGlueRunner
 from ..backends.onnx_session import session
 from ..errors import MissingDependencyError, StageError
+from ..weights.cache import exporter_main
 from . import aliked_net, lightglue_net
-from .cache import exporter_main
 
 OPSET = 19  # ALIKED: DeformConv-19
 LIGHTGLUE_OPSET = 23  # scaled_dot_product_attention -> ONNX Attention (fused on onnxruntime's CPU)
@@ -287,7 +287,9 @@ EXPORTERS = {
 
 def _export_from_args(args: list[str]) -> dict:
     if len(args) != 3 or args[0] not in EXPORTERS:
-        raise StageError(f"usage: python -m d2p_data.weights.feature_export {{{','.join(EXPORTERS)}}} CHECKPOINT OUT")
+        raise StageError(
+            f"usage: python -m d2p_data.model_setup.feature_export {{{','.join(EXPORTERS)}}} CHECKPOINT OUT"
+        )
     return EXPORTERS[args[0]](Path(args[1]), Path(args[2]))
 
 

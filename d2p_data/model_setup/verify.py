@@ -15,8 +15,8 @@ from ..backends.onnx_session import quiet_options
 from ..backends.persons import YoloSeg
 from ..errors import InputError
 from ..io.hashing import sha256_file
-from . import cache
-from .catalogue import Export, ModelSpec, PackageFile, Url, spec
+from ..weights import cache
+from ..weights.catalogue import Export, ModelSpec, PackageFile, Url, spec
 
 log = logging.getLogger(__name__)
 

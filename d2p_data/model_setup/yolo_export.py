@@ -18,7 +18,7 @@ from unittest import mock
 
 from ..backends.onnx_session import session
 from ..errors import MissingDependencyError, StageError
-from .cache import exporter_main
+from ..weights.cache import exporter_main
 
 # Imported at module level by the checkpoint's package, never called during inference.
 _UNUSED_IMPORTS = (
@@ -131,7 +131,7 @@ def export_yolov5_seg(checkpoint: Path, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m d2p_data.weights.yolo_export CHECKPOINT OUT`: the export in a process of its own
+    """`python -m d2p_data.model_setup.yolo_export CHECKPOINT OUT`: the export in a process of its own
     (the checkpoint's package patches cv2 and torch state at import; none of it may leak into
     the caller). Prints one JSON line: the export record, or the error."""
     return exporter_main(

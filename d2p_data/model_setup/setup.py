@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from ..backends import faces, persons
 from ..backends.aliked_lightglue import MATCHER_ADAPTIVE, MATCHER_FIXED, AlikedLightGlueOptions
 from ..errors import D2PError, MissingDependencyError
-from . import cache, catalogue
+from ..weights import cache, catalogue
 
 
 def groups() -> dict[str, tuple[tuple[str, ...], ...]]:
