@@ -380,7 +380,7 @@ def write_tagged_video(
 ) -> Path:
     """Encode frames as a phone tags them: `sdr`, RGB uint8 to 8-bit BT.709 (limited range);
     `hlg` or `pq`, R'G'B' signal uint16 (full scale, BT.2020 primaries) to 10-bit BT.2020 NCL
-    tagged with that transfer. The caller makes the signal (tests/test_hdr.py, benchmarks/)."""
+    tagged with that transfer. The caller makes the signal (tests/unit/test_hdr.py, benchmarks/)."""
     import av
 
     tags = STREAM_TAGS[kind]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 def shared_data_dir() -> Path:

@@ -6,15 +6,15 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from .progress import BuildProgress
-from .scene import SceneOutcome, build_one
 from ..errors import InputError
 from ..io.fsutil import ensure_writable_dir
 from ..log import get_logger
 from ..manifest import Manifest, SceneSpec
 from ..parallel import available_cores
-from .ray import build_on_ray
 from ..scene_report import render_dataset
+from .progress import BuildProgress
+from .ray import build_on_ray
+from .scene import SceneOutcome, build_one
 
 log = get_logger(__name__)
 

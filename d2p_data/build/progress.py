@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .scene import SceneOutcome
 from ..log import format_duration, get_logger, progress_bar
 from ..manifest import SceneSpec
 from ..scene import SceneDir
 from ..state import SceneState, stage_costs
+from .scene import SceneOutcome
 
 log = get_logger("d2p_data.build")
 

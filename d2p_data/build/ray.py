@@ -19,11 +19,11 @@ import socket
 import uuid
 from pathlib import Path
 
-from .progress import BuildProgress
-from .scene import SceneOutcome, build_one
 from ..ingest import resolve_options
 from ..log import get_logger
 from ..ray_executor import MAX_RETRIES, ray_session
+from .progress import BuildProgress
+from .scene import SceneOutcome, build_one
 
 log = get_logger(__name__)
 

@@ -15,7 +15,7 @@ intrinsics marginalised. Three facts this module turns into a per-pair error bar
   perturbation exp(d) * q whose rotation angle is 2|d|: rotation blocks are doubled into
   radians. (BACovariance.get_cam2_cov_from_cam1 composes the blocks as if they were already
   radians; its translation part disagrees with a Monte-Carlo of the same problem, ours
-  agrees: tests/test_pose_sigmas.py.)
+  agrees: tests/unit/test_pose_sigmas.py.)
 - **Scale of the noise.** The covariance is that of unit pixel noise; it is multiplied by the
   model's own residual variance (sum of squared errors over the residual degrees of freedom).
 
@@ -189,7 +189,7 @@ def relative_pose_sigmas(
 def noisy_adjusted_copy(exact, *, seed: int, pixel_noise: float = 1.0):
     """A copy of an exact model (pycolmap.synthesize_dataset's) with Gaussian noise of
     `pixel_noise` px on every observation, bundle-adjusted: the maximum-likelihood model whose
-    spread the covariance describes (the Monte-Carlo check of tests/test_pose_sigmas.py and the
+    spread the covariance describes (the Monte-Carlo check of tests/unit/test_pose_sigmas.py and the
     synthetic rows of benchmarks/pose_sigmas.py)."""
     pc = _pycolmap()
     model = pc.Reconstruction(exact)

@@ -7,7 +7,6 @@ from __future__ import annotations
 import ast
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 
@@ -17,8 +16,7 @@ from d2p_data.ingest import ingest
 from d2p_data.manifest import SceneSpec
 from d2p_data.stages import STAGE_NAMES, STAGES
 from d2p_data.state import SceneState
-
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 def _copy(orbit_scene, tmp_path) -> d2p_data.SceneDir:

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from eval_fixtures import synthetic_eval_scene
 from typer.testing import CliRunner
 
 from d2p_eval.cli import app
+from support.eval_fixtures import synthetic_eval_scene
 
 pytest.importorskip("poselib")
 

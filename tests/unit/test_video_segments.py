@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import blur, textured, write_av_video
 
 from d2p_data.io.video import (
     WHOLE_STREAM,
@@ -20,6 +19,7 @@ from d2p_data.io.video import (
     split_at_keyframes,
 )
 from d2p_data.stages.frames.windows import SharedWindows
+from support.helpers import blur, textured, write_av_video
 
 FPS = 10
 

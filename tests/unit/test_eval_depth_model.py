@@ -11,11 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from eval_fixtures import synthetic_eval_scene
-from helpers import textured
 from typer.testing import CliRunner
 
 from d2p_eval.cli import app
+from support.eval_fixtures import synthetic_eval_scene
+from support.helpers import textured
 
 onnx = pytest.importorskip("onnx")
 MEAN, STD = np.float32([0.485, 0.456, 0.406]), np.float32([0.229, 0.224, 0.225])

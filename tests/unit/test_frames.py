@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from helpers import blur, textured, write_av_video, write_cv2_video
 
 from d2p_data.stages.frames import FramesOptions, blurred_mask, sharpness
+from support.helpers import blur, textured, write_av_video, write_cv2_video
 
 
 def _frames_index(scene_dir):

@@ -21,8 +21,8 @@ from d2p_data.scene import SceneDir
 from d2p_data.stages.sfm import SfmOptions
 from d2p_eval.dataset import load_scene
 from d2p_eval.matches import check_matcher, compute_matches, matcher_names
+from support import REPO  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 NAME = "toy_opencv_sift"
 MAX_FEATURES = 2000
 

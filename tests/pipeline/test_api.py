@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,7 @@ import d2p_data
 import d2p_eval
 from d2p_data.errors import InputError
 from d2p_data.io import pair_lists
-
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 def test_open_validate_and_load_a_built_scene(orbit_scene):

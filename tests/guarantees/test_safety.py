@@ -8,9 +8,8 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import textured, write_av_video
 
-REPO = Path(__file__).resolve().parents[1]
+from support.helpers import textured, write_av_video
 
 
 def _one_error(result, *needles: str, code: int = 2) -> str:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from helpers import textured, write_av_video
+
+from support.helpers import textured, write_av_video
 
 
 @pytest.fixture(scope="module")

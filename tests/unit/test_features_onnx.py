@@ -1,18 +1,18 @@
 """The learned-feature backend's pre/post-processing, host loops and database writing, against
-tiny ONNX graphs with the real I/O signature (tests/onnx_fixtures.py): exact checks, no networks."""
+tiny ONNX graphs with the real I/O signature (tests/support/onnx_fixtures.py): exact checks, no networks."""
 
 from __future__ import annotations
 
 import contextlib
 
 import numpy as np
-import onnx_fixtures
 import pytest
 
 from d2p_data.backends import aliked_lightglue as al
 from d2p_data.backends.lightglue_runner import LightGlueRunner
 from d2p_data.errors import InputError, MissingDependencyError
 from d2p_data.io import colmap
+from support import onnx_fixtures
 
 
 @pytest.fixture()
@@ -225,7 +225,7 @@ def test_backend_writes_keypoints_descriptors_and_matches_into_the_database(tiny
             assert descriptors.type == pycolmap.FeatureExtractorType.ALIKED_N16ROT
             assert np.asarray(descriptors.to_float().data)[0, :2].tolist() == [70.0, 50.0]
         # COLMAP verified every matched pair (two matches are too few: degenerate, and COLMAP
-        # then clears the raw matches; tests/test_features_real.py checks them on real images)
+        # then clears the raw matches; tests/real/test_features_real.py checks them on real images)
         for a, b in written:
             assert db.exists_two_view_geometry(images[a], images[b])
     assert job.pairs_to_verify_path.read_text().splitlines() == ["a.png b.png", "a.png c.png", "b.png c.png"]

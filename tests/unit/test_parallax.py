@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from d2p_data import parallax, synthetic
+from d2p_data import synthetic
 from d2p_data.compare import compare_poses
 from d2p_data.ingest import ingest
 from d2p_data.io import colmap
 from d2p_data.manifest import SceneSpec
+from d2p_data.stages.sfm import parallax
 
 NUM_FRAMES = 12
 

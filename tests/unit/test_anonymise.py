@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ from d2p_data.errors import InputError, MissingDependencyError
 from d2p_data.io.colmap import ImagePoints
 from d2p_data.stages.anonymise import AnonymiseOptions
 from d2p_data.stages.anonymise.regions import Region, SceneImage, apply_fill, decide_scene, final_mask
+from support import REPO
 
 OPTS = AnonymiseOptions(dilate=0.0)
 SHAPE = (100, 200)
@@ -444,7 +444,7 @@ def test_a_scene_with_people_fails_at_once_when_a_detector_model_is_missing(mode
     from d2p_data.weights import cache
 
     monkeypatch.setattr(cache, "package_file", lambda src: None)
-    video = Path(__file__).resolve().parents[1] / "examples" / "orbit" / "orbit.mp4"
+    video = REPO / "examples" / "orbit" / "orbit.mp4"
     result = cli("ingest", video, "--out", tmp_path / "runs", "--anonymise")
     assert result.exit_code == 3, result.output
     assert "centerface" in result.output and "yolov5s-seg" in result.output

@@ -119,10 +119,10 @@ def test_scene_masks_passers_by_and_keeps_the_statue(shared_data, models, tmp_pa
     packages and validates."""
     import cv2
     import pycolmap
-    from people_fixture import make_people_orbit
 
     from d2p_data.ingest import ingest
     from d2p_data.manifest import SceneSpec
+    from support.people_fixture import make_people_orbit
 
     fixture = make_people_orbit(tmp_path, shared_data / "people")
     spec = SceneSpec(name="people", category="statues", source=fixture["video"], licence="test", device="synthetic")

@@ -22,8 +22,8 @@ import pytest
 from test_validate_hardening import _repack  # a package re-hashed after an edit
 
 from d2p_data.scene import SceneDir
+from support import REPO  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 EXCEPTION_NAMES = ("Error:", "Error(", "Exception", "Traceback", "internal error", "unordered_map")
 
 

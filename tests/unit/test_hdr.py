@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
+
 BT709_TO_BT2020 = np.array([[0.6274, 0.3293, 0.0433], [0.0691, 0.9195, 0.0114], [0.0164, 0.0880, 0.8956]])
 
 
@@ -177,7 +178,8 @@ def test_phone_containers_publish_only_pixels(tmp_path, cli, name, fmt, telemetr
     from fractions import Fraction
 
     import av
-    from helpers import textured
+
+    from support.helpers import textured
 
     path = tmp_path / name
     location, device = "+48.8584+002.2945+035.000/", "iPhone 15 Pro"

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 @pytest.mark.parametrize("command", [["check", "--output-format", "concise"], ["format", "--check"]])

@@ -21,8 +21,7 @@ from d2p_data.protocol import covisibility, sample_pairs
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.validate import validate_path, validate_tarball
-
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 def brute_force_pairs(recon, min_covisible=20, min_overlap=0.1):
@@ -294,7 +293,7 @@ def test_packaging_refuses_a_scene_that_is_not_anonymised(orbit_scene, tmp_path)
 
 
 def test_build_keeps_going_past_a_failing_scene(tmp_path, cli):
-    from helpers import textured, write_av_video
+    from support.helpers import textured, write_av_video
 
     write_av_video(tmp_path / "flat.mp4", [textured(96, 128, 0)] * 60, fps=10)  # no motion at all
     shutil.copy(REPO / "examples" / "orbit" / "orbit.mp4", tmp_path / "orbit.mp4")

@@ -18,8 +18,8 @@ from d2p_data.manifest import SceneSpec
 from d2p_data.scene import SceneDir
 from d2p_data.scene_report import facts as F
 from d2p_data.scene_report import plots, render_dataset, render_scene
+from support import REPO  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 SECTIONS = ("summary", "cameras", "frames", "errors", "anonymisation", "pairs", "ground-truth")
 
 
@@ -297,7 +297,7 @@ def test_trajectory_views_stand_the_cameras_upright():
 
 @pytest.fixture(scope="module")
 def browser():
-    from browser import Browser, chromium
+    from support.browser import Browser, chromium
 
     exe = chromium()
     if exe is None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -14,8 +13,7 @@ from d2p_data.runner import options_hash
 from d2p_data.stages import stage_by_name
 from d2p_data.stages.sfm import SfmOptions
 from d2p_data.stages.undistort import UndistortOptions
-
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
 
 
 def test_thread_counts_are_not_options_of_the_result():

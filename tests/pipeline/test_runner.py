@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import blur, textured, write_av_video, write_cv2_video
 
 from d2p_data.ingest import ingest
 from d2p_data.io.hashing import sha256_file
 from d2p_data.manifest import SceneSpec
 from d2p_data.scene import SceneDir
 from d2p_data.state import SceneState
+from support.helpers import blur, textured, write_av_video, write_cv2_video
 
 
 @pytest.fixture(scope="module")

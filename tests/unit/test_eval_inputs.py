@@ -249,7 +249,7 @@ def test_a_fifo_is_refused_at_once_never_opened(tmp_path, where):
 
             find_matches_file(tmp_path / "m", "scene")
         elif where == "image":
-            from eval_fixtures import synthetic_eval_scene
+            from support.eval_fixtures import synthetic_eval_scene
 
             scene = synthetic_eval_scene(tmp_path / "synth")["scene"]
             victim = sorted((scene / "images").iterdir())[0]

@@ -16,8 +16,8 @@ from test_bad_input import _check_error, _no_scene_left
 
 from d2p_data.io import fsutil
 from d2p_data.scene import SceneDir
+from support import REPO  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 ORBIT = REPO / "examples" / "orbit" / "orbit.mp4"
 MANIFEST = REPO / "scene_manifest.yaml"
 

@@ -21,7 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from support import REPO  # noqa: E402
+
 PACKAGES = ("d2p_data", "d2p_eval")
 # What protocol.py and io/ may import from the package: the bottom layer.
 BELOW_IO = {"d2p_data", "d2p_data.errors", "d2p_data.log", "d2p_data.names", "d2p_data.parallel", "d2p_data.protocol"}

@@ -1,0 +1,9 @@
+"""What the tests share besides conftest.py's fixtures: REPO (the checkout), synthetic images and
+videos (helpers), the headless browser (browser), the evaluator's synthetic scenes
+(eval_fixtures), tiny ONNX graphs (onnx_fixtures), a rendered person (people_fixture), the
+upstream reference implementations (scm_reference). `pythonpath = ["tests"]` in pyproject.toml
+makes this `support`, from every folder of tests/."""
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
