@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from support import REPO  # noqa: E402
+from support import ORBIT, REPO
 
 
 def shared_data_dir() -> Path:
@@ -20,17 +20,9 @@ def orbit_scene(tmp_path_factory):
     """The bundled orbit, sampled at 0.5 FPS to keep the tests short, built to a package once a
     session. Tests only read it: one that changes a scene copies it first."""
     from d2p_data.ingest import ingest
-    from d2p_data.manifest import SceneSpec
 
     out = tmp_path_factory.mktemp("orbit")
-    spec = SceneSpec(
-        name="orbit",
-        category="statues",
-        source=REPO / "examples" / "orbit" / "orbit.mp4",
-        anonymise=False,
-        licence="MIT",
-        device="synthetic",
-    )
+    spec = ORBIT
     result = ingest(spec, out, overrides={"frames": {"fps": 0.5}, "sfm": {"num_threads": 2}})
     assert result.outcomes[-1].stage == "package" and result.outcomes[-1].status == "done", result.outcomes
     return result.scene

@@ -1,13 +1,24 @@
-"""The compiled per-pixel loop of io/colour.hdr_to_sdr (numba, loaded only for HDR video)."""
+"""The compiled per-pixel loop of io/colour.hdr_to_sdr. numba is loaded and the loop compiled
+on the first HDR frame (importing numba takes a quarter of a second; SDR video never needs it)."""
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+_compiled = None
 
 
-@njit(cache=True, nogil=True)
-def convert(
+def convert(signal, table, hlg, luma, ootf, matrix, knee, peak_rel, rolloff, encode, steps, out) -> None:
+    """_loop, compiled once a process (numba's cache keeps the machine code between processes)."""
+    global _compiled
+    if _compiled is None:
+        from numba import njit
+
+        _compiled = njit(cache=True, nogil=True)(_loop)
+    _compiled(signal, table, hlg, luma, ootf, matrix, knee, peak_rel, rolloff, encode, steps, out)
+
+
+def _loop(
     signal, table, hlg, luma, ootf, matrix, knee, peak_rel, rolloff, encode, steps, out
 ) -> None:  # pragma: no cover - compiled
     """signal (H, W, 3) uint16 -> out (H, W, 3) uint8. table: code -> light (HLG: scene light,

@@ -16,7 +16,7 @@ from test_bad_input import _check_error, _no_scene_left
 
 from d2p_data.io import fsutil
 from d2p_data.scene import SceneDir
-from support import REPO  # noqa: E402
+from support import REPO
 
 ORBIT = REPO / "examples" / "orbit" / "orbit.mp4"
 MANIFEST = REPO / "scene_manifest.yaml"

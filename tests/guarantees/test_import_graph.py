@@ -21,7 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from support import REPO  # noqa: E402
+from support import REPO
 
 PACKAGES = ("d2p_data", "d2p_eval")
 # What protocol.py and io/ may import from the package: the bottom layer.

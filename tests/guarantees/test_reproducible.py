@@ -13,7 +13,7 @@ from d2p_data.runner import options_hash
 from d2p_data.stages import stage_by_name
 from d2p_data.stages.sfm import SfmOptions
 from d2p_data.stages.undistort import UndistortOptions
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 def test_thread_counts_are_not_options_of_the_result():

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 @pytest.mark.parametrize("command", [["check", "--output-format", "concise"], ["format", "--check"]])

@@ -22,7 +22,7 @@ import pytest
 from test_validate_hardening import _repack  # a package re-hashed after an edit
 
 from d2p_data.scene import SceneDir
-from support import REPO  # noqa: E402
+from support import REPO
 
 EXCEPTION_NAMES = ("Error:", "Error(", "Exception", "Traceback", "internal error", "unordered_map")
 

@@ -11,7 +11,7 @@ import d2p_data
 import d2p_eval
 from d2p_data.errors import InputError
 from d2p_data.io import pair_lists
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 def test_open_validate_and_load_a_built_scene(orbit_scene):

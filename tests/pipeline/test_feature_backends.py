@@ -21,7 +21,7 @@ from d2p_data.scene import SceneDir
 from d2p_data.stages.sfm import SfmOptions
 from d2p_eval.dataset import load_scene
 from d2p_eval.matches import check_matcher, compute_matches, matcher_names
-from support import REPO  # noqa: E402
+from support import REPO
 
 NAME = "toy_opencv_sift"
 MAX_FEATURES = 2000

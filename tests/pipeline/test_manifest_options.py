@@ -16,7 +16,7 @@ from d2p_data.manifest import load_manifest
 from d2p_data.options import field_docs, options_from_dict
 from d2p_data.stages import STAGES
 from d2p_data.stages.sfm import SfmOptions
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 def _write(tmp_path: Path, text: str) -> Path:

@@ -21,7 +21,7 @@ from d2p_data.protocol import covisibility, sample_pairs
 from d2p_data.runner import run_stages
 from d2p_data.scene import SceneDir
 from d2p_data.validate import validate_path, validate_tarball
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 def brute_force_pairs(recon, min_covisible=20, min_overlap=0.1):
@@ -439,3 +439,11 @@ def test_a_longer_fixed_list_is_drawn_as_the_reference_draws(orbit_scene):
     w = np.array([1.0 / (freq[a] + freq[b]) for a, b in pairs])
     np.random.seed(100)
     assert drawn == [pairs[k] for k in np.random.choice(len(pairs), size=7, replace=False, p=w / w.sum())]
+
+
+def test_d2p_data_export_names_the_command_that_took_it_over(cli, tmp_path):
+    """The export moved to d2p-eval (it writes d2p-eval's matches): the old command says so in
+    one line and writes nothing."""
+    result = cli("export", tmp_path / "runs", "--out", tmp_path / "reference")
+    assert result.exit_code == 2 and "d2p-eval export" in result.output
+    assert len(result.output.strip().splitlines()) <= 2 and not (tmp_path / "reference").exists()

@@ -18,7 +18,7 @@ from d2p_data.build import build_dataset
 from d2p_data.build.scene import build_one
 from d2p_data.manifest import SceneSpec, load_manifest
 from d2p_data.scene import SceneDir
-from support import REPO  # noqa: E402
+from support import REPO
 
 
 def _manifest(folder: Path, shared_data: Path | None, extra: str = "") -> Path:

@@ -3,6 +3,7 @@ build and `d2p-data report`, and the pages as headless Chromium shows them."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -18,7 +19,7 @@ from d2p_data.manifest import SceneSpec
 from d2p_data.scene import SceneDir
 from d2p_data.scene_report import facts as F
 from d2p_data.scene_report import plots, render_dataset, render_scene
-from support import REPO  # noqa: E402
+from support import ORBIT, REPO
 
 SECTIONS = ("summary", "cameras", "frames", "errors", "anonymisation", "pairs", "ground-truth")
 
@@ -30,15 +31,7 @@ def dataset(tmp_path_factory):
     import cv2
 
     out = tmp_path_factory.mktemp("dataset")
-    orbit = SceneSpec(
-        name="orbit",
-        category="statues",
-        source=REPO / "examples" / "orbit" / "orbit.mp4",
-        anonymise=False,
-        licence="MIT",
-        device="synthetic",
-        ground_truth=REPO / "examples" / "orbit" / "orbit_gt.json",
-    )
+    orbit = dataclasses.replace(ORBIT, ground_truth=REPO / "examples" / "orbit" / "orbit_gt.json")
     published = ingest(orbit, out, overrides={"frames": {"fps": 0.5}, "sfm": {"num_threads": 2}})
     assert published.outcomes[-1].stage == "package" and published.outcomes[-1].status == "done"
     spec = synthetic.OrbitSpec()

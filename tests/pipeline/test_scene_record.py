@@ -13,10 +13,9 @@ import pytest
 import d2p_data
 from d2p_data import scene_record
 from d2p_data.ingest import ingest
-from d2p_data.manifest import SceneSpec
 from d2p_data.stages import STAGE_NAMES, STAGES
 from d2p_data.state import SceneState
-from support import REPO  # noqa: E402
+from support import ORBIT, REPO
 
 
 def _copy(orbit_scene, tmp_path) -> d2p_data.SceneDir:
@@ -46,14 +45,7 @@ def test_a_reingest_keeps_every_record(orbit_scene, tmp_path):
     meta = scene.read_meta()
     for section in ("stats", "gate", "cameras", "anonymisation"):
         assert section in meta, section
-    spec = SceneSpec(
-        name="orbit",
-        category="statues",
-        source=REPO / "examples" / "orbit" / "orbit.mp4",
-        anonymise=False,
-        licence="MIT",
-        device="synthetic",
-    )
+    spec = ORBIT
     for _ in range(2):  # the second re-ingest of the issue lost the anonymisation record
         result = ingest(spec, tmp_path, overrides={"frames": {"fps": 0.5}})
         assert {o.status for o in result.outcomes} == {"skipped"}

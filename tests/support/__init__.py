@@ -6,4 +6,15 @@ makes this `support`, from every folder of tests/."""
 
 from pathlib import Path
 
+from d2p_data.manifest import SceneSpec
+
 REPO = Path(__file__).resolve().parents[2]
+# The bundled orbit as the tests build it (conftest's orbit_scene; a re-ingest must name it alike).
+ORBIT = SceneSpec(
+    name="orbit",
+    category="statues",
+    source=REPO / "examples" / "orbit" / "orbit.mp4",
+    anonymise=False,
+    licence="MIT",
+    device="synthetic",
+)
