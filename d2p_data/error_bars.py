@@ -78,11 +78,6 @@ def _backend(sfm_options: dict):
     return features.get(name)
 
 
-def keypoint_image_side(sfm_options: dict) -> int | None:
-    """The longest side of the image the backend found keypoints on (its max_image_size)."""
-    return _backend(sfm_options).recorded_keypoint_side(sfm_options)
-
-
 def rendered(sfm_options: dict) -> bool:
     """Whether the recorded sfm options declare the images rendered by an ideal camera (sfm.rendered)."""
     return sfm_options.get("rendered") is True
@@ -149,11 +144,10 @@ def inputs(meta: dict) -> ErrorBarInputs:
     sigma = principal_point.recorded_sigma(meta)
     focal, width, height = _adjusted_camera(meta)
     sfm_options = (meta.get("options") or {}).get("sfm") or {}
+    tilt = tuple(math.degrees(v / focal) for v in sigma)
     if "systematic_deg" not in gate:  # gated when the floor was pixels
         legacy = _per_backend(lambda backend: LEGACY_SYSTEMATIC_PX.get(backend.name), sfm_options, (width, height))
-        return ErrorBarInputs(
-            tuple(math.degrees(v / focal) for v in sigma), math.degrees(math.sqrt(2.0) * legacy / focal)
-        )
+        return ErrorBarInputs(tilt, floor_deg(math.degrees(legacy / focal)))
     systematic = systematic_deg(sfm_options, (width, height))
     recorded = gate["systematic_deg"]
     if not (
@@ -162,4 +156,4 @@ def inputs(meta: dict) -> ErrorBarInputs:
         and math.isclose(recorded, systematic, rel_tol=1e-6, abs_tol=1e-9)
     ):
         raise ValueError(f"gate.systematic_deg is {recorded!r}, not the {systematic:g} deg the sfm options give")
-    return ErrorBarInputs(tuple(math.degrees(v / focal) for v in sigma), floor_deg(systematic))
+    return ErrorBarInputs(tilt, floor_deg(systematic))
