@@ -16,8 +16,12 @@ shared by the scene):
   deviation (the fit of such a coordinate is farther from the truth than its covariance says:
   _seen_only). The adjustment is not always as linear as its covariance says, so a few
   candidates (the product, the fit, each coordinate of both alone, the centre) are each
-  adjusted with the point held there, and the one of the highest posterior (the adjustment's
-  own cost over its residual variance plus the prior's) is published. `determined_by` names,
+  adjusted with the point held there, the one of the highest posterior (the adjustment's own
+  cost over its residual variance plus the prior's) is refined by parabolic steps along each
+  seen coordinate, and the mode is published. Where one coordinate is the prior's, the images'
+  answer for the other is the vertex of their cost along it with the first held (not the free
+  fit, in which both moved): its standard deviation and its disagreement with the prior come
+  from there (_conditional_fit). `determined_by` names,
   per coordinate, which of the two is the tighter; `weakly_determined` says that the prior is,
   for at least one;
 - **held at the centre, and said to be weakly determined**, where the adjustment's covariance
@@ -142,17 +146,33 @@ def decide(
     by = ["images" if v < prior else "prior" for v in measured_sigma]
     seen = np.array([b == "images" for b in by])
     fitted = np.where(seen, np.asarray(fit.shift_px, dtype=np.float64), 0.0)
-    mean, covariance = combine(fitted, _seen_only(measured_cov, seen, prior), prior)
-    scale = disagreement(fitted, measured_cov, seen, prior)
-    sigma = np.sqrt(np.diag(covariance)) * np.where(seen, scale, 1.0)  # the prior's own coordinates as they are
-    model, shift, tried = _most_probable(
-        recon, fit, fitted, mean, prior, refine_focal=refine_focal, refine_extra=refine_extra
+    mean, _ = combine(fitted, _seen_only(measured_cov, seen, prior), prior)
+    model, shift, evaluated = _most_probable(
+        recon,
+        fit,
+        fitted,
+        mean,
+        prior,
+        np.where(seen, measured_sigma, 0.0),
+        refine_focal=refine_focal,
+        refine_extra=refine_extra,
     )
+    # the images' own answer where the point is published: from the objective's true shape
+    # along each seen coordinate, the others held where they are; the fit's where that is flat
+    images_at, images_cov = _conditional_fit(
+        evaluated, shift, seen, prior, fitted, measured_cov, (SYSTEMATIC_FACTOR * systematic_px) ** 2
+    )
+    _, covariance = combine(images_at, _seen_only(images_cov, seen, prior), prior)
+    scale = disagreement(images_at, images_cov, seen, prior)
+    sigma = np.sqrt(np.diag(covariance)) * np.where(seen, scale, 1.0)  # the prior's own coordinates as they are
+    tried = [{"shift_px": list(c), "objective": round(v, 3)} for c, v in evaluated.items()]
     return model, {
         **record,
         "refined": True,
         "fitted_shift_px": [round(v, 3) for v in fit.shift_px],
         "fitted_sigma_px": [round(float(v), 4) for v in measured_sigma],
+        "conditional_shift_px": [round(float(v), 3) + 0.0 for v in images_at],
+        "conditional_sigma_px": [round(float(v), 4) for v in np.sqrt(np.diag(images_cov))],
         "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
         "systematic_px": round(systematic_px, 4),
         "shift_px": list(shift),
@@ -212,23 +232,101 @@ def _candidates(fitted, mean) -> list[tuple[float, float]]:
     return out
 
 
-def _most_probable(recon, fit, fitted, mean, prior: float, *, refine_focal: bool, refine_extra: bool):
-    """(model, shift, the candidates with their objective): of _candidates, the point of the
-    highest posterior, each adjusted with the point held there. The objective is -2 log of it:
-    the adjustment's cost above the free fit's over the residual variance (its true shape,
-    however far from quadratic: where a coordinate trades against the distortion, the cost of
-    holding it says so, not the covariance at the fit) plus the prior's |shift|^2 / prior^2."""
+def _most_probable(
+    recon, fit, fitted, mean, prior: float, steps_px: np.ndarray, *, refine_focal: bool, refine_extra: bool
+):
+    """(model, shift, {point tried: its objective}): the point of the highest posterior, each
+    point adjusted with it held there. The objective is -2 log of it: the adjustment's cost
+    above the free fit's over the residual variance (its true shape, however far from
+    quadratic: where a coordinate trades against the distortion, the cost of holding it says
+    so, not the covariance at the fit) plus the prior's |shift|^2 / prior^2. The best of
+    _candidates is then refined along each coordinate the images see (steps_px: its standard
+    deviation, 0 for the others) by parabolic steps: the candidates are points of the linear
+    answer, and where the cost is not quadratic the mode lies between them (rendered, a
+    narrow-field ring: the product at x +35.5 px, the mode at about +25, the truth +19.2)."""
     noise = max(fit.residual_sigma_px, 1e-6) ** 2
     floor = colmap.squared_error_sum(fit.model)
-    best, tried = None, []
+    evaluated: dict[tuple[float, float], tuple[float, object]] = {}
+
+    def objective(shift: tuple[float, float]) -> float:
+        shift = tuple(round(float(v), 3) + 0.0 for v in shift)  # + 0.0: never a -0.0 in the record
+        if shift not in evaluated:
+            model = colmap.adjusted_at_principal_point(
+                recon, shift, refine_focal=refine_focal, refine_extra=refine_extra
+            )
+            images = max(colmap.squared_error_sum(model) - floor, 0.0) / noise
+            evaluated[shift] = (images + (shift[0] ** 2 + shift[1] ** 2) / prior**2, model)
+        return evaluated[shift][0]
+
     for shift in _candidates(fitted, mean):
-        model = colmap.adjusted_at_principal_point(recon, shift, refine_focal=refine_focal, refine_extra=refine_extra)
-        images = max(colmap.squared_error_sum(model) - floor, 0.0) / noise
-        objective = images + (shift[0] ** 2 + shift[1] ** 2) / prior**2
-        tried.append({"shift_px": list(shift), "objective": round(objective, 3)})
-        if best is None or objective < best[0]:
-            best = (objective, shift, model)
-    return best[2], best[1], tried
+        objective(shift)
+    best = min(evaluated, key=lambda c: evaluated[c][0])  # the first of equals: the candidates' order
+    for fraction in REFINE_STEPS:
+        for axis in np.flatnonzero(np.asarray(steps_px) > 0):
+            best = _parabolic_step(objective, best, int(axis), fraction * float(steps_px[axis]))
+    return evaluated[best][1], best, {c: v for c, (v, _) in evaluated.items()}
+
+
+# The refinement's steps, in standard deviations of the coordinate: a first step across the
+# width of the fit's own uncertainty, a second at half of it around the point the first found.
+REFINE_STEPS = (1.0, 0.5)
+
+
+def _conditional_fit(
+    evaluated: dict, at, seen: np.ndarray, prior: float, fitted, covariance: np.ndarray, systematic_var: float
+):
+    """(the images' point, its covariance) where the point is published (`at`): per seen
+    coordinate, the vertex and curvature of the parabola through the three points tried along
+    it nearest `at` (the others held at `at`), of the objective less its prior term, which is the
+    images' cost as a function of the point. The free fit is the images' answer where the cost
+    is quadratic and the other coordinate free; where that coordinate is held (unseen, at the
+    centre) or the cost is far from quadratic it is not (rendered, a narrow-field ring: x fitted
+    +65 +- 7.9 px with y wandering to +371; along x with y at the centre, the images' cost has
+    its vertex at about +30, 3 px wide: the prior and the images disagree by 3, not 5.6, sigma).
+    Where both are seen, the free fit is the images' joint answer (and its covariance their
+    marginal one) and is kept; so is it for a seen coordinate whose three points are not on a
+    parabola opening upwards. `covariance` is the fit's with the systematic displacement's
+    variance (`systematic_var`, px^2) added; a coordinate's variance from its cost gets it too."""
+    at = tuple(float(v) for v in at)
+    centre = np.where(seen, np.asarray(fitted, dtype=np.float64), 0.0)
+    out = np.array(covariance, dtype=np.float64)
+    if seen.sum() != 1:
+        return centre, out
+    for axis in np.flatnonzero(seen):
+        other = 1 - axis
+        line = sorted(
+            (abs(c[axis] - at[axis]), c[axis], v - (c[0] ** 2 + c[1] ** 2) / prior**2)
+            for c, v in evaluated.items()
+            if c[other] == at[other]
+        )[:3]
+        if len(line) < 3:
+            continue
+        xs = np.array([p[1] for p in line])
+        a, b, _ = np.polyfit(xs - at[axis], [p[2] for p in line], 2)
+        if not (a > 0 and np.isfinite(a) and np.isfinite(b)):
+            continue
+        centre[axis] = at[axis] - b / (2 * a)
+        out[axis, :] = out[:, axis] = 0.0
+        out[axis, axis] = 1.0 / a + systematic_var
+    return centre, out
+
+
+def _parabolic_step(objective, best: tuple[float, float], axis: int, step: float) -> tuple[float, float]:
+    """The best of `best`, its two neighbours `step` away along `axis` and the vertex of the
+    parabola through the three (where it opens upwards; at most two steps away)."""
+
+    def moved(by: float) -> tuple[float, float]:
+        out = list(best)
+        out[axis] += by
+        return tuple(round(v, 3) + 0.0 for v in out)
+
+    f0, below, above = objective(best), objective(moved(-step)), objective(moved(step))
+    points = [(f0, best), (below, moved(-step)), (above, moved(step))]
+    curvature = below + above - 2.0 * f0
+    if curvature > 0:
+        vertex = float(np.clip(step * (below - above) / (2.0 * curvature), -2.0 * step, 2.0 * step))
+        points.append((objective(moved(vertex)), moved(vertex)))
+    return min(points, key=lambda p: p[0])[1]
 
 
 def _reason(shift, sigma, measured_sigma, prior: float, scale: float = 1.0) -> str:

@@ -46,8 +46,10 @@ from .base import StageResult
 
 log = get_logger(__name__)
 # 5: the principal point refined where the images constrain it, its sigma in the error bars;
-# 6: the point combined with a sourced prior of real cameras, its sigma scaled where the two disagree
-VERSION = 6
+# 6: the point combined with a sourced prior of real cameras, its sigma scaled where the two disagree;
+# 7: the point at the posterior's mode (refined between the candidates), the disagreement measured
+# against the images' cost along a seen coordinate with the other held
+VERSION = 7
 
 __all__ = ["VERSION", "GateOptions", "ErrorStats", "error_stats", "outputs", "run", "pose_uncertainty"]
 

@@ -123,8 +123,9 @@ def test_a_fit_and_a_prior_that_disagree_scale_the_sigma_by_as_much():
 
 def test_a_ring_keeps_the_coordinate_it_measures_and_holds_the_other(monkeypatch):
     """decide places the model's point at the combined mean and re-adjusts it there: a fit that
-    sees x well and y poorly moves x by its fit and y hardly at all, and says which set which."""
-    exact, model = _offset_scene(20, 800, 3)
+    sees x well and y poorly moves x by its fit and y hardly at all, and says which set which
+    (the point truly on the centre line: held there, y costs x nothing)."""
+    exact, model = _offset_scene(20, 800, 3, offset=(9.0, 0.0))
     prior = principal_point.prior_sigma_px(model.cameras[1].width, model.cameras[1].height)
     real = colmap.principal_point_fit(model, refine_focal=True, refine_extra=True)
     seen_badly = colmap.PrincipalPointFit(
@@ -137,7 +138,8 @@ def test_a_ring_keeps_the_coordinate_it_measures_and_holds_the_other(monkeypatch
     monkeypatch.setattr(colmap, "principal_point_fit", lambda *args, **kwargs: seen_badly)
     placed, record = principal_point.decide(model, fixed=False, refine_focal=True, refine_extra=True)
     assert record["determined_by"] == ["images", "prior"] and record["weakly_determined"] is True
-    assert record["shift_px"][0] == pytest.approx(real.shift_px[0], abs=0.05)
+    # the most probable x with y held: the fit's, within half its sigma (y's own fit, 0.13 px)
+    assert record["shift_px"][0] == pytest.approx(real.shift_px[0], abs=0.5 * real.sigma_px[0])
     assert abs(record["shift_px"][1]) < 0.5 and record["sigma_px"][1] == pytest.approx(prior, rel=0.01)
     camera = placed.cameras[1]
     assert camera.principal_point_y - camera.height / 2 == pytest.approx(record["shift_px"][1], abs=1e-6)
@@ -287,8 +289,8 @@ def test_a_recorded_sigma_that_cannot_be_used_is_refused(value):
 def test_a_coordinate_that_wanders_is_not_published_where_it_wandered(monkeypatch):
     """A fit far from linear (y moved 280 px, its covariance saying 29, wider than the prior): y
     is the prior's and no candidate puts it where it wandered; x keeps its fit and the point
-    published is the candidate of the lowest objective, adjusted there."""
-    _, model = _offset_scene(20, 800, 3)
+    published is the point of the lowest objective, adjusted there."""
+    _, model = _offset_scene(20, 800, 3, offset=(9.0, 0.0))
     real = colmap.principal_point_fit(model, refine_focal=True, refine_extra=True)
     wandered = colmap.PrincipalPointFit(
         real.model,
@@ -305,3 +307,54 @@ def test_a_coordinate_that_wanders_is_not_published_where_it_wandered(monkeypatc
     assert record["determined_by"] == ["images", "prior"]
     camera = placed.cameras[1]
     assert camera.principal_point_x - camera.width / 2 == pytest.approx(record["shift_px"][0], abs=1e-6)
+
+
+def test_the_most_probable_point_is_found_between_the_candidates():
+    """Parabolic steps along a coordinate reach the mode of an objective that is not quadratic
+    (a cost flat on one side, as a narrow ring's x trading against the distortion), from a
+    candidate a sigma and a half away, in the two steps the refinement takes; a flat or
+    concave stretch keeps the point it has."""
+    calls = []
+
+    def objective(shift):
+        calls.append(shift)
+        d = shift[0] - 25.0
+        return (d / 6.0) ** 2 + (0.002 * d**3 if d > 0 else 0.0)
+
+    best = (35.5, 0.0)
+    for fraction in principal_point.REFINE_STEPS:
+        best = principal_point._parabolic_step(objective, best, 0, fraction * 5.8)
+    assert abs(best[0] - 25.0) < 1.0 and best[1] == 0.0
+    assert len(calls) <= 4 * len(principal_point.REFINE_STEPS)
+    assert principal_point._parabolic_step(lambda s: -abs(s[1]), (3.0, 0.0), 1, 2.0) in ((3.0, -2.0), (3.0, 2.0))
+    assert principal_point._parabolic_step(lambda s: 1.0, (3.0, 0.0), 0, 2.0) == (3.0, 0.0)
+
+
+def test_the_images_answer_along_a_seen_coordinate_is_their_cost_with_the_other_held():
+    """With y the prior's (held at the centre), the images' x is the vertex of their cost along
+    x (the objective less the prior's term), its variance the cost's curvature plus the
+    systematic share, and not the free fit (x +65 with y wandering): the narrow ring's case.
+    Where both are seen the free fit and its covariance are kept."""
+    prior, truth, width = 8.6, 31.0, 4.3
+
+    def objective(x):
+        return ((x - truth) / width) ** 2 + x**2 / prior**2
+
+    evaluated = {(x, 0.0): objective(x) for x in (0.0, 20.0, 26.0, 28.0, 65.0)}
+    evaluated[(26.0, 5.0)] = 0.0  # another line: not on x's
+    seen = np.array([True, False])
+    fit_cov = np.array([[7.9**2, 70.0], [70.0, 40.0**2]])
+    at, cov = principal_point._conditional_fit(evaluated, (26.0, 0.0), seen, prior, (65.0, 370.0), fit_cov, 1.5)
+    assert at[0] == pytest.approx(truth, abs=1e-6) and at[1] == 0.0
+    assert cov[0, 0] == pytest.approx(width**2 + 1.5, rel=1e-6) and cov[0, 1] == cov[1, 0] == 0.0
+    assert cov[1, 1] == fit_cov[1, 1]
+    assert principal_point.disagreement(at, cov, seen, prior) == pytest.approx(
+        truth / math.sqrt(width**2 + 1.5 + prior**2), rel=1e-6
+    )
+    both, both_cov = principal_point._conditional_fit(
+        evaluated, (26.0, 0.0), np.array([True, True]), prior, (9.0, -7.0), fit_cov, 1.5
+    )
+    assert list(both) == [9.0, -7.0] and np.array_equal(both_cov, fit_cov)
+    concave = {(x, 0.0): -(x**2) for x in (0.0, 1.0, 2.0)}
+    kept, kept_cov = principal_point._conditional_fit(concave, (1.0, 0.0), seen, prior, (65.0, 370.0), fit_cov, 1.5)
+    assert list(kept) == [65.0, 0.0] and np.array_equal(kept_cov, fit_cov)
