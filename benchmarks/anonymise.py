@@ -5,18 +5,19 @@ same run, and what the default's targeted zoom pass costs in recall.
 
 Images: every photo in <data>/people (0.26-0.91 MP) and two frames of each shared video
 (`video/sample-5s.mp4`, 1080p; `video/vtest.avi`, 768x576 with pedestrians). After one warm-up
-call per case: CenterFace at full resolution and at 640 px long, YOLOv5s-seg at 640 and at 1280,
-the default (faces at 640 px, persons at 640, the zoom pass with persons at 1280 and faces at
-full resolution on the tiles that need it), the default with faces at full resolution
-everywhere (`face_max_size: 0`, the previous default), the default without its zoom pass
-(`person_sizes: [640]`: what fits the 2x goal, and what it loses) and the reference
-(`zoom_pass: full`, `face_max_size: 0`: every pass over the whole image). Reported per image
-set: the median seconds
-per megapixel and the ratio to one YOLOv5s-seg pass at 640 (the goal for the default is at most
-2x). Recall of the default against the reference, per image: the share of the reference's
-masked pixels, of each reference person's mask (worst person) and of the reference's faces
-(a face counts when 90 % of its ellipse is masked); and the IoU of both with easy-anon's
-reference mask of the quidditch photo. Models come from weights/cache.py (d2p-data models fetch /
+call per case, every case in turn on each image: CenterFace at full resolution and at 640 px
+long, YOLOv5s-seg at 640 and at 1280, the default (faces at 640 px, persons at 640, the zoom
+pass with persons at 1280 and faces at full resolution on the tiles that need it), the default
+with faces at full resolution everywhere (`face_max_size: 0`, the previous default), the
+default without its zoom pass (`person_sizes: [640]`: what it loses), the zoom windows and
+tiles, and the reference (`zoom_pass: full`, `face_max_size: 0`: every pass over the whole
+image). Reported per image set: the median seconds per megapixel with its ratio to one
+YOLOv5s-seg pass at 640, and the whole set's ratio (the seconds all its images take, the
+median over the repeats): the judged figure, goal at most 2x.
+Recall of the default against the reference, per image: the share of the reference's masked
+pixels, of each reference person's mask (worst person) and of the reference's faces (a face
+counts when 90 % of its ellipse is masked); and the IoU of both with easy-anon's reference
+mask of the quidditch photo. Models come from weights/cache.py (d2p-data models fetch /
 export first).
 """
 
@@ -62,7 +63,7 @@ def main() -> None:
         "faces at full resolution": replace(opts, face_max_size=0),
         NO_ZOOM: replace(opts, person_sizes=(640,)),
         "zoom windows (zoom_pass: windows)": replace(opts, zoom_pass="windows"),
-        "zoom tiles (zoom_pass: tiles)": replace(opts, zoom_pass="tiles"),
+        "the default again (the run's noise)": replace(opts, zoom_pass="tiles"),
         "reference (every pass whole)": replace(opts, zoom_pass="full", face_max_size=0),
     }
     detectors = {name: Detectors(o) for name, o in configs.items()}
@@ -84,23 +85,15 @@ def main() -> None:
     )
     judged: dict[str, float] = {}
     for label, images in sets.items():
-        results = {}
-        for name, fn in cases.items():
-            fn(images[0])
-            per_mp = []
-            for _ in range(args.repeat):
-                for bgr in images:
-                    start = time.perf_counter()
-                    fn(bgr)
-                    per_mp.append((time.perf_counter() - start) / (bgr.shape[0] * bgr.shape[1] / 1e6))
-            results[name] = float(np.median(per_mp))
-        base = results["persons (YOLOv5s-seg @640)"]
+        results = timed(cases, images, args.repeat)
+        base, base_set = results["persons (YOLOv5s-seg @640)"]
         mp = [b.shape[0] * b.shape[1] / 1e6 for b in images]
         print(f"\n{label}: {len(images)} images, {min(mp):.2f}-{max(mp):.2f} MP, {args.repeat} repeats")
-        print(f"{'case':38s} {'s/MP':>7s} {'vs YOLO@640':>12s}")
-        for name, value in results.items():
-            print(f"{name:38s} {value:7.2f} {value / base:12.2f}")
-        judged[label] = results["default"] / base
+        print(f"{'case':38s} {'s/MP':>7s} {'vs YOLO@640':>12s} {'whole set':>10s}")
+        for name, (value, whole) in results.items():
+            print(f"{name:38s} {value:7.2f} {value / base:12.2f} {whole / base_set:9.2f}x")
+        judged[label] = results["default"][1] / base_set
+        ratio = {name: whole / base_set for name, (_, whole) in results.items()}
         print("recall of the default against the reference, per image:")
         print(f"{'image':24s} {'masked':>7s} {'ref':>7s} {'pixels':>7s} {'persons':>8s} {'faces':>7s}")
         variants = [n for n in configs if n != "reference (every pass whole)"]
@@ -123,7 +116,7 @@ def main() -> None:
             people = [q for _, q, _, _ in shares[n] if q is not None]
             found, total = sum(f for _, _, f, _ in shares[n]), sum(t for _, _, _, t in shares[n])
             print(
-                f"  {n:38s} {results[n] / base:5.2f}x  pixels {min(pixels):.3f} / {np.mean(pixels):.3f}, "
+                f"  {n:38s} {ratio[n]:5.2f}x  pixels {min(pixels):.3f} / {np.mean(pixels):.3f}, "
                 f"person {min(people) if people else float('nan'):.3f}, faces {found}/{total}"
             )
     quidditch = args.data / "people" / "quidditch_vancouver.jpg"
@@ -135,9 +128,37 @@ def main() -> None:
         mask, _ = anonymise_image(bgr, detectors[name], o)
         print(f"quidditch IoU with easy-anon, {name}: {(mask & reference).sum() / (mask | reference).sum():.3f}")
     print(
-        "default / one YOLOv5s-seg pass at 640 (goal <= 2): "
+        "default / one YOLOv5s-seg pass at 640, the whole set's seconds (goal <= 2): "
         + ", ".join(f"{label} {ratio:.2f}x" for label, ratio in judged.items())
     )
+
+
+def timed(cases: dict, images: list[np.ndarray], repeat: int) -> dict[str, tuple[float, float]]:
+    """Per case, (the median over the images and repeats of seconds per megapixel, the median
+    over the repeats of the whole set's seconds per megapixel). The cases run in turn on each
+    image (after one warm-up call each), so a change of the machine's load during the run
+    weighs on every case alike, the baseline included; timed one case after another, the same
+    configuration measured twice differed by 1.5x on a shared machine. The whole set's figure is
+    what anonymising those images costs; the per-image median of a set where some images need
+    the zoom pass and some do not falls between the two groups (the same configuration twice:
+    2.16x and 2.61x)."""
+    for fn in cases.values():
+        fn(images[0])
+    per_mp: dict[str, list[float]] = {name: [] for name in cases}
+    whole: dict[str, list[float]] = {name: [] for name in cases}
+    megapixels = sum(bgr.shape[0] * bgr.shape[1] for bgr in images) / 1e6
+    for _ in range(repeat):
+        seconds = dict.fromkeys(cases, 0.0)
+        for bgr in images:
+            for name, fn in cases.items():
+                start = time.perf_counter()
+                fn(bgr)
+                took = time.perf_counter() - start
+                seconds[name] += took
+                per_mp[name].append(took / (bgr.shape[0] * bgr.shape[1] / 1e6))
+        for name in cases:
+            whole[name].append(seconds[name] / megapixels)
+    return {name: (float(np.median(per_mp[name])), float(np.median(whole[name]))) for name in cases}
 
 
 def coverage(mask: np.ndarray, reference: np.ndarray, regions) -> tuple:

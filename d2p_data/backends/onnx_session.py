@@ -54,4 +54,11 @@ def session(
     # layer took 2.5x the time of the others on a sacre_coeur pair), and x86 arithmetic on
     # subnormals is ~100x slower. Values below 1.2e-38 change no match (tested) and no mask.
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    # No busy-waiting after a run: each session owns a pool of intra-op threads that spins
+    # for a while when a run ends, and a pipeline runs several sessions in turn (YOLO then
+    # CenterFace on every image, LightGlue's stage graphs on every pair), whose threads then
+    # share the cores with the last one's spinning. YOLOv5s-seg then CenterFace on a 1080p
+    # frame, 2 cores: 0.177 s spinning, 0.109 s stopped after each run (0.115 s never spinning,
+    # which also slows each run's own operators).
+    options.add_session_config_entry("session.force_spinning_stop", "1")
     return ort.InferenceSession(model_bytes if model_bytes is not None else str(path), options, providers=chosen)

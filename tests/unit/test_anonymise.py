@@ -447,8 +447,15 @@ def test_zoom_tiles_that_would_cost_more_than_the_whole_image_give_the_whole_ima
     h, w = shape = (1080, 1920)
     corners = [_person((x, y, x + 20, y + 60)) for x in (100, 1700) for y in (100, 900)]
     assert zoom_tiles(corners, [], shape, 640, 2.0) == [(0, 0, w, h)]
-    # two tiles (two corners) cost less than the whole image: the tiles, not the image
-    assert len(zoom_tiles(corners[:2], [], shape, 640, 2.0)) == 2
+    # two diagonal tiles cost less than the whole image and than the box around both: the tiles
+    diagonal = zoom_tiles([corners[0], corners[3]], [], shape, 640, 2.0)
+    assert len(diagonal) == 2 and sum((x2 - x1) * (y2 - y1) for x1, y1, x2, y2 in diagonal) < w * h
+    # two tiles of one column overlap: the one box around both, which costs less than the two
+    column = zoom_tiles(corners[:2], [], shape, 640, 2.0)
+    assert len(column) == 1
+    x1, y1, x2, y2 = column[0]
+    assert (y1, y2) == (0, h) and x1 == 0 and x2 < w
+    assert (x2 - x1) * (y2 - y1) < sum((b[2] - b[0]) * (b[3] - b[1]) for b in diagonal)
 
 
 class _FakeFaces:

@@ -8,6 +8,7 @@ import shutil
 import pytest
 
 from d2p_data.names import is_safe, safe_stem, safe_stems
+from support.reference_export import reference_scenes
 
 
 def test_safe_names_keep_safe_ones_and_fix_the_rest():
@@ -25,7 +26,6 @@ def test_safe_names_keep_safe_ones_and_fix_the_rest():
 @pytest.mark.realdata
 def test_awkward_names_go_through_ingest_export_and_the_evaluator(eval_cli, shared_data, tmp_path, cli):
     pytest.importorskip("poselib")
-    from test_pairs_package import reference_scenes
     from typer.testing import CliRunner
 
     from d2p_eval.cli import app as eval_app

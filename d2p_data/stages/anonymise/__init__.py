@@ -50,7 +50,7 @@ from .regions import SceneImage, apply_fill, decide_scene, final_mask
 from .review import write_contact_sheet
 
 log = get_logger(__name__)
-VERSION = 3
+VERSION = 4  # 4: neighbouring zoom tiles run as the one box around both
 
 __all__ = ["BACKENDS", "DETECTOR_MODELS", "VERSION", "AnonymiseOptions", "check_models", "outputs", "run"]
 

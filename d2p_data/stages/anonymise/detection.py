@@ -129,8 +129,8 @@ def zoom_tiles(
     """The tiles of a zoom x zoom grid (overlapping by TILE_OVERLAP) that hold a reason to look
     closer: a small person of the first pass, a weak candidate of it (under the threshold), or
     a face outside every person it found (someone the person pass missed). An image without
-    any costs no second pass at all; tiles that together cost more than the whole image give
-    the whole image."""
+    any costs no second pass at all; neighbouring tiles whose enclosing box costs less than the
+    two are that box; tiles that together cost more than the whole image give the whole image."""
     h, w = shape
     spots = [(x, y) for x, y, _ in look_closer(found, weak, shape, base)]
     if not spots or zoom <= 1:
@@ -147,7 +147,10 @@ def zoom_tiles(
             y2 = min(h, y1 + int(th * (1 + TILE_OVERLAP)))
             if any(x1 <= x < x2 and y1 <= y < y2 for x, y in spots):
                 tiles.append((x1, y1, x2, y2))
-    # the tiles overlap: when they would cost more than the whole image, it is cheaper to run that
+    # the tiles overlap: two neighbours of a row or column cost less as the one box around both
+    # (their overlap is seen once), and when they would cost more than the whole image, it is
+    # cheaper to run that
+    tiles = _merged(tiles)
     if sum((x2 - x1) * (y2 - y1) for x1, y1, x2, y2 in tiles) >= w * h:
         return [(0, 0, w, h)]
     return tiles
