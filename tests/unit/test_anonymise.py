@@ -153,6 +153,26 @@ def test_a_person_in_front_of_the_statue_is_masked_whatever_the_statue_behind():
     ].all()
 
 
+def test_a_passer_by_whose_box_holds_statue_points_is_not_the_statue():
+    """Someone beside and partly in front of the statue in an ordinary view: the visible edge of
+    the statue inside their box gives them enough points of their own to be linked to the statue
+    by shared points (as 15 did in a pasted-people orbit), but the statue's silhouette does not
+    cover them: masked, while the statue's own detection in that view is kept."""
+    scene = _statue_scene()
+    body = (70, 20, 96, 90)  # the passer-by's own silhouette hides the statue's points behind it
+    scene.occlude(4, body)
+    walker = _person((56, 20, 96, 90))  # the box also holds the statue's visible strip x 56-70
+    detections = {k: [_on_statue(k)] for k in range(5)}
+    detections[4].append(walker)
+    images = scene.decide(detections)
+    assert walker.points >= OPTS.statue_min_points and walker.object is not None, walker.record()
+    assert walker.kept is None and "not that object here" in walker.rule, walker.record()
+    statue = images[4].regions[0]
+    assert statue.kept == "static", statue.record()
+    mask = final_mask(images[4].regions, SHAPE, OPTS)
+    assert mask[20:90, 70:96].all()
+
+
 def test_an_unregistered_view_has_no_geometry_and_stays_masked():
     scene = _statue_scene()
     scene.thin(4, 15)

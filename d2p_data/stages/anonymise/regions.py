@@ -244,9 +244,39 @@ def decide_scene(images: list[SceneImage], opts: AnonymiseOptions) -> None:
         for _, r in members:
             r.object, r.rule = number, rule
             r.kept = "static" if static else None
+    _confirm_members(images, objects)
     _join_seen_objects(images, objects)
     for im in images:
         _covered_and_faces(im)
+
+
+def _confirm_members(images: list[SceneImage], objects: list[list[tuple[int, Region]]]) -> None:
+    """A detection linked into a static object by shared points is kept only where it is that
+    object in its own view by the join rule (_joins: the points the object's other detections
+    established project into it, are seen here as this view sees its other points, and their
+    silhouette covers it). Shared points alone also link a passer-by standing in front of the
+    statue, whose box holds the statue's points around them: with 15 such points in one view of
+    the pasted-people orbit (the rule's least), one was kept with the statue. The view's own count
+    is evidence, not a gate, both ways. A view without geometry keeps the object's decision."""
+    for members in objects:
+        if not members or members[0][1].kept != "static":  # the object's decision, before any member's
+            continue
+        for k, r in members:
+            im = images[k]
+            if im.projected is None or not len(im.projected.ids):
+                continue
+            others = [q.point_ids for j, q in members if j != k]
+            if not others:
+                continue
+            ids = np.unique(np.concatenate(others))
+            rate = len(np.unique(im.points.ids)) / max(len(np.unique(im.projected.ids)), 1)
+            if _joins(r, im, ids, set(im.points.ids.tolist()), rate) is None:
+                r.kept = None
+                r.rule = (
+                    f"masked: linked to static object {r.object} by shared points, but not that object here (its "
+                    "points from the other views do not project into it as visible as the view's others, or their "
+                    "silhouette does not cover it)"
+                )
 
 
 # A detection joins a static object established from the other views (_join_seen_objects) when
@@ -266,7 +296,7 @@ def _join_seen_objects(images: list[SceneImage], objects: list[list[tuple[int, R
     sees them as it sees its other points (someone standing in front of a statue hides them).
     The view's own count is evidence, not a gate. Without geometry (an unregistered view, an
     object seen in one image only) nothing joins: fail closed."""
-    static = [m for m in objects if m and m[0][1].kept == "static" and len({k for k, _ in m}) >= 2]
+    static = [m for m in objects if any(r.kept == "static" for _, r in m) and len({k for k, _ in m}) >= 2]
     if not static:
         return
     object_points = [np.unique(np.concatenate([r.point_ids for _, r in m])) for m in static]
