@@ -9,11 +9,12 @@ call per case, every case in turn on each image: CenterFace at full resolution a
 long, YOLOv5s-seg at 640 and at 1280, the default (faces at 640 px, persons at 640, the zoom
 pass with persons at 1280 and faces at full resolution on the tiles that need it), the default
 with faces at full resolution everywhere (`face_max_size: 0`, the previous default), the
-default without its zoom pass (`person_sizes: [640]`: what it loses), the zoom windows and
-tiles, and the reference (`zoom_pass: full`, `face_max_size: 0`: every pass over the whole
-image). Reported per image set: the median seconds per megapixel with its ratio to one
-YOLOv5s-seg pass at 640, and the whole set's ratio (the seconds all its images take, the
-median over the repeats): the judged figure, goal at most 2x.
+default without its zoom pass (`person_sizes: [640]`: what it loses), the zoom windows, the
+default timed a second time (the run's spread), and the reference (`zoom_pass: full`,
+`face_max_size: 0`: every pass over the whole image). Reported per image set: the median
+seconds per megapixel with its ratio to one YOLOv5s-seg pass at 640, and the whole set's ratio
+(the seconds all its images take, the median over the repeats): the judged figure, goal at
+most 2x.
 Recall of the default against the reference, per image: the share of the reference's masked
 pixels, of each reference person's mask (worst person) and of the reference's faces (a face
 counts when 90 % of its ellipse is masked); and the IoU of both with easy-anon's reference

@@ -218,13 +218,18 @@ def _seen_only(covariance: np.ndarray, seen: np.ndarray, prior: float) -> np.nda
     return out
 
 
+def _rounded(shift) -> tuple[float, float]:
+    """A point as it is tried and recorded: to a thousandth of a pixel (+ 0.0: never a -0.0)."""
+    return tuple(round(float(v), 3) + 0.0 for v in shift)
+
+
 def _candidates(fitted, mean) -> list[tuple[float, float]]:
     """The points tried, the normals' product first: it is the answer where the adjustment is as
     linear as its covariance assumes; the fit itself, each coordinate of both alone (the other at
     the centre) and the centre are the answers where it is not (a coordinate the images hardly
     see can wander hundreds of pixels, trading against the distortion and the focal length)."""
-    fx, fy = (round(float(v), 3) + 0.0 for v in fitted)  # + 0.0: never a -0.0 in the record
-    mx, my = (round(float(v), 3) + 0.0 for v in mean)
+    fx, fy = _rounded(fitted)
+    mx, my = _rounded(mean)
     out: list[tuple[float, float]] = []
     for c in ((mx, my), (fx, fy), (fx, 0.0), (mx, 0.0), (0.0, fy), (0.0, my), (0.0, 0.0)):
         if c not in out:
@@ -249,7 +254,7 @@ def _most_probable(
     evaluated: dict[tuple[float, float], tuple[float, object]] = {}
 
     def objective(shift: tuple[float, float]) -> float:
-        shift = tuple(round(float(v), 3) + 0.0 for v in shift)  # + 0.0: never a -0.0 in the record
+        shift = _rounded(shift)
         if shift not in evaluated:
             model = colmap.adjusted_at_principal_point(
                 recon, shift, refine_focal=refine_focal, refine_extra=refine_extra
@@ -292,22 +297,22 @@ def _conditional_fit(
     out = np.array(covariance, dtype=np.float64)
     if seen.sum() != 1:
         return centre, out
-    for axis in np.flatnonzero(seen):
-        other = 1 - axis
-        line = sorted(
-            (abs(c[axis] - at[axis]), c[axis], v - (c[0] ** 2 + c[1] ** 2) / prior**2)
-            for c, v in evaluated.items()
-            if c[other] == at[other]
-        )[:3]
-        if len(line) < 3:
-            continue
-        xs = np.array([p[1] for p in line])
-        a, b, _ = np.polyfit(xs - at[axis], [p[2] for p in line], 2)
-        if not (a > 0 and np.isfinite(a) and np.isfinite(b)):
-            continue
-        centre[axis] = at[axis] - b / (2 * a)
-        out[axis, :] = out[:, axis] = 0.0
-        out[axis, axis] = 1.0 / a + systematic_var
+    axis = int(np.flatnonzero(seen)[0])
+    other = 1 - axis
+    line = sorted(
+        (abs(c[axis] - at[axis]), c[axis], v - (c[0] ** 2 + c[1] ** 2) / prior**2)
+        for c, v in evaluated.items()
+        if c[other] == at[other]
+    )[:3]
+    if len(line) < 3:
+        return centre, out
+    xs = np.array([p[1] for p in line])
+    a, b, _ = np.polyfit(xs - at[axis], [p[2] for p in line], 2)
+    if not (a > 0 and np.isfinite(a) and np.isfinite(b)):
+        return centre, out
+    centre[axis] = at[axis] - b / (2 * a)
+    out[axis, :] = out[:, axis] = 0.0
+    out[axis, axis] = 1.0 / a + systematic_var
     return centre, out
 
 
@@ -318,7 +323,7 @@ def _parabolic_step(objective, best: tuple[float, float], axis: int, step: float
     def moved(by: float) -> tuple[float, float]:
         out = list(best)
         out[axis] += by
-        return tuple(round(v, 3) + 0.0 for v in out)
+        return _rounded(out)
 
     f0, below, above = objective(best), objective(moved(-step)), objective(moved(step))
     points = [(f0, best), (below, moved(-step)), (above, moved(step))]

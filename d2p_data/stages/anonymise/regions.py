@@ -258,19 +258,15 @@ def _confirm_members(images: list[SceneImage], objects: list[list[tuple[int, Reg
     statue, whose box holds the statue's points around them: with 15 such points in one view of
     the pasted-people orbit (the rule's least), one was kept with the statue. The view's own count
     is evidence, not a gate, both ways. A view without geometry keeps the object's decision."""
+    views = {k: _visibility(im) for k, im in enumerate(images) if im.projected is not None and len(im.projected.ids)}
     for members in objects:
         if not members or members[0][1].kept != "static":  # the object's decision, before any member's
             continue
         for k, r in members:
-            im = images[k]
-            if im.projected is None or not len(im.projected.ids):
-                continue
             others = [q.point_ids for j, q in members if j != k]
-            if not others:
+            if k not in views or not others:
                 continue
-            ids = np.unique(np.concatenate(others))
-            rate = len(np.unique(im.points.ids)) / max(len(np.unique(im.projected.ids)), 1)
-            if _joins(r, im, ids, set(im.points.ids.tolist()), rate) is None:
+            if _joins(r, images[k], np.unique(np.concatenate(others)), *views[k]) is None:
                 r.kept = None
                 r.rule = (
                     f"masked: linked to static object {r.object} by shared points, but not that object here (its "
@@ -303,8 +299,7 @@ def _join_seen_objects(images: list[SceneImage], objects: list[list[tuple[int, R
     for k, im in enumerate(images):
         if im.projected is None or not len(im.projected.ids):
             continue
-        rate = len(np.unique(im.points.ids)) / max(len(np.unique(im.projected.ids)), 1)
-        observed = set(im.points.ids.tolist())
+        observed, rate = _visibility(im)
         for r in im.regions:
             if r.kind != "person" or r.kept or r.object is not None:
                 continue
@@ -315,6 +310,12 @@ def _join_seen_objects(images: list[SceneImage], objects: list[list[tuple[int, R
                 if joined:
                     r.object, r.kept, r.rule = members[0][1].object, "static", joined
                     break
+
+
+def _visibility(im: SceneImage) -> tuple[set, float]:
+    """The points a registered view observes, and the share of the model's points projecting
+    into it that it observes (what _joins compares a region's rate with)."""
+    return set(im.points.ids.tolist()), len(np.unique(im.points.ids)) / max(len(np.unique(im.projected.ids)), 1)
 
 
 def _joins(r: Region, im: SceneImage, ids: np.ndarray, observed: set, rate: float) -> str | None:

@@ -96,7 +96,7 @@ def map_with_focal_search(
     with progress_bar(desc="sfm focal search", total=MAX_CANDIDATES, unit="focal") as bar:
 
         def evaluate(focal: float) -> Candidate:
-            scratch.mkdir(parents=True, exist_ok=True)
+            scratch.mkdir()  # made here (the last candidate's was removed): only it is removed below
             try:
                 copy = scratch / "database.db"
                 colmap.calibrated_copy(database, copy, camera_model, focal)
