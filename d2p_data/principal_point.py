@@ -20,8 +20,11 @@ shared by the scene):
   cost over its residual variance plus the prior's) is refined by parabolic steps along each
   seen coordinate, and the mode is published. Where one coordinate is the prior's, the images'
   answer for the other is the vertex of their cost along it with the first held (not the free
-  fit, in which both moved): its standard deviation and its disagreement with the prior come
-  from there (_conditional_fit). `determined_by` names,
+  fit, in which both moved): its standard deviation comes from there (_conditional_fit), times
+  the images' spread: the cluster-robust variance of their answer with the cost split by track
+  over the curvature's (_Search.spread), by which their likelihood is also tempered before the
+  mode is sought again. How far the images and the prior disagree is recorded, and scales
+  nothing (each is measured or sourced). `determined_by` names,
   per coordinate, which of the two is the tighter; `weakly_determined` says that the prior is,
   for at least one;
 - **held at the centre, and said to be weakly determined**, where the adjustment's covariance
@@ -32,10 +35,12 @@ shared by the scene):
   (`sfm.rendered`, a synthetic scene): a renderer puts it there.
 
 The prior is a stated model of real cameras, not a constant fitted on the scenes it is judged
-on: each coordinate of a camera's optical centre lies off the image centre by a zero-mean normal
-offset whose standard deviation is a fraction of the image's long side, the root mean square of
-the offsets of the calibrated devices in CALIBRATED_OFFSETS (published calibration files of
-public datasets; neither the shared real scenes nor any rendered geometry is among them).
+on: each coordinate of a camera's optical centre lies off the image centre by a zero-mean
+normal offset whose standard deviation is what the calibrated devices in CALIBRATED_OFFSETS
+(published calibration files of public datasets; neither the shared real scenes nor any rendered
+geometry is among them) predict for a new camera: the root mean square of their offsets, a
+fraction of the image's long side, widened by its own uncertainty from so few samples
+(PRIOR_DOF).
 
 The point's standard deviation (x, y) goes into every pair's error bar as a tilt of every
 camera (d2p_data/error_bars.py); it is recorded in the gate's report and in scene.json, from
@@ -73,8 +78,17 @@ def _offset_fractions() -> list[float]:
     return out
 
 
-# The prior's standard deviation per coordinate (about 1.35 % of the long side).
+# The prior's scale per coordinate (about 1.35 % of the long side): the root mean square of the
+# calibrated offsets.
 PRIOR_SIGMA_FRACTION = math.sqrt(sum(v * v for v in _offset_fractions()) / len(_offset_fractions()))
+# Its degrees of freedom. A scale measured on eight coordinates is itself uncertain: a new
+# camera's offset is then Student-t with as many degrees of freedom (the predictive of a
+# zero-mean normal whose variance is known only from those samples, under Jeffreys' prior on
+# it), whose standard deviation is the scale x sqrt(nu / (nu - 2)), 1.15x for eight. The prior
+# is the normal of that standard deviation: with the Student-t itself (its tails the images
+# win in) the posterior's mean follows a free fit that wanders (a narrow-field ring's x +65 px
+# with y at +371, for a true +19), and the search from it lost the mode (x +11.5 +- 12 px).
+PRIOR_DOF = len(_offset_fractions())
 # How far a shared keypoint displacement of s px moves the fitted point, in units of s. Measured
 # against calibrated principal points: SIFT (s = 1 px) 2.1 px off on fountain-P11, 0.4 on
 # Herz-Jesu-P8 with covariance sigmas of 0.6-0.7 px; ALIKED at 1024 px on 1536 (s = 2.25 px)
@@ -83,7 +97,9 @@ SYSTEMATIC_FACTOR = 2.0
 
 
 def prior_sigma_px(width: int, height: int) -> float:
-    return PRIOR_SIGMA_FRACTION * max(width, height)
+    """The prior's standard deviation per coordinate (px): the Student-t predictive's, the
+    calibrated scale (PRIOR_SIGMA_FRACTION of the long side) x sqrt(nu / (nu - 2))."""
+    return PRIOR_SIGMA_FRACTION * max(width, height) * math.sqrt(PRIOR_DOF / (PRIOR_DOF - 2))
 
 
 def combine(shift_px, covariance_px, prior_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -141,32 +157,43 @@ def decide(
             "reason": "the images do not determine it (the adjustment's covariance of the intrinsics is singular): "
             f"held at the centre with the {prior:.2f} px it is assumed to",
         }
-    measured_cov = np.asarray(fit.covariance_px) + (SYSTEMATIC_FACTOR * systematic_px) ** 2 * np.eye(2)
+    systematic_var = (SYSTEMATIC_FACTOR * systematic_px) ** 2
+    measured_cov = np.asarray(fit.covariance_px) + systematic_var * np.eye(2)
     measured_sigma = np.sqrt(np.diag(measured_cov))
     by = ["images" if v < prior else "prior" for v in measured_sigma]
     seen = np.array([b == "images" for b in by])
     fitted = np.where(seen, np.asarray(fit.shift_px, dtype=np.float64), 0.0)
     mean, _ = combine(fitted, _seen_only(measured_cov, seen, prior), prior)
-    model, shift, evaluated = _most_probable(
-        recon,
-        fit,
-        fitted,
-        mean,
-        prior,
-        np.where(seen, measured_sigma, 0.0),
-        refine_focal=refine_focal,
-        refine_extra=refine_extra,
-    )
+    search = _Search(recon, fit, prior, refine_focal=refine_focal, refine_extra=refine_extra)
+    steps = np.where(seen, measured_sigma, 0.0)
+    shift = search.most_probable(_candidates(fitted, mean), steps)
+    # how much wider the images' answer is than their cost's curvature says, measured where it
+    # is published; their likelihood is tempered by it and the mode sought again from the best
+    # point tried, by one step of the finer width (the tempered mode lies within a standard
+    # deviation of the first, towards the prior: the step's vertex reaches two steps)
+    spread = search.spread(shift, seen, steps)
+    weight = 1.0 / float(max(spread))
+    if weight < 1.0:
+        shift = search.most_probable([], steps * np.sqrt(spread), weight, fractions=REFINE_STEPS[-1:])
+    else:
+        shift = search.best(weight)
     # the images' own answer where the point is published: from the objective's true shape
     # along each seen coordinate, the others held where they are; the fit's where that is flat
+    images = {c: v for c, (v, _) in search.tried.items()}
     images_at, images_cov = _conditional_fit(
-        evaluated, shift, seen, prior, fitted, measured_cov, (SYSTEMATIC_FACTOR * systematic_px) ** 2
+        images,
+        shift,
+        seen,
+        fitted,
+        np.asarray(fit.covariance_px) / weight + systematic_var * np.eye(2),
+        systematic_var,
+        weight,
     )
     _, covariance = combine(images_at, _seen_only(images_cov, seen, prior), prior)
-    scale = disagreement(images_at, images_cov, seen, prior)
-    sigma = np.sqrt(np.diag(covariance)) * np.where(seen, scale, 1.0)  # the prior's own coordinates as they are
-    tried = [{"shift_px": list(c), "objective": round(v, 3)} for c, v in evaluated.items()]
-    return model, {
+    sigma = np.sqrt(np.diag(covariance))
+    chi = disagreement(images_at, images_cov, seen, prior)
+    tried = [{"shift_px": list(c), "objective": round(search.objective(c, weight), 3)} for c in search.tried]
+    return search.tried[shift][1], {
         **record,
         "refined": True,
         "fitted_shift_px": [round(v, 3) for v in fit.shift_px],
@@ -174,33 +201,30 @@ def decide(
         "conditional_shift_px": [round(float(v), 3) + 0.0 for v in images_at],
         "conditional_sigma_px": [round(float(v), 4) for v in np.sqrt(np.diag(images_cov))],
         "covariance_sigma_px": [round(v, 4) for v in fit.sigma_px],
+        "images_spread": [round(float(v), 4) for v in spread],
         "systematic_px": round(systematic_px, 4),
         "shift_px": list(shift),
         "sigma_px": [round(float(v), 4) for v in sigma],
         "determined_by": by,
         "weakly_determined": "prior" in by,
-        "disagreement": round(scale, 4),
+        "disagreement": round(chi, 4),
         "candidates": tried,
-        "reason": _reason(shift, sigma, measured_sigma, prior, scale),
+        "reason": _reason(shift, sigma, measured_sigma, prior, chi),
     }
 
 
 def disagreement(fitted, covariance: np.ndarray, seen: np.ndarray, prior: float) -> float:
-    """The scale factor of two measurements that disagree (the Particle Data Group's rule for
-    averaging inconsistent measurements): sqrt(chi^2 / dof) of the fit's seen coordinates against
-    the prior, through the sum of their covariances, where it exceeds 1; else 1. Either the fit's
-    covariance or the prior is wrong for this camera, and which cannot be told from the two, so
-    the product's standard deviation is scaled by as much as they disagree. Rendered, a
-    narrow-field ring's x came out 65 +- 7.9 px for a true 19 px (its covariance blind to the
-    trade with the focal length and distortion): 5.6 sigma from the prior; a wide ring's point
-    0.1 px from the centre: agreeing, unscaled."""
+    """How far the images' answer and the prior disagree, in standard deviations: sqrt(chi^2 /
+    dof) of the seen coordinates against the prior, through the sum of their covariances; 0
+    where no coordinate is seen. Recorded, and said in the reason where above 1: a camera the
+    prior finds unlikely, or images less certain than their spread says. It scales nothing: the
+    images' spread is measured (_Search.spread), the prior is a model of real cameras."""
     index = np.flatnonzero(seen)
     if index.size == 0:
-        return 1.0
+        return 0.0
     d = np.asarray(fitted, dtype=np.float64)[index]
     total = np.asarray(covariance, dtype=np.float64)[np.ix_(index, index)] + prior**2 * np.eye(index.size)
-    chi2 = float(d @ np.linalg.solve(total, d))
-    return max(1.0, math.sqrt(chi2 / index.size))
+    return math.sqrt(float(d @ np.linalg.solve(total, d)) / index.size)
 
 
 def _seen_only(covariance: np.ndarray, seen: np.ndarray, prior: float) -> np.ndarray:
@@ -237,39 +261,96 @@ def _candidates(fitted, mean) -> list[tuple[float, float]]:
     return out
 
 
-def _most_probable(
-    recon, fit, fitted, mean, prior: float, steps_px: np.ndarray, *, refine_focal: bool, refine_extra: bool
-):
-    """(model, shift, {point tried: its objective}): the point of the highest posterior, each
-    point adjusted with it held there. The objective is -2 log of it: the adjustment's cost
-    above the free fit's over the residual variance (its true shape, however far from
-    quadratic: where a coordinate trades against the distortion, the cost of holding it says
-    so, not the covariance at the fit) plus the prior's |shift|^2 / prior^2. The best of
-    _candidates is then refined along each coordinate the images see (steps_px: its standard
-    deviation, 0 for the others) by parabolic steps: the candidates are points of the linear
-    answer, and where the cost is not quadratic the mode lies between them (rendered, a
-    narrow-field ring: the product at x +35.5 px, the mode at about +25, the truth +19.2)."""
-    noise = max(fit.residual_sigma_px, 1e-6) ** 2
-    floor = colmap.squared_error_sum(fit.model)
-    evaluated: dict[tuple[float, float], tuple[float, object]] = {}
+class _Search:
+    """The points tried, each adjusted with the principal point held there: its images' cost
+    (the adjustment's cost above the free fit's, over the residual variance: -2 log of their
+    likelihood, however far from quadratic; where a coordinate trades against the distortion,
+    the cost of holding it says so, not the covariance at the fit) and the adjusted model."""
 
-    def objective(shift: tuple[float, float]) -> float:
+    def __init__(self, recon, fit, prior: float, *, refine_focal: bool, refine_extra: bool):
+        self.recon, self.prior = recon, prior
+        self.refine = {"refine_focal": refine_focal, "refine_extra": refine_extra}
+        self.noise = max(fit.residual_sigma_px, 1e-6) ** 2
+        self.floor = colmap.squared_error_sum(fit.model)
+        self.tried: dict[tuple[float, float], tuple[float, object]] = {}
+        self._tracks: dict[tuple[float, float], np.ndarray] = {}
+
+    def images(self, shift) -> float:
         shift = _rounded(shift)
-        if shift not in evaluated:
-            model = colmap.adjusted_at_principal_point(
-                recon, shift, refine_focal=refine_focal, refine_extra=refine_extra
-            )
-            images = max(colmap.squared_error_sum(model) - floor, 0.0) / noise
-            evaluated[shift] = (images + (shift[0] ** 2 + shift[1] ** 2) / prior**2, model)
-        return evaluated[shift][0]
+        if shift not in self.tried:
+            model = colmap.adjusted_at_principal_point(self.recon, shift, **self.refine)
+            self.tried[shift] = (max(colmap.squared_error_sum(model) - self.floor, 0.0) / self.noise, model)
+        return self.tried[shift][0]
 
-    for shift in _candidates(fitted, mean):
-        objective(shift)
-    best = min(evaluated, key=lambda c: evaluated[c][0])  # the first of equals: the candidates' order
-    for fraction in REFINE_STEPS:
-        for axis in np.flatnonzero(np.asarray(steps_px) > 0):
-            best = _parabolic_step(objective, best, int(axis), fraction * float(steps_px[axis]))
-    return evaluated[best][1], best, {c: v for c, (v, _) in evaluated.items()}
+    def objective(self, shift, weight: float = 1.0) -> float:
+        """-2 log of the posterior: the images' cost, tempered by `weight` (1 / their spread), plus
+        the prior's |shift|^2 / prior^2."""
+        shift = _rounded(shift)
+        return weight * self.images(shift) + (shift[0] ** 2 + shift[1] ** 2) / self.prior**2
+
+    def best(self, weight: float = 1.0) -> tuple[float, float]:
+        """The point of the lowest objective tried (the first of equals: the order they were tried)."""
+        return min(self.tried, key=lambda c: self.objective(c, weight))
+
+    def most_probable(
+        self, candidates, steps_px: np.ndarray, weight: float = 1.0, fractions=None
+    ) -> tuple[float, float]:
+        """The mode: the best of the candidates and every point tried before, refined along each
+        coordinate the images see (steps_px: its standard deviation, 0 for the others) by
+        parabolic steps (`fractions` of it wide, REFINE_STEPS by default). The candidates are
+        points of the linear answer; where the cost is not quadratic the mode lies between them
+        (rendered, a narrow-field ring: the product at x +35.5 px, the mode at about +25, the
+        truth +19.2)."""
+        for shift in candidates:
+            self.images(shift)
+        best = self.best(weight)
+        for fraction in REFINE_STEPS if fractions is None else fractions:
+            for axis in np.flatnonzero(np.asarray(steps_px) > 0):
+                best = _parabolic_step(
+                    lambda s: self.objective(s, weight), best, int(axis), fraction * float(steps_px[axis])
+                )
+        return best
+
+    def tracks(self, shift) -> np.ndarray:
+        """A point tried: its cost per track (points in id order), over the residual variance."""
+        shift = _rounded(shift)
+        if shift not in self._tracks:
+            self.images(shift)
+            by_point = colmap.squared_errors_by_point(self.tried[shift][1])
+            self._tracks[shift] = np.array([by_point[k] for k in sorted(by_point)]) / self.noise
+        return self._tracks[shift]
+
+    def spread(self, at, seen: np.ndarray, steps_px: np.ndarray) -> np.ndarray:
+        """Per coordinate, the variance of the images' answer along it, the cluster-robust
+        ("sandwich") estimate with the cost split by track, over the variance the cost's
+        curvature gives (which assumes every observation's error independent); at least 1, and
+        1 for a coordinate the images do not see. The observations of one point share an error
+        (its patch's localisation bias, seen alike from neighbouring views), which the curvature
+        counts as many independent ones: rendered rings, 1.1-1.5x wider in standard deviation
+        (benchmarks/principal_point_probe.py). Measured on the three points tried nearest `at`
+        along the coordinate, `at` and a last refinement step either side among them."""
+        at = _rounded(at)
+        out = np.ones(2)
+        for axis in np.flatnonzero(seen):
+            axis, other = int(axis), 1 - int(axis)
+            step = REFINE_STEPS[-1] * float(steps_px[axis])
+            for by in (-step, step):
+                moved = list(at)
+                moved[axis] += by
+                self.images(moved)
+            line = sorted((abs(c[axis] - at[axis]), c) for c in self.tried if c[other] == at[other])[:3]
+            xs = np.array([c[axis] - at[axis] for _, c in line])
+            costs = np.array([self.tracks(c) for _, c in line])
+            if len({round(x, 3) for x in xs}) < 3:
+                continue
+            a_j, b_j, _ = np.polyfit(xs, costs, 2)
+            a = float(np.sum(a_j))
+            if not (a > 0 and math.isfinite(a)):
+                continue
+            vertex = -float(np.sum(b_j)) / (2 * a)
+            scores = 2 * a_j * vertex + b_j  # each track's slope of the cost at the vertex
+            out[axis] = max(1.0, float(np.sum(scores**2)) / (4 * a))
+        return out
 
 
 # The refinement's steps, in standard deviations of the coordinate: a first step across the
@@ -278,20 +359,20 @@ REFINE_STEPS = (1.0, 0.5)
 
 
 def _conditional_fit(
-    evaluated: dict, at, seen: np.ndarray, prior: float, fitted, covariance: np.ndarray, systematic_var: float
+    images: dict, at, seen: np.ndarray, fitted, covariance: np.ndarray, systematic_var: float, weight: float = 1.0
 ):
     """(the images' point, its covariance) where the point is published (`at`): per seen
     coordinate, the vertex and curvature of the parabola through the three points tried along
-    it nearest `at` (the others held at `at`), of the objective less its prior term, which is the
-    images' cost as a function of the point. The free fit is the images' answer where the cost
-    is quadratic and the other coordinate free; where that coordinate is held (unseen, at the
-    centre) or the cost is far from quadratic it is not (rendered, a narrow-field ring: x fitted
-    +65 +- 7.9 px with y wandering to +371; along x with y at the centre, the images' cost has
-    its vertex at about +30, 3 px wide: the prior and the images disagree by 3, not 5.6, sigma).
-    Where both are seen, the free fit is the images' joint answer (and its covariance their
-    marginal one) and is kept; so is it for a seen coordinate whose three points are not on a
-    parabola opening upwards. `covariance` is the fit's with the systematic displacement's
-    variance (`systematic_var`, px^2) added; a coordinate's variance from its cost gets it too."""
+    it nearest `at` (the others held at `at`) of the images' cost (`images`: point -> cost),
+    the curvature's variance over `weight` (their spread) plus the systematic displacement's
+    (`systematic_var`, px^2). The free fit is the images' answer where the cost is quadratic and
+    the other coordinate free; where that coordinate is held (unseen, at the centre) or the cost
+    is far from quadratic it is not (rendered, a narrow-field ring: x fitted +65 +- 7.9 px with
+    y wandering to +371; along x with y at the centre, the images' cost has its vertex at about
+    +31, 4 px wide). Where both are seen, the free fit is the images' joint answer and
+    `covariance` (the fit's, tempered and with the systematic share) their marginal one, and is
+    kept; so is it for a seen coordinate whose three points are not on a parabola opening
+    upwards."""
     at = tuple(float(v) for v in at)
     centre = np.where(seen, np.asarray(fitted, dtype=np.float64), 0.0)
     out = np.array(covariance, dtype=np.float64)
@@ -299,11 +380,7 @@ def _conditional_fit(
         return centre, out
     axis = int(np.flatnonzero(seen)[0])
     other = 1 - axis
-    line = sorted(
-        (abs(c[axis] - at[axis]), c[axis], v - (c[0] ** 2 + c[1] ** 2) / prior**2)
-        for c, v in evaluated.items()
-        if c[other] == at[other]
-    )[:3]
+    line = sorted((abs(c[axis] - at[axis]), c[axis], v) for c, v in images.items() if c[other] == at[other])[:3]
     if len(line) < 3:
         return centre, out
     xs = np.array([p[1] for p in line])
@@ -312,7 +389,7 @@ def _conditional_fit(
         return centre, out
     centre[axis] = at[axis] - b / (2 * a)
     out[axis, :] = out[:, axis] = 0.0
-    out[axis, axis] = 1.0 / a + systematic_var
+    out[axis, axis] = 1.0 / (a * weight) + systematic_var
     return centre, out
 
 
@@ -334,15 +411,15 @@ def _parabolic_step(objective, best: tuple[float, float], axis: int, step: float
     return min(points, key=lambda p: p[0])[1]
 
 
-def _reason(shift, sigma, measured_sigma, prior: float, scale: float = 1.0) -> str:
+def _reason(shift, sigma, measured_sigma, prior: float, chi: float = 0.0) -> str:
     parts = []
     for axis, moved, own, seen in zip("xy", shift, sigma, measured_sigma):
         source = "the images" if seen < prior else f"the {prior:.2f} px prior (the images: {seen:.2f} px)"
         parts.append(f"{axis} {moved:+.1f} +- {own:.2f} px, set by {source}")
-    if scale > 1.0:
+    if chi > 1.0:
         return (
-            f"placed from the centre where the images and the prior disagree ({scale:.1f} sigma; the sigmas "
-            "scaled by it): " + "; ".join(parts)
+            f"placed from the centre where the images and the prior disagree ({chi:.1f} sigma: a camera the "
+            "prior finds unlikely): " + "; ".join(parts)
         )
     return "placed from the centre where the images and the prior agree: " + "; ".join(parts)
 

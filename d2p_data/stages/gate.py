@@ -48,8 +48,10 @@ log = get_logger(__name__)
 # 5: the principal point refined where the images constrain it, its sigma in the error bars;
 # 6: the point combined with a sourced prior of real cameras, its sigma scaled where the two disagree;
 # 7: the point at the posterior's mode (refined between the candidates), the disagreement measured
-# against the images' cost along a seen coordinate with the other held
-VERSION = 7
+# against the images' cost along a seen coordinate with the other held;
+# 8: the images' spread measured by track (their likelihood tempered by it), the sigmas no longer
+# scaled by the disagreement with the prior, the prior widened by its own uncertainty (1.35 -> 1.56 %)
+VERSION = 8
 
 __all__ = ["VERSION", "GateOptions", "ErrorStats", "error_stats", "outputs", "run", "pose_uncertainty"]
 

@@ -105,18 +105,20 @@ def test_the_point_is_the_product_of_the_measurement_and_the_prior_per_coordinat
     assert blind[0] == pytest.approx(5.0 * 64 / 65)
 
 
-def test_a_fit_and_a_prior_that_disagree_scale_the_sigma_by_as_much():
-    """The Particle Data Group's rule: sqrt(chi^2 / dof) over the coordinates the images see,
-    where above 1. A fit 65 +- 7.9 px against a 8.6 px prior (a narrow ring's x) is 5.6 sigma
-    off; one that agrees, and a coordinate the images do not see, scale nothing."""
+def test_the_disagreement_with_the_prior_is_counted_in_sigmas():
+    """sqrt(chi^2 / dof) over the coordinates the images see, through the sum of both
+    covariances: a fit 65 +- 7.9 px against a 8.6 px prior (a narrow ring's x) is 5.6 sigma
+    off, one 3 px off a quarter of a sigma; nothing seen, nothing to disagree."""
     prior = 8.6
     cov = np.diag([7.9**2, 40.0**2])
     seen = np.array([True, False])
     assert principal_point.disagreement((65.0, 370.0), cov, seen, prior) == pytest.approx(
         65.0 / math.hypot(7.9, prior), rel=1e-9
     )
-    assert principal_point.disagreement((3.0, 370.0), cov, seen, prior) == 1.0
-    assert principal_point.disagreement((65.0, 370.0), cov, np.array([False, False]), prior) == 1.0
+    assert principal_point.disagreement((3.0, 370.0), cov, seen, prior) == pytest.approx(
+        3.0 / math.hypot(7.9, prior), rel=1e-9
+    )
+    assert principal_point.disagreement((65.0, 370.0), cov, np.array([False, False]), prior) == 0.0
     both = principal_point.disagreement((30.0, -30.0), np.diag([1.0, 1.0]), np.array([True, True]), prior)
     assert both == pytest.approx(math.sqrt((900 / (1 + prior**2)) * 2 / 2), rel=1e-9)
 
@@ -332,29 +334,94 @@ def test_the_most_probable_point_is_found_between_the_candidates():
 
 def test_the_images_answer_along_a_seen_coordinate_is_their_cost_with_the_other_held():
     """With y the prior's (held at the centre), the images' x is the vertex of their cost along
-    x (the objective less the prior's term), its variance the cost's curvature plus the
+    x, its variance the cost's curvature (over the weight their spread gives) plus the
     systematic share, and not the free fit (x +65 with y wandering): the narrow ring's case.
     Where both are seen the free fit and its covariance are kept."""
     prior, truth, width = 8.6, 31.0, 4.3
 
-    def objective(x):
-        return ((x - truth) / width) ** 2 + x**2 / prior**2
+    def cost(x):
+        return ((x - truth) / width) ** 2
 
-    evaluated = {(x, 0.0): objective(x) for x in (0.0, 20.0, 26.0, 28.0, 65.0)}
-    evaluated[(26.0, 5.0)] = 0.0  # another line: not on x's
+    images = {(x, 0.0): cost(x) for x in (0.0, 20.0, 26.0, 28.0, 65.0)}
+    images[(26.0, 5.0)] = 0.0  # another line: not on x's
     seen = np.array([True, False])
     fit_cov = np.array([[7.9**2, 70.0], [70.0, 40.0**2]])
-    at, cov = principal_point._conditional_fit(evaluated, (26.0, 0.0), seen, prior, (65.0, 370.0), fit_cov, 1.5)
+    at, cov = principal_point._conditional_fit(images, (26.0, 0.0), seen, (65.0, 370.0), fit_cov, 1.5)
     assert at[0] == pytest.approx(truth, abs=1e-6) and at[1] == 0.0
     assert cov[0, 0] == pytest.approx(width**2 + 1.5, rel=1e-6) and cov[0, 1] == cov[1, 0] == 0.0
     assert cov[1, 1] == fit_cov[1, 1]
     assert principal_point.disagreement(at, cov, seen, prior) == pytest.approx(
         truth / math.sqrt(width**2 + 1.5 + prior**2), rel=1e-6
     )
+    _, tempered = principal_point._conditional_fit(images, (26.0, 0.0), seen, (65.0, 370.0), fit_cov, 1.5, 0.5)
+    assert tempered[0, 0] == pytest.approx(2 * width**2 + 1.5, rel=1e-6)
     both, both_cov = principal_point._conditional_fit(
-        evaluated, (26.0, 0.0), np.array([True, True]), prior, (9.0, -7.0), fit_cov, 1.5
+        images, (26.0, 0.0), np.array([True, True]), (9.0, -7.0), fit_cov, 1.5
     )
     assert list(both) == [9.0, -7.0] and np.array_equal(both_cov, fit_cov)
     concave = {(x, 0.0): -(x**2) for x in (0.0, 1.0, 2.0)}
-    kept, kept_cov = principal_point._conditional_fit(concave, (1.0, 0.0), seen, prior, (65.0, 370.0), fit_cov, 1.5)
+    kept, kept_cov = principal_point._conditional_fit(concave, (1.0, 0.0), seen, (65.0, 370.0), fit_cov, 1.5)
     assert list(kept) == [65.0, 0.0] and np.array_equal(kept_cov, fit_cov)
+
+
+def test_the_cost_split_by_track_sums_to_the_whole_and_a_known_camera_is_put_in():
+    """The probe's two adapter helpers (benchmarks/principal_point_probe.py): the per-point costs
+    add up to the adjustment's cost, and a camera put in is the one asked for, poses untouched;
+    parameters of the wrong count are refused."""
+    exact, model = _offset_scene(8, 200, 5)
+    by_point = colmap.squared_errors_by_point(model)
+    assert set(by_point) == set(model.points3D)
+    assert math.isclose(sum(by_point.values()), colmap.squared_error_sum(model), rel_tol=1e-9)
+    assert colmap.squared_error_sum(exact) < 1e-12  # the exact observations: no error anywhere
+    camera = exact.cameras[1]
+    params = [float(camera.mean_focal_length()), camera.principal_point_x, camera.principal_point_y, 0.0]
+    before = (model.cameras[1].model_name, list(model.cameras[1].params))
+    held = colmap.with_camera(model, "SIMPLE_RADIAL", params)
+    put = held.cameras[1]
+    assert put.model_name == "SIMPLE_RADIAL" and list(put.params) == pytest.approx(params)
+    assert (model.cameras[1].model_name, list(model.cameras[1].params)) == before  # a copy: the model as it was
+    first = min(model.reg_image_ids())
+    assert np.allclose(held.image(first).cam_from_world().matrix(), model.image(first).cam_from_world().matrix())
+    with pytest.raises(ValueError, match="takes 4 parameters"):
+        colmap.with_camera(model, "SIMPLE_RADIAL", params[:3])
+
+
+def _spread(model) -> np.ndarray:
+    fit = colmap.principal_point_fit(model, refine_focal=True, refine_extra=True)
+    search = principal_point._Search(model, fit, 8.6, refine_focal=True, refine_extra=True)
+    at = principal_point._rounded(fit.shift_px)
+    search.images(at)
+    return search.spread(at, np.array([True, True]), np.array(fit.sigma_px))
+
+
+def test_the_images_spread_is_one_for_independent_noise_and_wider_where_a_track_shares_its_error():
+    """The cluster-robust variance by track over the curvature's: about 1 where every
+    observation's error is its own (pycolmap's 0.5 px noise: 1.03-1.06 measured), clearly above
+    where the observations of one point share an offset as large again (a patch's bias seen
+    alike from every view: 1.34-1.55), which the curvature counts as independent."""
+    _, model = _offset_scene(20, 800, 3)
+    independent = _spread(model)
+    assert np.all((independent >= 1.0) & (independent < 1.2)), independent
+    rng = np.random.default_rng(3)
+    offsets = {pid: rng.normal(0.0, 0.5, 2) for pid in sorted(model.points3D)}
+    for image_id in model.reg_image_ids():
+        for p in model.image(image_id).points2D:
+            if p.has_point3D():
+                p.xy = p.xy + offsets[p.point3D_id]
+    colmap.bundle_adjust(model, refine_focal=True, refine_extra=True)
+    shared = _spread(model)
+    assert np.all(shared > 1.25), shared
+
+
+def test_the_prior_is_what_the_calibrated_cameras_predict_for_a_new_one():
+    """The calibrated offsets' root mean square, widened to the standard deviation of the
+    Student-t predictive of as many samples (sqrt(nu / (nu - 2))): a scale known from eight
+    coordinates is itself uncertain."""
+    fractions = principal_point._offset_fractions()
+    nu = len(fractions)
+    assert principal_point.PRIOR_DOF == nu == 8
+    rms = math.sqrt(sum(v * v for v in fractions) / nu)
+    assert 0.010 < rms < 0.017
+    assert principal_point.prior_sigma_px(640, 480) == pytest.approx(640 * rms * math.sqrt(nu / (nu - 2)), rel=1e-12)
+    draws = np.random.default_rng(5).standard_t(nu, size=400_000) * rms
+    assert principal_point.prior_sigma_px(1, 1) == pytest.approx(float(np.std(draws)), rel=0.01)

@@ -49,6 +49,8 @@ from .intrinsics import (
     assumption_variant,
     principal_point_fit,
     squared_error_sum,
+    squared_errors_by_point,
+    with_camera,
 )
 from .model import (
     FISHEYE_MODELS,
@@ -113,6 +115,8 @@ __all__ = [
     "principal_point_fit",
     "adjusted_at_principal_point",
     "squared_error_sum",
+    "squared_errors_by_point",
+    "with_camera",
     "PoseSigmas",
     "PosedImage",
     "SharedObservations",

@@ -126,6 +126,45 @@ def adjusted_at_principal_point(recon, shift_px: tuple[float, float], *, refine_
     return model
 
 
+def with_camera(recon, model: str, params) -> object:
+    """A copy of the model whose one shared camera is `model` with `params` (COLMAP's order for
+    that model), the poses and points as they are: a known camera (a rendering camera) put in
+    to be held while the model is re-adjusted around it."""
+    pc = _pycolmap()
+    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
+    if len(used) != 1:
+        raise StageError(f"a camera is put in for one shared camera; this model uses {len(used)}")
+    out = pc.Reconstruction(recon)
+    camera = out.cameras[used.pop()]
+    change_camera_model(out, camera.camera_id, model)
+    camera = out.cameras[camera.camera_id]
+    if len(camera.params) != len(params):
+        raise ValueError(f"{model} takes {len(camera.params)} parameters, not {len(params)}")
+    camera.params = [float(v) for v in params]
+    return out
+
+
+def squared_errors_by_point(recon) -> dict[int, float]:
+    """Per 3D point: the sum of its observations' squared reprojection errors (px^2), the
+    adjustment's cost split by track (the observations of one point share its patch's bias)."""
+    points = recon.points3D
+    ids = np.array(sorted(points), dtype=np.int64)
+    index = {int(i): k for k, i in enumerate(ids)}
+    totals = np.zeros(len(ids))
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        obs = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        if not obs:
+            continue
+        xy = np.array([o[0] for o in obs], dtype=np.float64)
+        owners = np.array([index[int(o[1])] for o in obs], dtype=np.int64)
+        xyz = np.array([points[int(o[1])].xyz for o in obs], dtype=np.float64)
+        cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
+        projected = image.camera.img_from_cam(cam, check_cheirality=False)
+        np.add.at(totals, owners, np.sum((projected - xy) ** 2, axis=1))
+    return {int(i): float(v) for i, v in zip(ids, totals)}
+
+
 PRINCIPAL_POINT_CHOICES = ("keep", "centre", "free")
 
 
