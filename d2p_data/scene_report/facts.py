@@ -233,6 +233,7 @@ def summary(meta: dict, rows: list[StageRow], frames: list[FrameRow]) -> dict[st
     stats = meta.get("stats", {})
     source = meta.get("source", {})
     gate = stats.get("gate", {})
+    point = (meta.get("gate") or {}).get("principal_point") or {}  # issue 46: said where a user reads
     sfm = stats.get("sfm", {})
     frames_stats = stats.get("frames", {})
     out: dict[str, Any] = {
@@ -252,6 +253,8 @@ def summary(meta: dict, rows: list[StageRow], frames: list[FrameRow]) -> dict[st
         "stats.gate.error_before": gate.get("error_before"),
         "stats.gate.error_after": gate.get("error_after"),
         "stats.gate.images_removed": gate.get("images_removed"),
+        "gate.principal_point.reason": point.get("reason"),
+        "gate.principal_point.weakly_determined": point.get("weakly_determined"),
         "stats.pairs.pairs": stats.get("pairs", {}).get("pairs"),
         "stats.package.sha256": stats.get("package", {}).get("sha256"),
         "anonymisation.applied": meta.get("anonymisation", {}).get("applied"),

@@ -107,6 +107,8 @@ SUMMARY_LABELS = {
     "stats.gate.error_before": "reprojection error before the gate (px)",
     "stats.gate.error_after": "reprojection error after the gate (px)",
     "stats.gate.images_removed": "images removed by the gate",
+    "gate.principal_point.reason": "principal point",
+    "gate.principal_point.weakly_determined": "intrinsics weakly determined",
     "stats.pairs.pairs": "pairs",
     "stats.package.sha256": "package sha256",
     "anonymisation.applied": "people masked",
@@ -115,7 +117,8 @@ SUMMARY_LABELS = {
 
 def _summary(f: SceneFacts) -> str:
     rows = "".join(
-        f"<tr><th>{esc(SUMMARY_LABELS.get(k, k))}</th><td class='num' data-figure='{esc(k)}'>{esc(fmt(v))}</td></tr>"
+        f"<tr><th>{esc(SUMMARY_LABELS.get(k, k))}</th><td class='{_cell_class(v)}' data-figure='{esc(k)}'>"
+        f"{esc(fmt(v))}</td></tr>"
         for k, v in f.summary.items()
     )
     stages = "".join(
@@ -130,6 +133,12 @@ def _summary(f: SceneFacts) -> str:
         f"<table><tr><th>stage</th><th>status</th><th>time</th><th>reason</th><th>figures</th></tr>{stages}</table>"
         f"</div>{notes}</section>"
     )
+
+
+def _cell_class(value) -> str:
+    """A figure's cell: numbers in one column of unbroken digits, sentences (a reason, the mappers
+    tried) wrapped within the page."""
+    return "num" if isinstance(value, (int, float)) and not isinstance(value, bool) else "text"
 
 
 def _cameras(f: SceneFacts, scene: SceneDir, assets: Path) -> str:

@@ -156,6 +156,9 @@ def test_report_figures_are_the_scenes_own(dataset):
     assert f.verdict_class == "ok"
     assert f.summary["stats.sfm.registered"] == meta["stats"]["sfm"]["registered"]
     assert f.summary["stats.package.sha256"] == meta["stats"]["package"]["sha256"]
+    point = meta["gate"]["principal_point"]  # how the intrinsics were decided, said on the page (issue 46)
+    assert f.summary["gate.principal_point.reason"] == point["reason"]
+    assert f.summary.get("gate.principal_point.weakly_determined") == point.get("weakly_determined")
     index = json.loads(scene.frames_index_path.read_text())
     assert len(f.frames) == len(index["kept"]) + len(index["dropped_blurred"])
     assert sum(r.status == F.PUBLISHED for r in f.frames) == len(list(scene.images_dir.iterdir()))
@@ -340,7 +343,7 @@ def test_scene_report_renders_with_the_scenes_figures(browser, dataset):
     meta = json.loads(scene.scene_json_path.read_text())
     compared = 0
     for key, text in shown.figures.items():
-        if not key.startswith(("stats.", "source.", "category")):
+        if not key.startswith(("stats.", "source.", "category", "gate.")):
             continue
         expected = _scene_value(meta, key)
         if isinstance(expected, bool):
@@ -351,6 +354,7 @@ def test_scene_report_renders_with_the_scenes_figures(browser, dataset):
             assert text == str(expected), key
         compared += 1
     assert compared >= 12
+    assert shown.figures["gate.principal_point.reason"] == meta["gate"]["principal_point"]["reason"]
     assert shown.figures["verdict"].startswith("published")
     assert float(shown.figures["model.mean_error"]) == pytest.approx(meta["stats"]["gate"]["error_after"], abs=1e-3)
 
