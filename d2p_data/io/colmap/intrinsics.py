@@ -25,7 +25,7 @@ import numpy as np
 from ...errors import StageError
 from ._runtime import _BA_THREADS, _native_stderr_to_log, _pycolmap
 from .covariance import _residual_sigma, covariance_copy
-from .model import change_camera_model, reprojection_errors
+from .model import change_camera_model, observations_in_camera, reprojection_errors
 
 
 @dataclass(frozen=True)
@@ -61,13 +61,18 @@ def _gauge_config(recon):
     return config
 
 
+def _shared_camera_id(recon, what: str) -> int:
+    """The id of the one camera every registered image uses; `what` is done for it alone."""
+    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
+    if len(used) != 1:
+        raise StageError(f"{what} for one shared camera; this model uses {len(used)}")
+    return used.pop()
+
+
 def principal_point_fit(recon, *, refine_focal: bool, refine_extra: bool) -> PrincipalPointFit:
     """The model's one camera adjusted with its principal point free (see the module docstring)."""
     pc = _pycolmap()
-    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
-    if len(used) != 1:
-        raise StageError(f"a principal point is fitted for one shared camera; this model uses {len(used)}")
-    camera_id = used.pop()
+    camera_id = _shared_camera_id(recon, "a principal point is fitted")
     model = pc.Reconstruction(recon)
     before_pp = np.array([model.cameras[camera_id].principal_point_x, model.cameras[camera_id].principal_point_y])
     options = _options(refine_focal=refine_focal, refine_extra=refine_extra, refine_principal_point=True)
@@ -113,11 +118,9 @@ def adjusted_at_principal_point(recon, shift_px: tuple[float, float], *, refine_
     """A copy of the model with its one shared camera's principal point moved by shift_px from
     where it is and held there, the rest (poses, points, the intrinsics asked for) re-adjusted."""
     pc = _pycolmap()
-    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
-    if len(used) != 1:
-        raise StageError(f"a principal point is placed for one shared camera; this model uses {len(used)}")
+    camera_id = _shared_camera_id(recon, "a principal point is placed")
     model = pc.Reconstruction(recon)
-    camera = model.cameras[used.pop()]
+    camera = model.cameras[camera_id]
     camera.principal_point_x += float(shift_px[0])
     camera.principal_point_y += float(shift_px[1])
     options = _options(refine_focal=refine_focal, refine_extra=refine_extra, refine_principal_point=False)
@@ -130,14 +133,10 @@ def with_camera(recon, model: str, params) -> object:
     """A copy of the model whose one shared camera is `model` with `params` (COLMAP's order for
     that model), the poses and points as they are: a known camera (a rendering camera) put in
     to be held while the model is re-adjusted around it."""
-    pc = _pycolmap()
-    used = {recon.image(i).camera_id for i in recon.reg_image_ids()}
-    if len(used) != 1:
-        raise StageError(f"a camera is put in for one shared camera; this model uses {len(used)}")
-    out = pc.Reconstruction(recon)
-    camera = out.cameras[used.pop()]
-    change_camera_model(out, camera.camera_id, model)
-    camera = out.cameras[camera.camera_id]
+    camera_id = _shared_camera_id(recon, "a camera is put in")
+    out = _pycolmap().Reconstruction(recon)
+    change_camera_model(out, camera_id, model)
+    camera = out.cameras[camera_id]
     if len(camera.params) != len(params):
         raise ValueError(f"{model} takes {len(camera.params)} parameters, not {len(params)}")
     camera.params = [float(v) for v in params]
@@ -147,21 +146,13 @@ def with_camera(recon, model: str, params) -> object:
 def squared_errors_by_point(recon) -> dict[int, float]:
     """Per 3D point: the sum of its observations' squared reprojection errors (px^2), the
     adjustment's cost split by track (the observations of one point share its patch's bias)."""
-    points = recon.points3D
-    ids = np.array(sorted(points), dtype=np.int64)
+    ids = np.array(sorted(recon.points3D), dtype=np.int64)
     index = {int(i): k for k, i in enumerate(ids)}
     totals = np.zeros(len(ids))
-    for image_id in recon.reg_image_ids():
-        image = recon.image(image_id)
-        obs = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
-        if not obs:
-            continue
-        xy = np.array([o[0] for o in obs], dtype=np.float64)
-        owners = np.array([index[int(o[1])] for o in obs], dtype=np.int64)
-        xyz = np.array([points[int(o[1])].xyz for o in obs], dtype=np.float64)
-        cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
-        projected = image.camera.img_from_cam(cam, check_cheirality=False)
-        np.add.at(totals, owners, np.sum((projected - xy) ** 2, axis=1))
+    for image, owners, xy, cam in observations_in_camera(recon):
+        if len(xy):
+            projected = image.camera.img_from_cam(cam, check_cheirality=False)
+            np.add.at(totals, [index[int(i)] for i in owners], np.sum((projected - xy) ** 2, axis=1))
     return {int(i): float(v) for i, v in zip(ids, totals)}
 
 

@@ -350,6 +350,20 @@ def as_pinhole(recon) -> list[int]:
 # ---- model statistics and editing (gate) ----------------------------------------------
 
 
+def observations_in_camera(recon):
+    """Per registered image, in id order: (image, the 3D point id of each observation, its pixel
+    (N x 2), its point in the camera's frame (N x 3)); empty arrays for an image without any."""
+    points = recon.points3D
+    for image_id in recon.reg_image_ids():
+        image = recon.image(image_id)
+        obs = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
+        ids = np.array([o[1] for o in obs], dtype=np.int64)
+        xy = np.array([o[0] for o in obs], dtype=np.float64).reshape(-1, 2)
+        xyz = np.array([points[int(i)].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
+        cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
+        yield image, ids, xy, cam
+
+
 def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.ndarray]:
     """Per registered image name: the reprojection error (px) of each of its observations.
 
@@ -358,22 +372,16 @@ def reprojection_errors(recon, *, undistorted: bool = False) -> dict[str, np.nda
     undistorted camera, as the undistorter moves them, and the errors are that camera's
     pixels. It is the error `validate` measures on a package."""
     errors: dict[str, np.ndarray] = {}
-    points = recon.points3D
     # A camera without distortion is its own undistorted camera: measured as it is.
     pinhole = (
         {cid: undistorted_camera(cam) for cid, cam in recon.cameras.items() if not camera_is_undistorted(cam)}
         if undistorted
         else {}
     )
-    for image_id in recon.reg_image_ids():
-        image = recon.image(image_id)
-        obs = [(p.xy, points[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
-        if not obs:
+    for image, _, xy, cam in observations_in_camera(recon):
+        if not len(xy):
             errors[image.name] = np.zeros(0)
             continue
-        xy = np.array([o[0] for o in obs], dtype=np.float64)
-        xyz = np.array([o[1] for o in obs], dtype=np.float64)
-        cam = (image.cam_from_world().matrix() @ np.c_[xyz, np.ones(len(xyz))].T).T
         if image.camera_id in pinhole:
             target = pinhole[image.camera_id]
             xy = target.img_from_cam(np.c_[image.camera.cam_from_img(xy), np.ones(len(xy))], check_cheirality=False)
