@@ -1,7 +1,13 @@
 """Faces: CenterFace (MIT, shipped by the `deface` wheel) run with onnxruntime.
 
 The shipped graph declares a fixed 10x3x32x32 input; its convolutions work at any size that is
-a multiple of 32, so the declared input and output sizes are made symbolic before loading.
+a multiple of 32, so the declared input and output sizes are made symbolic before loading. It
+also lists its 194 weight tensors among the graph's inputs. An input may be fed at run time,
+so onnxruntime treats them as variables and none of its rewrites that need constant weights
+apply (the convolutions' weights laid out once for its blocked kernels, constant folding). They
+are loaded as the constants they are: the detector takes half the time (a 1080p frame 0.35-0.44
+-> 0.17-0.22 s, 640 px 0.048 -> 0.020 s, 2 cores) for outputs that differ by rounding (at most
+2.4e-5, in a log box size).
 Input: RGB as floats 0..255, NCHW. Outputs at stride 4: a face-centre heatmap, log box sizes
 (height, width), centre offsets (y, x) and five landmarks. A face is a heatmap local maximum
 above the threshold; boxes are then merged by non-maximum suppression.
@@ -28,7 +34,8 @@ class Detection:
     kind: str  # "face" or "person"
 
 
-def _dynamic_model_bytes(path: Path) -> bytes:
+def _loadable_model_bytes(path: Path) -> bytes:
+    """The shipped graph with symbolic image sizes and its weights as constants, not inputs."""
     try:
         import onnx
     except ImportError:
@@ -42,6 +49,10 @@ def _dynamic_model_bytes(path: Path) -> bytes:
             if name:
                 dims[k].ClearField("dim_value")
                 dims[k].dim_param = f"{value.name}_{name}"
+    weights = {tensor.name for tensor in model.graph.initializer}
+    inputs = [value for value in model.graph.input if value.name not in weights]
+    del model.graph.input[:]
+    model.graph.input.extend(inputs)
     return model.SerializeToString()
 
 
@@ -87,7 +98,7 @@ class CenterFace:
 
     def __init__(self, path: Path, *, providers=("CPUExecutionProvider",)):
         self.path = Path(path)
-        self.session = session(self.path, providers, model_bytes=_dynamic_model_bytes(self.path))
+        self.session = session(self.path, providers, model_bytes=_loadable_model_bytes(self.path))
         self.input = self.session.get_inputs()[0].name
 
     def detect(

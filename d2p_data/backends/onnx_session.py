@@ -11,9 +11,8 @@ def quiet_options():
     import onnxruntime as ort
 
     options = ort.SessionOptions()
-    # fatal only: the shipped CenterFace lists initializers as inputs (one warning per tensor), and
-    # a model that fails to load is said by the exception, which the caller turns into one line;
-    # onnxruntime's own coloured error line before it would say it twice
+    # fatal only: a model that fails to load is said by the exception, which the caller turns
+    # into one line; onnxruntime's own coloured error line before it would say it twice
     options.log_severity_level = 4
     return options
 

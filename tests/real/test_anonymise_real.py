@@ -46,6 +46,35 @@ def models(tmp_path_factory):
 DEFAULT_OPTIONS = AnonymiseOptions()
 
 
+def test_centerface_loads_its_weights_as_constants_and_finds_what_the_shipped_graph_finds(models, shared_data):
+    """The shipped graph lists its weights among its inputs (onnxruntime then keeps them as
+    variables); loaded, the image is its only input, and on a crowd photo the outputs equal
+    those of the same graph with its weights as inputs again, up to rounding."""
+    import cv2
+    import onnx
+    from onnx import helper
+
+    from d2p_data.backends.faces import _loadable_model_bytes
+    from d2p_data.backends.onnx_session import session
+
+    path = models.faces.path
+    shipped = onnx.load(str(path))
+    loaded = onnx.load_from_string(_loadable_model_bytes(path))
+    assert len(shipped.graph.input) == 1 + len(shipped.graph.initializer)  # the weights, as shipped
+    assert [i.name for i in loaded.graph.input] == [shipped.graph.input[0].name]
+    as_inputs = onnx.load_from_string(loaded.SerializeToString())
+    as_inputs.graph.input.extend(
+        helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)) for t in as_inputs.graph.initializer
+    )
+    rgb = cv2.imread(str(shared_data / "people" / "deface_city_pexels.jpg"))[..., ::-1]
+    blob = cv2.resize(np.ascontiguousarray(rgb), (640, 416)).astype(np.float32).transpose(2, 0, 1)[None]
+    feed = {shipped.graph.input[0].name: blob}
+    variable = session(None, model_bytes=as_inputs.SerializeToString()).run(None, feed)
+    for a, b in zip(variable, models.faces.session.run(None, feed)):
+        assert a.shape == b.shape and np.allclose(a, b, atol=1e-4, rtol=1e-4)
+    assert (variable[0] > 0.3).sum() > 10  # the crossing's faces are in the heatmap
+
+
 def _run(shared_data, name, detectors, opts=DEFAULT_OPTIONS, **kw):
     import cv2
 

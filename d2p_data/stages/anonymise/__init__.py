@@ -50,7 +50,7 @@ from .regions import SceneImage, apply_fill, decide_scene, final_mask
 from .review import write_contact_sheet
 
 log = get_logger(__name__)
-VERSION = 4  # 4: neighbouring zoom tiles run as one box; an object's members confirmed in their own views
+VERSION = 5  # 5: CenterFace with its weights as constants (faces may move by rounding); 4: zoom tiles merged
 
 __all__ = ["BACKENDS", "DETECTOR_MODELS", "VERSION", "AnonymiseOptions", "check_models", "outputs", "run"]
 
