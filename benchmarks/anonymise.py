@@ -1,10 +1,11 @@
 """Seconds per megapixel of each anonymise backend and of the stage's combinations, same images,
 same run, and what the default's targeted zoom pass costs in recall.
 
-    python benchmarks/anonymise.py [--data ../shared/data] [--repeat 3]
+    python benchmarks/anonymise.py [--data ../shared/data] [--repeat 3] [--frames 2]
 
 Images: every photo in <data>/people (0.26-0.91 MP) and two frames of each shared video
-(`video/sample-5s.mp4`, 1080p; `video/vtest.avi`, 768x576 with pedestrians). After one warm-up
+(`video/sample-5s.mp4`, 1080p; `video/vtest.avi`, 768x576 with pedestrians; `--frames 6`: six,
+the set docs/anonymise.md checks recall on beyond the judged one). After one warm-up
 call per case, every case in turn on each image: CenterFace at full resolution and at 640 px
 long, YOLOv5s-seg at 640 and at 1280, the default (faces at 640 px, persons at 640, the zoom
 pass with persons at 1280 and faces at full resolution on the tiles that need it), the default
@@ -46,13 +47,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=2, help="frames sampled from each video (the judged set: 2)")
     args = parser.parse_args()
     import cv2
 
     photos = [cv2.imread(str(p)) for p in sorted((args.data / "people").glob("*.jpg"))]
     if not photos:
         raise SystemExit(f"no photos in {args.data / 'people'}")
-    frames = {video: sample_frames(args.data / "video" / video, 2) for video in ("sample-5s.mp4", "vtest.avi")}
+    videos = ("sample-5s.mp4", "vtest.avi")
+    frames = {video: sample_frames(args.data / "video" / video, args.frames) for video in videos}
     sets = {"people photos": photos, "video frames": [f for v in frames.values() for f in v]}
     names = {
         "people photos": [p.name for p in sorted((args.data / "people").glob("*.jpg"))],
